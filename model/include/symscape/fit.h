@@ -1,0 +1,108 @@
+// Fitting the model to a point cloud (paper Section 5, Eq. 11-12).
+#ifndef SYMSCAPE_FIT_H_
+#define SYMSCAPE_FIT_H_
+
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "symscape/body_model.h"
+#include "symscape/pose.h"
+#include "symscape/types.h"
+
+namespace symscape {
+
+// A scan in the scanner's own frame and units. Normals are optional (empty or one per point).
+struct PointCloud {
+  Vertices points;   // N x 3
+  Vertices normals;  // N x 3 or 0 x 3
+};
+
+enum class SymmetryMode { kSymmetric, kLearned, kFree };
+enum class Units { kAuto, kMetres, kMillimetres, kCentimetres };
+enum class UpAxis { kAuto, kX, kY, kZ, kMinusX, kMinusY, kMinusZ };
+
+const char* SymmetryModeName(SymmetryMode m);
+absl::StatusOr<SymmetryMode> ParseSymmetryMode(const std::string& s);
+const char* UnitsName(Units u);
+absl::StatusOr<Units> ParseUnits(const std::string& s);
+const char* UpAxisName(UpAxis a);
+absl::StatusOr<UpAxis> ParseUpAxis(const std::string& s);
+
+// Progress report passed to FitOptions::progress between iterations.
+struct FitProgress {
+  std::string stage;       // "align", "coarse", "fine", "registration"
+  int iteration = 0;       // within the stage
+  double scan_to_model_mm = -1;  // current mean distance
+};
+
+// Controls Fit(). Defaults suit a full-body scan.
+struct FitOptions {
+  int shape_components = 20;        // symmetric shape components used, 0..model's count
+  SymmetryMode symmetry = SymmetryMode::kSymmetric;
+  Units units = Units::kAuto;
+  UpAxis up_axis = UpAxis::kAuto;
+  bool partial = false;              // single-view scan: scan->model terms only
+  int max_iterations = 30;           // alternation iterations over all stages, >= 1
+  double time_limit_s = 30.0;        // wall-clock budget, > 0
+  double robust_loss_scale_m = 0.02; // Cauchy/Huber scale for point residuals, > 0
+  bool return_registration = false;  // also compute the free-form registration V
+  int max_points = 200000;           // larger clouds are rejected (ResourceExhausted)
+  int num_threads = 1;               // >= 1
+
+  // Polled between iterations; returning true stops the fit (termination kCancelled).
+  std::function<bool()> should_stop;
+  // Called between iterations (may be empty).
+  std::function<void(const FitProgress&)> progress;
+
+  // InvalidArgument naming the first field out of range.
+  absl::Status Validate(const BodyModel& model) const;
+};
+
+struct DistanceStats {
+  double mean_mm = -1, median_mm = -1, p95_mm = -1;
+};
+
+struct StageTiming {
+  std::string stage;
+  int iterations = 0;
+  double seconds = 0;
+};
+
+// Always returned with the result: non-convergence is data, not an error.
+struct FitSummary {
+  enum class Termination { kNotRun, kConverged, kIterationLimit, kTimeLimit, kCancelled };
+  Termination termination = Termination::kNotRun;
+  std::string message;
+  std::vector<StageTiming> stages;
+  DistanceStats scan_to_model, model_to_scan;  // model_to_scan stays -1 for partial scans
+  double outlier_fraction = 0;
+  double seconds = 0;
+  // Alignment found: scan frame -> model frame is x_model = scale * R_align * x_scan + t_align.
+  double scale = 1;
+  Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d translation = Eigen::Vector3d::Zero();
+  Units units_used = Units::kMetres;
+  UpAxis up_axis_used = UpAxis::kY;
+};
+const char* TerminationName(FitSummary::Termination t);
+
+struct FitResult {
+  ShapeParams shape;
+  Pose pose;              // in the model frame
+  Vertices mesh;          // T(β, θ) in the scan's frame and units
+  Vertices registration;  // V in the scan's frame and units (empty unless asked)
+  Vertices neutral;       // T(β, 0) in metres, model frame
+  FitSummary summary;
+};
+
+// Fits `model` to `scan`. Errors: InvalidArgument (empty/tiny cloud, non-finite values, degenerate
+// or absurdly sized cloud, bad options), ResourceExhausted (too many points).
+absl::StatusOr<FitResult> Fit(const BodyModel& model, const PointCloud& scan,
+                              const FitOptions& options);
+
+}  // namespace symscape
+
+#endif  // SYMSCAPE_FIT_H_

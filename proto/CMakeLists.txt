@@ -1,0 +1,1 @@
+# proto: targets are added here as the component lands.

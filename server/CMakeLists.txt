@@ -1,0 +1,1 @@
+# server: targets are added here as the component lands.
