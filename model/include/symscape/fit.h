@@ -9,16 +9,12 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "symscape/body_model.h"
+#include "symscape/point_cloud.h"
 #include "symscape/pose.h"
 #include "symscape/types.h"
 
 namespace symscape {
 
-// A scan in the scanner's own frame and units. Normals are optional (empty or one per point).
-struct PointCloud {
-  Vertices points;   // N x 3
-  Vertices normals;  // N x 3 or 0 x 3
-};
 
 enum class SymmetryMode { kSymmetric, kLearned, kFree };
 enum class Units { kAuto, kMetres, kMillimetres, kCentimetres };
