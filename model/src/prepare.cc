@@ -21,6 +21,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "internal/makehuman.h"
+#include "internal/parallel.h"
 #include "symscape/array_file.h"
 #include "symscape/dataset.h"
 #include "symscape/pose.h"
@@ -31,6 +32,7 @@ namespace {
 
 using internal::MacroParams;
 using internal::MakeHuman;
+using internal::ParallelFor;
 namespace fs = std::filesystem;
 
 constexpr double kDecimetre = 0.1;  // MakeHuman mesh unit -> metres
@@ -514,17 +516,6 @@ Vertices PoseBody(const Rig& rig, const Vertices& rest_body, const Vertices& hea
   return out;
 }
 
-template <typename Fn>
-void ParallelFor(int n, int threads, Fn fn) {
-  std::atomic<int> next{0};
-  std::vector<std::thread> pool;
-  for (int t = 0; t < threads; ++t)
-    pool.emplace_back([&] {
-      for (int i = next++; i < n; i = next++) fn(i);
-    });
-  for (auto& th : pool) th.join();
-}
-
 NamedArray MeshSetArray(const MeshSet& s) {
   return NamedArray::FromFloats(s.data.data(), {static_cast<uint64_t>(s.num_meshes),
                                                 static_cast<uint64_t>(s.num_vertices), 3});
@@ -561,9 +552,7 @@ absl::StatusOr<PrepareSummary> Prepare(const PrepareOptions& options) {
   auto say = [&](const std::string& s) {
     if (options.progress) options.progress(absl::StrFormat("[%6.1fs] %s", elapsed(), s));
   };
-  const int threads = options.threads > 0
-                          ? options.threads
-                          : std::max(1, static_cast<int>(std::thread::hardware_concurrency()));
+  const int threads = internal::ResolveThreads(options.threads);
 
   say("reading " + options.makehuman_dir);
   SYMSCAPE_ASSIGN_OR_RETURN(MakeHuman mh, internal::LoadMakeHuman(options.makehuman_dir));

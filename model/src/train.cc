@@ -1,0 +1,914 @@
+// Training (model.md "Training", paper Section 4): Procrustes poses, the W/Q alternation of
+// Eq. 4-6 with the symmetric tying, per-body shape solves (Eq. 7-10) and PCA, the joint regressor,
+// the antisymmetric shape space, and the SMPL-style vertex baseline.
+#include "symscape/train.h"
+
+#include <algorithm>
+#include <array>
+#include <chrono>
+#include <cmath>
+#include <map>
+#include <mutex>
+#include <set>
+
+#include <Eigen/Dense>
+#include <Eigen/SparseCholesky>
+#include <nlohmann/json.hpp>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "internal/parallel.h"
+#include "symscape/status_macros.h"
+
+namespace symscape {
+namespace {
+
+using internal::ParallelFor;
+using Mat9 = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+using Edges32 = Eigen::Matrix<double, 3, 2>;
+using RowMatrixXf = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+// (A M A)_{ij} = s_i s_j M_{ij}, s = (-1, 1, 1): the Hadamard reading of the paper's Ω.
+Eigen::Matrix3d MirrorConj(const Eigen::Matrix3d& M) {
+  const Eigen::Matrix3d A = MirrorMatrix();
+  return A * M * A;
+}
+
+Eigen::Matrix3d Row9(const Mat9& m, int f) {
+  Eigen::Matrix3d r;
+  for (int i = 0; i < 9; ++i) r(i / 3, i % 3) = m(f, i);
+  return r;
+}
+void SetRow9(Mat9* m, int f, const Eigen::Matrix3d& r) {
+  for (int i = 0; i < 9; ++i) (*m)(f, i) = r(i / 3, i % 3);
+}
+
+// Edges ē_2 = v_b − v_a, ē_3 = v_c − v_a of face f.
+template <typename Mesh>
+Edges32 FaceEdges(const Mesh& v, const Faces& F, int f) {
+  Edges32 e;
+  const int a = F(f, 0), b = F(f, 1), c = F(f, 2);
+  for (int d = 0; d < 3; ++d) {
+    e(d, 0) = v(b, d) - v(a, d);
+    e(d, 1) = v(c, d) - v(a, d);
+  }
+  return e;
+}
+
+// A mesh stored as float32 rows (a view into a MeshSet).
+struct MeshView {
+  const float* p = nullptr;
+  double operator()(int i, int d) const { return p[3 * i + d]; }
+};
+MeshView View(const MeshSet& s, int i) {
+  return MeshView{s.data.data() + static_cast<size_t>(i) * s.num_vertices * 3};
+}
+
+std::vector<std::vector<int>> DominantPartVertices(const BodyTemplate& body) {
+  std::vector<std::vector<int>> out(body.num_parts());
+  for (int v = 0; v < body.num_vertices(); ++v) {
+    int best = -1;
+    double bw = -1;
+    for (const SkinInfluence& s : body.skin_weights[v])
+      if (s.weight > bw) {
+        bw = s.weight;
+        best = s.part;
+      }
+    if (best >= 0) out[best].push_back(v);
+  }
+  return out;
+}
+
+// Kabsch: the rotation R minimising Σ ‖R (x_i − x̄) − (y_i − ȳ)‖².
+template <typename Mesh>
+Eigen::Matrix3d Kabsch(const Vertices& x, const Mesh& y, const std::vector<int>& idx) {
+  Eigen::Vector3d mx = Eigen::Vector3d::Zero(), my = Eigen::Vector3d::Zero();
+  for (int i : idx) {
+    mx += x.row(i).transpose();
+    my += Eigen::Vector3d(y(i, 0), y(i, 1), y(i, 2));
+  }
+  mx /= static_cast<double>(idx.size());
+  my /= static_cast<double>(idx.size());
+  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
+  for (int i : idx) H += (Eigen::Vector3d(y(i, 0), y(i, 1), y(i, 2)) - my) *
+                         (x.row(i).transpose() - mx).transpose();
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
+  if ((svd.matrixU() * svd.matrixV().transpose()).determinant() < 0) D(2, 2) = -1;
+  return svd.matrixU() * D * svd.matrixV().transpose();
+}
+
+template <typename Mesh>
+std::vector<Eigen::Matrix3d> WorldRotationsByProcrustes(const BodyTemplate& body,
+                                                        const std::vector<std::vector<int>>& pv,
+                                                        const Mesh& mesh) {
+  std::vector<Eigen::Matrix3d> R(body.num_parts());
+  for (int p = 0; p < body.num_parts(); ++p) R[p] = Kabsch(body.vertices, mesh, pv[p]);
+  return R;
+}
+
+Pose PoseFromWorld(const PartTree& tree, const std::vector<Eigen::Matrix3d>& R) {
+  Pose pose = Pose::Rest(tree.size());
+  for (int p = 0; p < tree.size(); ++p) {
+    const Eigen::Matrix3d rel = tree.parent[p] < 0 ? R[p] : R[tree.parent[p]].transpose() * R[p];
+    pose.rotations[p] = MatrixToAxisAngle(rel);
+  }
+  return pose;
+}
+
+// Features (R(θ_c) − I), row-major, for every part c (the root's are unused).
+std::vector<std::array<double, 9>> JointFeatures(const PartTree& tree,
+                                                 const std::vector<Eigen::Matrix3d>& world) {
+  std::vector<std::array<double, 9>> f(tree.size());
+  for (int c = 0; c < tree.size(); ++c) {
+    const Eigen::Matrix3d rel =
+        tree.parent[c] < 0 ? world[c] : world[tree.parent[c]].transpose() * world[c];
+    for (int i = 0; i < 9; ++i) f[c][i] = rel(i / 3, i % 3) - (i / 3 == i % 3 ? 1.0 : 0.0);
+  }
+  return f;
+}
+
+double MeanSquaredEdge(const BodyTemplate& body) {
+  double s = 0;
+  for (int f = 0; f < body.num_faces(); ++f) s += FaceEdges(body.vertices, body.faces, f).squaredNorm();
+  return s / (2.0 * body.num_faces());
+}
+
+bool IsCanonical(const BodyTemplate& body, int f) { return f <= body.face_mirror[f]; }
+
+// ---------------------------------------------------------------------------------------------
+// Per-registration shape (Eq. 7-10): for one rest-pose mesh, S_f for all faces minimising
+//   Σ_f Σ_k ‖S_f ẽ_{f,k} − e_{f,k}‖² + λ1 Σ_{f~g} ‖S_f − S_g‖² + λ2 Σ_f ‖S_{σf} − A S_f A‖²
+// with ẽ = Q⁰ ē. The problem splits by the rows of S: row r of every face is one linear system
+// whose matrix does not depend on the mesh (only on r through the mirror signs), so it is
+// factored once and every body costs back-substitutions.
+class ShapeSolver {
+ public:
+  ShapeSolver(const BodyTemplate& body, const Mat9& q0, double lambda_smooth, double lambda_sym)
+      : body_(body), nf_(body.num_faces()) {
+    const double scale = MeanSquaredEdge(body);
+    const double l1 = lambda_smooth * scale, l2 = lambda_sym * scale, l0 = 1e-6 * scale;
+    et_.resize(nf_);
+    for (int f = 0; f < nf_; ++f) et_[f] = Row9(q0, f) * FaceEdges(body.vertices, body.faces, f);
+    std::map<std::pair<int, int>, int> edge_face;
+    std::vector<std::pair<int, int>> adjacent;
+    for (int f = 0; f < nf_; ++f)
+      for (int k = 0; k < 3; ++k) {
+        int a = body.faces(f, k), b = body.faces(f, (k + 1) % 3);
+        auto key = std::minmax(a, b);
+        auto it = edge_face.find(key);
+        if (it == edge_face.end()) {
+          edge_face[key] = f;
+        } else {
+          adjacent.emplace_back(it->second, f);
+        }
+      }
+    l0_ = l0;
+    for (int r = 0; r < 2; ++r) {
+      // r = 0: x row (mirror signs (1,-1,-1)); r = 1: y and z rows (signs (-1,1,1)).
+      const Eigen::Vector3d d = r == 0 ? Eigen::Vector3d(1, -1, -1) : Eigen::Vector3d(-1, 1, 1);
+      std::vector<Eigen::Triplet<double>> t;
+      for (int f = 0; f < nf_; ++f) {
+        const Eigen::Matrix3d E = et_[f] * et_[f].transpose();
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j) t.emplace_back(3 * f + i, 3 * f + j, E(i, j) + (i == j ? l0 : 0));
+      }
+      for (auto [f, g] : adjacent)
+        for (int i = 0; i < 3; ++i) {
+          t.emplace_back(3 * f + i, 3 * f + i, l1);
+          t.emplace_back(3 * g + i, 3 * g + i, l1);
+          t.emplace_back(3 * f + i, 3 * g + i, -l1);
+          t.emplace_back(3 * g + i, 3 * f + i, -l1);
+        }
+      if (l2 > 0)
+        for (int f = 0; f < nf_; ++f) {
+          const int g = body.face_mirror[f];
+          for (int i = 0; i < 3; ++i) {
+            t.emplace_back(3 * f + i, 3 * f + i, l2);
+            t.emplace_back(3 * g + i, 3 * g + i, l2);
+            t.emplace_back(3 * f + i, 3 * g + i, -l2 * d[i]);
+            t.emplace_back(3 * g + i, 3 * f + i, -l2 * d[i]);
+          }
+        }
+      Eigen::SparseMatrix<double> A(3 * nf_, 3 * nf_);
+      A.setFromTriplets(t.begin(), t.end());
+      chol_[r].compute(A);
+    }
+  }
+
+  bool ok() const { return chol_[0].info() == Eigen::Success && chol_[1].info() == Eigen::Success; }
+
+  // S (|F| x 9) of each mesh.
+  template <typename Mesh>
+  std::vector<Mat9> Solve(const std::vector<Mesh>& meshes) const {
+    const int n = static_cast<int>(meshes.size());
+    Eigen::MatrixXd bx(3 * nf_, n), byz(3 * nf_, 2 * n);
+    for (int j = 0; j < n; ++j)
+      for (int f = 0; f < nf_; ++f) {
+        const Edges32 e = FaceEdges(meshes[j], body_.faces, f);
+        // Row r of S: Σ_k ẽ_k e_{k,r} (+ the tiny ridge towards the identity's row).
+        for (int r = 0; r < 3; ++r) {
+          Eigen::Vector3d b = et_[f] * e.row(r).transpose();
+          b[r] += l0_;
+          if (r == 0) {
+            bx.block<3, 1>(3 * f, j) = b;
+          } else {
+            byz.block<3, 1>(3 * f, 2 * j + (r - 1)) = b;
+          }
+        }
+      }
+    const Eigen::MatrixXd sx = chol_[0].solve(bx), syz = chol_[1].solve(byz);
+    std::vector<Mat9> out(n, Mat9(nf_, 9));
+    for (int j = 0; j < n; ++j)
+      for (int f = 0; f < nf_; ++f)
+        for (int c = 0; c < 3; ++c) {
+          out[j](f, c) = sx(3 * f + c, j);
+          out[j](f, 3 + c) = syz(3 * f + c, 2 * j);
+          out[j](f, 6 + c) = syz(3 * f + c, 2 * j + 1);
+        }
+    return out;
+  }
+
+ private:
+  const BodyTemplate& body_;
+  int nf_;
+  double l0_ = 0;
+  std::vector<Edges32> et_;
+  Eigen::SimplicialLDLT<Eigen::SparseMatrix<double>> chol_[2];
+};
+
+// mirror(S)_f = A S_{σf} A.
+void SymmetriseFaceMatrices(const BodyTemplate& body, double sign, float* row) {
+  // row: 9|F| floats; keeps the canonical face and writes its mirror as sign · A S A.
+  for (int f = 0; f < body.num_faces(); ++f) {
+    const int g = body.face_mirror[f];
+    if (g < f) continue;
+    Eigen::Matrix3d a, b;
+    for (int i = 0; i < 9; ++i) {
+      a(i / 3, i % 3) = row[9 * f + i];
+      b(i / 3, i % 3) = row[9 * g + i];
+    }
+    // Average with the mirror image, then copy exactly so the pair is mirror-exact in float.
+    const Eigen::Matrix3d avg = 0.5 * (a + sign * MirrorConj(b));
+    for (int i = 0; i < 9; ++i) row[9 * f + i] = static_cast<float>(avg(i / 3, i % 3));
+    for (int i = 0; i < 9; ++i) {
+      const int r = i / 3, c = i % 3;
+      const float s = static_cast<float>(sign * ((r == 0) != (c == 0) ? -1.0 : 1.0));
+      row[9 * g + i] = s * row[9 * f + i];
+    }
+  }
+}
+
+// PCA of the rows of X (N x D): mean, up to k unit components and their variances.
+struct Pca {
+  Eigen::VectorXf mean;
+  RowMatrixXf basis;
+  Eigen::VectorXf variances;
+};
+Pca ComputePca(RowMatrixXf& X, int k, bool centre, int threads) {
+  const int n = static_cast<int>(X.rows());
+  const Eigen::Index d = X.cols();
+  Pca p;
+  p.mean = centre ? Eigen::VectorXf(X.colwise().mean().transpose()) : Eigen::VectorXf::Zero(d);
+  if (centre) X.rowwise() -= p.mean.transpose();
+  // Gram matrix in column blocks across threads.
+  const int blocks = std::max(1, threads);
+  std::vector<Eigen::MatrixXf> partial(blocks, Eigen::MatrixXf::Zero(n, n));
+  ParallelFor(blocks, blocks, [&](int b) {
+    const Eigen::Index lo = d * b / blocks, hi = d * (b + 1) / blocks;
+    partial[b].noalias() = X.middleCols(lo, hi - lo) * X.middleCols(lo, hi - lo).transpose();
+  });
+  Eigen::MatrixXd G = Eigen::MatrixXd::Zero(n, n);
+  for (const auto& g : partial) G += g.cast<double>();
+  Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(G);
+  const int dof = centre ? n - 1 : n;
+  int keep = std::min(k, dof);
+  while (keep > 0 && es.eigenvalues()[n - keep] <= 1e-12 * std::max(1.0, es.eigenvalues()[n - 1]))
+    --keep;
+  Eigen::MatrixXf V(n, keep);
+  p.variances.resize(keep);
+  for (int i = 0; i < keep; ++i) {
+    const double ev = es.eigenvalues()[n - 1 - i];
+    V.col(i) = (es.eigenvectors().col(n - 1 - i) / std::sqrt(ev)).cast<float>();
+    p.variances[i] = static_cast<float>(ev / std::max(1, dof));
+  }
+  p.basis.resize(keep, d);
+  ParallelFor(blocks, blocks, [&](int b) {
+    const Eigen::Index lo = d * b / blocks, hi = d * (b + 1) / blocks;
+    p.basis.middleCols(lo, hi - lo).noalias() = V.transpose() * X.middleCols(lo, hi - lo);
+  });
+  for (int i = 0; i < keep; ++i) p.basis.row(i).normalize();
+  return p;
+}
+
+// A pose sample: one registration (original or mirrored), its Procrustes world rotations, its
+// joint features and its subject (index into the subject shapes).
+struct PoseSample {
+  const float* mesh = nullptr;
+  std::vector<Eigen::Matrix3d> world;
+  std::vector<std::array<double, 9>> features;
+  int subject = 0;
+};
+
+// Simplex-constrained least squares min w'Hw − 2c'w, Σw = 1, w ≥ 0, by enumerating the supports
+// (at most kMaxBlendParts unknowns, so at most 15 small KKT systems).
+Eigen::VectorXd SimplexQp(const Eigen::MatrixXd& H, const Eigen::VectorXd& c) {
+  const int n = static_cast<int>(c.size());
+  Eigen::VectorXd best = Eigen::VectorXd::Zero(n);
+  double best_obj = std::numeric_limits<double>::infinity();
+  for (int mask = 1; mask < (1 << n); ++mask) {
+    std::vector<int> idx;
+    for (int i = 0; i < n; ++i)
+      if (mask & (1 << i)) idx.push_back(i);
+    const int m = static_cast<int>(idx.size());
+    Eigen::MatrixXd K = Eigen::MatrixXd::Zero(m + 1, m + 1);
+    Eigen::VectorXd rhs(m + 1);
+    for (int a = 0; a < m; ++a) {
+      for (int b = 0; b < m; ++b) K(a, b) = 2 * H(idx[a], idx[b]);
+      K(a, m) = K(m, a) = 1;
+      rhs[a] = 2 * c[idx[a]];
+    }
+    rhs[m] = 1;
+    const Eigen::VectorXd sol = K.fullPivLu().solve(rhs);
+    Eigen::VectorXd w = Eigen::VectorXd::Zero(n);
+    bool feasible = sol.allFinite();
+    for (int a = 0; a < m && feasible; ++a) {
+      if (sol[a] < -1e-12) feasible = false;
+      w[idx[a]] = std::max(0.0, sol[a]);
+    }
+    if (!feasible) continue;
+    w /= w.sum();
+    const double obj = w.dot(H * w) - 2 * c.dot(w);
+    if (obj < best_obj) {
+      best_obj = obj;
+      best = w;
+    }
+  }
+  return best;
+}
+
+class PoseTrainer {
+ public:
+  PoseTrainer(const BodyTemplate& body, const TrainOptions& o, const std::vector<PoseSample>& samples,
+              const std::vector<Mat9>& subject_shapes, ModelData* model)
+      : body_(body), o_(o), samples_(samples), subject_(subject_shapes), m_(model) {}
+
+  bool Symmetric() const { return o_.variant == Variant::kSymmetric; }
+
+  // Faces trained directly: canonical faces for kSymmetric (the mirrors follow), else all.
+  bool Trains(int f) const { return !Symmetric() || IsCanonical(body_, f); }
+
+  Eigen::Matrix3d BlendRotation(int f, const PoseSample& s) const {
+    Eigen::Matrix3d R = Eigen::Matrix3d::Zero();
+    for (int k = 0; k < kMaxBlendParts; ++k) {
+      const int p = m_->blend_parts(f, k);
+      if (p >= 0) R += static_cast<double>(m_->blend_weights(f, k)) * s.world[p];
+    }
+    return R;
+  }
+
+  std::array<double, 1 + kJointsPerFace * kFeaturesPerJoint> Phi(int f, const PoseSample& s) const {
+    std::array<double, 1 + kJointsPerFace * kFeaturesPerJoint> phi{};
+    phi[0] = 1;
+    for (int j = 0; j < kJointsPerFace; ++j) {
+      const int c = m_->face_joints(f, j);
+      if (c < 0) continue;
+      for (int i = 0; i < kFeaturesPerJoint; ++i) phi[1 + j * kFeaturesPerJoint + i] = s.features[c][i];
+    }
+    return phi;
+  }
+
+  Eigen::Matrix3d Q(int f, const PoseSample& s) const {
+    const auto phi = Phi(f, s);
+    Eigen::Matrix3d q = Eigen::Matrix3d::Zero();
+    for (size_t k = 0; k < phi.size(); ++k) {
+      if (phi[k] == 0) continue;
+      for (int i = 0; i < 9; ++i) q(i / 3, i % 3) += phi[k] * m_->pose_coeffs(f, 9 * k + i);
+    }
+    return q;
+  }
+
+  // Eq. 6 as a ridge regression per face: Q_f(θ_j) ē_k ≈ (R_f S_f)⁻¹ e_k over all samples.
+  void QStep(int threads) {
+    constexpr int kPhi = 1 + kJointsPerFace * kFeaturesPerJoint;
+    constexpr int kY = 3 * kPhi;
+    ParallelFor(body_.num_faces(), threads, [&](int f) {
+      if (!Trains(f)) return;
+      const Edges32 eb = FaceEdges(body_.vertices, body_.faces, f);
+      const Eigen::Matrix3d E = eb * eb.transpose();
+      Eigen::Matrix<double, kPhi, kPhi> G = Eigen::Matrix<double, kPhi, kPhi>::Zero();
+      Eigen::Matrix<double, 3, kY> B = Eigen::Matrix<double, 3, kY>::Zero();
+      int used = 0;
+      for (const PoseSample& s : samples_) {
+        const Eigen::Matrix3d M = BlendRotation(f, s) * Row9(subject_[s.subject], f);
+        const double det = M.determinant();
+        if (!(std::abs(det) > 1e-6)) continue;
+        const Edges32 e = FaceEdges(MeshView{s.mesh}, body_.faces, f);
+        const Edges32 u = M.inverse() * e;
+        const Eigen::Matrix3d U = u * eb.transpose();
+        const auto phi = Phi(f, s);
+        Eigen::Map<const Eigen::Matrix<double, kPhi, 1>> ph(phi.data());
+        G.noalias() += ph * ph.transpose();
+        for (int q = 0; q < kPhi; ++q)
+          if (phi[q] != 0) B.block<3, 3>(0, 3 * q) += phi[q] * U;
+        ++used;
+      }
+      Eigen::Matrix<double, kY, kY> Nm;
+      for (int a = 0; a < kPhi; ++a)
+        for (int b = 0; b < kPhi; ++b) Nm.block<3, 3>(3 * a, 3 * b) = G(a, b) * E;
+      const double base = std::max(1, used) * E.trace();
+      Eigen::Matrix<double, 3, kY> prior = Eigen::Matrix<double, 3, kY>::Zero();
+      prior.block<3, 3>(0, 0).setIdentity();
+      for (int i = 0; i < kY; ++i) {
+        const double lambda = base * (i < 3 ? 1e-4 : o_.pose_ridge);
+        Nm(i, i) += lambda;
+        B.col(i) += lambda * prior.col(i);
+      }
+      const Eigen::Matrix<double, kY, 3> Yt = Nm.ldlt().solve(B.transpose());
+      for (int q = 0; q < kPhi; ++q)
+        for (int i = 0; i < 9; ++i)
+          m_->pose_coeffs(f, 9 * q + i) = static_cast<float>(Yt(3 * q + i % 3, i / 3));
+    });
+    if (Symmetric()) MirrorPoseCoeffs();
+  }
+
+  // Eq. 5: blend weights on the simplex over each face's candidate parts.
+  void WStep(int threads) {
+    ParallelFor(body_.num_faces(), threads, [&](int f) {
+      if (!Trains(f)) return;
+      std::vector<int> parts;
+      for (int k = 0; k < kMaxBlendParts; ++k)
+        if (m_->blend_parts(f, k) >= 0) parts.push_back(m_->blend_parts(f, k));
+      const int n = static_cast<int>(parts.size());
+      if (n <= 1) return;
+      const Edges32 eb = FaceEdges(body_.vertices, body_.faces, f);
+      Eigen::MatrixXd H = Eigen::MatrixXd::Zero(n, n);
+      Eigen::VectorXd c = Eigen::VectorXd::Zero(n);
+      std::vector<Edges32> a(n);
+      for (const PoseSample& s : samples_) {
+        const Edges32 g = Row9(subject_[s.subject], f) * Q(f, s) * eb;
+        const Edges32 e = FaceEdges(MeshView{s.mesh}, body_.faces, f);
+        for (int i = 0; i < n; ++i) a[i] = s.world[parts[i]] * g;
+        for (int i = 0; i < n; ++i) {
+          c[i] += (a[i].array() * e.array()).sum();
+          for (int j = 0; j < n; ++j) H(i, j) += (a[i].array() * a[j].array()).sum();
+        }
+      }
+      H.diagonal().array() += 1e-9 * H.trace();
+      const Eigen::VectorXd w = SimplexQp(H, c);
+      for (int i = 0; i < n; ++i) m_->blend_weights(f, i) = static_cast<float>(w[i]);
+    });
+    if (Symmetric()) MirrorBlendWeights();
+  }
+
+  // w_{σf, σb} = w_{f,b} (Eq. 2).
+  void MirrorBlendWeights() {
+    for (int f = 0; f < body_.num_faces(); ++f) {
+      const int g = body_.face_mirror[f];
+      if (g <= f) continue;
+      for (int k = 0; k < kMaxBlendParts; ++k) {
+        const int p = m_->blend_parts(f, k);
+        m_->blend_parts(g, k) = p < 0 ? -1 : body_.parts.mirror[p];
+        m_->blend_weights(g, k) = m_->blend_weights(f, k);
+      }
+    }
+  }
+
+  // Q_{σf}(θ) = A Q_f(θ_sym) A (Eq. 3): Q⁰_{σf} = A Q⁰_f A and, for feature (i, l) of joint slot
+  // j, Q^{j,il}_{σf} = s_i s_l A Q^{j,il}_f A, with the slot's joint mirrored.
+  void MirrorPoseCoeffs() {
+    const Eigen::Vector3d s(-1, 1, 1);
+    for (int f = 0; f < body_.num_faces(); ++f) {
+      const int g = body_.face_mirror[f];
+      if (g <= f) continue;
+      for (int j = 0; j < kJointsPerFace; ++j) {
+        const int c = m_->face_joints(f, j);
+        m_->face_joints(g, j) = c < 0 ? -1 : body_.parts.mirror[c];
+      }
+      for (int q = 0; q < 1 + kJointsPerFace * kFeaturesPerJoint; ++q) {
+        double feature_sign = 1;
+        if (q > 0) {
+          const int i = (q - 1) % kFeaturesPerJoint;
+          feature_sign = s[i / 3] * s[i % 3];
+        }
+        for (int e = 0; e < 9; ++e) {
+          const double conj = s[e / 3] * s[e % 3];
+          m_->pose_coeffs(g, 9 * q + e) =
+              static_cast<float>(feature_sign * conj) * m_->pose_coeffs(f, 9 * q + e);
+        }
+      }
+    }
+  }
+
+ private:
+  const BodyTemplate& body_;
+  const TrainOptions& o_;
+  const std::vector<PoseSample>& samples_;
+  const std::vector<Mat9>& subject_;
+  ModelData* m_;
+};
+
+// Initial W from the vertices' skin weights (top kMaxBlendParts parts, the face's own part always
+// included); face joints: the two adjacent joints nearest the face.
+void InitBlendAndJoints(const BodyTemplate& body, Variant variant, ModelData* m) {
+  const int nf = body.num_faces(), np = body.num_parts();
+  m->blend_parts.setConstant(nf, kMaxBlendParts, -1);
+  m->blend_weights.setZero(nf, kMaxBlendParts);
+  m->face_joints.setConstant(nf, kJointsPerFace, -1);
+  for (int f = 0; f < nf; ++f) {
+    if (!IsCanonical(body, f)) continue;
+    const int own = body.face_part[f];
+    std::vector<double> w(np, 0.0);
+    for (int k = 0; k < 3; ++k)
+      for (const SkinInfluence& s : body.skin_weights[body.faces(f, k)]) w[s.part] += s.weight / 3;
+    std::vector<int> order(np);
+    for (int p = 0; p < np; ++p) order[p] = p;
+    std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return w[a] > w[b]; });
+    std::vector<int> chosen = {own};
+    for (int p : order)
+      if (p != own && w[p] > 1e-6 && static_cast<int>(chosen.size()) < kMaxBlendParts) chosen.push_back(p);
+    if (variant == Variant::kScape) chosen = {own};
+    double total = 0;
+    for (int p : chosen) total += variant == Variant::kScape ? 1.0 : std::max(w[p], 1e-3);
+    for (size_t k = 0; k < chosen.size(); ++k) {
+      m->blend_parts(f, k) = chosen[k];
+      m->blend_weights(f, k) = static_cast<float>(
+          (variant == Variant::kScape ? 1.0 : std::max(w[chosen[k]], 1e-3)) / total);
+    }
+    // Joints adjacent to the face's part: its own (to the parent) and its children's.
+    std::vector<int> cand;
+    if (body.parts.parent[own] >= 0) cand.push_back(own);
+    for (int c : body.parts.Children(own)) cand.push_back(c);
+    Eigen::Vector3d centre = Eigen::Vector3d::Zero();
+    for (int k = 0; k < 3; ++k) centre += body.vertices.row(body.faces(f, k)).transpose() / 3.0;
+    std::stable_sort(cand.begin(), cand.end(), [&](int a, int b) {
+      return (body.joints.row(a).transpose() - centre).squaredNorm() <
+             (body.joints.row(b).transpose() - centre).squaredNorm();
+    });
+    for (int j = 0; j < kJointsPerFace && j < static_cast<int>(cand.size()); ++j) m->face_joints(f, j) = cand[j];
+  }
+  // Mirror faces: parts and joints mirrored, weights equal.
+  for (int f = 0; f < nf; ++f) {
+    const int g = body.face_mirror[f];
+    if (g <= f) continue;
+    for (int k = 0; k < kMaxBlendParts; ++k) {
+      const int p = m->blend_parts(f, k);
+      m->blend_parts(g, k) = p < 0 ? -1 : body.parts.mirror[p];
+      m->blend_weights(g, k) = m->blend_weights(f, k);
+    }
+    for (int j = 0; j < kJointsPerFace; ++j) {
+      const int c = m->face_joints(f, j);
+      m->face_joints(g, j) = c < 0 ? -1 : body.parts.mirror[c];
+    }
+  }
+  m->pose_coeffs.setZero(nf, kQCoeffsPerFace);
+  for (int f = 0; f < nf; ++f)
+    for (int i = 0; i < 3; ++i) m->pose_coeffs(f, 4 * i) = 1.0f;  // Q⁰ = I
+}
+
+// Joint regressor (the skinning path's joints from a shaped mesh): for every joint, weights on the
+// 64 template vertices nearest it (closed under the mirror), Σ w = 1, least squares against the
+// true joints of the training bodies; exactly mirror-symmetric.
+std::vector<ModelData::RegressorEntry> TrainJointRegressor(const BodyTemplate& body,
+                                                           const MeshSet& meshes,
+                                                           const MeshSet& joints, int max_bodies) {
+  std::vector<ModelData::RegressorEntry> out;
+  const int np = body.num_parts();
+  const int n = std::min(meshes.num_meshes, max_bodies);
+  std::vector<std::vector<float>> weights_of(np);
+  std::vector<std::vector<int>> cand_of(np);
+  for (int p = 0; p < np; ++p) {
+    const int mp = body.parts.mirror[p];
+    if (mp < p) continue;  // the right side is the mirror of the left
+    std::vector<std::pair<double, int>> d;
+    for (int v = 0; v < body.num_vertices(); ++v)
+      d.emplace_back((body.vertices.row(v) - body.joints.row(p)).squaredNorm(), v);
+    std::partial_sort(d.begin(), d.begin() + 64, d.end());
+    std::set<int> cs;
+    for (int i = 0; i < 64; ++i) {
+      cs.insert(d[i].second);
+      if (mp == p) cs.insert(body.vertex_mirror[d[i].second]);
+    }
+    std::vector<int> cand(cs.begin(), cs.end());
+    const int m = static_cast<int>(cand.size());
+    Eigen::MatrixXd H = Eigen::MatrixXd::Zero(m, m);
+    Eigen::VectorXd c = Eigen::VectorXd::Zero(m);
+    for (int j = 0; j < n; ++j) {
+      const MeshView v = View(meshes, j);
+      const MeshView jt = View(joints, j);
+      Eigen::MatrixXd P(3, m);
+      for (int i = 0; i < m; ++i)
+        for (int k = 0; k < 3; ++k) P(k, i) = v(cand[i], k);
+      H.noalias() += P.transpose() * P;
+      c.noalias() += P.transpose() * Eigen::Vector3d(jt(p, 0), jt(p, 1), jt(p, 2));
+    }
+    const double rho = 1e-4 * H.trace() / m;
+    Eigen::MatrixXd K = Eigen::MatrixXd::Zero(m + 1, m + 1);
+    Eigen::VectorXd rhs(m + 1);
+    K.topLeftCorner(m, m) = H + rho * Eigen::MatrixXd::Identity(m, m);
+    K.block(0, m, m, 1).setOnes();
+    K.block(m, 0, 1, m).setOnes();
+    rhs.head(m) = c + rho * Eigen::VectorXd::Constant(m, 1.0 / m);
+    rhs[m] = 1;
+    Eigen::VectorXd w = K.fullPivLu().solve(rhs).head(m);
+    if (mp == p) {  // centre joint: w_i = w_{σ(i)}
+      std::map<int, int> at;
+      for (int i = 0; i < m; ++i) at[cand[i]] = i;
+      Eigen::VectorXd s = w;
+      for (int i = 0; i < m; ++i) s[i] = 0.5 * (w[i] + w[at[body.vertex_mirror[cand[i]]]]);
+      w = s;
+    }
+    for (int i = 0; i < m; ++i) {
+      out.push_back({p, cand[i], static_cast<float>(w[i])});
+      if (mp != p) out.push_back({mp, body.vertex_mirror[cand[i]], static_cast<float>(w[i])});
+    }
+  }
+  std::sort(out.begin(), out.end(), [](const auto& a, const auto& b) {
+    return std::tie(a.part, a.vertex) < std::tie(b.part, b.vertex);
+  });
+  return out;
+}
+
+// SMPL-style pose correctives: each training registration is unposed by inverting its blended
+// per-vertex transforms (subject rest mesh, regressed joints, Procrustes pose); the rest-space
+// residuals are regressed on the joint features (R(θ_c) − I) by ridge regression.
+absl::Status TrainVertexPoseCorrectives(const Dataset& data, const std::vector<PoseSample>& samples,
+                                        const std::vector<int>& rest_of_subject, ModelData* m) {
+  const BodyTemplate& body = data.body;
+  const int nv = body.num_vertices(), np = body.num_parts();
+  const int nfeat = (np - 1) * kFeaturesPerJoint;
+  const int n = static_cast<int>(samples.size());
+  Eigen::MatrixXd Phi(n, nfeat);
+  RowMatrixXf Res(n, 3 * nv);
+  for (int j = 0; j < n; ++j) {
+    const PoseSample& s = samples[j];
+    const int src = rest_of_subject[s.subject];
+    if (src < 0) return absl::FailedPreconditionError("a training subject has no rest registration");
+    const MeshView rest = View(data.poses.train, src);
+    Vertices rest_v(nv, 3);
+    for (int k = 0; k < nv; ++k)
+      for (int c = 0; c < 3; ++c) rest_v(k, c) = rest(k, c);
+    Vertices joints = Vertices::Zero(np, 3);
+    for (const auto& e : m->joint_regressor) joints.row(e.part) += e.weight * rest_v.row(e.vertex);
+    const Pose pose = PoseFromWorld(body.parts, s.world);
+    const std::vector<Eigen::Isometry3d> T = PartTransforms(body.parts, joints, pose);
+    // Global translation: align the posed rest with the registration by their means.
+    Eigen::Vector3d mean_reg = Eigen::Vector3d::Zero(), mean_posed = Eigen::Vector3d::Zero();
+    std::vector<Eigen::Matrix3d> Rv(nv);
+    std::vector<Eigen::Vector3d> tv(nv);
+    for (int k = 0; k < nv; ++k) {
+      Eigen::Matrix3d R = Eigen::Matrix3d::Zero();
+      Eigen::Vector3d t = Eigen::Vector3d::Zero();
+      for (const SkinInfluence& w : body.skin_weights[k]) {
+        R += w.weight * T[w.part].linear();
+        t += w.weight * T[w.part].translation();
+      }
+      Rv[k] = R;
+      tv[k] = t;
+      mean_posed += R * rest_v.row(k).transpose() + t;
+      mean_reg += Eigen::Vector3d(s.mesh[3 * k], s.mesh[3 * k + 1], s.mesh[3 * k + 2]);
+    }
+    const Eigen::Vector3d shift = (mean_reg - mean_posed) / nv;
+    for (int k = 0; k < nv; ++k) {
+      const Eigen::Vector3d v(s.mesh[3 * k], s.mesh[3 * k + 1], s.mesh[3 * k + 2]);
+      const Eigen::Vector3d x = Rv[k].inverse() * (v - shift - tv[k]);
+      for (int c = 0; c < 3; ++c) Res(j, 3 * k + c) = static_cast<float>(x[c] - rest_v(k, c));
+    }
+    for (int c = 1; c < np; ++c)
+      for (int i = 0; i < kFeaturesPerJoint; ++i) Phi(j, (c - 1) * kFeaturesPerJoint + i) = s.features[c][i];
+  }
+  Eigen::MatrixXd H = Phi.transpose() * Phi;
+  H.diagonal().array() += 1e-2 * std::max(1.0, H.trace() / nfeat);
+  const Eigen::MatrixXf Hinv_PhiT = H.ldlt().solve(Phi.transpose()).cast<float>();
+  m->vertex_pose_basis = Hinv_PhiT * Res;
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+absl::Status TrainOptions::Validate() const {
+  if (shape_components < 0 || shape_components > 2000)
+    return absl::InvalidArgumentError("shape_components: must be in [0, 2000]");
+  if (asym_components < 0 || asym_components > 2000)
+    return absl::InvalidArgumentError("asym_components: must be in [0, 2000]");
+  if (max_shape_bodies < 0) return absl::InvalidArgumentError("max_shape_bodies: must be >= 0");
+  if (alternations < 1 || alternations > 20)
+    return absl::InvalidArgumentError("alternations: must be in [1, 20]");
+  if (!(lambda_smooth > 0)) return absl::InvalidArgumentError("lambda_smooth: must be > 0");
+  if (!(lambda_sym >= 0)) return absl::InvalidArgumentError("lambda_sym: must be >= 0");
+  if (!(pose_ridge > 0)) return absl::InvalidArgumentError("pose_ridge: must be > 0");
+  if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
+  return absl::OkStatus();
+}
+
+Pose EstimatePose(const BodyTemplate& body, const Vertices& mesh) {
+  return PoseFromWorld(body.parts, WorldRotationsByProcrustes(body, DominantPartVertices(body), mesh));
+}
+
+absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
+  SYMSCAPE_RETURN_IF_ERROR(o.Validate());
+  const auto start = std::chrono::steady_clock::now();
+  auto elapsed = [&] {
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  };
+  auto say = [&](const std::string& s) {
+    if (o.progress) o.progress(absl::StrFormat("[%6.1fs] %s", elapsed(), s));
+  };
+  const int threads = internal::ResolveThreads(o.threads);
+  const BodyTemplate& body = data.body;
+  const int nf = body.num_faces(), nv = body.num_vertices();
+  const bool symmetric = o.variant == Variant::kSymmetric;
+  nlohmann::json info = {{"variant", VariantName(o.variant)},
+                         {"manifest_digest", data.manifest_digest},
+                         {"options",
+                          {{"shape_components", o.shape_components},
+                           {"asym_components", o.asym_components},
+                           {"alternations", o.alternations},
+                           {"lambda_smooth", o.lambda_smooth},
+                           {"lambda_sym", symmetric ? o.lambda_sym : 0.0},
+                           {"pose_ridge", o.pose_ridge}}}};
+
+  const int n_shape = o.max_shape_bodies > 0 ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)
+                                             : data.shapes.train_sym.num_meshes;
+  if (n_shape < 2) return absl::FailedPreconditionError("training needs at least 2 shape bodies");
+  if (data.poses.train.num_meshes < 1) return absl::FailedPreconditionError("training needs posed meshes");
+
+  ModelData m;
+  m.variant = o.variant;
+  m.body = body;
+  m.manifest_digest = data.manifest_digest;
+  InitBlendAndJoints(body, o.variant, &m);
+
+  m.joint_regressor = TrainJointRegressor(body, data.shapes.train_sym, data.shapes.train_joints, 400);
+  say(absl::StrFormat("joint regressor: %zu entries", m.joint_regressor.size()));
+
+  // --- Pose samples: Procrustes per part on every training registration (and, for kSymmetric,
+  // on its mirror image: tying f and σf equals training f on both, model.md "Symmetry").
+  const auto part_vertices = DominantPartVertices(body);
+  const MeshSet& pt = data.poses.train;
+  std::vector<std::vector<float>> mirrored;  // owned mirrored meshes
+  const int n_subjects = data.poses.subject_rest.num_meshes;
+  std::vector<int> rest_of_subject(2 * n_subjects, -1);
+  for (int i = 0; i < pt.num_meshes; ++i)
+    if (data.poses.train_records[i].pose_name == "rest") rest_of_subject[data.poses.train_records[i].subject] = i;
+  if (symmetric) {
+    mirrored.resize(pt.num_meshes);
+    ParallelFor(pt.num_meshes, threads, [&](int i) {
+      const MeshView v = View(pt, i);
+      mirrored[i].resize(static_cast<size_t>(nv) * 3);
+      for (int k = 0; k < nv; ++k) {
+        const int mk = body.vertex_mirror[k];
+        mirrored[i][3 * k] = -static_cast<float>(v(mk, 0));
+        mirrored[i][3 * k + 1] = static_cast<float>(v(mk, 1));
+        mirrored[i][3 * k + 2] = static_cast<float>(v(mk, 2));
+      }
+    });
+  }
+  const int n_samples = pt.num_meshes * (symmetric ? 2 : 1);
+  std::vector<PoseSample> samples(n_samples);
+  ParallelFor(n_samples, threads, [&](int i) {
+    PoseSample& s = samples[i];
+    const bool mir = i >= pt.num_meshes;
+    const int src = mir ? i - pt.num_meshes : i;
+    s.mesh = mir ? mirrored[src].data() : View(pt, src).p;
+    s.world = WorldRotationsByProcrustes(body, part_vertices, MeshView{s.mesh});
+    s.features = JointFeatures(body.parts, s.world);
+    s.subject = data.poses.train_records[src].subject + (mir ? n_subjects : 0);
+  });
+  say(absl::StrFormat("pose samples: %d (%d registrations%s)", n_samples, pt.num_meshes,
+                      symmetric ? " + mirror images" : ""));
+
+  // Subject shapes from each subject's rest-pose registration (no symmetry term: real subjects are
+  // asymmetric).
+  Mat9 identity_q(nf, 9);
+  for (int f = 0; f < nf; ++f) SetRow9(&identity_q, f, Eigen::Matrix3d::Identity());
+  std::vector<Mat9> subject_shapes(2 * n_subjects, identity_q);
+  {
+    ShapeSolver solver(body, identity_q, o.lambda_smooth, 0.0);
+    if (!solver.ok()) return absl::InternalError("shape system factorisation failed");
+    std::vector<MeshView> rests;
+    std::vector<int> ids;
+    for (int s = 0; s < 2 * n_subjects; ++s) {
+      if (s >= n_subjects && !symmetric) break;
+      const int src = rest_of_subject[s % n_subjects];
+      if (src < 0) continue;  // held-out subjects have no training registrations
+      rests.push_back(s < n_subjects ? View(pt, src) : MeshView{mirrored[src].data()});
+      ids.push_back(s);
+    }
+    const std::vector<Mat9> solved = solver.Solve(rests);
+    for (size_t k = 0; k < ids.size(); ++k) subject_shapes[ids[k]] = solved[k];
+    say(absl::StrFormat("subject shapes: %zu", ids.size()));
+  }
+
+  if (o.variant == Variant::kVertex) {
+    SYMSCAPE_RETURN_IF_ERROR(TrainVertexPoseCorrectives(data, samples, rest_of_subject, &m));
+    say(absl::StrFormat("pose correctives: %d features", static_cast<int>(m.vertex_pose_basis.rows())));
+  }
+  PoseTrainer trainer(body, o, samples, subject_shapes, &m);
+  for (int it = 0; it < o.alternations && o.variant != Variant::kVertex; ++it) {
+    trainer.QStep(threads);
+    say(absl::StrFormat("pose alternation %d/%d: Q", it + 1, o.alternations));
+    if (o.variant != Variant::kScape && o.variant != Variant::kVertex) {
+      trainer.WStep(threads);
+      say(absl::StrFormat("pose alternation %d/%d: W", it + 1, o.alternations));
+    }
+  }
+  if (o.variant != Variant::kVertex) trainer.QStep(threads);
+  say("pose training done");
+  mirrored.clear();
+
+  // --- Shape space.
+  Mat9 q0(nf, 9);
+  for (int f = 0; f < nf; ++f)
+    for (int i = 0; i < 9; ++i) q0(f, i) = m.pose_coeffs(f, i);
+  m.shape_mean.resize(nf, 9);
+  if (o.variant != Variant::kVertex) {
+    ShapeSolver solver(body, q0, o.lambda_smooth, symmetric ? o.lambda_sym : 0.0);
+    if (!solver.ok()) return absl::InternalError("shape system factorisation failed");
+    RowMatrixXf X(n_shape, 9 * nf);
+    const int batch = 16;
+    const int n_batches = (n_shape + batch - 1) / batch;
+    std::atomic<int> done{0};
+    ParallelFor(n_batches, threads, [&](int b) {
+      std::vector<MeshView> meshes;
+      for (int j = b * batch; j < std::min(n_shape, (b + 1) * batch); ++j)
+        meshes.push_back(View(data.shapes.train_sym, j));
+      const std::vector<Mat9> S = solver.Solve(meshes);
+      for (size_t k = 0; k < S.size(); ++k) {
+        float* row = X.row(b * batch + static_cast<int>(k)).data();
+        for (int f = 0; f < nf; ++f)
+          for (int i = 0; i < 9; ++i) row[9 * f + i] = static_cast<float>(S[k](f, i));
+        if (symmetric) SymmetriseFaceMatrices(body, 1.0, row);
+      }
+      const int d = done += static_cast<int>(S.size());
+      if ((b + 1) % 16 == 0 || d == n_shape) say(absl::StrFormat("shape solves %d/%d", d, n_shape));
+    });
+    Pca pca = ComputePca(X, o.shape_components, /*centre=*/true, threads);
+    if (symmetric) {
+      SymmetriseFaceMatrices(body, 1.0, pca.mean.data());
+      for (int k = 0; k < pca.basis.rows(); ++k) SymmetriseFaceMatrices(body, 1.0, pca.basis.row(k).data());
+    }
+    for (int f = 0; f < nf; ++f)
+      for (int i = 0; i < 9; ++i) m.shape_mean(f, i) = pca.mean[9 * f + i];
+    m.shape_basis = std::move(pca.basis);
+    m.shape_variances = pca.variances;
+    say(absl::StrFormat("shape PCA: %d components", static_cast<int>(m.shape_basis.rows())));
+
+    if (symmetric && o.asym_components > 0) {
+      // Antisymmetric space from the raw bodies: ½(S − mirror(S)) of unsymmetrised solves.
+      ShapeSolver raw_solver(body, q0, o.lambda_smooth, 0.0);
+      const int n_raw = std::min(n_shape, data.shapes.train_raw.num_meshes);
+      RowMatrixXf Y(n_raw, 9 * nf);
+      const int nb = (n_raw + batch - 1) / batch;
+      ParallelFor(nb, threads, [&](int b) {
+        std::vector<MeshView> meshes;
+        for (int j = b * batch; j < std::min(n_raw, (b + 1) * batch); ++j)
+          meshes.push_back(View(data.shapes.train_raw, j));
+        const std::vector<Mat9> S = raw_solver.Solve(meshes);
+        for (size_t k = 0; k < S.size(); ++k) {
+          float* row = Y.row(b * batch + static_cast<int>(k)).data();
+          for (int f = 0; f < nf; ++f)
+            for (int i = 0; i < 9; ++i) row[9 * f + i] = static_cast<float>(S[k](f, i));
+          SymmetriseFaceMatrices(body, -1.0, row);
+        }
+      });
+      Pca apca = ComputePca(Y, o.asym_components, /*centre=*/false, threads);
+      for (int k = 0; k < apca.basis.rows(); ++k) SymmetriseFaceMatrices(body, -1.0, apca.basis.row(k).data());
+      m.asym_basis = std::move(apca.basis);
+      m.asym_variances = apca.variances;
+      say(absl::StrFormat("antisymmetric PCA: %d components from %d raw bodies",
+                          static_cast<int>(m.asym_basis.rows()), n_raw));
+    }
+  } else {
+    for (int f = 0; f < nf; ++f) m.shape_mean.row(f) = identity_q.row(f).cast<float>();
+    // SMPL-style: PCA of vertex offsets from the template.
+    RowMatrixXf X(n_shape, 3 * nv);
+    for (int j = 0; j < n_shape; ++j) {
+      const MeshView v = View(data.shapes.train_sym, j);
+      for (int k = 0; k < nv; ++k)
+        for (int c = 0; c < 3; ++c) X(j, 3 * k + c) = static_cast<float>(v(k, c) - body.vertices(k, c));
+    }
+    Pca pca = ComputePca(X, o.shape_components, true, threads);
+    m.vertex_mean_offset.resize(nv, 3);
+    for (int k = 0; k < nv; ++k)
+      for (int c = 0; c < 3; ++c) m.vertex_mean_offset(k, c) = pca.mean[3 * k + c];
+    m.vertex_basis = std::move(pca.basis);
+    m.shape_variances = pca.variances;
+    say(absl::StrFormat("vertex PCA: %d components", static_cast<int>(m.vertex_basis.rows())));
+  }
+  m.shape_basis.resize(o.variant == Variant::kVertex ? 0 : m.shape_basis.rows(), 9 * nf);
+  if (o.variant == Variant::kVertex) m.shape_basis.resize(0, 9 * nf);
+
+  info["shape_bodies"] = n_shape;
+  info["pose_registrations"] = pt.num_meshes;
+  info["pose_samples"] = n_samples;
+  info["shape_components"] = o.variant == Variant::kVertex ? m.vertex_basis.rows() : m.shape_basis.rows();
+  info["asym_components"] = m.asym_basis.rows();
+  info["seconds"] = elapsed();
+  info["threads"] = threads;
+  m.training_info = info.dump();
+  say("training done");
+  return m;
+}
+
+}  // namespace symscape

@@ -1,0 +1,58 @@
+// `symscape-model train`: train one variant on a prepared dataset and write the model file.
+#include <cstdio>
+#include <string>
+
+#include "commands.h"
+#include "symscape/dataset.h"
+#include "symscape/model_io.h"
+#include "symscape/train.h"
+
+namespace symscape::tools {
+
+void AddTrainCommand(CLI::App& app, int* exit_code) {
+  auto* cmd = app.add_subcommand("train", "Train the model (or a baseline) on a prepared dataset");
+  struct Args {
+    std::string data, out, variant = "symmetric";
+    TrainOptions options;
+  };
+  auto a = std::make_shared<Args>();
+  cmd->add_option("--data", a->data, "dataset folder written by prepare")->required();
+  cmd->add_option("--out", a->out, "model file to write (.ssm)")->required();
+  cmd->add_option("--variant", a->variant, "symmetric | blend | scape | vertex")->capture_default_str();
+  cmd->add_option("--shape-components", a->options.shape_components,
+                  "shape components kept (at most the data supports)")
+      ->capture_default_str();
+  cmd->add_option("--asym-components", a->options.asym_components,
+                  "antisymmetric components (symmetric variant)")
+      ->capture_default_str();
+  cmd->add_option("--max-shape-bodies", a->options.max_shape_bodies,
+                  "use at most this many training bodies (0 = all)")
+      ->capture_default_str();
+  cmd->add_option("--alternations", a->options.alternations, "W/Q alternations")->capture_default_str();
+  cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
+  cmd->callback([a, exit_code] {
+    auto fail = [&](const absl::Status& s) {
+      std::fprintf(stderr, "train: error: %s\n", std::string(s.message()).c_str());
+      *exit_code = 1;
+    };
+    auto variant = ParseVariant(a->variant);
+    if (!variant.ok()) return fail(variant.status());
+    a->options.variant = *variant;
+    a->options.progress = [](const std::string& line) { std::fprintf(stderr, "train %s\n", line.c_str()); };
+    std::fprintf(stderr, "train: loading %s\n", a->data.c_str());
+    auto data = LoadDataset(a->data);
+    if (!data.ok()) return fail(data.status());
+    auto model = Train(*data, a->options);
+    if (!model.ok()) return fail(model.status());
+    // Refuse to write a model the runtime would not load.
+    auto check = BodyModel::Create(*model);
+    if (!check.ok()) return fail(check.status());
+    absl::Status s = SaveModel(*model, a->out);
+    if (!s.ok()) return fail(s);
+    std::printf("model        %s (%s, %d shape + %d antisymmetric components)\n", a->out.c_str(),
+                VariantName(model->variant), (*check)->num_shape_components(),
+                (*check)->num_asym_components());
+  });
+}
+
+}  // namespace symscape::tools
