@@ -21,7 +21,10 @@
 // its destination buffer, and folds the checksum in chunk by chunk while the bytes are in cache.
 #include "symscape/model_io.h"
 
+#include <sys/mman.h>
+
 #include <array>
+#include <cstdint>
 #include <cstring>
 #include <limits>
 #include <string>
@@ -64,6 +67,9 @@ static_assert(kHeaderBytes == 100);
 // Chunk size for streaming reads: big enough to amortise the syscall, small enough that the
 // checksum pass finds the bytes still in cache.
 constexpr size_t kReadChunk = size_t{4} << 20;
+// Arrays from this size on are read into transparent huge pages (see AdviseHugePages).
+constexpr size_t kHugePageHintBytes = size_t{8} << 20;
+constexpr uintptr_t kHugePageBytes = uintptr_t{2} << 20;
 // No matrix dimension is this large, even an empty one's.
 constexpr uint64_t kMaxDim = uint64_t{1} << 40;
 
@@ -78,6 +84,24 @@ T GetPod(const uint8_t** p) {
   std::memcpy(&value, *p, sizeof(T));
   *p += sizeof(T);
   return value;
+}
+
+// Asks the kernel to back a freshly allocated, not yet touched buffer with transparent huge pages
+// (Debian's THP default is "madvise": nothing happens without this hint). Measured on the
+// development VM for a 320 MB model: reading into 4 KiB pages spent ~1.3 s in page faults and
+// made a pass over the data (the checksum here, every fit later) ~8x slower through TLB misses;
+// with the hint the whole load takes ~0.15 s. Only a hint: failure changes nothing.
+void AdviseHugePages(void* data, size_t size) {
+#ifdef MADV_HUGEPAGE
+  if (size < kHugePageHintBytes) return;
+  const uintptr_t first = reinterpret_cast<uintptr_t>(data);
+  const uintptr_t begin = (first + kHugePageBytes - 1) & ~(kHugePageBytes - 1);
+  const uintptr_t end = (first + size) & ~(kHugePageBytes - 1);
+  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
+#else
+  (void)data;
+  (void)size;
+#endif
 }
 
 std::string EncodeHeader(const Header& h) {
@@ -272,13 +296,15 @@ class PayloadReader {
     using Scalar = typename M::Scalar;
     if (!Fits(rows, cols, sizeof(Scalar), what)) return;
     m->resize(static_cast<Eigen::Index>(rows), static_cast<Eigen::Index>(cols));
-    Bytes(m->data(), static_cast<size_t>(rows * cols) * sizeof(Scalar), what);
+    const size_t bytes = static_cast<size_t>(rows * cols) * sizeof(Scalar);
+    AdviseHugePages(m->data(), bytes);
+    Bytes(m->data(), bytes, what);
   }
   template <typename T>
   void Vector(std::vector<T>* v, const char* what) {
     uint64_t size = 0;
     if (!Pod(&size, what) || !Fits(size, 1, sizeof(T), what)) return;
-    v->resize(static_cast<size_t>(size));
+    v->resize(static_cast<size_t>(size));  // small arrays: no huge-page hint (resize zero-fills)
     Bytes(v->data(), v->size() * sizeof(T), what);
   }
   void String(std::string* s, const char* what) {

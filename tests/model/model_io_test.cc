@@ -1,0 +1,456 @@
+#include "symscape/model_io.h"
+
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <limits>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "gmock/gmock.h"
+#include "gtest/gtest.h"
+#include "symscape/array_file.h"
+
+namespace symscape {
+namespace {
+
+using ::testing::AllOf;
+using ::testing::HasSubstr;
+
+// Header layout from model_io.cc: magic 8, version u32 @8, variant u32 @12, nine i64 counts
+// @16.. (vertices, faces, parts, shape, asym, skin influences, regressor, vertex basis, vertex
+// pose basis), payload bytes u64 @88, payload CRC u32 @96; payload from 100.
+constexpr size_t kVersionOffset = 8;
+constexpr size_t kVariantOffset = 12;
+constexpr size_t kFacesCountOffset = 16 + 8;
+constexpr size_t kPayloadBytesOffset = 88;
+constexpr size_t kCrcOffset = 96;
+constexpr size_t kHeaderBytes = 100;
+
+class ModelIoTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
+    dir_ = std::filesystem::path(::testing::TempDir()) /
+           ("symscape_model_io_" + std::string(info->name()) + "_" + std::to_string(getpid()));
+    std::filesystem::remove_all(dir_);
+    std::filesystem::create_directories(dir_);
+  }
+  void TearDown() override { std::filesystem::remove_all(dir_); }
+  std::string Path(const std::string& name) const { return (dir_ / name).string(); }
+
+  std::filesystem::path dir_;
+};
+
+std::string ReadAll(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+}
+
+void WriteAll(const std::string& path, const std::string& bytes) {
+  std::ofstream out(path, std::ios::binary | std::ios::trunc);
+  out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
+}
+
+template <typename T>
+void Poke(std::string* bytes, size_t offset, T value) {
+  std::memcpy(&(*bytes)[offset], &value, sizeof(T));
+}
+
+// Makes the header's payload size and checksum agree with the bytes after it again.
+void ResealPayload(std::string* bytes) {
+  const uint64_t payload = bytes->size() - kHeaderBytes;
+  Poke(bytes, kPayloadBytesOffset, payload);
+  Poke(bytes, kCrcOffset, Crc32(bytes->data() + kHeaderBytes, payload));
+}
+
+template <typename M>
+void FillRandom(M* m, std::mt19937* rng) {
+  std::uniform_real_distribution<double> u(-2.0, 2.0);
+  for (Eigen::Index i = 0; i < m->size(); ++i) {
+    m->data()[i] = static_cast<typename M::Scalar>(u(*rng));
+  }
+}
+
+// A small ModelData with every field filled and every count distinct, so that a swapped or
+// dropped field cannot go unnoticed. Not a valid body model (ReadModelData does not need one).
+ModelData MakeSampleData(uint32_t seed) {
+  std::mt19937 rng(seed);
+  const int nv = 6, nf = 4, np = 3, k = 2, ka = 1, kv = 5, kp = 7;
+  ModelData d;
+  d.variant = Variant::kBlend;
+  BodyTemplate& b = d.body;
+  b.vertices.resize(nv, 3);
+  FillRandom(&b.vertices, &rng);
+  b.vertices(0, 0) = -0.0;  // signed zero
+  b.vertices(1, 1) = std::numeric_limits<double>::denorm_min();
+  b.vertices(2, 2) = 0.1;  // not exact in binary
+  b.faces.resize(nf, 3);
+  b.faces << 0, 1, 2, 0, 2, 3, 3, 4, 5, 5, 1, 0;
+  b.vertex_mirror = {1, 0, 3, 2, 5, 4};
+  b.face_mirror = {1, 0, 3, 2};
+  b.parts.names = {"pelvis", "thigh.L", std::string("odd\0name", 8)};
+  b.parts.parent = {-1, 0, 0};
+  b.parts.mirror = {0, 2, 1};
+  b.face_part = {0, 1, 2, 0};
+  b.joints.resize(np, 3);
+  FillRandom(&b.joints, &rng);
+  b.skin_weights.resize(nv);
+  for (int v = 0; v < nv; ++v) {
+    for (int j = 0; j <= v % 3; ++j)
+      b.skin_weights[v].push_back({j, 1.0 / (1 + v % 3) + 1e-17 * v});
+  }
+  d.blend_parts.resize(nf, kMaxBlendParts);
+  for (Eigen::Index i = 0; i < d.blend_parts.size(); ++i) d.blend_parts.data()[i] = i % 4 - 1;
+  d.blend_weights.resize(nf, kMaxBlendParts);
+  FillRandom(&d.blend_weights, &rng);
+  d.face_joints.resize(nf, kJointsPerFace);
+  d.face_joints << 1, -1, 2, -1, 1, 2, -1, -1;
+  d.pose_coeffs.resize(nf, kQCoeffsPerFace);
+  FillRandom(&d.pose_coeffs, &rng);
+  uint32_t nan_bits = 0x7fc01234u;  // a NaN with a payload: must survive bit for bit
+  std::memcpy(&d.pose_coeffs(3, 170), &nan_bits, 4);
+  d.shape_mean.resize(nf, 9);
+  FillRandom(&d.shape_mean, &rng);
+  d.shape_basis.resize(k, 9 * nf);
+  FillRandom(&d.shape_basis, &rng);
+  d.shape_variances.resize(k);
+  FillRandom(&d.shape_variances, &rng);
+  d.asym_basis.resize(ka, 9 * nf);
+  FillRandom(&d.asym_basis, &rng);
+  d.asym_variances.resize(ka);
+  FillRandom(&d.asym_variances, &rng);
+  d.vertex_mean_offset.resize(nv, 3);
+  FillRandom(&d.vertex_mean_offset, &rng);
+  d.vertex_basis.resize(kv, 3 * nv);
+  FillRandom(&d.vertex_basis, &rng);
+  d.vertex_pose_basis.resize(kp, 3 * nv);
+  FillRandom(&d.vertex_pose_basis, &rng);
+  d.joint_regressor = {{0, 1, 0.5f}, {0, 2, 0.5f}, {1, 3, 1.0f}, {2, 4, 0.25f}, {2, 5, 0.75f}};
+  d.manifest_digest = "sha256:0123456789abcdef";
+  d.training_info = R"({"iterations": 3, "note": "caf\u00e9"})";
+  return d;
+}
+
+template <typename M>
+void ExpectSameBits(const M& a, const M& b, const char* what) {
+  ASSERT_EQ(a.rows(), b.rows()) << what;
+  ASSERT_EQ(a.cols(), b.cols()) << what;
+  if (a.size() > 0) {
+    EXPECT_EQ(std::memcmp(a.data(), b.data(), sizeof(typename M::Scalar) * a.size()), 0) << what;
+  }
+}
+
+void ExpectBitExact(const ModelData& a, const ModelData& b) {
+  EXPECT_EQ(a.variant, b.variant);
+  ExpectSameBits(a.body.vertices, b.body.vertices, "vertices");
+  ExpectSameBits(a.body.faces, b.body.faces, "faces");
+  EXPECT_EQ(a.body.vertex_mirror, b.body.vertex_mirror);
+  EXPECT_EQ(a.body.face_mirror, b.body.face_mirror);
+  EXPECT_EQ(a.body.parts.names, b.body.parts.names);
+  EXPECT_EQ(a.body.parts.parent, b.body.parts.parent);
+  EXPECT_EQ(a.body.parts.mirror, b.body.parts.mirror);
+  EXPECT_EQ(a.body.face_part, b.body.face_part);
+  ExpectSameBits(a.body.joints, b.body.joints, "joints");
+  ASSERT_EQ(a.body.skin_weights.size(), b.body.skin_weights.size());
+  for (size_t v = 0; v < a.body.skin_weights.size(); ++v) {
+    ASSERT_EQ(a.body.skin_weights[v].size(), b.body.skin_weights[v].size()) << v;
+    for (size_t j = 0; j < a.body.skin_weights[v].size(); ++j) {
+      EXPECT_EQ(a.body.skin_weights[v][j].part, b.body.skin_weights[v][j].part);
+      EXPECT_EQ(std::memcmp(&a.body.skin_weights[v][j].weight, &b.body.skin_weights[v][j].weight,
+                            sizeof(double)),
+                0);
+    }
+  }
+  ExpectSameBits(a.blend_parts, b.blend_parts, "blend_parts");
+  ExpectSameBits(a.blend_weights, b.blend_weights, "blend_weights");
+  ExpectSameBits(a.face_joints, b.face_joints, "face_joints");
+  ExpectSameBits(a.pose_coeffs, b.pose_coeffs, "pose_coeffs");
+  ExpectSameBits(a.shape_mean, b.shape_mean, "shape_mean");
+  ExpectSameBits(a.shape_basis, b.shape_basis, "shape_basis");
+  ExpectSameBits(a.shape_variances, b.shape_variances, "shape_variances");
+  ExpectSameBits(a.asym_basis, b.asym_basis, "asym_basis");
+  ExpectSameBits(a.asym_variances, b.asym_variances, "asym_variances");
+  ExpectSameBits(a.vertex_mean_offset, b.vertex_mean_offset, "vertex_mean_offset");
+  ExpectSameBits(a.vertex_basis, b.vertex_basis, "vertex_basis");
+  ExpectSameBits(a.vertex_pose_basis, b.vertex_pose_basis, "vertex_pose_basis");
+  ASSERT_EQ(a.joint_regressor.size(), b.joint_regressor.size());
+  for (size_t i = 0; i < a.joint_regressor.size(); ++i) {
+    EXPECT_EQ(a.joint_regressor[i].part, b.joint_regressor[i].part);
+    EXPECT_EQ(a.joint_regressor[i].vertex, b.joint_regressor[i].vertex);
+    EXPECT_EQ(a.joint_regressor[i].weight, b.joint_regressor[i].weight);
+  }
+  EXPECT_EQ(a.manifest_digest, b.manifest_digest);
+  EXPECT_EQ(a.training_info, b.training_info);
+}
+
+std::string Message(const absl::Status& s) { return std::string(s.message()); }
+
+TEST_F(ModelIoTest, RoundTripIsBitExact) {
+  const ModelData data = MakeSampleData(7);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  ExpectBitExact(data, *read);
+  // Saving what was read reproduces the file byte for byte.
+  ASSERT_TRUE(SaveModel(*read, Path("again.ssm")).ok());
+  EXPECT_EQ(ReadAll(Path("m.ssm")), ReadAll(Path("again.ssm")));
+}
+
+TEST_F(ModelIoTest, EmptyOptionalArraysRoundTrip) {
+  ModelData data = MakeSampleData(8);
+  data.variant = Variant::kScape;
+  data.asym_basis.resize(0, 0);
+  data.asym_variances.resize(0);
+  data.vertex_mean_offset.resize(0, 3);
+  data.vertex_basis.resize(0, 3 * data.body.num_vertices());  // empty but with its width
+  data.vertex_pose_basis.resize(0, 0);
+  data.joint_regressor.clear();
+  data.training_info.clear();
+  data.body.skin_weights[2].clear();
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  ExpectBitExact(data, *read);
+  EXPECT_EQ(read->vertex_basis.cols(), 3 * data.body.num_vertices());
+}
+
+TEST_F(ModelIoTest, FileInfoReadsTheHeader) {
+  ModelData data = MakeSampleData(9);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("m.ssm"));
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_EQ(info->version, kModelFormatVersion);
+  EXPECT_EQ(info->variant, Variant::kBlend);
+  EXPECT_EQ(info->num_vertices, 6);
+  EXPECT_EQ(info->num_faces, 4);
+  EXPECT_EQ(info->num_parts, 3);
+  EXPECT_EQ(info->num_shape_components, 2);
+  EXPECT_EQ(info->num_asym_components, 1);
+  const std::string bytes = ReadAll(Path("m.ssm"));
+  EXPECT_EQ(info->payload_bytes, bytes.size() - kHeaderBytes);
+  EXPECT_EQ(info->payload_crc32, Crc32(bytes.data() + kHeaderBytes, bytes.size() - kHeaderBytes));
+  // The vertex-offset variant counts its components in the vertex basis.
+  data.variant = Variant::kVertex;
+  ASSERT_TRUE(SaveModel(data, Path("v.ssm")).ok());
+  info = ReadModelFileInfo(Path("v.ssm"));
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_EQ(info->num_shape_components, 5);
+}
+
+TEST_F(ModelIoTest, MissingFileIsNotFound) {
+  const std::string path = Path("missing.ssm");
+  EXPECT_TRUE(absl::IsNotFound(ReadModelData(path).status()));
+  EXPECT_TRUE(absl::IsNotFound(ReadModelFileInfo(path).status()));
+  const absl::Status s = LoadModel(path).status();
+  EXPECT_TRUE(absl::IsNotFound(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("missing.ssm"));
+}
+
+TEST_F(ModelIoTest, WrongMagicIsDataLoss) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(1), Path("m.ssm")).ok());
+  std::string bytes = ReadAll(Path("m.ssm"));
+  bytes[0] = 'X';
+  WriteAll(Path("m.ssm"), bytes);
+  const absl::Status s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), AllOf(HasSubstr("m.ssm"), HasSubstr("wrong magic")));
+  WriteAll(Path("short.ssm"), "SYM");
+  EXPECT_THAT(Message(ReadModelData(Path("short.ssm")).status()),
+              AllOf(HasSubstr("truncated"), HasSubstr("header needs 100 bytes, file has 3")));
+  WriteAll(Path("text.ssm"), "hello");
+  EXPECT_THAT(Message(ReadModelData(Path("text.ssm")).status()), HasSubstr("wrong magic"));
+}
+
+TEST_F(ModelIoTest, OtherVersionIsRejected) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(1), Path("m.ssm")).ok());
+  std::string bytes = ReadAll(Path("m.ssm"));
+  Poke<uint32_t>(&bytes, kVersionOffset, 99);
+  WriteAll(Path("m.ssm"), bytes);
+  for (const absl::Status& s :
+       {ReadModelData(Path("m.ssm")).status(), ReadModelFileInfo(Path("m.ssm")).status()}) {
+    EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1)"));
+  }
+}
+
+TEST_F(ModelIoTest, UnknownVariantIsRejected) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(1), Path("m.ssm")).ok());
+  std::string bytes = ReadAll(Path("m.ssm"));
+  Poke<uint32_t>(&bytes, kVariantOffset, 17);
+  WriteAll(Path("m.ssm"), bytes);
+  EXPECT_THAT(Message(ReadModelData(Path("m.ssm")).status()), HasSubstr("unknown variant 17"));
+}
+
+TEST_F(ModelIoTest, TruncatedAndOverlongFilesAreRejected) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(2), Path("m.ssm")).ok());
+  const std::string full = ReadAll(Path("m.ssm"));
+  const size_t payload = full.size() - kHeaderBytes;
+  WriteAll(Path("m.ssm"), full.substr(0, full.size() - 10));
+  absl::Status s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("truncated: header says " + std::to_string(payload) +
+                                    " payload bytes, file has " + std::to_string(payload - 10)));
+  EXPECT_THAT(Message(ReadModelFileInfo(Path("m.ssm")).status()), HasSubstr("truncated"));
+  WriteAll(Path("m.ssm"), full + "extra");
+  s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("file has " + std::to_string(payload + 5)));
+  // Every possible cut is DataLoss.
+  for (size_t n = 0; n < full.size(); n += 7) {
+    WriteAll(Path("m.ssm"), full.substr(0, n));
+    s = ReadModelData(Path("m.ssm")).status();
+    EXPECT_TRUE(absl::IsDataLoss(s)) << "cut at " << n << ": " << s;
+  }
+}
+
+TEST_F(ModelIoTest, FlippedPayloadByteIsChecksumMismatch) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(3), Path("m.ssm")).ok());
+  const std::string full = ReadAll(Path("m.ssm"));
+  // Every byte of the payload, including the dims fields that the parser reads: a corrupted
+  // length must be reported as the corruption, not as its symptom.
+  for (size_t offset = kHeaderBytes; offset < full.size(); ++offset) {
+    std::string bytes = full;
+    bytes[offset] ^= 0x10;
+    WriteAll(Path("m.ssm"), bytes);
+    const absl::Status s = ReadModelData(Path("m.ssm")).status();
+    ASSERT_TRUE(absl::IsDataLoss(s)) << offset << ": " << s;
+    ASSERT_THAT(Message(s), HasSubstr("checksum mismatch")) << offset;
+  }
+}
+
+TEST_F(ModelIoTest, InconsistentCountsWithAValidChecksum) {
+  const ModelData data = MakeSampleData(4);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const std::string full = ReadAll(Path("m.ssm"));
+
+  // A header count that disagrees with the (intact, checksummed) payload.
+  std::string bytes = full;
+  Poke<int64_t>(&bytes, kFacesCountOffset, 5);
+  WriteAll(Path("m.ssm"), bytes);
+  absl::Status s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("inconsistent counts: template faces: 4, but the header says "
+                                    "5 faces"));
+
+  // A payload array that disagrees with the header, resealed with a correct checksum: drop the
+  // last entry of the face mirror (u64 size 4, then int32 {1, 0, 3, 2}).
+  std::string needle;
+  const uint64_t four = 4;
+  needle.append(reinterpret_cast<const char*>(&four), 8);
+  for (const int32_t v : data.body.face_mirror) needle.append(reinterpret_cast<const char*>(&v), 4);
+  bytes = full;
+  const size_t at = bytes.find(needle, kHeaderBytes);
+  ASSERT_NE(at, std::string::npos);
+  ASSERT_EQ(bytes.find(needle, at + 1), std::string::npos);
+  Poke<uint64_t>(&bytes, at, 3);
+  bytes.erase(at + 8 + 12, 4);
+  ResealPayload(&bytes);
+  WriteAll(Path("m.ssm"), bytes);
+  s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s),
+              HasSubstr("inconsistent counts: face mirror: 3, but the header says 4 faces"));
+
+  // A well-formed payload with bytes left over after the last field.
+  bytes = full + std::string(3, '\0');
+  ResealPayload(&bytes);
+  WriteAll(Path("m.ssm"), bytes);
+  EXPECT_THAT(Message(ReadModelData(Path("m.ssm")).status()),
+              HasSubstr("3 bytes left after the last field"));
+}
+
+TEST_F(ModelIoTest, AbsurdLengthsWithAValidChecksumDoNotAllocate) {
+  const ModelData data = MakeSampleData(5);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  std::string bytes = ReadAll(Path("m.ssm"));
+  // The first payload field is the rows of the template vertices.
+  Poke<uint64_t>(&bytes, kHeaderBytes, uint64_t{1} << 60);
+  ResealPayload(&bytes);
+  WriteAll(Path("m.ssm"), bytes);
+  absl::Status s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), AllOf(HasSubstr("template vertices"), HasSubstr("absurd dims")));
+  Poke<uint64_t>(&bytes, kHeaderBytes, uint64_t{1} << 30);  // plausible, but not in this file
+  ResealPayload(&bytes);
+  WriteAll(Path("m.ssm"), bytes);
+  s = ReadModelData(Path("m.ssm")).status();
+  EXPECT_THAT(Message(s), AllOf(HasSubstr("template vertices"), HasSubstr("payload bytes remain")));
+}
+
+TEST_F(ModelIoTest, RandomBytesNeverCrash) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(6), Path("valid.ssm")).ok());
+  const std::string valid = ReadAll(Path("valid.ssm"));
+  std::mt19937 rng(4321);
+  for (int trial = 0; trial < 900; ++trial) {
+    std::string bytes;
+    switch (trial % 3) {
+      case 0:  // noise
+        bytes.resize(rng() % 512);
+        for (char& c : bytes) c = static_cast<char>(rng());
+        break;
+      case 1:  // a valid header, then noise (resealed half of the time so the parser sees it)
+        bytes = valid.substr(0, kHeaderBytes);
+        bytes.resize(kHeaderBytes + rng() % 4096);
+        for (size_t i = kHeaderBytes; i < bytes.size(); ++i) bytes[i] = static_cast<char>(rng());
+        if (rng() % 2) ResealPayload(&bytes);
+        break;
+      default:  // a valid file with a few bytes changed, maybe resealed, maybe cut
+        bytes = valid;
+        for (int k = 0, n = 1 + static_cast<int>(rng() % 4); k < n; ++k) {
+          bytes[rng() % bytes.size()] = static_cast<char>(rng());
+        }
+        if (rng() % 2) ResealPayload(&bytes);
+        if (rng() % 4 == 0) bytes.resize(rng() % bytes.size());
+        break;
+    }
+    WriteAll(Path("r.ssm"), bytes);
+    const absl::StatusOr<ModelData> read = ReadModelData(Path("r.ssm"));
+    const absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("r.ssm"));
+    if (!read.ok()) {
+      EXPECT_TRUE(absl::IsDataLoss(read.status())) << "trial " << trial << ": " << read.status();
+    }
+    if (!info.ok()) EXPECT_TRUE(absl::IsDataLoss(info.status())) << "trial " << trial;
+    if (trial % 3 == 0) EXPECT_FALSE(read.ok()) << "trial " << trial;
+  }
+}
+
+TEST_F(ModelIoTest, SaveRefusesInconsistentDataAndWritesNothing) {
+  ModelData data = MakeSampleData(10);
+  data.body.vertex_mirror.pop_back();
+  const absl::Status s = SaveModel(data, Path("m.ssm"));
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("vertex mirror: 5, but the header says 6 vertices"));
+  EXPECT_TRUE(std::filesystem::is_empty(dir_));
+}
+
+TEST_F(ModelIoTest, SaveIsAtomic) {
+  ASSERT_TRUE(SaveModel(MakeSampleData(11), Path("m.ssm")).ok());
+  const std::string first = ReadAll(Path("m.ssm"));
+  ModelData second = MakeSampleData(12);
+  second.training_info = "second";
+  ASSERT_TRUE(SaveModel(second, Path("m.ssm")).ok());
+  EXPECT_NE(ReadAll(Path("m.ssm")), first);
+  absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  EXPECT_EQ(read->training_info, "second");
+  // Nothing but the model itself is left in the directory.
+  std::vector<std::string> names;
+  for (const auto& e : std::filesystem::directory_iterator(dir_)) {
+    names.push_back(e.path().filename().string());
+  }
+  EXPECT_EQ(names, std::vector<std::string>{"m.ssm"});
+  // A failed save (no such directory) reports the path and leaves nothing behind.
+  const absl::Status s = SaveModel(second, Path("nowhere/m.ssm"));
+  EXPECT_FALSE(s.ok());
+  EXPECT_THAT(Message(s), HasSubstr("nowhere/m.ssm"));
+}
+
+}  // namespace
+}  // namespace symscape
