@@ -8,6 +8,7 @@
 #include <Eigen/Geometry>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
 #include "symscape/body_template.h"
 
 namespace symscape {
