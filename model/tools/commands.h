@@ -9,6 +9,7 @@ namespace symscape::tools {
 // Each Add*Command registers a subcommand whose callback sets *exit_code.
 void AddPrepareCommand(CLI::App& app, int* exit_code);
 void AddTrainCommand(CLI::App& app, int* exit_code);
+void AddEvalCommand(CLI::App& app, int* exit_code);
 
 }  // namespace symscape::tools
 

@@ -11,6 +11,7 @@ int main(int argc, char** argv) {
   int exit_code = 0;
   symscape::tools::AddPrepareCommand(app, &exit_code);
   symscape::tools::AddTrainCommand(app, &exit_code);
+  symscape::tools::AddEvalCommand(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {

@@ -1,0 +1,47 @@
+// `symscape-model eval`: the paper's experiments on the held-out sets (model.md "Measures").
+#ifndef SYMSCAPE_EVAL_H_
+#define SYMSCAPE_EVAL_H_
+
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "symscape/body_model.h"
+#include "symscape/dataset.h"
+
+namespace symscape {
+
+struct EvalOptions {
+  std::vector<int> components = {2, 5, 10, 20, 50, 100, 200, 300};  // shape curve points, >= 0
+  int max_test_bodies = 0;        // shape experiments on at most this many test bodies (0 = all)
+  int pose_shape_components = 50; // components used to estimate a subject's shape from one pose
+  int max_pose_meshes = 40;       // per pose experiment (0 = all)
+  int pose_iterations = 8;        // Levenberg-Marquardt iterations per pose fit, >= 1
+  int threads = 0;                // 0 = all cores
+  std::function<void(const std::string&)> progress;
+
+  absl::Status Validate() const;
+};
+
+// Runs every experiment and returns the report as JSON text: variant, shape_curve
+// [{components, m_abs_mm, max_mm, min_mm}], symmetry_error_mm, asymmetry, pose_m_abs_mm,
+// pose_mirrored_m_abs_mm, pose_unmirrored_m_abs_mm, pose_heldout_m_abs_mm, synthesis_ms,
+// synthesis_all_ms, skinning_frame_ms, load_ms (filled by the caller when it loaded the file;
+// -1 otherwise). `per_vertex_error_mm` receives the per-vertex error of the first test body with
+// all components (for the heat map); may be null.
+absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data,
+                                     const EvalOptions& options, double load_ms,
+                                     std::vector<double>* per_vertex_error_mm);
+
+// SVG charts: M_abs against components for one or more eval reports (JSON texts), and a
+// per-vertex error heat map of a mesh (front view, colour scale 0..max_mm).
+std::string ShapeCurveSvg(const std::vector<std::string>& reports_json);
+std::string ErrorHeatMapSvg(const Vertices& mesh, const Faces& faces,
+                            const std::vector<double>& vertex_error_mm, double max_mm,
+                            const std::string& title);
+
+}  // namespace symscape
+
+#endif  // SYMSCAPE_EVAL_H_

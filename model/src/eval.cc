@@ -1,0 +1,526 @@
+// The paper's experiments (Section 6, Fig. 3, 4, 6) on the held-out data.
+#include "symscape/eval.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <map>
+#include <mutex>
+#include <numeric>
+#include <random>
+#include <set>
+
+#include <Eigen/Dense>
+#include <nlohmann/json.hpp>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "internal/parallel.h"
+#include "symscape/status_macros.h"
+#include "symscape/train.h"
+
+namespace symscape {
+namespace {
+
+using internal::ParallelFor;
+using Clock = std::chrono::steady_clock;
+
+double Ms(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double, std::milli>(b - a).count();
+}
+
+// Column-major flattening of an |V| x 3 mesh (x block, then y, then z).
+Eigen::VectorXd Flat(const Vertices& v) { return Eigen::Map<const Eigen::VectorXd>(v.data(), v.size()); }
+Vertices Unflat(const Eigen::VectorXd& x) {
+  return Eigen::Map<const Vertices>(x.data(), x.size() / 3, 3);
+}
+
+struct ErrorStats {
+  double mean_mm = 0, max_mm = 0, min_mm = 0;
+};
+ErrorStats VertexErrors(const Vertices& a, const Vertices& b, std::vector<double>* per_vertex = nullptr) {
+  const Eigen::VectorXd d = (a - b).rowwise().norm() * 1000.0;
+  if (per_vertex) per_vertex->assign(d.data(), d.data() + d.size());
+  return {d.mean(), d.maxCoeff(), d.minCoeff()};
+}
+
+// Linear least squares over a set of displacement fields plus a free translation:
+// min ‖base + Σ c_s F_s + t − target‖².
+class FieldFit {
+ public:
+  FieldFit(Eigen::VectorXd base, Eigen::MatrixXd fields) : base_(std::move(base)) {
+    const Eigen::Index n = base_.size(), k = fields.cols();
+    C_.resize(n, k + 3);
+    C_.leftCols(k) = fields;
+    C_.rightCols(3).setZero();
+    const Eigen::Index nv = n / 3;
+    for (int c = 0; c < 3; ++c) C_.col(k + c).segment(c * nv, nv).setOnes();
+    G_ = C_.transpose() * C_;
+  }
+
+  int num_fields() const { return static_cast<int>(C_.cols()) - 3; }
+
+  // Best fit with the first `k` fields; returns the reconstruction.
+  Eigen::VectorXd Fit(const Eigen::VectorXd& target, int k, Eigen::VectorXd* coeffs = nullptr,
+                      bool with_translation = true) const {
+    std::vector<int> idx(k);
+    std::iota(idx.begin(), idx.end(), 0);
+    if (with_translation)
+      for (int c = 0; c < 3; ++c) idx.push_back(num_fields() + c);
+    const int m = static_cast<int>(idx.size());
+    const Eigen::VectorXd b = C_.transpose() * (target - base_);
+    Eigen::MatrixXd Gs(m, m);
+    Eigen::VectorXd bs(m);
+    for (int i = 0; i < m; ++i) {
+      bs[i] = b[idx[i]];
+      for (int j = 0; j < m; ++j) Gs(i, j) = G_(idx[i], idx[j]);
+    }
+    Gs.diagonal().array() += 1e-12 * std::max(1.0, Gs.trace() / std::max(1, m));
+    const Eigen::VectorXd c = m > 0 ? Eigen::VectorXd(Gs.ldlt().solve(bs)) : Eigen::VectorXd();
+    Eigen::VectorXd out = base_;
+    for (int i = 0; i < m; ++i) out += c[i] * C_.col(idx[i]);
+    if (coeffs) *coeffs = c.head(k);
+    return out;
+  }
+
+ private:
+  Eigen::VectorXd base_;
+  Eigen::MatrixXd C_, G_;
+};
+
+// Displacement fields of the first k (symmetric or antisymmetric) components at `pose`.
+absl::StatusOr<Eigen::MatrixXd> ComponentFields(const BodyModel& model, const ShapeParams& base_shape,
+                                                const Pose& pose, int k, bool asym,
+                                                Eigen::VectorXd* base, int threads) {
+  SYMSCAPE_ASSIGN_OR_RETURN(Vertices v0, model.Synthesize(base_shape, pose));
+  *base = Flat(v0);
+  Eigen::MatrixXd F(base->size(), k);
+  absl::Status status;
+  std::mutex mu;
+  ParallelFor(k, threads, [&](int s) {
+    ShapeParams p = base_shape;
+    Eigen::VectorXd& c = asym ? p.asym_coefficients : p.coefficients;
+    if (c.size() < s + 1) c.conservativeResizeLike(Eigen::VectorXd::Zero(s + 1));
+    c[s] += 1.0;
+    auto v = model.Synthesize(p, pose);
+    if (!v.ok()) {
+      std::lock_guard<std::mutex> l(mu);
+      status = v.status();
+      return;
+    }
+    F.col(s) = Flat(*v) - *base;
+  });
+  if (!status.ok()) return status;
+  return F;
+}
+
+// Levenberg-Marquardt on the vertex residual T(β, θ) − X over the part rotations (numeric
+// Jacobian) and the translation (analytic), with β fixed.
+Pose FitPoseToRegistration(const BodyModel& model, const ShapeParams& shape, const Vertices& target,
+                           Pose pose, int iterations, double* cost_out) {
+  const int np = model.num_parts();
+  const int nr = 3 * np;
+  auto residual = [&](const Pose& p) -> Eigen::VectorXd {
+    auto v = model.Synthesize(shape, p);
+    if (!v.ok()) return Eigen::VectorXd();
+    return Flat(*v) - Flat(target);
+  };
+  Eigen::VectorXd r = residual(pose);
+  if (r.size() == 0) return pose;
+  // Start with the best translation.
+  {
+    const Vertices rv = Unflat(r);
+    pose.translation -= rv.colwise().mean().transpose();
+    r = residual(pose);
+  }
+  double cost = r.squaredNorm(), mu = 1e-3;
+  const int nv = static_cast<int>(target.rows());
+  for (int it = 0; it < iterations; ++it) {
+    Eigen::MatrixXd J(r.size(), nr + 3);
+    const double h = 1e-5;
+    for (int k = 0; k < nr; ++k) {
+      Pose q = pose;
+      q.rotations[k / 3][k % 3] += h;
+      Eigen::VectorXd rk = residual(q);
+      J.col(k) = (rk - r) / h;
+    }
+    J.rightCols(3).setZero();
+    for (int c = 0; c < 3; ++c) J.col(nr + c).segment(c * nv, nv).setOnes();
+    const Eigen::MatrixXd H = J.transpose() * J;
+    const Eigen::VectorXd g = J.transpose() * r;
+    bool improved = false;
+    for (int attempt = 0; attempt < 6 && !improved; ++attempt) {
+      Eigen::MatrixXd A = H;
+      A.diagonal().array() += mu * (H.diagonal().array() + 1e-9);
+      const Eigen::VectorXd step = -A.ldlt().solve(g);
+      Pose q = pose;
+      for (int k = 0; k < nr; ++k) q.rotations[k / 3][k % 3] += step[k];
+      for (int c = 0; c < 3; ++c) q.translation[c] += step[nr + c];
+      Eigen::VectorXd rq = residual(q);
+      if (rq.size() && rq.squaredNorm() < cost) {
+        pose = q;
+        r = rq;
+        cost = rq.squaredNorm();
+        mu = std::max(1e-7, mu * 0.3);
+        improved = true;
+      } else {
+        mu *= 10;
+      }
+    }
+    if (!improved) break;
+  }
+  if (cost_out) *cost_out = cost;
+  return pose;
+}
+
+// Shape and pose of one registration: alternate pose LM and the linear shape fit.
+void FitShapeAndPose(const BodyModel& model, const Vertices& target, int k, int iterations,
+                     ShapeParams* shape, Pose* pose) {
+  *shape = ShapeParams{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
+  *pose = EstimatePose(model.body(), target);
+  for (int round = 0; round < 3; ++round) {
+    *pose = FitPoseToRegistration(model, *shape, target, *pose, iterations, nullptr);
+    if (k == 0) break;
+    Eigen::VectorXd base;
+    ShapeParams zero{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
+    auto F = ComponentFields(model, zero, *pose, k, false, &base, 1);
+    if (!F.ok()) return;
+    FieldFit fit(base, *F);
+    Eigen::VectorXd c;
+    fit.Fit(Flat(target), k, &c);
+    shape->coefficients = c;
+  }
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return -1;
+  std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+  return v[v.size() / 2];
+}
+
+double Mean(const std::vector<double>& v) {
+  if (v.empty()) return -1;
+  return std::accumulate(v.begin(), v.end(), 0.0) / v.size();
+}
+
+}  // namespace
+
+absl::Status EvalOptions::Validate() const {
+  for (int k : components)
+    if (k < 0) return absl::InvalidArgumentError("components: must be >= 0");
+  if (max_test_bodies < 0) return absl::InvalidArgumentError("max_test_bodies: must be >= 0");
+  if (pose_shape_components < 0) return absl::InvalidArgumentError("pose_shape_components: must be >= 0");
+  if (max_pose_meshes < 0) return absl::InvalidArgumentError("max_pose_meshes: must be >= 0");
+  if (pose_iterations < 1) return absl::InvalidArgumentError("pose_iterations: must be >= 1");
+  if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data,
+                                     const EvalOptions& o, double load_ms,
+                                     std::vector<double>* per_vertex_error_mm) {
+  SYMSCAPE_RETURN_IF_ERROR(o.Validate());
+  if (data.body.num_vertices() != model.num_vertices() || data.body.num_faces() != model.num_faces())
+    return absl::FailedPreconditionError("the dataset's template does not match the model's");
+  const auto start = Clock::now();
+  auto say = [&](const std::string& s) {
+    if (o.progress) o.progress(absl::StrFormat("[%6.1fs] %s", Ms(start, Clock::now()) / 1000, s));
+  };
+  const int threads = internal::ResolveThreads(o.threads);
+  const int np = model.num_parts();
+  const Pose rest = Pose::Rest(np);
+  nlohmann::json report;
+  report["variant"] = VariantName(model.variant());
+  report["model_components"] = model.num_shape_components();
+  report["model_asym_components"] = model.num_asym_components();
+
+  // --- Shape: best reconstruction of each held-out (symmetrised) body with K components.
+  const int kmax = model.num_shape_components();
+  const int n_bodies = o.max_test_bodies > 0 ? std::min(o.max_test_bodies, data.shapes.test_sym.num_meshes)
+                                             : data.shapes.test_sym.num_meshes;
+  Eigen::VectorXd base;
+  ShapeParams zero;
+  SYMSCAPE_ASSIGN_OR_RETURN(Eigen::MatrixXd fields,
+                            ComponentFields(model, zero, rest, kmax, false, &base, threads));
+  FieldFit fit(base, fields);
+  say(absl::StrFormat("shape fields: %d components", kmax));
+  std::vector<int> ks;
+  for (int k : o.components) ks.push_back(std::min(k, kmax));
+  std::vector<std::vector<ErrorStats>> stats(ks.size(), std::vector<ErrorStats>(n_bodies));
+  std::vector<double> sym_err(n_bodies), gt_sym_err(n_bodies);
+  ParallelFor(n_bodies, threads, [&](int j) {
+    const Vertices x = data.shapes.test_sym.Mesh(j);
+    const Eigen::VectorXd t = Flat(x);
+    for (size_t i = 0; i < ks.size(); ++i) {
+      const Vertices rec = Unflat(fit.Fit(t, ks[i]));
+      stats[i][j] = VertexErrors(rec, x, (j == 0 && i + 1 == ks.size()) ? per_vertex_error_mm : nullptr);
+    }
+    // Symmetry of the reconstructed neutral body (no translation, all components).
+    const Vertices neutral = Unflat(fit.Fit(t, kmax, nullptr, /*with_translation=*/false));
+    sym_err[j] = SymmetryError(neutral, model.body().vertex_mirror) * 1000.0;
+    gt_sym_err[j] = SymmetryError(x, model.body().vertex_mirror) * 1000.0;
+  });
+  nlohmann::json curve = nlohmann::json::array();
+  for (size_t i = 0; i < ks.size(); ++i) {
+    std::vector<double> mean, mx, mn;
+    for (const ErrorStats& s : stats[i]) {
+      mean.push_back(s.mean_mm);
+      mx.push_back(s.max_mm);
+      mn.push_back(s.min_mm);
+    }
+    curve.push_back({{"components", o.components[i]},
+                     {"components_used", ks[i]},
+                     {"m_abs_mm", Mean(mean)},
+                     {"max_mm", Mean(mx)},
+                     {"min_mm", Mean(mn)}});
+  }
+  report["shape_curve"] = curve;
+  report["shape_test_bodies"] = n_bodies;
+  report["symmetry_error_mm"] = Mean(sym_err);
+  report["ground_truth_symmetry_error_mm"] = Mean(gt_sym_err);
+  say("shape curve done");
+
+  // --- Asymmetry: raw test bodies reconstructed with the symmetric space alone and with the
+  // antisymmetric space added; and a symmetric body with random per-vertex asymmetry added.
+  if (model.num_asym_components() > 0) {
+    const int ka = model.num_asym_components();
+    Eigen::VectorXd abase;
+    SYMSCAPE_ASSIGN_OR_RETURN(Eigen::MatrixXd afields,
+                              ComponentFields(model, zero, rest, ka, true, &abase, threads));
+    Eigen::MatrixXd both(fields.rows(), kmax + ka);
+    both << fields, afields;
+    FieldFit fit_both(base, both);
+    std::vector<double> kept, random_kept, err_sym_only, err_with_asym;
+    std::mutex mu;
+    const int n_raw = std::min(n_bodies, data.shapes.test_raw.num_meshes);
+    ParallelFor(n_raw, threads, [&](int j) {
+      const Vertices x = data.shapes.test_raw.Mesh(j);
+      const Vertices xs = data.shapes.test_sym.Mesh(j);
+      const Vertices a_true = 0.5 * (x - MirrorMesh(x, model.body().vertex_mirror));
+      const Vertices rec = Unflat(fit_both.Fit(Flat(x), kmax + ka));
+      const Vertices rec_sym = Unflat(fit.Fit(Flat(x), kmax));
+      const Vertices a_rec = 0.5 * (rec - MirrorMesh(rec, model.body().vertex_mirror));
+      const double frac = 1.0 - (a_true - a_rec).squaredNorm() / std::max(1e-30, a_true.squaredNorm());
+      // Random asymmetry: iid 1 mm noise, antisymmetrised, added to the symmetric body.
+      std::mt19937 rng(1234 + j);
+      std::normal_distribution<double> n01(0, 0.001);
+      Vertices noise(x.rows(), 3);
+      for (int i = 0; i < noise.size(); ++i) noise.data()[i] = n01(rng);
+      noise = 0.5 * (noise - MirrorMesh(noise, model.body().vertex_mirror));
+      const Vertices recn = Unflat(fit_both.Fit(Flat(xs + noise), kmax + ka));
+      const Vertices recs = Unflat(fit_both.Fit(Flat(xs), kmax + ka));
+      const Vertices an = 0.5 * ((recn - recs) - MirrorMesh(recn - recs, model.body().vertex_mirror));
+      const double rfrac = an.squaredNorm() / std::max(1e-30, noise.squaredNorm());
+      std::lock_guard<std::mutex> l(mu);
+      kept.push_back(frac);
+      random_kept.push_back(rfrac);
+      err_sym_only.push_back(VertexErrors(rec_sym, x).mean_mm);
+      err_with_asym.push_back(VertexErrors(rec, x).mean_mm);
+    });
+    report["asymmetry"] = {{"real_asymmetry_kept_fraction", Mean(kept)},
+                           {"random_asymmetry_kept_fraction", Mean(random_kept)},
+                           {"raw_m_abs_mm_symmetric_space", Mean(err_sym_only)},
+                           {"raw_m_abs_mm_with_asym_space", Mean(err_with_asym)},
+                           {"asym_components", ka},
+                           {"bodies", n_raw}};
+    say("asymmetry done");
+  }
+
+  // --- Pose (paper Fig. 6): shape from one pose of a subject, other poses fitted with it fixed.
+  const int kp = std::min(o.pose_shape_components, kmax);
+  std::map<int, std::vector<int>> heldout_by_subject;
+  std::vector<int> mirrored, heldout_pose;
+  for (int i = 0; i < data.poses.test.num_meshes; ++i) {
+    const PoseRecord& r = data.poses.test_records[i];
+    if (r.kind == "heldout_subject") heldout_by_subject[r.subject].push_back(i);
+    if (r.kind == "mirrored") mirrored.push_back(i);
+    if (r.kind == "heldout_pose") heldout_pose.push_back(i);
+  }
+  auto cap = [&](std::vector<int> v) {
+    if (o.max_pose_meshes > 0 && static_cast<int>(v.size()) > o.max_pose_meshes) v.resize(o.max_pose_meshes);
+    return v;
+  };
+  // Subject shapes: held-out subjects from their first test registration; training subjects from
+  // their rest registration in the training split.
+  std::map<int, int> train_rest;
+  for (int i = 0; i < data.poses.train.num_meshes; ++i)
+    if (data.poses.train_records[i].pose_name == "rest") train_rest[data.poses.train_records[i].subject] = i;
+  std::map<int, ShapeParams> subject_shape;
+  std::mutex mu;
+  std::vector<std::pair<int, Vertices>> shape_jobs;
+  std::vector<int> heldout_targets;
+  for (auto& [s, idx] : heldout_by_subject) {
+    shape_jobs.emplace_back(s, data.poses.test.Mesh(idx[0]));
+    for (size_t k = 1; k < idx.size(); ++k) heldout_targets.push_back(idx[k]);
+  }
+  mirrored = cap(mirrored);
+  heldout_pose = cap(heldout_pose);
+  heldout_targets = cap(heldout_targets);
+  std::vector<int> unmirrored;  // the same poses unmirrored, same subjects, training split
+  for (int i : mirrored) {
+    const PoseRecord& r = data.poses.test_records[i];
+    const std::string name = r.pose_name.substr(std::string("mirror:").size());
+    for (int t = 0; t < data.poses.train.num_meshes; ++t)
+      if (data.poses.train_records[t].subject == r.subject && data.poses.train_records[t].pose_name == name) {
+        unmirrored.push_back(t);
+        break;
+      }
+  }
+  std::set<int> train_subjects;
+  for (int i : mirrored) train_subjects.insert(data.poses.test_records[i].subject);
+  for (int i : heldout_pose) train_subjects.insert(data.poses.test_records[i].subject);
+  for (int s : train_subjects)
+    if (train_rest.count(s)) shape_jobs.emplace_back(s, data.poses.train.Mesh(train_rest[s]));
+  ParallelFor(static_cast<int>(shape_jobs.size()), threads, [&](int i) {
+    ShapeParams sh;
+    Pose p;
+    FitShapeAndPose(model, shape_jobs[i].second, kp, o.pose_iterations, &sh, &p);
+    std::lock_guard<std::mutex> l(mu);
+    subject_shape[shape_jobs[i].first] = sh;
+  });
+  say(absl::StrFormat("pose experiment: %zu subject shapes", shape_jobs.size()));
+  auto pose_error = [&](const MeshSet& set, const std::vector<PoseRecord>& recs,
+                        const std::vector<int>& idx) {
+    std::vector<double> errs(idx.size(), -1);
+    ParallelFor(static_cast<int>(idx.size()), threads, [&](int i) {
+      const Vertices x = set.Mesh(idx[i]);
+      auto it = subject_shape.find(recs[idx[i]].subject);
+      if (it == subject_shape.end()) return;
+      const Pose p = FitPoseToRegistration(model, it->second, x, EstimatePose(model.body(), x),
+                                           o.pose_iterations, nullptr);
+      auto v = model.Synthesize(it->second, p);
+      if (v.ok()) errs[i] = VertexErrors(*v, x).mean_mm;
+    });
+    errs.erase(std::remove(errs.begin(), errs.end(), -1.0), errs.end());
+    return errs;
+  };
+  const auto e_heldout = pose_error(data.poses.test, data.poses.test_records, heldout_targets);
+  report["pose_m_abs_mm"] = Mean(e_heldout);
+  report["pose_meshes"] = e_heldout.size();
+  const auto e_mirror = pose_error(data.poses.test, data.poses.test_records, mirrored);
+  report["pose_mirrored_m_abs_mm"] = Mean(e_mirror);
+  const auto e_unmirror = pose_error(data.poses.train, data.poses.train_records, unmirrored);
+  report["pose_unmirrored_m_abs_mm"] = Mean(e_unmirror);
+  const auto e_hpose = pose_error(data.poses.test, data.poses.test_records, heldout_pose);
+  report["pose_heldout_m_abs_mm"] = Mean(e_hpose);
+  report["pose_shape_components"] = kp;
+  say("pose experiments done");
+
+  // --- Timings (one thread).
+  std::mt19937 rng(7);
+  std::normal_distribution<double> n01(0, 1);
+  auto random_pose = [&] {
+    Pose p = Pose::Rest(np);
+    for (auto& r : p.rotations) r = 0.2 * Eigen::Vector3d(n01(rng), n01(rng), n01(rng));
+    return p;
+  };
+  auto time_synthesis = [&](int k) {
+    std::vector<double> t;
+    for (int i = 0; i < 15; ++i) {
+      ShapeParams sh{Eigen::VectorXd(k), Eigen::VectorXd()};
+      for (int c = 0; c < k; ++c) sh.coefficients[c] = n01(rng) * std::sqrt(model.data().shape_variances[c]);
+      const Pose p = random_pose();
+      const auto a = Clock::now();
+      auto v = model.Synthesize(sh, p);
+      t.push_back(Ms(a, Clock::now()));
+    }
+    return Median(t);
+  };
+  report["synthesis_ms"] = time_synthesis(std::min(10, kmax));
+  report["synthesis_all_ms"] = time_synthesis(kmax);
+  report["synthesis_all_components"] = kmax;
+  {
+    auto rig = model.MakeRig(ShapeParams{});
+    if (!rig.ok()) return rig.status();
+    std::vector<float> out(3 * model.num_vertices());
+    const Pose p = random_pose();
+    const int frames = 2000;
+    const auto a = Clock::now();
+    for (int i = 0; i < frames; ++i) model.Skin(*rig, p, out.data());
+    report["skinning_frame_ms"] = Ms(a, Clock::now()) / frames;
+  }
+  report["load_ms"] = load_ms;
+  report["seconds"] = Ms(start, Clock::now()) / 1000;
+  return report.dump(2);
+}
+
+std::string ShapeCurveSvg(const std::vector<std::string>& reports_json) {
+  const double W = 640, H = 420, L = 70, R = 150, T = 30, B = 60;
+  std::vector<nlohmann::json> reps;
+  double ymax = 1;
+  for (const auto& s : reports_json) {
+    nlohmann::json j = nlohmann::json::parse(s, nullptr, false);
+    if (j.is_discarded() || !j.contains("shape_curve")) continue;
+    for (const auto& p : j["shape_curve"]) ymax = std::max(ymax, p["m_abs_mm"].get<double>());
+    reps.push_back(j);
+  }
+  ymax = std::ceil(ymax);
+  auto xpos = [&](double k) { return L + (W - L - R) * std::log(std::max(1.0, k)) / std::log(300.0); };
+  auto ypos = [&](double v) { return T + (H - T - B) * (1 - v / ymax); };
+  std::string s = absl::StrFormat(
+      "<svg xmlns='http://www.w3.org/2000/svg' width='%.0f' height='%.0f' font-family='sans-serif' "
+      "font-size='12'>\n<rect width='100%%' height='100%%' fill='white'/>\n",
+      W, H);
+  s += absl::StrFormat("<text x='%.0f' y='18' font-size='14'>M_abs on held-out bodies vs shape components</text>\n", L);
+  s += absl::StrFormat("<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L, H - B, W - R, H - B);
+  s += absl::StrFormat("<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L, T, L, H - B);
+  for (int k : {2, 5, 10, 20, 50, 100, 200, 300})
+    s += absl::StrFormat("<text x='%.1f' y='%.0f' text-anchor='middle'>%d</text>\n", xpos(k), H - B + 18, k);
+  for (int i = 0; i <= 5; ++i) {
+    const double v = ymax * i / 5;
+    s += absl::StrFormat("<text x='%.0f' y='%.1f' text-anchor='end'>%.1f</text>\n", L - 6, ypos(v) + 4, v);
+    s += absl::StrFormat("<line x1='%.0f' y1='%.1f' x2='%.0f' y2='%.1f' stroke='#ddd'/>\n", L, ypos(v), W - R, ypos(v));
+  }
+  s += absl::StrFormat("<text x='%.0f' y='%.0f' text-anchor='middle'>components</text>\n", (L + W - R) / 2, H - 20);
+  s += absl::StrFormat("<text x='16' y='%.0f' transform='rotate(-90 16 %.0f)' text-anchor='middle'>M_abs (mm)</text>\n",
+                       (T + H - B) / 2, (T + H - B) / 2);
+  const char* colours[] = {"#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b"};
+  for (size_t r = 0; r < reps.size(); ++r) {
+    std::string pts;
+    for (const auto& p : reps[r]["shape_curve"])
+      pts += absl::StrFormat("%.1f,%.1f ", xpos(p["components"].get<double>()), ypos(p["m_abs_mm"].get<double>()));
+    const char* c = colours[r % 6];
+    s += absl::StrFormat("<polyline fill='none' stroke='%s' stroke-width='2' points='%s'/>\n", c, pts);
+    s += absl::StrFormat("<text x='%.0f' y='%.0f' fill='%s'>%s</text>\n", W - R + 10, T + 20 + 18.0 * r, c,
+                         reps[r].value("variant", "?"));
+  }
+  s += "</svg>\n";
+  return s;
+}
+
+std::string ErrorHeatMapSvg(const Vertices& mesh, const Faces& faces,
+                            const std::vector<double>& err, double max_mm, const std::string& title) {
+  const double W = 420, H = 720, margin = 30;
+  const double xmin = mesh.col(0).minCoeff(), xmax = mesh.col(0).maxCoeff();
+  const double ymin = mesh.col(1).minCoeff(), ymax = mesh.col(1).maxCoeff();
+  const double scale = std::min((W - 2 * margin) / (xmax - xmin), (H - 2 * margin - 40) / (ymax - ymin));
+  auto px = [&](int v) { return W / 2 + (mesh(v, 0) - 0.5 * (xmin + xmax)) * scale; };
+  auto py = [&](int v) { return H - margin - 30 - (mesh(v, 1) - ymin) * scale; };
+  std::vector<std::pair<double, int>> order;
+  for (int f = 0; f < faces.rows(); ++f) {
+    const Eigen::Vector3d a = mesh.row(faces(f, 0)), b = mesh.row(faces(f, 1)), c = mesh.row(faces(f, 2));
+    if ((b - a).cross(c - a).z() <= 0) continue;  // back-facing (viewer on +z)
+    order.emplace_back((a.z() + b.z() + c.z()) / 3, f);
+  }
+  std::sort(order.begin(), order.end());
+  std::string s = absl::StrFormat(
+      "<svg xmlns='http://www.w3.org/2000/svg' width='%.0f' height='%.0f' font-family='sans-serif' "
+      "font-size='12'>\n<rect width='100%%' height='100%%' fill='white'/>\n<text x='10' y='18'>%s</text>\n",
+      W, H, title);
+  for (const auto& [z, f] : order) {
+    const double e = (err[faces(f, 0)] + err[faces(f, 1)] + err[faces(f, 2)]) / 3;
+    const double t = std::min(1.0, std::max(0.0, e / max_mm));
+    // Blue (0) -> green -> red (max).
+    const int r = static_cast<int>(255 * std::min(1.0, 2 * t));
+    const int g = static_cast<int>(255 * (1 - std::abs(2 * t - 1)));
+    const int b = static_cast<int>(255 * std::max(0.0, 1 - 2 * t));
+    s += absl::StrFormat("<polygon points='%.1f,%.1f %.1f,%.1f %.1f,%.1f' fill='rgb(%d,%d,%d)'/>\n",
+                         px(faces(f, 0)), py(faces(f, 0)), px(faces(f, 1)), py(faces(f, 1)), px(faces(f, 2)),
+                         py(faces(f, 2)), r, g, b);
+  }
+  s += absl::StrFormat("<text x='10' y='%.0f'>0 mm (blue) to %.1f mm (red)</text>\n", H - 12, max_mm);
+  s += "</svg>\n";
+  return s;
+}
+
+}  // namespace symscape

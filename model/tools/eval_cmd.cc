@@ -1,0 +1,94 @@
+// `symscape-model eval`: the paper's experiments on the held-out sets, as JSON and SVG plots.
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <string>
+
+#include <nlohmann/json.hpp>
+
+#include "commands.h"
+#include "symscape/array_file.h"
+#include "symscape/dataset.h"
+#include "symscape/eval.h"
+#include "symscape/model_io.h"
+
+namespace symscape::tools {
+
+void AddEvalCommand(CLI::App& app, int* exit_code) {
+  auto* cmd = app.add_subcommand("eval", "Run the paper's experiments on the held-out sets");
+  struct Args {
+    std::string model, data, json, plots;
+    std::vector<std::string> compare;
+    EvalOptions options;
+  };
+  auto a = std::make_shared<Args>();
+  cmd->add_option("--model", a->model, "model file (.ssm)")->required();
+  cmd->add_option("--data", a->data, "dataset folder written by prepare")->required();
+  cmd->add_option("--json", a->json, "report to write")->required();
+  cmd->add_option("--plots", a->plots, "folder for SVG plots (error curves, heat map)");
+  cmd->add_option("--compare", a->compare, "other variants' eval reports to draw on the same chart");
+  cmd->add_option("--max-test-bodies", a->options.max_test_bodies, "held-out bodies used (0 = all)")
+      ->capture_default_str();
+  cmd->add_option("--max-pose-meshes", a->options.max_pose_meshes, "meshes per pose experiment (0 = all)")
+      ->capture_default_str();
+  cmd->add_option("--pose-shape-components", a->options.pose_shape_components,
+                  "components used to estimate a subject's shape")
+      ->capture_default_str();
+  cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
+  cmd->callback([a, exit_code] {
+    auto fail = [&](const absl::Status& s) {
+      std::fprintf(stderr, "eval: error: %s\n", std::string(s.message()).c_str());
+      *exit_code = 1;
+    };
+    a->options.progress = [](const std::string& line) { std::fprintf(stderr, "eval %s\n", line.c_str()); };
+    const auto t0 = std::chrono::steady_clock::now();
+    auto model = LoadModel(a->model);
+    if (!model.ok()) return fail(model.status());
+    const double load_ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    auto data = LoadDataset(a->data);
+    if (!data.ok()) return fail(data.status());
+    std::vector<double> vertex_error;
+    auto report = Evaluate(**model, *data, a->options, load_ms, &vertex_error);
+    if (!report.ok()) return fail(report.status());
+    absl::Status s = WriteFileAtomically(a->json, *report + "\n");
+    if (!s.ok()) return fail(s);
+    if (!a->plots.empty()) {
+      std::error_code ec;
+      std::filesystem::create_directories(a->plots, ec);
+      std::vector<std::string> reports = {*report};
+      for (const std::string& path : a->compare) {
+        std::ifstream in(path);
+        if (!in) return fail(absl::NotFoundError(path + ": cannot open"));
+        std::stringstream ss;
+        ss << in.rdbuf();
+        reports.push_back(ss.str());
+      }
+      s = WriteFileAtomically(a->plots + "/shape_curve.svg", ShapeCurveSvg(reports));
+      if (!s.ok()) return fail(s);
+      if (!vertex_error.empty()) {
+        const Vertices body = data->shapes.test_sym.Mesh(0);
+        s = WriteFileAtomically(a->plots + "/error_heatmap.svg",
+                                ErrorHeatMapSvg(body, (*model)->body().faces, vertex_error, 10.0,
+                                                "per-vertex error, held-out body 0, all components"));
+        if (!s.ok()) return fail(s);
+      }
+    }
+    const nlohmann::json r = nlohmann::json::parse(*report);
+    std::printf("variant              %s\n", r["variant"].get<std::string>().c_str());
+    for (const auto& p : r["shape_curve"])
+      std::printf("  %3d components     M_abs %.2f mm (max %.2f)\n", p["components"].get<int>(),
+                  p["m_abs_mm"].get<double>(), p["max_mm"].get<double>());
+    std::printf("symmetry error       %.4f mm\n", r["symmetry_error_mm"].get<double>());
+    std::printf("pose M_abs           %.2f mm (held-out subjects), %.2f mirrored, %.2f unmirrored, %.2f held-out poses\n",
+                r["pose_m_abs_mm"].get<double>(), r["pose_mirrored_m_abs_mm"].get<double>(),
+                r["pose_unmirrored_m_abs_mm"].get<double>(), r["pose_heldout_m_abs_mm"].get<double>());
+    std::printf("timings              synthesis %.2f ms (10), %.2f ms (all), skinning %.4f ms, load %.0f ms\n",
+                r["synthesis_ms"].get<double>(), r["synthesis_all_ms"].get<double>(),
+                r["skinning_frame_ms"].get<double>(), r["load_ms"].get<double>());
+  });
+}
+
+}  // namespace symscape::tools
