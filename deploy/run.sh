@@ -84,4 +84,7 @@ main() {
   start_server
 }
 
-main "$@"
+# Sourced (for its functions) or executed.
+if [ "${BASH_SOURCE[0]}" = "$0" ]; then
+  main "$@"
+fi

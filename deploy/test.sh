@@ -47,4 +47,7 @@ main() {
   exit "$rc"
 }
 
-main "$@"
+# Sourced (for its functions) or executed.
+if [ "${BASH_SOURCE[0]}" = "$0" ]; then
+  main "$@"
+fi
