@@ -33,7 +33,7 @@ endforeach()
 
 add_library(symscape_proto STATIC ${_generated})
 add_library(symscape::proto ALIAS symscape_proto)
-target_include_directories(symscape_proto PUBLIC ${_gen_dir})
+target_include_directories(symscape_proto SYSTEM PUBLIC ${_gen_dir})
 target_link_libraries(symscape_proto PUBLIC gRPC::grpc++ protobuf::libprotobuf)
 # Generated code: no warnings flags, no clang-tidy.
 set_target_properties(symscape_proto PROPERTIES CXX_CLANG_TIDY "" POSITION_INDEPENDENT_CODE ON)

@@ -1,0 +1,108 @@
+// symscape-server: loads one trained model and serves symscape.v1.BodyModelService over gRPC.
+#include <pthread.h>
+#include <signal.h>
+
+#include <chrono>
+#include <cstdio>
+#include <string>
+#include <thread>
+
+#include <CLI/CLI.hpp>
+#include <spdlog/spdlog.h>
+
+#include "absl/strings/str_format.h"
+#include "server/call_log.h"
+#include "server/server.h"
+#include "symscape/model_io.h"
+
+namespace {
+
+// Where ./deploy/run.sh leaves the trained default model (relative to the working directory).
+constexpr char kDefaultModelPath[] = "models/default.ssm";
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  using symscape::server::Clock;
+  const Clock::time_point process_start = Clock::now();
+
+  // Block the shutdown signals before any thread exists, so every thread inherits the mask and
+  // only the dedicated sigwait thread below ever sees them.
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGTERM);
+  sigaddset(&signals, SIGINT);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  symscape::server::ServerOptions options;
+  std::string model_path = kDefaultModelPath;
+  int max_message_mb = static_cast<int>(options.max_message_bytes >> 20);
+  std::string log_level = "info";
+  options.workers = std::max(1u, std::thread::hardware_concurrency());
+
+  CLI::App app{"symscape-server: fit, synthesize and animate the symmetricSCAPE body model over gRPC"};
+  app.add_option("--model", model_path, "Trained model file (.ssm)")->capture_default_str();
+  app.add_option("--listen", options.listen_address, "Address to listen on")->capture_default_str();
+  app.add_option("--workers", options.workers, "Worker threads for fits and syntheses")
+      ->capture_default_str()->check(CLI::Range(1, 1024));
+  app.add_option("--queue", options.queue_capacity, "Requests waiting for a worker before "
+                 "RESOURCE_EXHAUSTED")->capture_default_str()->check(CLI::Range(0, 100000));
+  app.add_option("--max-message-mb", max_message_mb, "Message size limit, MiB, both directions")
+      ->capture_default_str()->check(CLI::Range(1, 2047));
+  app.add_option("--max-points", options.max_points, "Points per scan")
+      ->capture_default_str()->check(CLI::Range(1, 10000000));
+  app.add_option("--max-streams", options.max_streams, "Open Animate streams")
+      ->capture_default_str()->check(CLI::Range(1, 100000));
+  app.add_option("--fit-threads", options.fit_threads, "Solver threads per fit")
+      ->capture_default_str()->check(CLI::Range(1, 256));
+  app.add_option("--grace-s", options.shutdown_grace_s,
+                 "On SIGTERM/SIGINT, seconds in-flight calls get to finish")
+      ->capture_default_str()->check(CLI::Range(0.0, 3600.0));
+  app.add_option("--log-level", log_level, "trace, debug, info, warn, error, critical, off")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
+  CLI11_PARSE(app, argc, argv);
+  options.max_message_bytes = static_cast<int64_t>(max_message_mb) << 20;
+  spdlog::set_level(spdlog::level::from_str(log_level));
+
+  const Clock::time_point load_start = Clock::now();
+  absl::StatusOr<std::shared_ptr<const symscape::BodyModel>> model = symscape::LoadModel(model_path);
+  if (!model.ok()) {
+    std::fprintf(stderr, "symscape-server: cannot load model '%s': %s\n", model_path.c_str(),
+                 std::string(model.status().message()).c_str());
+    return 1;
+  }
+  const double load_ms = symscape::server::MillisecondsSince(load_start);
+  if (absl::StatusOr<symscape::ModelFileInfo> info = symscape::ReadModelFileInfo(model_path);
+      info.ok()) {
+    options.model_digest = absl::StrFormat("ssm-v%u-%u-%08x", info->version, info->payload_bytes,
+                                           info->payload_crc32);
+  }
+
+  absl::StatusOr<std::unique_ptr<symscape::server::Server>> server =
+      symscape::server::Server::Start(*model, options);
+  if (!server.ok()) {
+    std::fprintf(stderr, "symscape-server: %s\n", std::string(server.status().message()).c_str());
+    return 1;
+  }
+  spdlog::info("serving {} on {} (port {}): model {} ({} vertices, {} parts, {} shape components) "
+               "loaded in {:.1f} ms, SERVING {:.1f} ms after start; {} workers, queue {}",
+               symscape::server::kServiceName, options.listen_address, (*server)->port(),
+               model_path, (*model)->num_vertices(), (*model)->num_parts(),
+               (*model)->num_shape_components(), load_ms,
+               symscape::server::MillisecondsSince(process_start), options.workers,
+               options.queue_capacity);
+
+  // Shutdown runs here, on an ordinary thread: never inside a signal handler.
+  std::thread signal_thread([&signals, &server, &options] {
+    int signal_number = 0;
+    if (sigwait(&signals, &signal_number) != 0) return;
+    spdlog::info("received {}: NOT_SERVING, draining for up to {} s",
+                 signal_number == SIGTERM ? "SIGTERM" : "SIGINT", options.shutdown_grace_s);
+    (*server)->Shutdown(std::chrono::duration<double>(options.shutdown_grace_s));
+  });
+  (*server)->Wait();
+  signal_thread.join();
+  spdlog::info("stopped");
+  return 0;
+}

@@ -1,0 +1,85 @@
+#include "server/server.h"
+
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <spdlog/spdlog.h>
+
+#include "absl/strings/str_cat.h"
+#include "symscape/status_macros.h"
+
+namespace symscape::server {
+
+absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const BodyModel> model,
+                                                      const ServerOptions& options,
+                                                      FitFunction fit) {
+  if (model == nullptr) return absl::InvalidArgumentError("model: is null");
+  SYMSCAPE_RETURN_IF_ERROR(options.Validate());
+  std::unique_ptr<Server> server(new Server());
+  server->service_ = std::make_unique<BodyModelServiceImpl>(std::move(model), options, std::move(fit));
+
+  // Both are global switches that must precede the builder.
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  const int max_bytes = static_cast<int>(options.max_message_bytes);
+  builder.SetMaxReceiveMessageSize(max_bytes);
+  builder.SetMaxSendMessageSize(max_bytes);
+  if (!options.listen_address.empty()) {
+    builder.AddListeningPort(options.listen_address, grpc::InsecureServerCredentials(),
+                             &server->port_);
+  }
+  builder.RegisterService(server->service_.get());
+  server->grpc_server_ = builder.BuildAndStart();
+  if (server->grpc_server_ == nullptr ||
+      (!options.listen_address.empty() && server->port_ == 0)) {
+    server->service_->ShutdownWorkers();
+    return absl::UnavailableError(
+        absl::StrCat("cannot listen on ", options.listen_address, " (address in use or invalid)"));
+  }
+  grpc::HealthCheckServiceInterface* health = server->grpc_server_->GetHealthCheckService();
+  if (health != nullptr) {
+    health->SetServingStatus("", true);
+    health->SetServingStatus(kServiceName, true);
+  }
+  return server;
+}
+
+Server::~Server() { Shutdown(std::chrono::duration<double>(0)); }
+
+std::shared_ptr<grpc::Channel> Server::InProcessChannel(const grpc::ChannelArguments& args) {
+  return grpc_server_->InProcessChannel(args);
+}
+
+void Server::Shutdown(std::chrono::duration<double> grace) {
+  {
+    std::unique_lock<std::mutex> lock(mu_);
+    if (shutting_down_) {
+      cv_.wait(lock, [this] { return stopped_; });
+      return;
+    }
+    shutting_down_ = true;
+  }
+  // Readiness first, so balancers stop sending; then refuse what still arrives.
+  if (grpc::HealthCheckServiceInterface* health = grpc_server_->GetHealthCheckService()) {
+    health->Shutdown();
+  }
+  service_->StartDraining();
+  const auto deadline =
+      std::chrono::system_clock::now() +
+      std::chrono::duration_cast<std::chrono::system_clock::duration>(grace);
+  grpc_server_->Shutdown(deadline);  // waits for in-flight calls, cancels them at the deadline
+  grpc_server_->Wait();
+  service_->ShutdownWorkers();
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    stopped_ = true;
+  }
+  cv_.notify_all();
+}
+
+void Server::Wait() {
+  std::unique_lock<std::mutex> lock(mu_);
+  cv_.wait(lock, [this] { return stopped_; });
+}
+
+}  // namespace symscape::server

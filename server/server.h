@@ -1,0 +1,59 @@
+// The symscape gRPC server: the service, gRPC's health service, reflection, and graceful shutdown.
+#ifndef SYMSCAPE_SERVER_SERVER_H_
+#define SYMSCAPE_SERVER_SERVER_H_
+
+#include <chrono>
+#include <condition_variable>
+#include <memory>
+#include <mutex>
+#include <string>
+
+#include <grpcpp/grpcpp.h>
+
+#include "absl/status/statusor.h"
+#include "server/body_model_service.h"
+#include "server/server_options.h"
+#include "symscape/body_model.h"
+
+namespace symscape::server {
+
+// Health service names reported SERVING while the server accepts calls.
+inline constexpr char kServiceName[] = "symscape.v1.BodyModelService";
+
+class Server {
+ public:
+  // Starts serving `model` (already loaded and validated) on options.listen_address; an empty
+  // address serves in-process channels only. InvalidArgument for bad options, Unavailable when
+  // the address cannot be bound.
+  static absl::StatusOr<std::unique_ptr<Server>> Start(std::shared_ptr<const BodyModel> model,
+                                                       const ServerOptions& options,
+                                                       FitFunction fit = nullptr);
+  ~Server();  // Shutdown(0) if still running
+
+  // The bound port (useful with port 0); 0 for in-process only.
+  int port() const { return port_; }
+  std::shared_ptr<grpc::Channel> InProcessChannel(const grpc::ChannelArguments& args = {});
+  BodyModelServiceImpl& service() { return *service_; }
+
+  // Graceful stop: health NOT_SERVING, new calls refused (UNAVAILABLE), in-flight calls get
+  // `grace` to finish and are cancelled after it, then the workers stop. Thread-safe and
+  // idempotent; blocks until done. Never call it from a signal handler.
+  void Shutdown(std::chrono::duration<double> grace);
+  // Blocks until Shutdown() has completed (on any thread).
+  void Wait();
+
+ private:
+  Server() = default;
+
+  std::unique_ptr<BodyModelServiceImpl> service_;
+  std::unique_ptr<grpc::Server> grpc_server_;
+  int port_ = 0;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  bool shutting_down_ = false;
+  bool stopped_ = false;
+};
+
+}  // namespace symscape::server
+
+#endif  // SYMSCAPE_SERVER_SERVER_H_
