@@ -186,9 +186,16 @@ absl::Status WriteArrayBundle(const ArrayBundle& bundle, const std::string& path
 absl::StatusOr<ArrayBundle> ReadArrayBundle(const std::string& path) {
   internal::FileReader file;
   if (absl::Status s = file.Open(path); !s.ok()) return s;
-  // The whole file in memory: its real size bounds every allocation below.
-  std::vector<uint8_t> bytes(file.size());
+  // The magic first (so that a large unrelated file is not read whole), then the whole file in
+  // memory: its real size bounds every allocation below.
+  std::vector<uint8_t> bytes(file.size() < sizeof(kArrayMagic) ? file.size() : sizeof(kArrayMagic));
   if (absl::Status s = file.Read(bytes.data(), bytes.size()); !s.ok()) return s;
+  if (bytes.size() == sizeof(kArrayMagic) &&
+      std::memcmp(bytes.data(), kArrayMagic, sizeof(kArrayMagic)) == 0) {
+    bytes.resize(file.size());
+    const size_t rest = bytes.size() - sizeof(kArrayMagic);
+    if (absl::Status s = file.Read(bytes.data() + sizeof(kArrayMagic), rest); !s.ok()) return s;
+  }
 
   auto data_loss = [&path](auto&&... parts) {
     return absl::DataLossError(absl::StrCat(path, ": ", parts...));

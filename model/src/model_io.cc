@@ -583,6 +583,10 @@ std::string CountMismatch(const Header& h, const ModelData& d) {
 }  // namespace
 
 absl::Status SaveModel(const ModelData& data, const std::string& path) {
+  if (static_cast<uint32_t>(data.variant) > static_cast<uint32_t>(Variant::kVertex)) {
+    return absl::InvalidArgumentError(absl::StrCat("SaveModel(", path, "): unknown variant ",
+                                                   static_cast<uint32_t>(data.variant)));
+  }
   Header header = HeaderFor(data);
   // Never write a file that ReadModelData would refuse.
   if (const std::string mismatch = CountMismatch(header, data); !mismatch.empty()) {
