@@ -45,6 +45,8 @@ struct FitOptions {
   double time_limit_s = 30.0;        // wall-clock budget, > 0
   double robust_loss_scale_m = 0.02; // Cauchy/Huber scale for point residuals, > 0
   bool return_registration = false;  // also compute the free-form registration V
+  // Multiplies the Gaussian shape prior (from the model's variances), >= 0; 0 = no prior.
+  double shape_prior_weight = 1.0;
   int max_points = 200000;           // larger clouds are rejected (ResourceExhausted)
   int num_threads = 1;               // >= 1
 

@@ -1,0 +1,797 @@
+// Fitting the body model to a point cloud (paper Section 5, Eq. 11-12; model.md "Reconstruction").
+//
+// Stages (FitSummary::stages):
+//   align         units, up axis, facing and placement (internal/fit_align.h)
+//   coarse        articulated ICP: correspondences on the model mesh T(β, θ), a Ceres pose solve
+//                 with robust point terms (every part moved rigidly, parts tied at their joints),
+//                 then β by a linear solve against the points (T is linear in β for fixed θ);
+//                 few components first, subsampled points
+//   fine          the paper's alternation with free vertices V: correspondences on V, V by the
+//                 sparse stitching solve with point terms, θ by a Ceres solve of the stitching
+//                 energy against V, β by a linear solve against V's edges
+//   registration  a last V step against the final model (only when asked for V)
+#include "symscape/fit.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <exception>
+#include <memory>
+#include <new>
+#include <numeric>
+#include <random>
+#include <string>
+#include <vector>
+
+#include <ceres/ceres.h>
+
+#include <Eigen/Cholesky>
+
+#include "absl/strings/str_cat.h"
+#include "internal/correspondence.h"
+#include "internal/edge_energy_cost.h"
+#include "internal/fit_align.h"
+#include "internal/fit_mesh.h"
+#include "internal/fit_vertex_solve.h"
+#include "internal/joint_connection_cost.h"
+#include "internal/joint_rotation_prior_cost.h"
+#include "internal/point_to_surface_cost.h"
+#include "symscape/status_macros.h"
+
+namespace symscape {
+namespace {
+
+using internal::EdgeMatrix;
+using internal::Normals;
+using internal::PointIndex;
+using internal::SurfacePoint;
+using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+using Termination = FitSummary::Termination;
+
+// --- Weights. Residuals are normalised so that each data term is worth a fixed number of
+// "effective" independent observations whatever the sample size: model error is correlated
+// across neighbouring points, so counting all of them would make the priors meaningless.
+constexpr double kPointSigmaM = 0.01;      // point residual scale (noise plus model error)
+constexpr double kEdgeSigmaM = 0.002;      // edge residual scale of the stitching energy
+constexpr double kEffectivePoints = 500;   // worth of each correspondence direction
+constexpr double kEffectiveEdges = 2000;   // worth of the stitching energy in θ and β solves
+constexpr double kPlaneWeight = 1.0;       // point-to-plane part of a point residual
+constexpr double kPointWeight = 0.3;       // point-to-point part
+constexpr double kJointWeight = 100;       // joints stay connected: ≫ the point terms
+constexpr double kJointPriorWeight = 1.0;  // weak pull of every joint towards the rest pose
+constexpr double kVertexDataWeight = 2.0;  // V step: total point weight per vertex
+constexpr double kLearnedAsymPrior = 10;   // learned mode: prior on antisymmetric coefficients
+constexpr double kFreeAsymPrior = 0.01;    // free mode: weak prior
+
+// --- Schedule.
+constexpr int kCoarseScanPoints = 1500;
+constexpr int kCoarseModelPoints = 1500;
+constexpr int kFineScanPoints = 6000;
+constexpr int kFineModelPoints = 6000;
+constexpr int kStatsScanPoints = 20000;
+constexpr int kStatsModelPoints = 20000;
+constexpr int kFewComponents = 5;          // coarse iterations before all components are used
+constexpr int kFewComponentIterations = 3;
+constexpr int kCeresIterations = 10;
+constexpr int kMaxFineIterations = 12;
+
+double Now() {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+// Time limit and cancellation, polled between iterations and inside Ceres.
+class Stopper {
+ public:
+  Stopper(const FitOptions& options, double start) : options_(options), start_(start) {}
+  bool Check() {
+    if (reason_ != Termination::kNotRun) return true;
+    if (options_.should_stop && options_.should_stop()) {
+      reason_ = Termination::kCancelled;
+    } else if (Now() - start_ > options_.time_limit_s) {
+      reason_ = Termination::kTimeLimit;
+    }
+    return reason_ != Termination::kNotRun;
+  }
+  bool stopped() const { return reason_ != Termination::kNotRun; }
+  Termination reason() const { return reason_; }
+
+ private:
+  const FitOptions& options_;
+  double start_;
+  Termination reason_ = Termination::kNotRun;
+};
+
+// Ends a Ceres solve early, keeping its best iterate.
+class StopCallback : public ceres::IterationCallback {
+ public:
+  explicit StopCallback(Stopper* stopper) : stopper_(stopper) {}
+  ceres::CallbackReturnType operator()(const ceres::IterationSummary&) override {
+    return stopper_->Check() ? ceres::SOLVER_TERMINATE_SUCCESSFULLY : ceres::SOLVER_CONTINUE;
+  }
+
+ private:
+  Stopper* stopper_;
+};
+
+struct ScanMatch {
+  int scan = 0;
+  SurfacePoint surface;
+};
+struct ModelMatch {
+  int vertex = 0;
+  int scan = 0;
+  double distance = 0;
+};
+struct Matches {
+  std::vector<ScanMatch> scan_to_model;
+  std::vector<ModelMatch> model_to_scan;
+  double mean_distance_m = 0;  // scan to model, over the kept matches
+};
+
+// One active shape coefficient: symmetric component s or antisymmetric component a.
+struct Component {
+  bool asym = false;
+  int index = 0;
+};
+
+double Cauchy(double d, double scale) { return 1.0 / (1.0 + (d / scale) * (d / scale)); }
+
+DistanceStats Stats(std::vector<double> d_m) {
+  DistanceStats s;
+  if (d_m.empty()) return s;
+  std::sort(d_m.begin(), d_m.end());
+  s.mean_mm = 1000.0 * std::accumulate(d_m.begin(), d_m.end(), 0.0) / d_m.size();
+  s.median_mm = 1000.0 * d_m[d_m.size() / 2];
+  s.p95_mm = 1000.0 * d_m[std::min(d_m.size() - 1, static_cast<size_t>(0.95 * d_m.size()))];
+  return s;
+}
+
+class Fitter {
+ public:
+  Fitter(const BodyModel& model, const FitOptions& options)
+      : model_(model),
+        options_(options),
+        body_(model.body()),
+        topology_(model.body().faces, model.num_vertices()),
+        layout_(internal::MakePartLayout(model.body())),
+        start_(Now()),
+        stopper_(options, start_) {}
+
+  absl::StatusOr<FitResult> Run(const PointCloud& scan);
+
+ private:
+  // --- Model evaluation for the current state.
+  void UpdatePose();   // Q, R, QE and edges from pose_
+  absl::Status UpdateShape();  // S and edges from shape_
+  void UpdateEdges();
+  Vertices Stitched(const EdgeMatrix& edges, const Eigen::Vector3d& root) const {
+    return model_.Stitch(edges, root);
+  }
+  void Synthesize() { mesh_ = Stitched(edges_, model_.RootCentroid(pose_)); }
+  // d(edges)/d(coefficient) for the current pose: R_f S^c_f Q_f ē_fk.
+  EdgeMatrix ComponentEdges(const Component& c) const;
+
+  // --- Steps.
+  absl::Status Correspond(const Vertices& surface, int num_scan, int num_model, double gate,
+                          Matches* out);
+  absl::Status PoseStep(const Matches* matches, const Vertices* target, int* ceres_iterations);
+  absl::Status ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps);
+  absl::Status ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps);
+  absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
+                          const Eigen::VectorXd& Jtr);
+  absl::Status VertexStep(const Matches& matches, Vertices* V);
+  std::vector<Component> Components(int num_sym, bool with_asym) const;
+  void Progress(const char* stage, int iteration, double mean_m) const;
+  void PlaceOnto(const Vertices& target);
+
+  const BodyModel& model_;
+  const FitOptions& options_;
+  const BodyTemplate& body_;
+  internal::MeshTopology topology_;
+  internal::PartLayout layout_;
+  double start_;
+  Stopper stopper_;
+
+  // Scan in the model frame (metres), its index and fixed random sample orders.
+  Vertices scan_;
+  PointIndex scan_index_;
+  std::vector<int> scan_order_, vertex_order_;
+
+  // State.
+  ShapeParams shape_;
+  Pose pose_;
+  FaceMatrix S_, Q_, R_;
+  EdgeMatrix template_edges_, qe_, edges_;
+  Vertices mesh_;
+  std::unique_ptr<internal::VertexSolver> vertex_solver_;
+};
+
+void Fitter::UpdateEdges() {
+  const int nf = model_.num_faces();
+  edges_.resize(nf, 6);
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::Map<const RowMatrix3d> S(S_.row(f).data()), R(R_.row(f).data());
+    const RowMatrix3d RS = R * S;
+    edges_.block<1, 3>(f, 0) = (RS * qe_.block<1, 3>(f, 0).transpose()).transpose();
+    edges_.block<1, 3>(f, 3) = (RS * qe_.block<1, 3>(f, 3).transpose()).transpose();
+  }
+}
+
+void Fitter::UpdatePose() {
+  model_.FacePoseDeformations(pose_, &Q_, &R_);
+  const int nf = model_.num_faces();
+  qe_.resize(nf, 6);
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::Map<const RowMatrix3d> Q(Q_.row(f).data());
+    qe_.block<1, 3>(f, 0) = (Q * template_edges_.block<1, 3>(f, 0).transpose()).transpose();
+    qe_.block<1, 3>(f, 3) = (Q * template_edges_.block<1, 3>(f, 3).transpose()).transpose();
+  }
+  UpdateEdges();
+}
+
+absl::Status Fitter::UpdateShape() {
+  SYMSCAPE_ASSIGN_OR_RETURN(S_, model_.FaceShapes(shape_));
+  UpdateEdges();
+  return absl::OkStatus();
+}
+
+EdgeMatrix Fitter::ComponentEdges(const Component& c) const {
+  const ModelData& d = model_.data();
+  const float* basis = c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data();
+  const int nf = model_.num_faces();
+  EdgeMatrix out(nf, 6);
+  for (int f = 0; f < nf; ++f) {
+    RowMatrix3d Sc;
+    for (int i = 0; i < 9; ++i) Sc(i / 3, i % 3) = basis[9 * f + i];
+    const Eigen::Map<const RowMatrix3d> R(R_.row(f).data());
+    const RowMatrix3d RS = R * Sc;
+    out.block<1, 3>(f, 0) = (RS * qe_.block<1, 3>(f, 0).transpose()).transpose();
+    out.block<1, 3>(f, 3) = (RS * qe_.block<1, 3>(f, 3).transpose()).transpose();
+  }
+  return out;
+}
+
+std::vector<Component> Fitter::Components(int num_sym, bool with_asym) const {
+  std::vector<Component> comps;
+  for (int s = 0; s < num_sym; ++s) comps.push_back({false, s});
+  if (with_asym && options_.symmetry != SymmetryMode::kSymmetric) {
+    for (int a = 0; a < model_.num_asym_components(); ++a) comps.push_back({true, a});
+  }
+  return comps;
+}
+
+void Fitter::Progress(const char* stage, int iteration, double mean_m) const {
+  if (!options_.progress) return;
+  FitProgress p;
+  p.stage = stage;
+  p.iteration = iteration;
+  p.scan_to_model_mm = 1000.0 * mean_m;
+  options_.progress(p);
+}
+
+absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_model, double gate,
+                                Matches* out) {
+  out->scan_to_model.clear();
+  out->model_to_scan.clear();
+  PointIndex index;
+  SYMSCAPE_RETURN_IF_ERROR(index.Build(surface));
+  Normals face_normals, vertex_normals;
+  topology_.Normals(surface, &face_normals, &vertex_normals);
+
+  const std::vector<int> rows(scan_order_.begin(),
+                              scan_order_.begin() + std::min<int>(num_scan, scan_order_.size()));
+  std::vector<int> nearest;
+  std::vector<double> d2;
+  index.Nearest(scan_, &rows, options_.num_threads, &nearest, &d2);
+  double sum = 0;
+  for (size_t q = 0; q < rows.size(); ++q) {
+    const Eigen::Vector3d z = scan_.row(rows[q]).transpose();
+    SurfacePoint sp = topology_.ClosestOnRing(surface, face_normals, nearest[q], z);
+    if (sp.face < 0 || sp.distance > gate) continue;
+    sum += sp.distance;
+    out->scan_to_model.push_back({rows[q], sp});
+  }
+  out->mean_distance_m = out->scan_to_model.empty() ? gate : sum / out->scan_to_model.size();
+
+  if (!options_.partial && num_model > 0) {
+    const std::vector<int> verts(
+        vertex_order_.begin(), vertex_order_.begin() + std::min<int>(num_model, vertex_order_.size()));
+    scan_index_.Nearest(surface, &verts, options_.num_threads, &nearest, &d2);
+    for (size_t q = 0; q < verts.size(); ++q) {
+      const double d = std::sqrt(d2[q]);
+      if (nearest[q] < 0 || d > gate) continue;
+      out->model_to_scan.push_back({verts[q], nearest[q], d});
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
+                              int* ceres_iterations) {
+  const PartTree& tree = body_.parts;
+  const int nb = tree.size();
+  const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
+  std::vector<Eigen::Isometry3d> rigid = PartTransforms(tree, body_.joints, pose_);
+  Vertices fallback(nb, 3);
+  for (int b = 0; b < nb; ++b) fallback.row(b) = (rigid[b] * body_.joints.row(b).transpose()).transpose();
+  const Vertices pivots = internal::PartPivots(layout_, mesh_, fallback);
+
+  std::vector<Eigen::Vector3d> omega(nb), trans(nb, Eigen::Vector3d::Zero());
+  for (int b = 0; b < nb; ++b) omega[b] = MatrixToAxisAngle(world[b]);
+
+  ceres::Problem problem;
+  const bool use_points = matches != nullptr;
+  for (int b = 0; b < nb; ++b) {
+    problem.AddParameterBlock(omega[b].data(), 3);
+    if (use_points) problem.AddParameterBlock(trans[b].data(), 3);
+  }
+
+  if (use_points) {
+    Normals face_normals, vertex_normals;
+    topology_.Normals(mesh_, &face_normals, &vertex_normals);
+    const auto add_point = [&](int part, const Eigen::Vector3d& x, const Eigen::Vector3d& n,
+                               const Eigen::Vector3d& z, double f, ceres::LossFunction* loss) {
+      const Eigen::Matrix3d Rt = world[part].transpose();
+      const Eigen::Vector3d c = pivots.row(part).transpose();
+      problem.AddResidualBlock(
+          internal::PointToSurfaceCost::Create(Rt * (x - c), Rt * n, c, z, f * kPlaneWeight,
+                                               f * kPointWeight),
+          loss, omega[part].data(), trans[part].data());
+    };
+    const double scale = options_.robust_loss_scale_m;
+    if (!matches->scan_to_model.empty()) {
+      const double f =
+          std::sqrt(kEffectivePoints / matches->scan_to_model.size()) / kPointSigmaM;
+      ceres::LossFunction* loss = new ceres::CauchyLoss(f * scale);
+      for (const ScanMatch& m : matches->scan_to_model) {
+        add_point(body_.face_part[m.surface.face], m.surface.point, m.surface.normal,
+                  scan_.row(m.scan).transpose(), f, loss);
+      }
+    }
+    if (!matches->model_to_scan.empty()) {
+      const double f =
+          std::sqrt(kEffectivePoints / matches->model_to_scan.size()) / kPointSigmaM;
+      ceres::LossFunction* loss = new ceres::CauchyLoss(f * scale);
+      for (const ModelMatch& m : matches->model_to_scan) {
+        add_point(layout_.vertex_part[m.vertex], mesh_.row(m.vertex).transpose(),
+                  vertex_normals.row(m.vertex).transpose(), scan_.row(m.scan).transpose(), f, loss);
+      }
+    }
+    const double wj = std::sqrt(kJointWeight * kEffectivePoints) / kPointSigmaM;
+    for (int b = 1; b < nb; ++b) {
+      const int a = tree.parent[b];
+      const Eigen::Vector3d pa = pivots.row(a).transpose(), pb = pivots.row(b).transpose();
+      problem.AddResidualBlock(
+          internal::JointConnectionCost::Create(world[a].transpose() * (pb - pa), pa, pb, wj),
+          nullptr, omega[a].data(), trans[a].data(), trans[b].data());
+    }
+  }
+  for (int b = 1; b < nb; ++b) {
+    const int a = tree.parent[b];
+    problem.AddResidualBlock(
+        internal::JointRotationPriorCost::Create(Eigen::Matrix3d::Identity(), kJointPriorWeight),
+        nullptr, omega[a].data(), omega[b].data());
+  }
+  if (target != nullptr) {
+    // Eq. (11) with β and V fixed: the stitching energy against V's edges.
+    internal::EdgeEnergyCost::Accumulator acc(nb);
+    const ModelData& d = model_.data();
+    const int nf = model_.num_faces();
+    const double c = kEffectiveEdges / (2.0 * nf) / (kEdgeSigmaM * kEdgeSigmaM);
+    int parts[kMaxBlendParts];
+    double weights[kMaxBlendParts];
+    for (int f = 0; f < nf; ++f) {
+      int n = 0;
+      for (int j = 0; j < kMaxBlendParts; ++j) {
+        if (d.blend_parts(f, j) < 0 || d.blend_weights(f, j) <= 0) continue;
+        parts[n] = d.blend_parts(f, j);
+        weights[n] = d.blend_weights(f, j);
+        ++n;
+      }
+      const Eigen::Vector3d v1 = target->row(body_.faces(f, 0)).transpose();
+      for (int k = 0; k < 2; ++k) {
+        const Eigen::Vector3d dk = target->row(body_.faces(f, 1 + k)).transpose() - v1;
+        const Eigen::Vector3d u = (Eigen::Map<const RowMatrix3d>(S_.row(f).data()) *
+                                   qe_.block<1, 3>(f, 3 * k).transpose());
+        acc.Add(parts, weights, n, u, dk, c);
+      }
+    }
+    double constant = 0;
+    ceres::CostFunction* cost = internal::EdgeEnergyCost::Create(acc, &constant);
+    if (cost->num_residuals() > 0) {
+      std::vector<double*> blocks;
+      for (int b = 0; b < nb; ++b) blocks.push_back(omega[b].data());
+      problem.AddResidualBlock(cost, nullptr, blocks);
+    } else {
+      delete cost;
+    }
+  }
+
+  ceres::Solver::Options so;
+  so.max_num_iterations = kCeresIterations;
+  so.num_threads = options_.num_threads;
+  so.logging_type = ceres::SILENT;
+  so.minimizer_progress_to_stdout = false;
+  so.function_tolerance = 1e-5;
+  if (ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::SUITE_SPARSE)) {
+    so.linear_solver_type = ceres::SPARSE_NORMAL_CHOLESKY;
+    so.sparse_linear_algebra_library_type = ceres::SUITE_SPARSE;
+  } else if (ceres::IsSparseLinearAlgebraLibraryTypeAvailable(ceres::EIGEN_SPARSE)) {
+    so.linear_solver_type = ceres::SPARSE_NORMAL_CHOLESKY;
+    so.sparse_linear_algebra_library_type = ceres::EIGEN_SPARSE;
+  } else {
+    so.linear_solver_type = ceres::DENSE_QR;
+  }
+  StopCallback callback(&stopper_);
+  so.callbacks.push_back(&callback);
+  ceres::Solver::Summary summary;
+  ceres::Solve(so, &problem, &summary);
+  if (ceres_iterations != nullptr) *ceres_iterations += static_cast<int>(summary.iterations.size());
+  if (!summary.IsSolutionUsable()) return absl::OkStatus();  // keep the old pose
+
+  std::vector<Eigen::Matrix3d> world_new(nb);
+  for (int b = 0; b < nb; ++b) world_new[b] = AxisAngleToMatrix(omega[b]);
+  Pose next = pose_;
+  for (int b = 0; b < nb; ++b) {
+    const int a = tree.parent[b];
+    next.rotations[b] =
+        MatrixToAxisAngle(a < 0 ? world_new[b] : Eigen::Matrix3d(world_new[a].transpose() * world_new[b]));
+  }
+  if (!next.rotations[0].allFinite()) return absl::OkStatus();
+  if (use_points) {
+    // Where the root part's centroid goes under the root's new rigid motion.
+    const Eigen::Vector3d c0 = model_.RootCentroid(pose_);
+    const Eigen::Vector3d p0 = pivots.row(0).transpose();
+    const Eigen::Vector3d target_centroid =
+        world_new[0] * (world[0].transpose() * (c0 - p0)) + p0 + trans[0];
+    next.translation.setZero();
+    next.translation = target_centroid - model_.RootCentroid(next);
+  }
+  for (const auto& r : next.rotations) {
+    if (!r.allFinite()) return absl::OkStatus();
+  }
+  pose_ = next;
+  UpdatePose();
+  return absl::OkStatus();
+}
+
+absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
+                                const Eigen::VectorXd& Jtr) {
+  const int n = static_cast<int>(comps.size());
+  const ModelData& d = model_.data();
+  Eigen::MatrixXd A = JtJ;
+  Eigen::VectorXd b = -Jtr;
+  Eigen::VectorXd current(n);
+  for (int i = 0; i < n; ++i) {
+    const Component& c = comps[i];
+    const Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
+    current[i] = c.index < coeffs.size() ? coeffs[c.index] : 0.0;
+    const double variance =
+        std::max(1e-20, static_cast<double>(c.asym ? d.asym_variances[c.index]
+                                                   : d.shape_variances[c.index]));
+    double precision = options_.shape_prior_weight / variance;
+    if (c.asym) {
+      precision *= options_.symmetry == SymmetryMode::kFree ? kFreeAsymPrior : kLearnedAsymPrior;
+    }
+    A(i, i) += precision;
+    b[i] -= precision * current[i];
+  }
+  // A tiny ridge keeps the system definite when the prior is off and a component is unseen.
+  A.diagonal().array() += 1e-9 * std::max(1.0, A.diagonal().maxCoeff());
+  const Eigen::VectorXd delta = A.ldlt().solve(b);
+  if (!delta.allFinite()) return absl::OkStatus();
+  for (int i = 0; i < n; ++i) {
+    const Component& c = comps[i];
+    Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
+    if (coeffs.size() <= c.index) {
+      const int old = static_cast<int>(coeffs.size());
+      coeffs.conservativeResize(c.index + 1);
+      coeffs.segment(old, c.index + 1 - old).setZero();
+    }
+    coeffs[c.index] = current[i] + delta[i];
+  }
+  return UpdateShape();
+}
+
+absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps) {
+  const int n = static_cast<int>(comps.size());
+  if (n == 0) return absl::OkStatus();
+  // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
+  std::vector<Vertices> basis(n);
+  for (int i = 0; i < n; ++i) basis[i] = Stitched(ComponentEdges(comps[i]), Eigen::Vector3d::Zero());
+  Normals face_normals, vertex_normals;
+  topology_.Normals(mesh_, &face_normals, &vertex_normals);
+
+  const int rows = 4 * static_cast<int>(matches.scan_to_model.size() + matches.model_to_scan.size());
+  Eigen::MatrixXd J(rows, n);
+  Eigen::VectorXd r(rows);
+  int row = 0;
+  const double scale = options_.robust_loss_scale_m;
+  const auto add = [&](const Eigen::Vector3d& p, const Eigen::Vector3d& normal,
+                       const Eigen::Vector3d& z, double f, const auto& basis_at) {
+    const Eigen::Vector3d e = p - z;
+    const double w = std::sqrt(Cauchy(e.norm(), scale)) * f;
+    for (int i = 0; i < n; ++i) {
+      const Eigen::Vector3d g = basis_at(i);
+      J(row, i) = w * kPlaneWeight * normal.dot(g);
+      for (int k = 0; k < 3; ++k) J(row + 1 + k, i) = w * kPointWeight * g[k];
+    }
+    r[row] = w * kPlaneWeight * normal.dot(e);
+    for (int k = 0; k < 3; ++k) r[row + 1 + k] = w * kPointWeight * e[k];
+    row += 4;
+  };
+  if (!matches.scan_to_model.empty()) {
+    const double f = std::sqrt(kEffectivePoints / matches.scan_to_model.size()) / kPointSigmaM;
+    for (const ScanMatch& m : matches.scan_to_model) {
+      const int fc = m.surface.face;
+      const Eigen::Vector3d& bc = m.surface.bary;
+      const int v0 = body_.faces(fc, 0), v1 = body_.faces(fc, 1), v2 = body_.faces(fc, 2);
+      const Eigen::Vector3d p = bc[0] * mesh_.row(v0).transpose() +
+                                bc[1] * mesh_.row(v1).transpose() + bc[2] * mesh_.row(v2).transpose();
+      add(p, face_normals.row(fc).transpose(), scan_.row(m.scan).transpose(), f, [&](int i) {
+        return Eigen::Vector3d(bc[0] * basis[i].row(v0).transpose() +
+                               bc[1] * basis[i].row(v1).transpose() +
+                               bc[2] * basis[i].row(v2).transpose());
+      });
+    }
+  }
+  if (!matches.model_to_scan.empty()) {
+    const double f = std::sqrt(kEffectivePoints / matches.model_to_scan.size()) / kPointSigmaM;
+    for (const ModelMatch& m : matches.model_to_scan) {
+      add(mesh_.row(m.vertex).transpose(), vertex_normals.row(m.vertex).transpose(),
+          scan_.row(m.scan).transpose(), f,
+          [&](int i) { return Eigen::Vector3d(basis[i].row(m.vertex).transpose()); });
+    }
+  }
+  const Eigen::MatrixXd JtJ = J.transpose() * J;
+  const Eigen::VectorXd Jtr = J.transpose() * r;
+  return SolveShape(comps, JtJ, Jtr);
+}
+
+absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps) {
+  const int n = static_cast<int>(comps.size());
+  if (n == 0) return absl::OkStatus();
+  const int nf = model_.num_faces();
+  const double w = std::sqrt(kEffectiveEdges / (2.0 * nf)) / kEdgeSigmaM;
+  Eigen::MatrixXd J(6 * nf, n);
+  for (int i = 0; i < n; ++i) {
+    const EdgeMatrix e = ComponentEdges(comps[i]);
+    J.col(i) = w * Eigen::Map<const Eigen::VectorXd>(e.data(), 6 * nf);
+  }
+  EdgeMatrix residual(nf, 6);
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::RowVector3d v1 = target.row(body_.faces(f, 0));
+    residual.block<1, 3>(f, 0) = edges_.block<1, 3>(f, 0) - (target.row(body_.faces(f, 1)) - v1);
+    residual.block<1, 3>(f, 3) = edges_.block<1, 3>(f, 3) - (target.row(body_.faces(f, 2)) - v1);
+  }
+  const Eigen::VectorXd r = w * Eigen::Map<const Eigen::VectorXd>(residual.data(), 6 * nf);
+  return SolveShape(comps, J.transpose() * J, J.transpose() * r);
+}
+
+absl::Status Fitter::VertexStep(const Matches& matches, Vertices* V) {
+  std::vector<internal::PointConstraint> constraints;
+  const double scale = options_.robust_loss_scale_m;
+  const size_t total = matches.scan_to_model.size() + matches.model_to_scan.size();
+  if (total == 0) return absl::OkStatus();
+  const double w = kVertexDataWeight * model_.num_vertices() / static_cast<double>(total);
+  for (const ScanMatch& m : matches.scan_to_model) {
+    internal::PointConstraint c;
+    c.face = m.surface.face;
+    c.bary = m.surface.bary;
+    c.target = scan_.row(m.scan).transpose();
+    c.weight = w * Cauchy(m.surface.distance, scale);
+    constraints.push_back(c);
+  }
+  for (const ModelMatch& m : matches.model_to_scan) {
+    internal::PointConstraint c;
+    c.vertex = m.vertex;
+    c.target = scan_.row(m.scan).transpose();
+    c.weight = w * Cauchy(m.distance, scale);
+    constraints.push_back(c);
+  }
+  if (vertex_solver_ == nullptr) {
+    vertex_solver_ = std::make_unique<internal::VertexSolver>(body_.faces, model_.num_vertices());
+  }
+  Vertices next;
+  SYMSCAPE_RETURN_IF_ERROR(vertex_solver_->Solve(edges_, constraints, *V, 1e-6, &next));
+  *V = std::move(next);
+  return absl::OkStatus();
+}
+
+void Fitter::PlaceOnto(const Vertices& target) {
+  const Eigen::RowVector3d shift = (target - mesh_).colwise().mean();
+  pose_.translation += shift.transpose();
+  mesh_.rowwise() += shift;
+}
+
+absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
+  SYMSCAPE_RETURN_IF_ERROR(options_.Validate(model_));
+  SYMSCAPE_RETURN_IF_ERROR(internal::ValidateScan(input, options_.max_points));
+  FitResult result;
+  FitSummary& summary = result.summary;
+
+  // --- align
+  double t0 = Now();
+  Units units_used = Units::kMetres;
+  SYMSCAPE_ASSIGN_OR_RETURN(const double metres,
+                            internal::ResolveUnits(input.points, options_.units, &units_used));
+  const Vertices scan_metric = input.points * metres;
+  PointIndex metric_index;
+  SYMSCAPE_RETURN_IF_ERROR(metric_index.Build(scan_metric));
+  const int nb = model_.num_parts();
+  pose_ = Pose::Rest(nb);
+  shape_ = ShapeParams{};
+  shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
+  shape_.asym_coefficients = Eigen::VectorXd::Zero(
+      options_.symmetry == SymmetryMode::kSymmetric ? 0 : model_.num_asym_components());
+  template_edges_.resize(model_.num_faces(), 6);
+  for (int f = 0; f < model_.num_faces(); ++f) {
+    const Eigen::RowVector3d v1 = body_.vertices.row(body_.faces(f, 0));
+    template_edges_.block<1, 3>(f, 0) = body_.vertices.row(body_.faces(f, 1)) - v1;
+    template_edges_.block<1, 3>(f, 3) = body_.vertices.row(body_.faces(f, 2)) - v1;
+  }
+  SYMSCAPE_ASSIGN_OR_RETURN(S_, model_.FaceShapes(shape_));
+  UpdatePose();
+  Synthesize();
+
+  internal::AlignInputs align_in;
+  align_in.scan = &scan_metric;
+  align_in.scan_index = &metric_index;
+  align_in.reference = &mesh_;
+  align_in.up_hint = options_.up_axis;
+  align_in.partial = options_.partial;
+  align_in.num_threads = options_.num_threads;
+  align_in.should_stop = [this] { return stopper_.Check(); };
+  SYMSCAPE_ASSIGN_OR_RETURN(const internal::Alignment alignment, internal::FindAlignment(align_in));
+  summary.scale = metres;
+  summary.rotation = alignment.rotation;
+  summary.translation = alignment.translation;
+  summary.units_used = units_used;
+  summary.up_axis_used = internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
+  scan_ = (scan_metric * alignment.rotation.transpose()).rowwise() + alignment.translation.transpose();
+  SYMSCAPE_RETURN_IF_ERROR(scan_index_.Build(scan_));
+  summary.stages.push_back({"align", alignment.iterations, Now() - t0});
+
+  std::mt19937 rng(7);
+  scan_order_.resize(scan_.rows());
+  std::iota(scan_order_.begin(), scan_order_.end(), 0);
+  std::shuffle(scan_order_.begin(), scan_order_.end(), rng);
+  vertex_order_.resize(model_.num_vertices());
+  std::iota(vertex_order_.begin(), vertex_order_.end(), 0);
+  std::shuffle(vertex_order_.begin(), vertex_order_.end(), rng);
+
+  // --- coarse
+  t0 = Now();
+  int used = 0;
+  const int coarse_cap = std::max(1, (options_.max_iterations * 3 + 4) / 5);
+  bool coarse_converged = false;
+  double last_mean = -1;
+  int coarse_iterations = 0;
+  const double scale = options_.robust_loss_scale_m;
+  while (!coarse_converged && coarse_iterations < coarse_cap && !stopper_.Check()) {
+    const double gate = std::max(5 * scale, 0.3 * std::pow(0.6, coarse_iterations));
+    Matches matches;
+    SYMSCAPE_RETURN_IF_ERROR(
+        Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints, gate, &matches));
+    const Vertices before = mesh_;
+    int ceres_iterations = 0;
+    SYMSCAPE_RETURN_IF_ERROR(PoseStep(&matches, nullptr, &ceres_iterations));
+    Synthesize();
+    if (!stopper_.stopped()) {
+      const int k = coarse_iterations < kFewComponentIterations
+                        ? std::min(options_.shape_components, kFewComponents)
+                        : options_.shape_components;
+      SYMSCAPE_RETURN_IF_ERROR(ShapeStepPoints(matches, Components(k, /*with_asym=*/false)));
+      Synthesize();
+    }
+    ++coarse_iterations;
+    ++used;
+    Progress("coarse", coarse_iterations, matches.mean_distance_m);
+    const double moved = (mesh_ - before).rowwise().norm().maxCoeff();
+    if (coarse_iterations > kFewComponentIterations && last_mean > 0 &&
+        std::abs(last_mean - matches.mean_distance_m) < 0.01 * last_mean && moved < 0.003) {
+      coarse_converged = true;
+    }
+    last_mean = matches.mean_distance_m;
+  }
+  summary.stages.push_back({"coarse", coarse_iterations, Now() - t0});
+
+  // --- fine
+  t0 = Now();
+  Vertices V = mesh_;
+  bool fine_converged = false;
+  int fine_iterations = 0;
+  const int fine_cap = std::min(kMaxFineIterations, options_.max_iterations - used);
+  const std::vector<Component> all = Components(options_.shape_components, /*with_asym=*/true);
+  while (!fine_converged && fine_iterations < fine_cap && !stopper_.Check()) {
+    Matches matches;
+    SYMSCAPE_RETURN_IF_ERROR(Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, &matches));
+    const Vertices before = mesh_;
+    SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+    int ceres_iterations = 0;
+    SYMSCAPE_RETURN_IF_ERROR(PoseStep(nullptr, &V, &ceres_iterations));
+    SYMSCAPE_RETURN_IF_ERROR(ShapeStepEdges(V, all));
+    Synthesize();
+    PlaceOnto(V);
+    ++fine_iterations;
+    ++used;
+    Progress("fine", fine_iterations, matches.mean_distance_m);
+    if ((mesh_ - before).rowwise().norm().maxCoeff() < 0.001) fine_converged = true;
+  }
+  summary.stages.push_back({"fine", fine_iterations, Now() - t0});
+
+  // --- registration
+  if (options_.return_registration) {
+    t0 = Now();
+    int reg_iterations = 0;
+    if (!stopper_.stopped()) {
+      Matches matches;
+      SYMSCAPE_RETURN_IF_ERROR(
+          Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, &matches));
+      SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+      reg_iterations = 1;
+      Progress("registration", 1, matches.mean_distance_m);
+    }
+    summary.stages.push_back({"registration", reg_iterations, Now() - t0});
+  }
+
+  // --- summary statistics on the final model mesh.
+  {
+    Matches matches;
+    SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kStatsScanPoints, options_.partial ? 0 : kStatsModelPoints,
+                                        std::numeric_limits<double>::infinity(), &matches));
+    std::vector<double> s2m, m2s;
+    int outliers = 0;
+    for (const ScanMatch& m : matches.scan_to_model) {
+      s2m.push_back(m.surface.distance);
+      if (m.surface.distance > 2.5 * scale) ++outliers;
+    }
+    for (const ModelMatch& m : matches.model_to_scan) m2s.push_back(m.distance);
+    summary.scan_to_model = Stats(s2m);
+    if (!options_.partial) summary.model_to_scan = Stats(m2s);
+    summary.outlier_fraction = s2m.empty() ? 0.0 : static_cast<double>(outliers) / s2m.size();
+  }
+
+  if (stopper_.stopped()) {
+    summary.termination = stopper_.reason();
+  } else if ((fine_cap > 0 && fine_converged) || (fine_cap <= 0 && coarse_converged)) {
+    summary.termination = Termination::kConverged;
+  } else {
+    summary.termination = Termination::kIterationLimit;
+  }
+  summary.message = absl::StrCat(TerminationName(summary.termination), " after ", used,
+                                 " iterations (", coarse_iterations, " coarse, ", fine_iterations,
+                                 " fine)");
+
+  // --- outputs: scan frame and units for the meshes; the neutral body in metres.
+  const auto to_scan = [&](const Vertices& v) {
+    return Vertices(((v.rowwise() - alignment.translation.transpose()) * alignment.rotation) /
+                    metres);
+  };
+  result.shape = shape_;
+  result.pose = pose_;
+  result.mesh = to_scan(mesh_);
+  if (options_.return_registration) result.registration = to_scan(V);
+  SYMSCAPE_ASSIGN_OR_RETURN(result.neutral, model_.Synthesize(shape_, Pose::Rest(nb)));
+  summary.seconds = Now() - start_;
+  return result;
+}
+
+}  // namespace
+
+absl::StatusOr<FitResult> Fit(const BodyModel& model, const PointCloud& scan,
+                              const FitOptions& options) {
+  try {
+    Fitter fitter(model, options);
+    return fitter.Run(scan);
+  } catch (const std::bad_alloc&) {
+    return absl::ResourceExhaustedError("out of memory while fitting the scan");
+  } catch (const std::exception& e) {
+    return absl::InternalError(absl::StrCat("unexpected exception while fitting: ", e.what()));
+  } catch (...) {
+    return absl::InternalError("unexpected exception while fitting");
+  }
+}
+
+}  // namespace symscape

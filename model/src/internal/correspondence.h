@@ -1,0 +1,40 @@
+// Nearest-neighbour search for the fit's correspondences. The only header whose implementation
+// includes PCL (KdTreeFLANN); nothing of PCL leaks out of it.
+#ifndef SYMSCAPE_INTERNAL_CORRESPONDENCE_H_
+#define SYMSCAPE_INTERNAL_CORRESPONDENCE_H_
+
+#include <memory>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "symscape/types.h"
+
+namespace symscape::internal {
+
+// A KD-tree over a point set (stored as float). Queries are const and may run concurrently.
+class PointIndex {
+ public:
+  PointIndex();
+  ~PointIndex();
+  PointIndex(const PointIndex&) = delete;
+  PointIndex& operator=(const PointIndex&) = delete;
+
+  // (Re)builds the tree over the rows of `points`. InvalidArgument for an empty set; Internal if
+  // PCL fails (its exceptions are caught here).
+  absl::Status Build(const Vertices& points);
+  int size() const;
+
+  // Nearest indexed point of query rows `which` (all rows when null). Writes one entry per query
+  // (in `which` order): the point's index and the squared distance. Splits the queries into
+  // `num_threads` contiguous batches.
+  void Nearest(const Vertices& queries, const std::vector<int>* which, int num_threads,
+               std::vector<int>* index, std::vector<double>* squared_distance) const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_CORRESPONDENCE_H_

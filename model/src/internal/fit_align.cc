@@ -1,0 +1,387 @@
+#include "internal/fit_align.h"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+#include <random>
+#include <vector>
+
+#include <Eigen/Eigenvalues>
+#include <Eigen/Geometry>
+#include <Eigen/SVD>
+
+#include "absl/strings/str_cat.h"
+
+namespace symscape::internal {
+namespace {
+
+double Percentile(std::vector<double> v, double q) {
+  if (v.empty()) return 0;
+  const size_t k = std::min(v.size() - 1, static_cast<size_t>(q * (v.size() - 1) + 0.5));
+  std::nth_element(v.begin(), v.begin() + k, v.end());
+  return v[k];
+}
+
+Eigen::Vector3d CoordinateMedian(const Vertices& p) {
+  Eigen::Vector3d m;
+  for (int k = 0; k < 3; ++k) {
+    std::vector<double> c(p.col(k).data(), p.col(k).data() + p.rows());
+    m[k] = Percentile(std::move(c), 0.5);
+  }
+  return m;
+}
+
+// Principal axes of the points around their median, after dropping the farthest 5% (outliers).
+struct Principal {
+  Eigen::Vector3d centre;
+  Eigen::Vector3d variances;  // descending
+  Eigen::Matrix3d axes;       // columns, right-handed
+};
+
+Principal PrincipalAxes(const Vertices& p) {
+  Principal out;
+  out.centre = CoordinateMedian(p);
+  std::vector<double> r(p.rows());
+  for (int i = 0; i < p.rows(); ++i) r[i] = (p.row(i).transpose() - out.centre).squaredNorm();
+  const double cutoff = Percentile(r, 0.95);
+  Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
+  int n = 0;
+  for (int i = 0; i < p.rows(); ++i) {
+    if (r[i] > cutoff) continue;
+    mean += p.row(i).transpose();
+    ++n;
+  }
+  mean /= std::max(n, 1);
+  for (int i = 0; i < p.rows(); ++i) {
+    if (r[i] > cutoff) continue;
+    const Eigen::Vector3d d = p.row(i).transpose() - mean;
+    cov += d * d.transpose();
+  }
+  cov /= std::max(n, 1);
+  out.centre = mean;
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
+  for (int k = 0; k < 3; ++k) {
+    out.variances[k] = std::max(0.0, eig.eigenvalues()[2 - k]);
+    out.axes.col(k) = eig.eigenvectors().col(2 - k);
+  }
+  if (out.axes.determinant() < 0) out.axes.col(2) *= -1;
+  return out;
+}
+
+// Largest extent along the principal axes between the 1st and 99th percentiles.
+double RobustExtent(const Vertices& p) {
+  const Principal pa = PrincipalAxes(p);
+  double extent = 0;
+  for (int k = 0; k < 3; ++k) {
+    std::vector<double> proj(p.rows());
+    for (int i = 0; i < p.rows(); ++i) proj[i] = (p.row(i).transpose() - pa.centre).dot(pa.axes.col(k));
+    extent = std::max(extent, Percentile(proj, 0.99) - Percentile(proj, 0.01));
+  }
+  return extent;
+}
+
+struct Similarity {
+  double s = 1;
+  Eigen::Matrix3d R = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d t = Eigen::Vector3d::Zero();
+  Eigen::Vector3d Apply(const Eigen::Vector3d& x) const { return s * (R * x) + t; }
+  Eigen::Vector3d Inverse(const Eigen::Vector3d& y) const { return R.transpose() * (y - t) / s; }
+};
+
+// Weighted Umeyama: the similarity (or rigid motion) taking xs onto ys.
+void FitSimilarity(const std::vector<Eigen::Vector3d>& xs, const std::vector<Eigen::Vector3d>& ys,
+                   const std::vector<double>& w, bool with_scale, Similarity* out) {
+  double W = 0;
+  Eigen::Vector3d mx = Eigen::Vector3d::Zero(), my = Eigen::Vector3d::Zero();
+  for (size_t i = 0; i < xs.size(); ++i) {
+    W += w[i];
+    mx += w[i] * xs[i];
+    my += w[i] * ys[i];
+  }
+  if (!(W > 0)) return;
+  mx /= W;
+  my /= W;
+  Eigen::Matrix3d C = Eigen::Matrix3d::Zero();
+  double var = 0;
+  for (size_t i = 0; i < xs.size(); ++i) {
+    C += w[i] * (ys[i] - my) * (xs[i] - mx).transpose();
+    var += w[i] * (xs[i] - mx).squaredNorm();
+  }
+  C /= W;
+  var /= W;
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(C, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Vector3d sign(1, 1, 1);
+  if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) sign[2] = -1;
+  out->R = svd.matrixU() * sign.asDiagonal() * svd.matrixV().transpose();
+  if (with_scale && var > 0) {
+    out->s = std::clamp(svd.singularValues().dot(sign) / var, 0.8, 1.25);
+  } else if (!with_scale) {
+    out->s = 1;
+  }
+  out->t = my - out->s * (out->R * mx);
+}
+
+struct IcpSetup {
+  const AlignInputs* in;
+  const Vertices* ref_sub;        // reference vertices used
+  const PointIndex* ref_index;    // over *ref_sub
+  std::vector<int> scan_sample;   // scan rows
+  std::vector<int> ref_sample;    // rows of *ref_sub
+};
+
+// Runs `iterations` ICP steps from `sim`; returns the truncated mean distance (both directions
+// for full scans).
+double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_scale,
+              Similarity* sim) {
+  const AlignInputs& in = *setup.in;
+  const int ns = std::min<int>(sample_size, setup.scan_sample.size());
+  const int nm = in.partial ? 0 : std::min<int>(sample_size, setup.ref_sample.size());
+  const std::vector<int> scan_rows(setup.scan_sample.begin(), setup.scan_sample.begin() + ns);
+  const std::vector<int> ref_rows(setup.ref_sample.begin(), setup.ref_sample.begin() + nm);
+  constexpr double kTruncation = 0.08;
+  double score = 0;
+  Vertices moved(ns, 3), ref_in_scan(nm, 3);
+  std::vector<int> idx;
+  std::vector<double> d2;
+  for (int it = 0; it <= iterations; ++it) {
+    for (int i = 0; i < ns; ++i) moved.row(i) = sim->Apply(in.scan->row(scan_rows[i]).transpose());
+    setup.ref_index->Nearest(moved, nullptr, in.num_threads, &idx, &d2);
+    std::vector<Eigen::Vector3d> xs, ys;
+    std::vector<double> w;
+    const double sigma = std::max(0.025, 0.15 * std::pow(0.7, it));
+    double sum_s = 0;
+    for (int i = 0; i < ns; ++i) {
+      const double d = std::sqrt(d2[i]);
+      sum_s += std::min(d, kTruncation);
+      xs.push_back(in.scan->row(scan_rows[i]).transpose());
+      ys.push_back(setup.ref_sub->row(idx[i]).transpose());
+      w.push_back(1.0 / (1.0 + (d / sigma) * (d / sigma)));
+    }
+    double sum_m = 0;
+    if (nm > 0) {
+      for (int j = 0; j < nm; ++j) ref_in_scan.row(j) = sim->Inverse(setup.ref_sub->row(ref_rows[j]).transpose());
+      in.scan_index->Nearest(ref_in_scan, nullptr, in.num_threads, &idx, &d2);
+      for (int j = 0; j < nm; ++j) {
+        const double d = sim->s * std::sqrt(d2[j]);
+        sum_m += std::min(d, kTruncation);
+        xs.push_back(in.scan->row(idx[j]).transpose());
+        ys.push_back(setup.ref_sub->row(ref_rows[j]).transpose());
+        w.push_back(1.0 / (1.0 + (d / sigma) * (d / sigma)));
+      }
+    }
+    score = sum_s / std::max(ns, 1) + (nm > 0 ? sum_m / nm : 0.0);
+    if (it < iterations) FitSimilarity(xs, ys, w, with_scale, sim);
+  }
+  return score;
+}
+
+Eigen::Vector3d AxisVector(UpAxis a) {
+  switch (a) {
+    case UpAxis::kX: return Eigen::Vector3d::UnitX();
+    case UpAxis::kY: return Eigen::Vector3d::UnitY();
+    case UpAxis::kZ: return Eigen::Vector3d::UnitZ();
+    case UpAxis::kMinusX: return -Eigen::Vector3d::UnitX();
+    case UpAxis::kMinusY: return -Eigen::Vector3d::UnitY();
+    case UpAxis::kMinusZ: return -Eigen::Vector3d::UnitZ();
+    case UpAxis::kAuto: break;
+  }
+  return Eigen::Vector3d::UnitY();
+}
+
+}  // namespace
+
+absl::Status ValidateScan(const PointCloud& scan, int max_points) {
+  const Eigen::Index n = scan.points.rows();
+  if (n > max_points) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("scan has ", n, " points, more than max_points = ", max_points));
+  }
+  if (n < kMinScanPoints) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "scan has ", n, " points; at least ", kMinScanPoints, " are needed to fit a body"));
+  }
+  for (Eigen::Index i = 0; i < n; ++i) {
+    if (!scan.points.row(i).allFinite()) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("scan point ", i, " has a non-finite coordinate (NaN or Inf)"));
+    }
+  }
+  if (scan.normals.rows() != 0) {
+    if (scan.normals.rows() != n) {
+      return absl::InvalidArgumentError(absl::StrCat("scan has ", n, " points but ",
+                                                     scan.normals.rows(),
+                                                     " normals; give one normal per point or none"));
+    }
+    for (Eigen::Index i = 0; i < n; ++i) {
+      if (!scan.normals.row(i).allFinite()) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("scan normal ", i, " has a non-finite component (NaN or Inf)"));
+      }
+    }
+  }
+  const Eigen::Vector3d lo = scan.points.colwise().minCoeff(), hi = scan.points.colwise().maxCoeff();
+  const double magnitude = std::max(lo.cwiseAbs().maxCoeff(), hi.cwiseAbs().maxCoeff());
+  if ((hi - lo).maxCoeff() <= 1e-12 * std::max(1.0, magnitude)) {
+    return absl::InvalidArgumentError("all scan points are identical");
+  }
+  const Eigen::RowVector3d mean = scan.points.colwise().mean();
+  const Eigen::Matrix3d cov =
+      (scan.points.rowwise() - mean).transpose() * (scan.points.rowwise() - mean) /
+      static_cast<double>(n);
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
+  const Eigen::Vector3d ev = eig.eigenvalues().cwiseMax(0.0);  // ascending
+  if (ev[1] <= 1e-10 * ev[2]) return absl::InvalidArgumentError("scan points are collinear");
+  if (ev[0] <= 1e-10 * ev[2]) {
+    return absl::InvalidArgumentError("scan points are coplanar: a body scan needs depth");
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Units* used) {
+  const double extent = RobustExtent(points);
+  struct Candidate {
+    Units units;
+    double metres;
+    const char* name;
+  };
+  const Candidate candidates[] = {{Units::kMetres, 1.0, "m"},
+                                  {Units::kCentimetres, 0.01, "cm"},
+                                  {Units::kMillimetres, 0.001, "mm"}};
+  if (requested == Units::kAuto) {
+    for (const Candidate& c : candidates) {
+      const double size = extent * c.metres;
+      if (size >= kMinBodySizeM && size <= kMaxBodySizeM) {
+        *used = c.units;
+        return c.metres;
+      }
+    }
+    return absl::InvalidArgumentError(absl::StrCat(
+        "scan spans ", extent, " units, which is no human body in metres, centimetres or "
+        "millimetres (a body spans ", kMinBodySizeM, " to ", kMaxBodySizeM, " m)"));
+  }
+  for (const Candidate& c : candidates) {
+    if (c.units != requested) continue;
+    const double size = extent * c.metres;
+    if (size < kMinBodySizeM || size > kMaxBodySizeM) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "scan spans ", size, " m in units '", c.name, "': not a human body (expected ",
+          kMinBodySizeM, " to ", kMaxBodySizeM, " m); check the units"));
+    }
+    *used = c.units;
+    return c.metres;
+  }
+  return absl::InvalidArgumentError("units is not a known unit");
+}
+
+UpAxis NearestAxis(const Eigen::Vector3d& d) {
+  Eigen::Index k = 0;
+  d.cwiseAbs().maxCoeff(&k);
+  const bool negative = d[k] < 0;
+  switch (k) {
+    case 0: return negative ? UpAxis::kMinusX : UpAxis::kX;
+    case 1: return negative ? UpAxis::kMinusY : UpAxis::kY;
+    default: return negative ? UpAxis::kMinusZ : UpAxis::kZ;
+  }
+}
+
+absl::StatusOr<Alignment> FindAlignment(const AlignInputs& in) {
+  const Vertices& scan = *in.scan;
+  const Vertices& ref = *in.reference;
+  // A reference subsample of at most ~2000 vertices keeps every ICP query cheap.
+  const int stride = std::max<int>(1, static_cast<int>(ref.rows() / 2000));
+  Vertices ref_sub((ref.rows() + stride - 1) / stride, 3);
+  for (int i = 0, r = 0; i < ref.rows(); i += stride, ++r) ref_sub.row(r) = ref.row(i);
+  PointIndex ref_index;
+  if (absl::Status s = ref_index.Build(ref_sub); !s.ok()) return s;
+
+  IcpSetup setup;
+  setup.in = &in;
+  setup.ref_sub = &ref_sub;
+  setup.ref_index = &ref_index;
+  std::mt19937 rng(12345);
+  setup.scan_sample.resize(scan.rows());
+  std::iota(setup.scan_sample.begin(), setup.scan_sample.end(), 0);
+  std::shuffle(setup.scan_sample.begin(), setup.scan_sample.end(), rng);
+  setup.ref_sample.resize(ref_sub.rows());
+  std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
+  std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
+
+  const Principal pa = PrincipalAxes(scan);
+  const Eigen::Vector3d ref_centre = ref.colwise().mean().transpose();
+
+  // Candidate up directions (scan frame): the hint, or ± every principal axis that is long enough
+  // to be a body's height (a T-pose's arm span rivals its height; its depth never does).
+  std::vector<Eigen::Vector3d> ups;
+  if (in.up_hint != UpAxis::kAuto) {
+    ups.push_back(AxisVector(in.up_hint));
+  } else {
+    for (int k = 0; k < 3; ++k) {
+      if (k > 0 && std::sqrt(pa.variances[k] / std::max(pa.variances[0], 1e-30)) < 0.45) continue;
+      ups.push_back(pa.axes.col(k));
+      ups.push_back(-pa.axes.col(k));
+    }
+  }
+  struct Candidate {
+    Similarity sim;
+    double score = 0;
+  };
+  std::vector<Candidate> candidates;
+  constexpr int kYaws = 8;
+  for (const Eigen::Vector3d& up : ups) {
+    // Main horizontal direction: principal axis of the points projected onto the plane ⟂ up.
+    const Eigen::Matrix3d P = Eigen::Matrix3d::Identity() - up * up.transpose();
+    Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+    const int step = std::max<int>(1, static_cast<int>(scan.rows() / 5000));
+    for (int i = 0; i < scan.rows(); i += step) {
+      const Eigen::Vector3d d = P * (scan.row(i).transpose() - pa.centre);
+      cov += d * d.transpose();
+    }
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
+    Eigen::Vector3d h = P * eig.eigenvectors().col(2);
+    if (h.norm() < 1e-9) h = up.unitOrthogonal();
+    h.normalize();
+    for (int k = 0; k < kYaws; ++k) {
+      const Eigen::Vector3d hk = Eigen::AngleAxisd(2 * M_PI * k / kYaws, up) * h;
+      Eigen::Matrix3d R;
+      R.row(0) = hk.transpose();            // -> model x (left)
+      R.row(1) = up.transpose();            // -> model y (up)
+      R.row(2) = hk.cross(up).transpose();  // -> model z (forward)
+      Candidate c;
+      c.sim.R = R;
+      c.sim.t = ref_centre - R * pa.centre;
+      candidates.push_back(c);
+    }
+  }
+
+  Alignment out;
+  out.candidates = static_cast<int>(candidates.size());
+  // Coarse pass over every candidate, then a longer one over the best few.
+  for (Candidate& c : candidates) {
+    if (in.should_stop && in.should_stop()) break;
+    c.score = RunIcp(setup, 3, 150, /*with_scale=*/true, &c.sim);
+    out.iterations += 3;
+  }
+  std::sort(candidates.begin(), candidates.end(),
+            [](const Candidate& a, const Candidate& b) { return a.score < b.score; });
+  const int finalists = std::min<int>(4, candidates.size());
+  for (int k = 0; k < finalists; ++k) {
+    if (in.should_stop && in.should_stop()) break;
+    candidates[k].score = RunIcp(setup, 8, 600, /*with_scale=*/true, &candidates[k].sim);
+    out.iterations += 8;
+  }
+  std::sort(candidates.begin(), candidates.begin() + finalists,
+            [](const Candidate& a, const Candidate& b) { return a.score < b.score; });
+  Similarity best = candidates.front().sim;
+  // The body's size is the shape's business: drop the scale, re-centre with a rigid ICP.
+  const Eigen::Vector3d scan_centre = pa.centre;
+  best.t = best.Apply(scan_centre) - best.R * scan_centre;
+  best.s = 1;
+  out.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &best);
+  out.iterations += 3;
+  out.rotation = best.R;
+  out.translation = best.t;
+  return out;
+}
+
+}  // namespace symscape::internal

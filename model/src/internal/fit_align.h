@@ -1,0 +1,58 @@
+// Scan normalisation for the fit: validation, unit detection and the automatic initial alignment
+// (up axis, facing, placement) by a small search over candidate orientations, each scored by a
+// coarse similarity ICP against the model's mean body.
+#ifndef SYMSCAPE_INTERNAL_FIT_ALIGN_H_
+#define SYMSCAPE_INTERNAL_FIT_ALIGN_H_
+
+#include <functional>
+
+#include <Eigen/Core>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "internal/correspondence.h"
+#include "symscape/fit.h"
+#include "symscape/point_cloud.h"
+
+namespace symscape::internal {
+
+inline constexpr int kMinScanPoints = 50;
+inline constexpr double kMinBodySizeM = 0.4;
+inline constexpr double kMaxBodySizeM = 3.0;
+
+// InvalidArgument naming the problem: too few points, a non-finite coordinate or normal, normals
+// not one per point, all points identical, collinear or coplanar. ResourceExhausted above
+// max_points.
+absl::Status ValidateScan(const PointCloud& scan, int max_points);
+
+// Metres per scan unit. For Units::kAuto the unit (m, cm, mm) that makes the scan's robust
+// extent a body of kMinBodySizeM..kMaxBodySizeM; for a given unit, InvalidArgument when the
+// body would be absurdly small or large. `used` receives the unit.
+absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Units* used);
+
+// x_model = R x_metric + t (x_metric: scan points converted to metres, scan axes).
+struct Alignment {
+  Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d translation = Eigen::Vector3d::Zero();
+  double score_m = 0;       // truncated mean distance of the winner
+  int candidates = 0;       // orientations tried
+  int iterations = 0;       // ICP iterations over all candidates
+};
+
+struct AlignInputs {
+  const Vertices* scan = nullptr;         // metres, scan axes
+  const PointIndex* scan_index = nullptr; // over *scan
+  const Vertices* reference = nullptr;    // mean body in the rest pose, model frame
+  UpAxis up_hint = UpAxis::kAuto;
+  bool partial = false;
+  int num_threads = 1;
+  std::function<bool()> should_stop;      // may be empty
+};
+absl::StatusOr<Alignment> FindAlignment(const AlignInputs& in);
+
+// The scan axis (with sign) closest to `direction` (scan frame).
+UpAxis NearestAxis(const Eigen::Vector3d& direction);
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_FIT_ALIGN_H_

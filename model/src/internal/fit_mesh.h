@@ -1,0 +1,71 @@
+// Mesh helpers of the fit: vertex one-rings, normals, closest points on the surface near a vertex,
+// and the per-part data the pose step needs (vertex parts, joint rings).
+#ifndef SYMSCAPE_INTERNAL_FIT_MESH_H_
+#define SYMSCAPE_INTERNAL_FIT_MESH_H_
+
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "symscape/body_template.h"
+#include "symscape/types.h"
+
+namespace symscape::internal {
+
+using Normals = Eigen::Matrix<double, Eigen::Dynamic, 3>;
+
+// Closest point to p on triangle (a, b, c); `bary` receives its barycentric weights.
+Eigen::Vector3d ClosestPointOnTriangle(const Eigen::Vector3d& p, const Eigen::Vector3d& a,
+                                       const Eigen::Vector3d& b, const Eigen::Vector3d& c,
+                                       Eigen::Vector3d* bary);
+
+// A point on a mesh: face, barycentric weights of its three vertices, position, unit normal.
+struct SurfacePoint {
+  int face = -1;
+  Eigen::Vector3d bary = Eigen::Vector3d::Zero();
+  Eigen::Vector3d point = Eigen::Vector3d::Zero();
+  Eigen::Vector3d normal = Eigen::Vector3d::UnitY();
+  double distance = 0;  // to the query
+};
+
+class MeshTopology {
+ public:
+  MeshTopology(const Faces& faces, int num_vertices);
+
+  const Faces& faces() const { return faces_; }
+  int num_vertices() const { return num_vertices_; }
+  int num_faces() const { return static_cast<int>(faces_.rows()); }
+  // Faces incident to vertex v.
+  const int* ring_begin(int v) const { return ring_.data() + ring_offsets_[v]; }
+  const int* ring_end(int v) const { return ring_.data() + ring_offsets_[v + 1]; }
+
+  // Unit face normals (zero for degenerate faces) and area-weighted unit vertex normals.
+  void Normals(const Vertices& v, internal::Normals* face_normals,
+               internal::Normals* vertex_normals) const;
+
+  // The closest point to p on the faces around vertex `near` (the nearest vertex of p).
+  SurfacePoint ClosestOnRing(const Vertices& v, const internal::Normals& face_normals, int near,
+                             const Eigen::Vector3d& p) const;
+
+ private:
+  Faces faces_;
+  int num_vertices_;
+  std::vector<int> ring_offsets_, ring_;
+};
+
+// Parts of the template as the pose step sees them.
+struct PartLayout {
+  std::vector<int> vertex_part;  // the part with the largest skin weight (face part if none)
+  // Vertices where part b meets its parent (both parts' faces touch them); for the root, the
+  // vertices of its own faces. Their centroid on the current mesh is the part's pivot.
+  std::vector<std::vector<int>> pivot_vertices;
+};
+PartLayout MakePartLayout(const BodyTemplate& body);
+
+// Pivot of every part on `mesh` (centroid of its pivot vertices; `fallback` rows where a part has
+// none).
+Vertices PartPivots(const PartLayout& layout, const Vertices& mesh, const Vertices& fallback);
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_FIT_MESH_H_
