@@ -81,6 +81,7 @@ class BodyModelServiceImpl final : public v1::BodyModelService::CallbackService 
   int busy_workers() const { return pool_.busy(); }
   int queued_tasks() const { return pool_.queued(); }
   int open_streams() const { return open_streams_.load(); }
+  uint64_t calls() const { return next_call_id_.load(); }  // calls received so far
 
   const BodyModel& model() const { return *model_; }
   const ServerOptions& options() const { return options_; }

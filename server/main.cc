@@ -4,6 +4,7 @@
 
 #include <chrono>
 #include <cstdio>
+#include <cstdlib>
 #include <string>
 #include <thread>
 
@@ -17,7 +18,8 @@
 
 namespace {
 
-// Where ./deploy/run.sh leaves the trained default model (relative to the working directory).
+// The model used without --model: $SYMSCAPE_MODEL if set, else this path (relative to the
+// working directory). ./deploy/run.sh passes --model explicitly.
 constexpr char kDefaultModelPath[] = "models/default.ssm";
 
 }  // namespace
@@ -35,7 +37,8 @@ int main(int argc, char** argv) {
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
 
   symscape::server::ServerOptions options;
-  std::string model_path = kDefaultModelPath;
+  const char* model_env = std::getenv("SYMSCAPE_MODEL");
+  std::string model_path = model_env != nullptr && *model_env ? model_env : kDefaultModelPath;
   int max_message_mb = static_cast<int>(options.max_message_bytes >> 20);
   std::string log_level = "info";
   options.workers = std::max(1u, std::thread::hardware_concurrency());

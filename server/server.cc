@@ -24,6 +24,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const Body
   const int max_bytes = static_cast<int>(options.max_message_bytes);
   builder.SetMaxReceiveMessageSize(max_bytes);
   builder.SetMaxSendMessageSize(max_bytes);
+  // A second server on the same port must fail to start, not silently share the port.
+  builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   if (!options.listen_address.empty()) {
     builder.AddListeningPort(options.listen_address, grpc::InsecureServerCredentials(),
                              &server->port_);

@@ -1,0 +1,296 @@
+// The client library against real servers: address lists and round_robin, animate, bench and
+// the fit command with files.
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
+#include "client/animate.h"
+#include "client/bench.h"
+#include "client/body_model_client.h"
+#include "client/channel.h"
+#include "client/commands.h"
+#include "server/server.h"
+#include "symscape/scan_io.h"
+#include "test_server.h"
+#include "testutil/toy_body.h"
+
+namespace symscape::client {
+namespace {
+
+using ::testing::HasSubstr;
+using server::Server;
+using server::TestOptions;
+using server::ToyModel;
+
+std::unique_ptr<Server> StartLoopback(server::ServerOptions options = TestOptions("127.0.0.1:0")) {
+  absl::StatusOr<std::unique_ptr<Server>> s = Server::Start(ToyModel(), options);
+  EXPECT_TRUE(s.ok()) << s.status();
+  return s.ok() ? std::move(*s) : nullptr;
+}
+
+BodyModelClient Connect(const std::string& servers) {
+  ChannelConfig config;
+  config.server = servers;
+  absl::StatusOr<std::shared_ptr<grpc::Channel>> channel = MakeChannel(config);
+  EXPECT_TRUE(channel.ok()) << channel.status();
+  return BodyModelClient(*channel);
+}
+
+std::filesystem::path TempDir(const std::string& name) {
+  const std::filesystem::path dir =
+      std::filesystem::temp_directory_path() /
+      ("symscape_client_test_" + name + "_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(dir);
+  std::filesystem::create_directories(dir);
+  return dir;
+}
+
+TEST(ChannelTest, AddressListsBecomeRoundRobinTargets) {
+  EXPECT_EQ(*ResolveTarget("127.0.0.1:50051"), "127.0.0.1:50051");
+  EXPECT_EQ(*ResolveTarget("dns:///svc.local:50051"), "dns:///svc.local:50051");
+  EXPECT_EQ(*ResolveTarget("127.0.0.1:1, 127.0.0.2:2"), "ipv4:127.0.0.1:1,127.0.0.2:2");
+  absl::StatusOr<std::string> local = ResolveTarget("localhost:7,localhost:8");
+  ASSERT_TRUE(local.ok()) << local.status();
+  EXPECT_THAT(*local, HasSubstr(":7"));
+  EXPECT_THAT(*local, HasSubstr(":8"));
+  EXPECT_EQ(*ResolveTarget("[::1]:5,[::1]:6"), "ipv6:[::1]:5,[::1]:6");
+  EXPECT_EQ(ResolveTarget("127.0.0.1:1,nocolon").status().code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(ResolveTarget("127.0.0.1:1,127.0.0.1:99999").status().code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(ResolveTarget(" , ").status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(ServiceConfigJson(true), HasSubstr("round_robin"));
+  EXPECT_THAT(ServiceConfigJson(true), HasSubstr("healthCheckConfig"));
+}
+
+TEST(ChannelTest, RoundRobinSpreadsCallsOverEveryServer) {
+  std::unique_ptr<Server> a = StartLoopback();
+  std::unique_ptr<Server> b = StartLoopback();
+  ASSERT_TRUE(a && b);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" +
+                                   std::to_string(b->port()));
+  for (int i = 0; i < 20; ++i) {
+    absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
+    ASSERT_TRUE(info.ok()) << info.status();
+  }
+  EXPECT_GE(a->service().calls(), 5u);
+  EXPECT_GE(b->service().calls(), 5u);
+  EXPECT_EQ(a->service().calls() + b->service().calls(), 20u);
+}
+
+TEST(ChannelTest, HealthCheckedBalancingSkipsADrainingServer) {
+  std::unique_ptr<Server> a = StartLoopback();
+  std::unique_ptr<Server> b = StartLoopback();
+  ASSERT_TRUE(a && b);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" +
+                                   std::to_string(b->port()));
+  ASSERT_TRUE(client.GetModelInfo(10).ok());
+  std::thread stopper([&] { a->Shutdown(std::chrono::seconds(5)); });
+  ASSERT_TRUE(server::WaitFor([&] { return a->service().draining(); }));
+  for (int i = 0; i < 10; ++i) {
+    absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
+    EXPECT_TRUE(info.ok()) << info.status();
+  }
+  stopper.join();
+}
+
+TEST(HealthCommandTest, ReportsServing) {
+  std::unique_ptr<Server> s = StartLoopback();
+  ASSERT_TRUE(s);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  std::ostringstream out;
+  EXPECT_TRUE(RunHealth(client, 5, out).ok());
+  EXPECT_THAT(out.str(), HasSubstr("SERVING"));
+  std::ostringstream info;
+  EXPECT_TRUE(RunInfo(client, 5, info).ok());
+  EXPECT_THAT(info.str(), HasSubstr("thigh.L"));
+}
+
+TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
+  std::unique_ptr<Server> s = StartLoopback();
+  ASSERT_TRUE(s);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
+  ASSERT_TRUE(info.ok());
+  const PoseSource poses = BuiltInPoses(*info, 60);
+  v1::Pose p0, p1, p36;
+  poses(0, &p0);
+  poses(1, &p1);
+  poses(36, &p36);  // half a 1.2 s cycle at 60 fps
+  ASSERT_EQ(p0.rotations_size(), 3 * info->parts_size());
+  double step = 0, swing = 0;
+  for (int i = 0; i < p0.rotations_size(); ++i) {
+    step = std::max(step, std::abs(p1.rotations(i) - p0.rotations(i)));
+    swing = std::max(swing, std::abs(p36.rotations(i) - p0.rotations(i)));
+  }
+  EXPECT_LT(step, 0.1);   // smooth: small change per frame
+  EXPECT_GT(swing, 0.2);  // but it moves
+
+  for (const auto encoding : {v1::VERTEX_ENCODING_INT16, v1::VERTEX_ENCODING_FLOAT32}) {
+    AnimateConfig config;
+    config.frames = 2000;
+    config.encoding = encoding;
+    int64_t seen = 0;
+    absl::StatusOr<AnimateReport> report = RunAnimate(
+        client, config, poses,
+        [&](const v1::AnimateFrameResult& frame, const v1::AnimateReady&) {
+          EXPECT_EQ(frame.frame_id(), static_cast<uint64_t>(seen));
+          ++seen;
+          return absl::OkStatus();
+        });
+    ASSERT_TRUE(report.ok()) << report.status();
+    EXPECT_EQ(report->frames, 2000);
+    EXPECT_EQ(seen, 2000);
+    EXPECT_GT(report->fps, 0);
+    EXPECT_LE(report->latency_ms.p50, report->latency_ms.p99);
+    EXPECT_EQ(report->bytes_per_frame,
+              static_cast<uint64_t>(info->num_vertices()) *
+                  (encoding == v1::VERTEX_ENCODING_INT16 ? 6 : 12));
+    std::printf("[ measure  ] toy Animate %s, %d vertices, loopback: %.0f frames/s, p50 %.3f ms, "
+                "p99 %.3f ms, server %.1f us/frame\n",
+                encoding == v1::VERTEX_ENCODING_INT16 ? "int16" : "float32",
+                report->num_vertices, report->fps, report->latency_ms.p50,
+                report->latency_ms.p99, report->server_us.mean);
+  }
+}
+
+TEST(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
+  std::unique_ptr<Server> s = StartLoopback();
+  ASSERT_TRUE(s);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  const int parts = ToyModel()->num_parts();
+  const std::filesystem::path dir = TempDir("poses");
+  {
+    std::ofstream f(dir / "poses.txt");
+    f << "# two frames\n";
+    for (int frame = 0; frame < 2; ++frame) {
+      for (int i = 0; i < 3 * parts; ++i) f << (i == 18 ? 0.3 * (frame + 1) : 0.0) << " ";
+      f << "0 0 " << frame << "\n\n";
+    }
+  }
+  absl::StatusOr<PoseSource> poses = PoseFile((dir / "poses.txt").string(), parts);
+  ASSERT_TRUE(poses.ok()) << poses.status();
+  v1::Pose pose;
+  (*poses)(3, &pose);  // cycles: frame 3 is the file's second line
+  EXPECT_DOUBLE_EQ(pose.rotations(18), 0.6);
+  EXPECT_DOUBLE_EQ(pose.translation().z(), 1.0);
+  {
+    std::ofstream f(dir / "bad.txt");
+    f << "0 1 2\n";
+  }
+  absl::StatusOr<PoseSource> bad = PoseFile((dir / "bad.txt").string(), parts);
+  EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(std::string(bad.status().message()), HasSubstr(":1:"));
+
+  AnimateConfig config;
+  config.frames = 500;
+  int seen = 0;
+  absl::StatusOr<AnimateReport> report =
+      RunAnimate(client, config, *poses, [&](const v1::AnimateFrameResult&, const v1::AnimateReady&) {
+        return ++seen == 10 ? absl::DataLossError("disk full") : absl::OkStatus();
+      });
+  EXPECT_EQ(report.status().code(), absl::StatusCode::kDataLoss);
+  EXPECT_TRUE(server::WaitFor([&] { return s->service().open_streams() == 0; }));
+  std::filesystem::remove_all(dir);
+}
+
+TEST(AnimateCommandTest, WritesFramesAndJson) {
+  std::unique_ptr<Server> s = StartLoopback();
+  ASSERT_TRUE(s);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  const std::filesystem::path dir = TempDir("animate");
+  AnimateCommand command;
+  command.frames = 5;
+  command.fps = 200;
+  command.out_dir = (dir / "frames").string();
+  command.json = (dir / "animate.json").string();
+  std::ostringstream out;
+  const absl::Status status = RunAnimateCommand(client, command, out);
+  ASSERT_TRUE(status.ok()) << status;
+  EXPECT_THAT(out.str(), HasSubstr("frames/s"));
+  absl::StatusOr<TriangleMesh> frame = ReadMesh((dir / "frames" / "frame_000004.ply").string());
+  ASSERT_TRUE(frame.ok()) << frame.status();
+  EXPECT_EQ(frame->vertices.rows(), ToyModel()->num_vertices());
+  std::ifstream json_file(command.json);
+  const nlohmann::json j = nlohmann::json::parse(json_file);
+  EXPECT_EQ(j["frames"], 5);
+  for (const char* key : {"fps", "p50_ms", "p99_ms"}) EXPECT_TRUE(j.contains(key)) << key;
+  // 5 frames at 200 fps take at least 4 intervals of 5 ms.
+  EXPECT_GE(j["seconds"].get<double>(), 0.019);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
+  std::unique_ptr<Server> s = StartLoopback();
+  ASSERT_TRUE(s);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  const std::filesystem::path dir = TempDir("fit");
+  const std::shared_ptr<const BodyModel> model = ToyModel();
+  PointCloud cloud;
+  // In millimetres, as many scanners write: the client sends the declared units.
+  cloud.points = 1000.0 * testutil::SampleSurface(model->body().vertices, model->body().faces,
+                                                  3000, 0.001, 4);
+  ASSERT_TRUE(WritePointCloud((dir / "scan.ply").string(), cloud).ok());
+  FitCommand command;
+  command.scan = (dir / "scan.ply").string();
+  command.out_mesh = (dir / "fit.ply").string();
+  command.report_json = (dir / "report.json").string();
+  command.units = "mm";
+  command.up_axis = "y";
+  command.progress = true;
+  std::ostringstream out, progress;
+  const absl::Status status = RunFit(client, command, out, progress);
+  ASSERT_TRUE(status.ok()) << status;
+  EXPECT_THAT(out.str(), HasSubstr("scan-to-model"));
+  absl::StatusOr<TriangleMesh> mesh = ReadMesh(command.out_mesh);
+  ASSERT_TRUE(mesh.ok()) << mesh.status();
+  EXPECT_EQ(mesh->vertices.rows(), model->num_vertices());
+  // The mesh comes back in the scan's units: millimetres, a 1.7 m body.
+  const double height = mesh->vertices.col(1).maxCoeff() - mesh->vertices.col(1).minCoeff();
+  EXPECT_GT(height, 1000.0);
+  std::ifstream json_file(command.report_json);
+  const nlohmann::json j = nlohmann::json::parse(json_file);
+  EXPECT_EQ(j["points"], 3000);
+  EXPECT_EQ(j["summary"]["units_used"], "UNITS_MILLIMETRES");
+  EXPECT_TRUE(j["shape"]["coefficients"].is_array());
+
+  command.scan = (dir / "missing.ply").string();
+  EXPECT_EQ(RunFit(client, command, out, progress).code(), absl::StatusCode::kNotFound);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(BenchTest, MixedLoadReportsThroughputAndErrorsByCode) {
+  server::ServerOptions options = TestOptions("127.0.0.1:0");
+  options.workers = 1;
+  options.queue_capacity = 0;  // concurrency above the workers: some RESOURCE_EXHAUSTED
+  std::unique_ptr<Server> s = StartLoopback(options);
+  ASSERT_TRUE(s);
+  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BenchConfig config;
+  ASSERT_TRUE(ParseMix("fit=1,animate=1,synth=2", &config).ok());
+  EXPECT_EQ(ParseMix("fit=1,walk=2", &config).code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(ParseMix("fit=0", &config).code(), absl::StatusCode::kInvalidArgument);
+  ASSERT_TRUE(ParseMix("fit=1,animate=1,synth=2", &config).ok());
+  config.concurrency = 4;
+  config.duration_s = 1.5;
+  config.fit_points = 1000;
+  absl::StatusOr<BenchReport> report = RunBench(client, config);
+  ASSERT_TRUE(report.ok()) << report.status();
+  EXPECT_GT(report->requests, 0);
+  EXPECT_GT(report->throughput_rps, 0);
+  for (const auto& [code, n] : report->errors) {
+    EXPECT_EQ(code, "RESOURCE_EXHAUSTED") << n;  // the only expected failure
+  }
+  EXPECT_GT(report->ops["synth"].requests, 0);
+  const nlohmann::json j = ToJson(*report);
+  for (const char* key : {"requests", "throughput_rps", "p50_ms", "p90_ms", "p99_ms", "errors"}) {
+    EXPECT_TRUE(j.contains(key)) << key;
+  }
+}
+
+}  // namespace
+}  // namespace symscape::client
