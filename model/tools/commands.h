@@ -10,6 +10,7 @@ namespace symscape::tools {
 void AddPrepareCommand(CLI::App& app, int* exit_code);
 void AddTrainCommand(CLI::App& app, int* exit_code);
 void AddEvalCommand(CLI::App& app, int* exit_code);
+void AddFitCommand(CLI::App& app, int* exit_code);
 
 }  // namespace symscape::tools
 

@@ -4,6 +4,8 @@
 #include <cmath>
 #include <limits>
 
+#include <Eigen/Geometry>
+
 namespace symscape::internal {
 
 // Region tests over the triangle's Voronoi regions (vertices, edges, interior).
