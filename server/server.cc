@@ -61,6 +61,13 @@ void Server::Shutdown(std::chrono::duration<double> grace) {
     }
     shutting_down_ = true;
   }
+  if (grpc_server_ == nullptr) {  // Start() failed before the server ran
+    if (service_ != nullptr) service_->ShutdownWorkers();
+    std::lock_guard<std::mutex> lock(mu_);
+    stopped_ = true;
+    cv_.notify_all();
+    return;
+  }
   // Readiness first, so balancers stop sending; then refuse what still arrives.
   if (grpc::HealthCheckServiceInterface* health = grpc_server_->GetHealthCheckService()) {
     health->Shutdown();

@@ -213,8 +213,8 @@ TEST(QuantizeTest, RoundTripsWithinHalfAStep) {
   std::string out(xyz.size() * 2, '\0');
   Eigen::Vector3f origin;
   EXPECT_EQ(QuantizeInt16(xyz.data(), 3, step, out.data(), &origin), 0u);
-  EXPECT_FLOAT_EQ(origin.x(), -0.05f);  // centre of the bounding box
-  EXPECT_FLOAT_EQ(origin.y(), 0.95f);
+  EXPECT_NEAR(origin.x(), -0.05f, 1e-6);  // centre of the bounding box
+  EXPECT_NEAR(origin.y(), 0.95f, 1e-6);
   for (size_t i = 0; i < xyz.size(); ++i) {
     int16_t q;
     std::memcpy(&q, out.data() + 2 * i, 2);

@@ -11,6 +11,7 @@
 #include <gtest/gtest.h>
 
 #include "client/body_model_client.h"
+#include "client/channel.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/server.h"
 #include "test_server.h"
@@ -415,6 +416,7 @@ TEST_F(BadInputTest, AnimateRejectsASecondStartAndBadFrames) {
 
 TEST_F(BadInputTest, AnimateWithoutFramesEndsOk) {
   v1::AnimateRequest start;
+  start.mutable_start();
   EXPECT_TRUE(Animate({start}).ok());
   EXPECT_TRUE(Animate({}).ok());
 }
@@ -605,6 +607,7 @@ TEST(AnimateLifetimeTest, ChannelDroppedMidStreamReleasesTheStream) {
     grpc::ClientContext context;
     auto stream = stub->Animate(&context);
     v1::AnimateRequest start;
+    start.mutable_start();
     ASSERT_TRUE(stream->Write(start));
     v1::AnimateResponse response;
     ASSERT_TRUE(stream->Read(&response));
@@ -629,6 +632,7 @@ TEST(AnimateLifetimeTest, TooManyStreamsIsResourceExhausted) {
     contexts.push_back(std::make_unique<grpc::ClientContext>());
     streams.push_back(h.stub->Animate(contexts.back().get()));
     v1::AnimateRequest start;
+    start.mutable_start();
     ASSERT_TRUE(streams.back()->Write(start));
     v1::AnimateResponse ready;
     ASSERT_TRUE(streams.back()->Read(&ready));

@@ -1,13 +1,26 @@
 #include "test_server.h"
 
+#include <cstdlib>
 #include <thread>
 
 #include <gtest/gtest.h>
+#include <spdlog/spdlog.h>
 
 #include "client/body_model_client.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::server {
+namespace {
+
+// One log line per request is the server's contract, but thousands of them drown test output:
+// tests show warnings and errors only (SYMSCAPE_TEST_LOG=info shows everything).
+const bool kLogLevelSet = [] {
+  const char* level = std::getenv("SYMSCAPE_TEST_LOG");
+  spdlog::set_level(level != nullptr ? spdlog::level::from_str(level) : spdlog::level::warn);
+  return true;
+}();
+
+}  // namespace
 
 std::shared_ptr<const BodyModel> ToyModel() {
   static const std::shared_ptr<const BodyModel> model = [] {
