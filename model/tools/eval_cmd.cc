@@ -36,6 +36,8 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--pose-shape-components", a->options.pose_shape_components,
                   "components used to estimate a subject's shape")
       ->capture_default_str();
+  cmd->add_option("--pose-iterations", a->options.pose_iterations, "Levenberg-Marquardt iterations per pose fit")
+      ->capture_default_str();
   cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
   cmd->callback([a, exit_code] {
     auto fail = [&](const absl::Status& s) {
