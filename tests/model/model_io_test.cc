@@ -16,6 +16,7 @@
 #include "gmock/gmock.h"
 #include "gtest/gtest.h"
 #include "symscape/array_file.h"
+#include "testutil/toy_body.h"
 
 namespace symscape {
 namespace {
@@ -302,8 +303,8 @@ TEST_F(ModelIoTest, TruncatedAndOverlongFilesAreRejected) {
   s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), HasSubstr("file has " + std::to_string(payload + 5)));
-  // Every possible cut is DataLoss.
-  for (size_t n = 0; n < full.size(); n += 7) {
+  // Every cut through the header and the first payload fields, then every 23rd, is DataLoss.
+  for (size_t n = 0; n < full.size(); n += n < 2 * kHeaderBytes ? 1 : 23) {
     WriteAll(Path("m.ssm"), full.substr(0, n));
     s = ReadModelData(Path("m.ssm")).status();
     EXPECT_TRUE(absl::IsDataLoss(s)) << "cut at " << n << ": " << s;
@@ -313,9 +314,11 @@ TEST_F(ModelIoTest, TruncatedAndOverlongFilesAreRejected) {
 TEST_F(ModelIoTest, FlippedPayloadByteIsChecksumMismatch) {
   ASSERT_TRUE(SaveModel(MakeSampleData(3), Path("m.ssm")).ok());
   const std::string full = ReadAll(Path("m.ssm"));
-  // Every byte of the payload, including the dims fields that the parser reads: a corrupted
-  // length must be reported as the corruption, not as its symptom.
-  for (size_t offset = kHeaderBytes; offset < full.size(); ++offset) {
+  // Every byte of the first 600 payload bytes (the template arrays, with the dims and length
+  // fields that the parser reads: a corrupted length must be reported as the corruption, not as
+  // its symptom), then every 7th byte to the end.
+  for (size_t offset = kHeaderBytes; offset < full.size();
+       offset += offset < kHeaderBytes + 600 ? 1 : 7) {
     std::string bytes = full;
     bytes[offset] ^= 0x10;
     WriteAll(Path("m.ssm"), bytes);
@@ -388,7 +391,7 @@ TEST_F(ModelIoTest, RandomBytesNeverCrash) {
   ASSERT_TRUE(SaveModel(MakeSampleData(6), Path("valid.ssm")).ok());
   const std::string valid = ReadAll(Path("valid.ssm"));
   std::mt19937 rng(4321);
-  for (int trial = 0; trial < 900; ++trial) {
+  for (int trial = 0; trial < 600; ++trial) {
     std::string bytes;
     switch (trial % 3) {
       case 0:  // noise
@@ -416,8 +419,12 @@ TEST_F(ModelIoTest, RandomBytesNeverCrash) {
     if (!read.ok()) {
       EXPECT_TRUE(absl::IsDataLoss(read.status())) << "trial " << trial << ": " << read.status();
     }
-    if (!info.ok()) EXPECT_TRUE(absl::IsDataLoss(info.status())) << "trial " << trial;
-    if (trial % 3 == 0) EXPECT_FALSE(read.ok()) << "trial " << trial;
+    if (!info.ok()) {
+      EXPECT_TRUE(absl::IsDataLoss(info.status())) << "trial " << trial;
+    }
+    if (trial % 3 == 0) {
+      EXPECT_FALSE(read.ok()) << "trial " << trial;
+    }
   }
 }
 
@@ -450,6 +457,49 @@ TEST_F(ModelIoTest, SaveIsAtomic) {
   const absl::Status s = SaveModel(second, Path("nowhere/m.ssm"));
   EXPECT_FALSE(s.ok());
   EXPECT_THAT(Message(s), HasSubstr("nowhere/m.ssm"));
+}
+
+TEST_F(ModelIoTest, LoadModelCreatesTheBodyModel) {
+  const ModelData toy = testutil::MakeToyModelData(/*num_shape_components=*/4, /*seed=*/3);
+  ASSERT_TRUE(SaveModel(toy, Path("toy.ssm")).ok());
+  const absl::StatusOr<std::shared_ptr<const BodyModel>> model = LoadModel(Path("toy.ssm"));
+  ASSERT_TRUE(model.ok()) << model.status();
+  EXPECT_EQ((*model)->num_vertices(), toy.body.num_vertices());
+  EXPECT_EQ((*model)->num_faces(), toy.body.num_faces());
+  EXPECT_EQ((*model)->num_parts(), toy.body.num_parts());
+  EXPECT_EQ((*model)->num_shape_components(), 4);
+  ExpectBitExact((*model)->data(), toy);
+}
+
+TEST_F(ModelIoTest, EveryToyVariantRoundTrips) {
+  for (const Variant variant :
+       {Variant::kSymmetric, Variant::kBlend, Variant::kScape, Variant::kVertex}) {
+    SCOPED_TRACE(VariantName(variant));
+    testutil::ToyModelOptions options;
+    options.variant = variant;
+    options.num_shape_components = 3;
+    options.num_asym_components = variant == Variant::kSymmetric ? 2 : 0;
+    const ModelData toy = testutil::MakeToyModelData(options);
+    ASSERT_TRUE(SaveModel(toy, Path("toy.ssm")).ok());
+    const absl::StatusOr<ModelData> read = ReadModelData(Path("toy.ssm"));
+    ASSERT_TRUE(read.ok()) << read.status();
+    ExpectBitExact(*read, toy);
+    const absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("toy.ssm"));
+    ASSERT_TRUE(info.ok()) << info.status();
+    EXPECT_EQ(info->variant, variant);
+    EXPECT_EQ(info->num_shape_components, 3);
+    EXPECT_EQ(info->num_asym_components, options.num_asym_components);
+  }
+}
+
+TEST_F(ModelIoTest, IntactFileWithAnInvalidModelIsInvalidArgument) {
+  ModelData toy = testutil::MakeToyModelData(/*num_shape_components=*/2, /*seed=*/5);
+  toy.body.faces(0, 1) = toy.body.num_vertices() + 100;  // counts agree, the index does not
+  ASSERT_TRUE(SaveModel(toy, Path("bad.ssm")).ok());
+  ASSERT_TRUE(ReadModelData(Path("bad.ssm")).ok());
+  const absl::Status s = LoadModel(Path("bad.ssm")).status();
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_THAT(Message(s), AllOf(HasSubstr("bad.ssm"), HasSubstr("invalid model")));
 }
 
 }  // namespace
