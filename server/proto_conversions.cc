@@ -5,6 +5,10 @@
 #include <cstring>
 #include <limits>
 
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+
 #include "absl/strings/str_cat.h"
 #include "symscape/status_macros.h"
 
@@ -18,6 +22,9 @@ constexpr int kMaxIterations = 1000;
 constexpr double kMaxTimeLimitS = 600.0;
 constexpr double kMaxRobustLossScaleM = 1.0;
 constexpr int kDefaultShapeComponents = 20;
+// For a 4-bit in-range mask: how many lanes are out of range (a table, as popcount is a library
+// call without -mpopcnt).
+constexpr uint8_t kOutOfRangeLanes[16] = {4, 3, 3, 2, 3, 2, 2, 1, 3, 2, 2, 1, 2, 1, 1, 0};
 
 absl::Status FieldError(absl::string_view field, absl::string_view rule) {
   return absl::InvalidArgumentError(absl::StrCat(field, ": ", rule));
@@ -470,26 +477,92 @@ void EncodeModelInfo(const BodyModel& model, const ServerOptions& options,
 }
 
 uint32_t QuantizeInt16(const float* xyz, int n, double step_m, char* out, Eigen::Vector3f* origin) {
-  Eigen::Vector3f lo = Eigen::Vector3f::Constant(std::numeric_limits<float>::max());
-  Eigen::Vector3f hi = -lo;
-  for (int i = 0; i < n; ++i) {
+  if (n <= 0) {
+    origin->setZero();
+    return 0;
+  }
+  // Pass 1: bounding box, over blocks of four vertices (12 floats: three SSE lanes whose element
+  // j of lane k holds coordinate (4k + j) % 3), then the scalar tail.
+  float lo[3] = {xyz[0], xyz[1], xyz[2]};
+  float hi[3] = {xyz[0], xyz[1], xyz[2]};
+  int first = 1;
+#if defined(__SSE2__)
+  if (n >= 4) {
+    __m128 lo_v[3], hi_v[3];
+    for (int k = 0; k < 3; ++k) lo_v[k] = hi_v[k] = _mm_loadu_ps(xyz + 4 * k);
+    const int blocks = (3 * n) / 12;
+    for (int b = 1; b < blocks; ++b) {
+      for (int k = 0; k < 3; ++k) {
+        const __m128 v = _mm_loadu_ps(xyz + 12 * b + 4 * k);
+        // The accumulator is the second operand, which wins when v is NaN.
+        lo_v[k] = _mm_min_ps(v, lo_v[k]);
+        hi_v[k] = _mm_max_ps(v, hi_v[k]);
+      }
+    }
+    float l[12], h[12];
+    for (int k = 0; k < 3; ++k) {
+      _mm_storeu_ps(l + 4 * k, lo_v[k]);
+      _mm_storeu_ps(h + 4 * k, hi_v[k]);
+    }
+    for (int j = 0; j < 12; ++j) {
+      lo[j % 3] = std::min(lo[j % 3], l[j]);
+      hi[j % 3] = std::max(hi[j % 3], h[j]);
+    }
+    first = 4 * blocks;
+  }
+#endif
+  for (int i = first; i < n; ++i) {
+    const float* p = xyz + 3 * i;
     for (int c = 0; c < 3; ++c) {
-      lo[c] = std::min(lo[c], xyz[3 * i + c]);
-      hi[c] = std::max(hi[c], xyz[3 * i + c]);
+      lo[c] = std::min(lo[c], p[c]);
+      hi[c] = std::max(hi[c], p[c]);
     }
   }
-  *origin = n > 0 ? Eigen::Vector3f(0.5f * (lo + hi)) : Eigen::Vector3f::Zero();
+  const float o[3] = {0.5f * (lo[0] + hi[0]), 0.5f * (lo[1] + hi[1]), 0.5f * (lo[2] + hi[2])};
+  *origin = Eigen::Vector3f(o[0], o[1], o[2]);
+  // Pass 2: q = round((x - origin) / step), clamped to ±32767 (NaN to -32767), counting clamps.
+  // Four vertices are 12 floats, so over blocks of 12 the origin repeats in a fixed pattern;
+  // with SSE2 (every x86-64) a block is three vector lanes: subtract, scale, clamp, convert, pack.
   const float inv_step = static_cast<float>(1.0 / step_m);
-  const float o[3] = {(*origin)[0], (*origin)[1], (*origin)[2]};
+  constexpr float kMax = 32767.0f;
+  float pattern[12];
+  for (int k = 0; k < 12; ++k) pattern[k] = o[k % 3];
+  const int total = 3 * n;
+  int done = 0;
   uint32_t clamped = 0;
-  for (int i = 0; i < 3 * n; ++i) {
-    float q = std::nearbyint((xyz[i] - o[i % 3]) * inv_step);
-    if (!(q >= -32767.0f && q <= 32767.0f)) {  // NaN too
-      ++clamped;
-      q = q > 0 ? 32767.0f : -32767.0f;
+#if defined(__SSE2__)
+  {
+    const __m128 inv = _mm_set1_ps(inv_step);
+    const __m128 hi_v = _mm_set1_ps(kMax);
+    const __m128 lo_v = _mm_set1_ps(-kMax);
+    const __m128 pat[3] = {_mm_loadu_ps(pattern), _mm_loadu_ps(pattern + 4),
+                           _mm_loadu_ps(pattern + 8)};
+    const int blocks = total / 12;
+    for (int b = 0; b < blocks; ++b) {
+      __m128i q[3];
+      for (int k = 0; k < 3; ++k) {
+        const __m128 raw = _mm_mul_ps(_mm_sub_ps(_mm_loadu_ps(xyz + 12 * b + 4 * k), pat[k]), inv);
+        const __m128 in_range = _mm_and_ps(_mm_cmpge_ps(raw, lo_v), _mm_cmple_ps(raw, hi_v));
+        clamped += kOutOfRangeLanes[_mm_movemask_ps(in_range)];
+        // max(raw, lo) returns lo for a NaN raw (the second operand wins on unordered).
+        const __m128 v = _mm_min_ps(_mm_max_ps(raw, lo_v), hi_v);
+        q[k] = _mm_cvtps_epi32(v);  // round to nearest
+      }
+      char* w = out + 24 * b;
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(w), _mm_packs_epi32(q[0], q[1]));
+      _mm_storel_epi64(reinterpret_cast<__m128i*>(w + 16), _mm_packs_epi32(q[2], q[2]));
     }
-    const int16_t v = static_cast<int16_t>(q);
-    std::memcpy(out + 2 * i, &v, sizeof(v));
+    done = 12 * blocks;
+  }
+#endif
+  for (int j = done; j < total; ++j) {
+    const float raw = (xyz[j] - pattern[j % 12]) * inv_step;
+    clamped += static_cast<uint32_t>(!(raw >= -kMax && raw <= kMax));
+    float v = raw >= -kMax ? raw : -kMax;
+    v = v <= kMax ? v : kMax;
+    // Round half up by truncating a positive value (std::nearbyint is a libm call here).
+    const int16_t q = static_cast<int16_t>(static_cast<int>(v + 32768.5f) - 32768);
+    std::memcpy(out + 2 * j, &q, sizeof(q));
   }
   return clamped;
 }

@@ -3,6 +3,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <random>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
@@ -220,6 +221,38 @@ TEST(QuantizeTest, RoundTripsWithinHalfAStep) {
     std::memcpy(&q, out.data() + 2 * i, 2);
     EXPECT_NEAR(origin[static_cast<int>(i % 3)] + q * step, xyz[i], 0.5 * step + 1e-6);
   }
+}
+
+TEST(QuantizeTest, VectorBlocksAndScalarTailAgreeWithTheDefinition) {
+  const int n = 1003;  // 250 blocks of four vertices and a tail of three
+  std::vector<float> xyz(3 * n);
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<float> u(-1.5f, 1.5f);
+  for (float& x : xyz) x = 0.2f + u(rng);
+  xyz[3 * 1001 + 1] = 1.75f;  // the maximum of y lies in the tail
+  std::string out(6 * n, '\0');
+  Eigen::Vector3f origin;
+  const double step = kDefaultQuantizationStepM;
+  ASSERT_EQ(QuantizeInt16(xyz.data(), n, step, out.data(), &origin), 0u);
+  for (int c = 0; c < 3; ++c) {
+    float lo = xyz[c], hi = xyz[c];
+    for (int i = 0; i < n; ++i) {
+      lo = std::min(lo, xyz[3 * i + c]);
+      hi = std::max(hi, xyz[3 * i + c]);
+    }
+    EXPECT_FLOAT_EQ(origin[c], 0.5f * (lo + hi)) << c;
+  }
+  for (int j = 0; j < 3 * n; ++j) {
+    int16_t q;
+    std::memcpy(&q, out.data() + 2 * j, 2);
+    ASSERT_NEAR(origin[j % 3] + q * step, xyz[j], 0.5 * step + 1e-6) << j;
+  }
+  // A NaN neither moves the box nor passes as a value: it is clamped and counted.
+  const Eigen::Vector3f clean_origin = origin;
+  xyz[3 * 500 + 2] = std::numeric_limits<float>::quiet_NaN();
+  xyz[3 * 1002 + 2] = std::numeric_limits<float>::quiet_NaN();
+  EXPECT_EQ(QuantizeInt16(xyz.data(), n, step, out.data(), &origin), 2u);
+  EXPECT_TRUE(origin.isApprox(clean_origin, 1e-3f)) << origin.transpose();
 }
 
 TEST(QuantizeTest, CountsClampedCoordinates) {
