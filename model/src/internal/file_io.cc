@@ -158,6 +158,8 @@ absl::Status FileReader::Open(const std::string& path) {
   }
   fd_ = fd;
   size_ = static_cast<uint64_t>(st.st_size);
+  // Our formats are read front to back once: ask for aggressive read-ahead (a hint only).
+  posix_fadvise(fd_, 0, 0, POSIX_FADV_SEQUENTIAL);
   return absl::OkStatus();
 }
 
