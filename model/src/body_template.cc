@@ -49,12 +49,12 @@ absl::Status PartTree::Validate() const {
   const int n = size();
   if (n < 1) return Invalid("names: the tree needs at least one part");
   if (static_cast<int>(parent.size()) != n) {
-    return Invalid(absl::StrCat("parent: expected ", n, " entries (one per name), got ",
-                                parent.size()));
+    return Invalid(
+        absl::StrCat("parent: expected ", n, " entries (one per name), got ", parent.size()));
   }
   if (static_cast<int>(mirror.size()) != n) {
-    return Invalid(absl::StrCat("mirror: expected ", n, " entries (one per name), got ",
-                                mirror.size()));
+    return Invalid(
+        absl::StrCat("mirror: expected ", n, " entries (one per name), got ", mirror.size()));
   }
   std::set<std::string> seen;
   for (int b = 0; b < n; ++b) {
@@ -74,8 +74,8 @@ absl::Status PartTree::Validate() const {
   }
   for (int b = 0; b < n; ++b) {
     if (mirror[b] < 0 || mirror[b] >= n) {
-      return Invalid(absl::StrCat("mirror[", b, "] = ", mirror[b], " is out of range [0, ", n,
-                                  ")"));
+      return Invalid(
+          absl::StrCat("mirror[", b, "] = ", mirror[b], " is out of range [0, ", n, ")"));
     }
   }
   for (int b = 0; b < n; ++b) {
@@ -98,9 +98,9 @@ absl::Status PartTree::Validate() const {
 
 PartTree DefaultPartTree() {
   PartTree tree;
-  tree.names = {"pelvis",     "abdomen",   "chest",   "neck",       "head",   "upperarm.L",
-                "forearm.L",  "hand.L",    "upperarm.R", "forearm.R", "hand.R", "thigh.L",
-                "shin.L",     "foot.L",    "thigh.R", "shin.R",     "foot.R"};
+  tree.names = {"pelvis",    "abdomen", "chest",      "neck",      "head",   "upperarm.L",
+                "forearm.L", "hand.L",  "upperarm.R", "forearm.R", "hand.R", "thigh.L",
+                "shin.L",    "foot.L",  "thigh.R",    "shin.R",    "foot.R"};
   tree.parent = {-1, 0, 1, 2, 3, 2, 5, 6, 2, 8, 9, 0, 11, 12, 0, 14, 15};
   tree.mirror = {0, 1, 2, 3, 4, 8, 9, 10, 5, 6, 7, 14, 15, 16, 11, 12, 13};
   return tree;
@@ -146,8 +146,8 @@ absl::Status BodyTemplate::Validate(double tolerance_m) const {
   for (int i = 0; i < nv; ++i) {
     const int m = vertex_mirror[i];
     if (m < 0 || m >= nv) {
-      return Invalid(absl::StrCat("vertex_mirror[", i, "] = ", m, " is out of range [0, ", nv,
-                                  ")"));
+      return Invalid(
+          absl::StrCat("vertex_mirror[", i, "] = ", m, " is out of range [0, ", nv, ")"));
     }
   }
   const Eigen::Matrix3d A = MirrorMatrix();
@@ -159,9 +159,8 @@ absl::Status BodyTemplate::Validate(double tolerance_m) const {
     }
     const double d = (A * vertices.row(m).transpose() - vertices.row(i).transpose()).norm();
     if (!(d <= tolerance_m)) {
-      return Invalid(absl::StrCat("vertex_mirror[", i, "] = ", m, ": A * vertices(", m,
-                                  ") is ", d, " m from vertices(", i, "), tolerance ",
-                                  tolerance_m, " m"));
+      return Invalid(absl::StrCat("vertex_mirror[", i, "] = ", m, ": A * vertices(", m, ") is ", d,
+                                  " m from vertices(", i, "), tolerance ", tolerance_m, " m"));
     }
   }
 
@@ -173,19 +172,18 @@ absl::Status BodyTemplate::Validate(double tolerance_m) const {
   for (int f = 0; f < nf; ++f) {
     const int g = face_mirror[f];
     if (g < 0 || g >= nf) {
-      return Invalid(absl::StrCat("face_mirror[", f, "] = ", g, " is out of range [0, ", nf,
-                                  ")"));
+      return Invalid(absl::StrCat("face_mirror[", f, "] = ", g, " is out of range [0, ", nf, ")"));
     }
     if (face_mirror[g] != f) {
-      return Invalid(absl::StrCat("face_mirror[", f, "] = ", g, " but face_mirror[", g, "] = ",
-                                  face_mirror[g], ": the mirror must be an involution"));
+      return Invalid(absl::StrCat("face_mirror[", f, "] = ", g, " but face_mirror[", g,
+                                  "] = ", face_mirror[g], ": the mirror must be an involution"));
     }
     const int a = vertex_mirror[faces(f, 0)];
     const int b = vertex_mirror[faces(f, 2)];
     const int c = vertex_mirror[faces(f, 1)];
     if (faces(g, 0) != a || faces(g, 1) != b || faces(g, 2) != c) {
-      return Invalid(absl::StrCat("face_mirror[", f, "] = ", g, ": faces(", g, ") = (",
-                                  faces(g, 0), ", ", faces(g, 1), ", ", faces(g, 2),
+      return Invalid(absl::StrCat("face_mirror[", f, "] = ", g, ": faces(", g, ") = (", faces(g, 0),
+                                  ", ", faces(g, 1), ", ", faces(g, 2),
                                   ") but the mirror of faces(", f, ") is (", a, ", ", b, ", ", c,
                                   ") (same first vertex, winding flipped)"));
     }
@@ -198,8 +196,8 @@ absl::Status BodyTemplate::Validate(double tolerance_m) const {
   }
   for (int f = 0; f < nf; ++f) {
     if (face_part[f] < 0 || face_part[f] >= nb) {
-      return Invalid(absl::StrCat("face_part[", f, "] = ", face_part[f], " is out of range [0, ",
-                                  nb, ")"));
+      return Invalid(
+          absl::StrCat("face_part[", f, "] = ", face_part[f], " is out of range [0, ", nb, ")"));
     }
   }
   for (int f = 0; f < nf; ++f) {
@@ -213,8 +211,8 @@ absl::Status BodyTemplate::Validate(double tolerance_m) const {
 
   // Joints.
   if (joints.rows() != nb) {
-    return Invalid(absl::StrCat("joints: expected ", nb, " rows (one per part), got ",
-                                joints.rows()));
+    return Invalid(
+        absl::StrCat("joints: expected ", nb, " rows (one per part), got ", joints.rows()));
   }
   for (int b = 0; b < nb; ++b) {
     if (!joints.row(b).allFinite()) return Invalid(absl::StrCat("joints(", b, ") is not finite"));

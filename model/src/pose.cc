@@ -41,17 +41,15 @@ absl::StatusOr<Pose> Pose::FromVector(const Eigen::VectorXd& v, int num_parts) {
   }
   const int64_t expected = 3 * static_cast<int64_t>(num_parts) + 3;
   if (v.size() != expected) {
-    return absl::InvalidArgumentError(absl::StrCat("pose: expected 3 * ", num_parts,
-                                                   " + 3 = ", expected, " numbers, got ",
-                                                   v.size()));
+    return absl::InvalidArgumentError(absl::StrCat(
+        "pose: expected 3 * ", num_parts, " + 3 = ", expected, " numbers, got ", v.size()));
   }
   for (int64_t i = 0; i < v.size(); ++i) {
     if (!std::isfinite(v[i])) {
       const int64_t part = i / 3;
       if (part < num_parts) {
         return absl::InvalidArgumentError(absl::StrCat("pose[", i, "] (rotation of part ", part,
-                                                       ", ", kAxisNames[i % 3],
-                                                       ") is not finite"));
+                                                       ", ", kAxisNames[i % 3], ") is not finite"));
       }
       return absl::InvalidArgumentError(
           absl::StrCat("pose[", i, "] (translation ", kAxisNames[i % 3], ") is not finite"));

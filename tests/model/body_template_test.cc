@@ -143,12 +143,12 @@ TEST_F(ToyTemplateTest, HasBodyProportionsAndOrientation) {
 
 TEST_F(ToyTemplateTest, JointsAreOrderedAlongTheLimbs) {
   const Vertices& j = toy().joints;
-  EXPECT_GT(j(4, 1), j(3, 1));   // head above neck
-  EXPECT_GT(j(3, 1), j(2, 1));   // neck above chest joint
-  EXPECT_GT(j(6, 0), j(5, 0));   // elbow outside shoulder
-  EXPECT_GT(j(7, 0), j(6, 0));   // wrist outside elbow
-  EXPECT_LT(j(12, 1), j(11, 1)); // knee below hip
-  EXPECT_LT(j(13, 1), j(12, 1)); // ankle below knee
+  EXPECT_GT(j(4, 1), j(3, 1));    // head above neck
+  EXPECT_GT(j(3, 1), j(2, 1));    // neck above chest joint
+  EXPECT_GT(j(6, 0), j(5, 0));    // elbow outside shoulder
+  EXPECT_GT(j(7, 0), j(6, 0));    // wrist outside elbow
+  EXPECT_LT(j(12, 1), j(11, 1));  // knee below hip
+  EXPECT_LT(j(13, 1), j(12, 1));  // ankle below knee
   for (int b = 0; b < 17; ++b) {
     const int m = toy().parts.mirror[b];
     EXPECT_EQ(j(m, 0), -j(b, 0));
@@ -188,7 +188,8 @@ TEST_F(ToyTemplateTest, FacePartsFollowTheBoxes) {
   const BodyTemplate& t = toy();
   for (int f = 0; f < t.num_faces(); ++f) {
     const Eigen::Vector3d c = (t.vertices.row(t.faces(f, 0)) + t.vertices.row(t.faces(f, 1)) +
-                               t.vertices.row(t.faces(f, 2))) / 3.0;
+                               t.vertices.row(t.faces(f, 2))) /
+                              3.0;
     if (c.y() < 0.07) {
       EXPECT_TRUE(t.face_part[f] == 13 || t.face_part[f] == 16) << f;
     }

@@ -38,9 +38,9 @@ TEST(AxisAngleTest, MatchesEigenAngleAxis) {
 
 TEST(AxisAngleTest, RoundTripsAcrossTheRangeIncludingNearZeroAndPi) {
   std::mt19937 rng(5);
-  const double angles[] = {0.0,    1e-300, 1e-12, 1e-8, 1e-6,     1e-5,          1e-3,
-                           0.1,    1.0,    kPi / 2 - 1e-9,   kPi / 2,       kPi / 2 + 1e-9,
-                           2.0,    3.0,    kPi - 1e-3,     kPi - 1e-6, kPi - 1e-9, kPi - 1e-12};
+  const double angles[] = {0.0,  1e-300, 1e-12,      1e-8,           1e-6,       1e-5,
+                           1e-3, 0.1,    1.0,        kPi / 2 - 1e-9, kPi / 2,    kPi / 2 + 1e-9,
+                           2.0,  3.0,    kPi - 1e-3, kPi - 1e-6,     kPi - 1e-9, kPi - 1e-12};
   for (double angle : angles) {
     for (int n = 0; n < 20; ++n) {
       const Eigen::Vector3d w = angle * RandomUnit(rng);
@@ -196,8 +196,8 @@ TEST(PoseTest, MirrorPoseMirrorsTheSkeleton) {
   const Pose mirrored = MirrorPose(tree, pose);
   EXPECT_EQ(mirrored.translation.x(), -pose.translation.x());
   EXPECT_EQ(mirrored.translation.y(), pose.translation.y());
-  EXPECT_EQ(mirrored.rotations[8], Eigen::Vector3d(pose.rotations[5].x(), -pose.rotations[5].y(),
-                                                   -pose.rotations[5].z()));
+  EXPECT_EQ(mirrored.rotations[8],
+            Eigen::Vector3d(pose.rotations[5].x(), -pose.rotations[5].y(), -pose.rotations[5].z()));
   const auto M = PartTransforms(tree, toy.joints, pose);
   const auto Mm = PartTransforms(tree, toy.joints, mirrored);
   for (int b = 0; b < tree.size(); ++b) {

@@ -40,11 +40,11 @@ struct Box {
 };
 
 constexpr Box kBoxes[] = {
-    {kPelvis, 0, 7, 32, 38, -4, 4},    {kAbdomen, 0, 6, 38, 45, -4, 4},
-    {kChest, 0, 7, 45, 56, -4, 5},     {kNeck, 0, 2, 56, 59, -1, 2},
-    {kHead, 0, 4, 59, 68, -3, 4},      {kUpperArmL, 7, 19, 51, 55, -2, 2},
+    {kPelvis, 0, 7, 32, 38, -4, 4},     {kAbdomen, 0, 6, 38, 45, -4, 4},
+    {kChest, 0, 7, 45, 56, -4, 5},      {kNeck, 0, 2, 56, 59, -1, 2},
+    {kHead, 0, 4, 59, 68, -3, 4},       {kUpperArmL, 7, 19, 51, 55, -2, 2},
     {kForearmL, 19, 29, 51, 54, -2, 2}, {kHandL, 29, 35, 51, 54, -1, 1},
-    {kThighL, 1, 7, 17, 32, -3, 3},    {kShinL, 2, 7, 3, 17, -2, 3},
+    {kThighL, 1, 7, 17, 32, -3, 3},     {kShinL, 2, 7, 3, 17, -2, 3},
     {kFootL, 2, 7, 0, 3, -2, 8},
 };
 
@@ -225,7 +225,8 @@ ToyBuild BuildToy(int res) {
             std::array<int, 3> nb_cell = cell;
             nb_cell[axis] += sign;
             if (grid.Get(nb_cell[0], nb_cell[1], nb_cell[2]) >= 0) continue;
-            // Corners counter-clockwise seen from outside: (b, c) = the next two axes, b × c = axis.
+            // Corners counter-clockwise seen from outside: (b, c) = the next two axes, b × c =
+            // axis.
             const int ab = (axis + 1) % 3, ac = (axis + 2) % 3;
             std::array<int, 3> base = cell;
             if (sign > 0) base[axis] += 1;
@@ -341,8 +342,7 @@ ToyBuild BuildToy(int res) {
       const double t = d.dot(J.direction);
       const double rho = (d - t * J.direction).norm();
       if (std::abs(t) >= J.blend_radius_m || rho >= J.inner_radius_m + kRadialFadeM) continue;
-      if (best < 0 || std::abs(t) < best_abs_t ||
-          (std::abs(t) == best_abs_t && rho < best_rho)) {
+      if (best < 0 || std::abs(t) < best_abs_t || (std::abs(t) == best_abs_t && rho < best_rho)) {
         best = c;
         best_t = t;
         best_abs_t = std::abs(t);
@@ -378,7 +378,8 @@ ToyBuild BuildToy(int res) {
     }
     if (out.side[i] > 0) {
       std::vector<SkinInfluence>& m = body.skin_weights[vertex_mirror[i]];
-      for (const SkinInfluence& s : body.skin_weights[i]) m.push_back({tree.mirror[s.part], s.weight});
+      for (const SkinInfluence& s : body.skin_weights[i])
+        m.push_back({tree.mirror[s.part], s.weight});
       std::sort(m.begin(), m.end(),
                 [](const SkinInfluence& x, const SkinInfluence& y) { return x.part < y.part; });
     }
@@ -417,9 +418,9 @@ bool OrthonormaliseRow(std::vector<std::vector<double>>& rows, size_t r) {
 }
 
 struct FaceGeometry {
-  std::vector<int> primary;                 // faces f with f < σf
-  std::vector<Eigen::Vector3d> centroid;    // |F|
-  Eigen::Vector3d lo, hi;                   // bounding box
+  std::vector<int> primary;               // faces f with f < σf
+  std::vector<Eigen::Vector3d> centroid;  // |F|
+  Eigen::Vector3d lo, hi;                 // bounding box
 };
 
 FaceGeometry ComputeFaceGeometry(const BodyTemplate& body) {
@@ -458,9 +459,11 @@ std::vector<double> RandomBumpField(const BodyTemplate& body, const FaceGeometry
     double* x = &field[9 * static_cast<size_t>(f)];
     for (int m = 0; m < kBumps; ++m) {
       const Eigen::Vector3d mc(-centre[m].x(), centre[m].y(), centre[m].z());
-      const double w1 = std::exp(-(g.centroid[f] - centre[m]).squaredNorm() / (2 * kRadius * kRadius));
+      const double w1 =
+          std::exp(-(g.centroid[f] - centre[m]).squaredNorm() / (2 * kRadius * kRadius));
       const double w2 = std::exp(-(g.centroid[f] - mc).squaredNorm() / (2 * kRadius * kRadius));
-      for (int e = 0; e < 9; ++e) x[e] += w1 * value[m][e] + parity * w2 * MirrorSign9(e) * value[m][e];
+      for (int e = 0; e < 9; ++e)
+        x[e] += w1 * value[m][e] + parity * w2 * MirrorSign9(e) * value[m][e];
     }
   }
   return field;
@@ -518,9 +521,7 @@ void FillShapeSpace(const BodyTemplate& body, const FaceGeometry& g, const Model
     }
     return field;
   };
-  auto name_starts = [&](int b, const char* prefix) {
-    return tree.names[b].rfind(prefix, 0) == 0;
-  };
+  auto name_starts = [&](int b, const char* prefix) { return tree.names[b].rfind(prefix, 0) == 0; };
   std::vector<std::vector<double>> fixed;
   {
     std::vector<double> uniform(9 * static_cast<size_t>(nf), 0.0);
@@ -535,7 +536,8 @@ void FillShapeSpace(const BodyTemplate& body, const FaceGeometry& g, const Model
     return Eigen::Vector3d(1.0, 0.0, 1.0);
   }));
   fixed.push_back(part_field([&](int b) {  // limb length
-    if (name_starts(b, "upperarm") || name_starts(b, "forearm")) return Eigen::Vector3d(1.0, 0.0, 0.0);
+    if (name_starts(b, "upperarm") || name_starts(b, "forearm"))
+      return Eigen::Vector3d(1.0, 0.0, 0.0);
     if (name_starts(b, "thigh") || name_starts(b, "shin")) return Eigen::Vector3d(0.0, 1.0, 0.0);
     return Eigen::Vector3d(0.0, 0.0, 0.0);
   }));
@@ -764,11 +766,14 @@ ModelData MakeToyModelData(const ToyModelOptions& options) {
 
   // Pose-dependent deformation (Eq. 1, Q) with the symmetry tie of Eq. 3 / model.md:
   // Q^{j,i}_{σf} = s_i A Q^{j,i}_f A.
+  // (kVertex models keep Q = I and S⁰ = I on their faces, as the trainer writes them.)
+  data.pose_coeffs.setZero(nf, kQCoeffsPerFace);
+  data.shape_mean.setZero(nf, 9);
+  for (int f = 0; f < nf; ++f) {
+    data.pose_coeffs(f, 0) = data.pose_coeffs(f, 4) = data.pose_coeffs(f, 8) = 1.0f;
+    data.shape_mean(f, 0) = data.shape_mean(f, 4) = data.shape_mean(f, 8) = 1.0f;
+  }
   if (options.variant != Variant::kVertex) {
-    data.pose_coeffs.setZero(nf, kQCoeffsPerFace);
-    for (int f = 0; f < nf; ++f) {
-      data.pose_coeffs(f, 0) = data.pose_coeffs(f, 4) = data.pose_coeffs(f, 8) = 1.0f;
-    }
     if (options.pose_coeff_scale > 0) {
       std::vector<std::array<std::array<double, 9>, 9>> G(nb);  // G[c][i] row-major 3x3
       for (int c = 1; c < nb; ++c) {
@@ -804,14 +809,8 @@ ModelData MakeToyModelData(const ToyModelOptions& options) {
         }
       }
     }
-    data.shape_mean.setZero(nf, 9);
-    for (int f = 0; f < nf; ++f) {
-      data.shape_mean(f, 0) = data.shape_mean(f, 4) = data.shape_mean(f, 8) = 1.0f;
-    }
     FillShapeSpace(body, g, data, options, rng, &data);
   } else {
-    data.pose_coeffs.resize(0, kQCoeffsPerFace);
-    data.shape_mean.resize(0, 9);
     FillVertexSpace(toy, options, rng, &data);
   }
   data.body = std::move(toy.body);
@@ -842,7 +841,8 @@ ShapeParams RandomShape(const ModelData& data, int num_components, int num_asym_
   ShapeParams shape;
   const int k = std::clamp(num_components, 0, static_cast<int>(data.shape_variances.size()));
   shape.coefficients.resize(k);
-  for (int s = 0; s < k; ++s) shape.coefficients[s] = normal(rng) * std::sqrt(data.shape_variances[s]);
+  for (int s = 0; s < k; ++s)
+    shape.coefficients[s] = normal(rng) * std::sqrt(data.shape_variances[s]);
   const int ka = std::clamp(num_asym_components, 0, static_cast<int>(data.asym_variances.size()));
   shape.asym_coefficients.resize(ka);
   for (int s = 0; s < ka; ++s) {
@@ -870,10 +870,8 @@ Vertices SampleSurface(const Vertices& mesh, const Faces& faces, int num_points,
   if (nf == 0 || total <= 0) return Vertices(0, 3);
   for (int n = 0; n < points.rows(); ++n) {
     const double r = uniform(rng) * total;
-    const int f = static_cast<int>(
-        std::min<ptrdiff_t>(std::lower_bound(cumulative.begin(), cumulative.end(), r) -
-                                cumulative.begin(),
-                            nf - 1));
+    const int f = static_cast<int>(std::min<ptrdiff_t>(
+        std::lower_bound(cumulative.begin(), cumulative.end(), r) - cumulative.begin(), nf - 1));
     double u = uniform(rng), v = uniform(rng);
     if (u + v > 1) {
       u = 1 - u;
@@ -964,9 +962,9 @@ absl::Status CheckClosedManifold(const Faces& faces, int num_vertices) {
     }
   }
   if (reached != num_vertices) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("the mesh is not one piece: ", reached, " of ", num_vertices,
-                     " vertices reachable from vertex 0"));
+    return absl::FailedPreconditionError(absl::StrCat("the mesh is not one piece: ", reached,
+                                                      " of ", num_vertices,
+                                                      " vertices reachable from vertex 0"));
   }
   return absl::OkStatus();
 }
