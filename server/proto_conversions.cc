@@ -120,9 +120,16 @@ void EncodeDistances(const DistanceStats& d, v1::DistanceStats* proto) {
   proto->set_p95_mm(d.p95_mm);
 }
 
+// Shape coefficients beyond this many standard deviations describe no body; they are rejected
+// before they reach the solvers (where they would only produce overflow).
+constexpr double kMaxShapeSigmas = 50.0;
+// Pose values beyond these are numerically absurd (radians per axis-angle component; metres).
+constexpr double kMaxRotationRad = 100.0;
+constexpr double kMaxTranslationM = 1000.0;
+
 absl::Status DecodeCoefficients(const google::protobuf::RepeatedField<double>& values, int max_count,
-                                absl::string_view field, absl::string_view what,
-                                Eigen::VectorXd* out) {
+                                const Eigen::VectorXf& variances, absl::string_view field,
+                                absl::string_view what, Eigen::VectorXd* out) {
   if (values.size() > max_count) {
     return FieldError(field, absl::StrCat(values.size(), " values exceed the model's ", max_count, " ",
                                           what));
@@ -131,6 +138,11 @@ absl::Status DecodeCoefficients(const google::protobuf::RepeatedField<double>& v
   for (int i = 0; i < values.size(); ++i) {
     if (!std::isfinite(values[i])) {
       return FieldError(field, absl::StrCat("value ", i, " is not finite"));
+    }
+    const double sd = i < variances.size() ? std::sqrt(std::max(0.0f, variances[i])) : 0.0;
+    if (sd > 0 && std::abs(values[i]) > kMaxShapeSigmas * sd) {
+      return FieldError(field, absl::StrCat("value ", i, " = ", values[i], " exceeds ",
+                                            kMaxShapeSigmas, " standard deviations (", sd, ")"));
     }
     (*out)[i] = values[i];
   }
@@ -250,10 +262,12 @@ absl::StatusOr<ShapeParams> DecodeShape(const v1::ShapeParams& proto, const Body
                                         absl::string_view field) {
   ShapeParams shape;
   SYMSCAPE_RETURN_IF_ERROR(DecodeCoefficients(proto.coefficients(), model.num_shape_components(),
+                                              model.data().shape_variances,
                                               absl::StrCat(field, ".coefficients"),
                                               "shape components", &shape.coefficients));
   SYMSCAPE_RETURN_IF_ERROR(DecodeCoefficients(proto.asym_coefficients(),
                                               model.num_asym_components(),
+                                              model.data().asym_variances,
                                               absl::StrCat(field, ".asym_coefficients"),
                                               "antisymmetric components", &shape.asym_coefficients));
   return shape;
@@ -272,9 +286,11 @@ absl::Status DecodePoseInto(const v1::Pose& proto, int num_parts, absl::string_v
     for (Eigen::Vector3d& w : pose->rotations) w.setZero();
   } else {
     for (int i = 0; i < r.size(); ++i) {
-      if (!std::isfinite(r[i])) {
-        return absl::InvalidArgumentError(absl::StrCat(field, ".rotations: value ", i,
-                                                       " (part ", i / 3, ") is not finite"));
+      if (!(std::abs(r[i]) <= kMaxRotationRad)) {  // also NaN
+        return absl::InvalidArgumentError(absl::StrCat(field, ".rotations: value ", i, " (part ",
+                                                       i / 3, ") = ", r[i],
+                                                       " is not a finite angle within ±",
+                                                       kMaxRotationRad, " rad"));
       }
     }
     for (int b = 0; b < num_parts; ++b) {
@@ -282,8 +298,10 @@ absl::Status DecodePoseInto(const v1::Pose& proto, int num_parts, absl::string_v
     }
   }
   const v1::Vec3& t = proto.translation();
-  if (!std::isfinite(t.x()) || !std::isfinite(t.y()) || !std::isfinite(t.z())) {
-    return absl::InvalidArgumentError(absl::StrCat(field, ".translation: not finite"));
+  if (!(std::abs(t.x()) <= kMaxTranslationM && std::abs(t.y()) <= kMaxTranslationM &&
+        std::abs(t.z()) <= kMaxTranslationM)) {
+    return absl::InvalidArgumentError(absl::StrCat(field, ".translation: not finite within ±",
+                                                   kMaxTranslationM, " m"));
   }
   pose->translation = Eigen::Vector3d(t.x(), t.y(), t.z());
   return absl::OkStatus();

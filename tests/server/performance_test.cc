@@ -71,7 +71,7 @@ TEST(PerformanceTest, FitOverRpcCostsLittleMoreThanInProcess) {
   absl::StatusOr<FitJob> job = DecodeFitRequest(request, *model, LimitsFrom(TestOptions()));
   ASSERT_TRUE(job.ok()) << job.status();
 
-  std::vector<double> local_s, rpc_s;
+  std::vector<double> local_s, rpc_s, overhead_ms, compute_ms;
   for (int i = 0; i < 3; ++i) {
     Clock::time_point t0 = Clock::now();
     absl::StatusOr<FitResult> local = symscape::Fit(*model, job->scan, job->options);
@@ -81,14 +81,21 @@ TEST(PerformanceTest, FitOverRpcCostsLittleMoreThanInProcess) {
     absl::StatusOr<v1::FitResponse> remote = client.Fit(request, 120);
     rpc_s.push_back(std::chrono::duration<double>(Clock::now() - t0).count());
     ASSERT_TRUE(remote.ok()) << remote.status();
+    const v1::ServerTiming& t = remote->timing();
+    overhead_ms.push_back(t.decode_ms() + t.queue_ms() + t.encode_ms());
+    compute_ms.push_back(t.compute_ms());
     // The same deterministic fit on both sides.
     EXPECT_NEAR(remote->summary().scan_to_model().mean_mm(), local->summary.scan_to_model.mean_mm,
                 1e-6);
   }
   const double local = Median(local_s), rpc = Median(rpc_s);
   std::printf("[ measure  ] Fit of 5000 points on the toy model: in-process %.1f ms, over loopback "
-              "RPC %.1f ms (%+.1f%%)\n",
-              1e3 * local, 1e3 * rpc, 100.0 * (rpc - local) / local);
+              "RPC %.1f ms (%+.1f%%); server decode+queue+encode %.2f ms next to %.1f ms solving\n",
+              1e3 * local, 1e3 * rpc, 100.0 * (rpc - local) / local, Median(overhead_ms),
+              Median(compute_ms));
+  // What the server adds around the solver is well under the 5% budget; the wall-clock
+  // comparison gets slack for a shared machine.
+  EXPECT_LT(Median(overhead_ms), 0.05 * Median(compute_ms));
   EXPECT_LT(rpc, 1.25 * local + 0.05);
 }
 

@@ -150,9 +150,15 @@ TEST_F(ConversionsTest, PoseNeedsThreeValuesPerPartAndFiniteTranslation) {
 
   proto.set_rotations(4, std::nan(""));
   ExpectFieldError(DecodePoseInto(proto, parts, "frame.pose", &pose), "frame.pose.rotations");
+  proto.set_rotations(4, 1e5);
+  ExpectFieldError(DecodePoseInto(proto, parts, "pose", &pose), "pose.rotations");
   proto.set_rotations(4, 0);
   proto.mutable_translation()->set_y(-INFINITY);
   ExpectFieldError(DecodePoseInto(proto, parts, "pose", &pose), "pose.translation");
+  proto.mutable_translation()->set_y(2e3);
+  ExpectFieldError(DecodePoseInto(proto, parts, "pose", &pose), "pose.translation");
+  proto.mutable_translation()->set_y(-999);
+  EXPECT_TRUE(DecodePoseInto(proto, parts, "pose", &pose).ok());
 }
 
 TEST_F(ConversionsTest, ShapeCoefficientsBoundedByTheModel) {
@@ -165,6 +171,12 @@ TEST_F(ConversionsTest, ShapeCoefficientsBoundedByTheModel) {
   ExpectFieldError(DecodeShape(proto, *model_, "shape").status(), "shape.coefficients");
   proto.clear_coefficients();
   proto.add_coefficients(std::nan(""));
+  ExpectFieldError(DecodeShape(proto, *model_, "shape").status(), "shape.coefficients");
+  proto.clear_coefficients();
+  const double sd0 = std::sqrt(model_->data().shape_variances[0]);
+  proto.add_coefficients(49 * sd0);
+  EXPECT_TRUE(DecodeShape(proto, *model_, "shape").ok());
+  proto.set_coefficients(0, -51 * sd0);  // no body is 51 standard deviations from the mean
   ExpectFieldError(DecodeShape(proto, *model_, "shape").status(), "shape.coefficients");
   proto.clear_coefficients();
   for (int i = 0; i <= model_->num_asym_components(); ++i) proto.add_asym_coefficients(0);

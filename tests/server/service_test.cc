@@ -3,7 +3,9 @@
 #include "server/body_model_service.h"
 
 #include <chrono>
+#include <array>
 #include <cstring>
+#include <functional>
 #include <future>
 #include <thread>
 
@@ -336,6 +338,32 @@ TEST_F(BadInputTest, FitScanProblemsNameTheField) {
   request = ToyFitRequest(200, 3);
   request.mutable_scan()->set_normals(std::string(12, '\0'));
   ExpectStatus(Fit(request), grpc::StatusCode::INVALID_ARGUMENT, "scan.normals");
+}
+
+TEST_F(BadInputTest, DegenerateCloudsAreRejectedNotCrashedOn) {
+  // Valid encodings of clouds no body could produce: the library's checks answer, the server
+  // stays up.
+  auto cloud = [](int n, const std::function<std::array<float, 3>(int)>& point) {
+    v1::FitRequest request;
+    std::string xyz(12 * static_cast<size_t>(n), '\0');
+    for (int i = 0; i < n; ++i) std::memcpy(xyz.data() + 12 * i, point(i).data(), 12);
+    request.mutable_scan()->set_xyz(xyz);
+    return request;
+  };
+  const std::vector<v1::FitRequest> requests = {
+      cloud(1, [](int) { return std::array<float, 3>{0, 1, 0}; }),
+      cloud(500, [](int) { return std::array<float, 3>{0.1f, 1, 0.2f}; }),       // one point
+      cloud(500, [](int i) { return std::array<float, 3>{0.001f * i, 0, 0}; }),  // a line
+      cloud(500, [](int i) { return std::array<float, 3>{1e30f, -1e30f, 1e29f * i}; }),
+  };
+  for (const v1::FitRequest& request : requests) {
+    const grpc::Status status = Fit(request);
+    EXPECT_FALSE(status.ok());
+    EXPECT_EQ(status.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << status.error_message();
+  }
+  grpc::ClientContext context;
+  v1::GetModelInfoResponse info;
+  EXPECT_TRUE(h_.stub->GetModelInfo(&context, v1::GetModelInfoRequest(), &info).ok());
 }
 
 TEST_F(BadInputTest, FitOptionProblemsNameTheField) {
