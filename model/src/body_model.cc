@@ -11,6 +11,10 @@
 #include <utility>
 #include <vector>
 
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+
 #include "absl/strings/str_cat.h"
 #include "internal/kinematics.h"
 #include "internal/stitching.h"
@@ -844,45 +848,82 @@ void BodyModel::Skin(const SkinningRig& rig, const Pose& pose, float* out) const
       static_cast<size_t>(rig.offsets[nv]) > rig.parts.size()) {
     return;
   }
-  // Per-thread scratch, grown once: no allocation per frame.
+  // Per-thread scratch, grown once: no allocation per frame. Each part's transform is kept as
+  // four float columns of four (R's columns and t, last lane 0), so that a vertex is
+  // c0 x + c1 y + c2 z + c3 in SIMD lanes.
   thread_local std::vector<internal::Affine34> transforms;
-  thread_local std::vector<float> mf;
+  thread_local std::vector<float> columns;
   if (static_cast<int>(transforms.size()) < nb) {
     transforms.resize(nb);
-    mf.resize(12 * static_cast<size_t>(nb));
+    columns.resize(16 * static_cast<size_t>(nb));
   }
   internal::ComputePartTransforms(data_.body.parts, rig.joints, pose, transforms.data());
   for (int b = 0; b < nb; ++b) {
-    for (int r = 0; r < 3; ++r) {
-      for (int c = 0; c < 4; ++c) mf[12 * b + 4 * r + c] = static_cast<float>(transforms[b](r, c));
+    for (int c = 0; c < 4; ++c) {
+      for (int r = 0; r < 3; ++r)
+        columns[16 * b + 4 * c + r] = static_cast<float>(transforms[b](r, c));
+      columns[16 * b + 4 * c + 3] = 0.0f;
     }
   }
-  const float* T = mf.data();
+  const float* T = columns.data();
   const float* rest = rig.rest.data();
   const int* offsets = rig.offsets.data();
   const int* parts = rig.parts.data();
   const float* weights = rig.weights.data();
+#if defined(__SSE2__)
   for (int i = 0; i < nv; ++i) {
     const int begin = offsets[i], end = offsets[i + 1];
-    const float x = rest[3 * i], y = rest[3 * i + 1], z = rest[3 * i + 2];
-    float* o = out + 3 * static_cast<size_t>(i);
+    __m128 c0, c1, c2, c3;
+    const float* m = T + 16 * parts[begin];
     if (end - begin == 1) {
-      const float* m = T + 12 * parts[begin];
-      o[0] = m[0] * x + m[1] * y + m[2] * z + m[3];
-      o[1] = m[4] * x + m[5] * y + m[6] * z + m[7];
-      o[2] = m[8] * x + m[9] * y + m[10] * z + m[11];
-      continue;
+      c0 = _mm_loadu_ps(m);
+      c1 = _mm_loadu_ps(m + 4);
+      c2 = _mm_loadu_ps(m + 8);
+      c3 = _mm_loadu_ps(m + 12);
+    } else {
+      // Linear blend of the influencing transforms, then one application.
+      const __m128 w = _mm_set1_ps(weights[begin]);
+      c0 = _mm_mul_ps(w, _mm_loadu_ps(m));
+      c1 = _mm_mul_ps(w, _mm_loadu_ps(m + 4));
+      c2 = _mm_mul_ps(w, _mm_loadu_ps(m + 8));
+      c3 = _mm_mul_ps(w, _mm_loadu_ps(m + 12));
+      for (int k = begin + 1; k < end; ++k) {
+        const __m128 wk = _mm_set1_ps(weights[k]);
+        const float* t = T + 16 * parts[k];
+        c0 = _mm_add_ps(c0, _mm_mul_ps(wk, _mm_loadu_ps(t)));
+        c1 = _mm_add_ps(c1, _mm_mul_ps(wk, _mm_loadu_ps(t + 4)));
+        c2 = _mm_add_ps(c2, _mm_mul_ps(wk, _mm_loadu_ps(t + 8)));
+        c3 = _mm_add_ps(c3, _mm_mul_ps(wk, _mm_loadu_ps(t + 12)));
+      }
     }
-    float m[12] = {0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
-    for (int k = begin; k < end; ++k) {
-      const float w = weights[k];
-      const float* t = T + 12 * parts[k];
-      for (int e = 0; e < 12; ++e) m[e] += w * t[e];
+    const float* v = rest + 3 * static_cast<size_t>(i);
+    const __m128 p =
+        _mm_add_ps(_mm_add_ps(_mm_mul_ps(c0, _mm_set1_ps(v[0])), _mm_mul_ps(c1, _mm_set1_ps(v[1]))),
+                   _mm_add_ps(_mm_mul_ps(c2, _mm_set1_ps(v[2])), c3));
+    float* o = out + 3 * static_cast<size_t>(i);
+    if (i + 1 < nv) {
+      _mm_storeu_ps(o, p);  // the 4th lane lands on the next vertex's x, written next
+    } else {
+      alignas(16) float tmp[4];
+      _mm_store_ps(tmp, p);
+      o[0] = tmp[0];
+      o[1] = tmp[1];
+      o[2] = tmp[2];
     }
-    o[0] = m[0] * x + m[1] * y + m[2] * z + m[3];
-    o[1] = m[4] * x + m[5] * y + m[6] * z + m[7];
-    o[2] = m[8] * x + m[9] * y + m[10] * z + m[11];
   }
+#else
+  for (int i = 0; i < nv; ++i) {
+    float m[16] = {0};
+    for (int k = offsets[i]; k < offsets[i + 1]; ++k) {
+      const float w = weights[k];
+      const float* t = T + 16 * parts[k];
+      for (int e = 0; e < 16; ++e) m[e] += w * t[e];
+    }
+    const float* v = rest + 3 * static_cast<size_t>(i);
+    float* o = out + 3 * static_cast<size_t>(i);
+    for (int r = 0; r < 3; ++r) o[r] = m[r] * v[0] + m[4 + r] * v[1] + m[8 + r] * v[2] + m[12 + r];
+  }
+#endif
 }
 
 Vertices BodyModel::RegressJoints(const Vertices& mesh) const {

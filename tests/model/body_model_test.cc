@@ -5,6 +5,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <ctime>
 #include <functional>
 #include <limits>
 #include <memory>
@@ -594,18 +595,32 @@ TEST_F(CreateRejectsTest, VertexModelFields) {
   Expect([](ModelData& d) { d.shape_variances.conservativeResize(5); }, "shape_variances", true);
 }
 
-// --- Timings (run with --gtest_also_run_disabled_tests): a toy at realistic size.
+// --- Timings (run with --gtest_also_run_disabled_tests): a toy at realistic size. Reports the
+// median thread CPU time (the machine may be shared) and the median wall time.
 
-double MedianMs(const std::function<void()>& fn, int reps) {
-  std::vector<double> t;
+double ThreadCpuMs() {
+  timespec t;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+  return 1e3 * static_cast<double>(t.tv_sec) + 1e-6 * static_cast<double>(t.tv_nsec);
+}
+
+std::string Timing(const std::function<void()>& fn, int reps, int inner = 1) {
+  std::vector<double> cpu, wall;
   for (int r = 0; r < reps; ++r) {
-    const auto start = std::chrono::steady_clock::now();
-    fn();
-    t.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
-                    .count());
+    const double c0 = ThreadCpuMs();
+    const auto w0 = std::chrono::steady_clock::now();
+    for (int i = 0; i < inner; ++i) fn();
+    wall.push_back(
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - w0).count() /
+        inner);
+    cpu.push_back((ThreadCpuMs() - c0) / inner);
   }
-  std::sort(t.begin(), t.end());
-  return t[t.size() / 2];
+  std::sort(cpu.begin(), cpu.end());
+  std::sort(wall.begin(), wall.end());
+  char buf[96];
+  std::snprintf(buf, sizeof(buf), "%.3f ms CPU, %.3f ms wall", cpu[cpu.size() / 2],
+                wall[wall.size() / 2]);
+  return buf;
 }
 
 TEST(BodyModelBenchmark, DISABLED_SynthesisAndSkinningTimings) {
@@ -614,40 +629,52 @@ TEST(BodyModelBenchmark, DISABLED_SynthesisAndSkinningTimings) {
   o.num_shape_components = 0;
   ModelData data = testutil::MakeToyModelData(o);
   const int nf = data.body.num_faces();
-  // Timing only needs the sizes: fill 300 components with small random numbers.
+  // Timing only needs the sizes: 300 components of small random numbers, mirror-tied like a
+  // trained symmetric model (S_{σf} = A S_f A).
   std::mt19937 rng(1);
   std::uniform_real_distribution<float> u(-1e-3f, 1e-3f);
+  const float sign[9] = {1, -1, -1, -1, 1, 1, -1, 1, 1};
   data.shape_basis.resize(300, 9 * nf);
-  for (int64_t i = 0; i < data.shape_basis.size(); ++i) data.shape_basis.data()[i] = u(rng);
+  for (int r = 0; r < 300; ++r) {
+    for (int f = 0; f < nf; ++f) {
+      const int g = data.body.face_mirror[f];
+      if (g < f) continue;
+      for (int e = 0; e < 9; ++e) {
+        data.shape_basis(r, 9 * f + e) = u(rng);
+        data.shape_basis(r, 9 * g + e) = sign[e] * data.shape_basis(r, 9 * f + e);
+      }
+    }
+  }
   data.shape_variances = Eigen::VectorXf::Ones(300);
-  const auto start = std::chrono::steady_clock::now();
+  ModelData untied = data;
+  untied.shape_basis(0, 1) += 1e-4f;
+  const double c0 = ThreadCpuMs();
   const auto model = MustCreate(std::move(data));
-  const double create_ms =
-      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+  const double create_ms = ThreadCpuMs() - c0;
+  const auto untied_model = MustCreate(std::move(untied));
   ASSERT_NE(model, nullptr);
   const Pose pose = testutil::RandomPose(17, 0.5, 0.1, 1);
   for (int k : {0, 10, 300}) {
     ShapeParams shape;
     shape.coefficients = Eigen::VectorXd::Constant(k, 0.5);
-    const double ms = MedianMs([&] { (void)model->Synthesize(shape, pose); }, 15);
-    std::printf("Synthesize, %d components, %d faces: %.2f ms\n", k, nf, ms);
+    std::printf("Synthesize, %d components, %d faces: %s\n", k, nf,
+                Timing([&] { (void)model->Synthesize(shape, pose); }, 15).c_str());
   }
+  ShapeParams shape300;
+  shape300.coefficients = Eigen::VectorXd::Constant(300, 0.5);
+  std::printf("Synthesize, 300 components, shape space not mirror-tied: %s\n",
+              Timing([&] { (void)untied_model->Synthesize(shape300, pose); }, 9).c_str());
   FaceEdges edges(nf, 6);
   edges.setRandom();
-  const double stitch_ms =
-      MedianMs([&] { (void)model->Stitch(edges, Eigen::Vector3d::Zero()); }, 15);
+  std::printf("Stitch: %s\n",
+              Timing([&] { (void)model->Stitch(edges, Eigen::Vector3d::Zero()); }, 15).c_str());
   ShapeParams shape;
   shape.coefficients = Eigen::VectorXd::Constant(10, 0.5);
   const SkinningRig rig = *model->MakeRig(shape);
   std::vector<float> out(3 * model->num_vertices());
-  const double skin_ms = MedianMs(
-                             [&] {
-                               for (int n = 0; n < 100; ++n) model->Skin(rig, pose, out.data());
-                             },
-                             11) /
-                         100;
-  std::printf("Create (validate + factor): %.1f ms\nStitch: %.2f ms\nSkin, %d vertices: %.4f ms\n",
-              create_ms, stitch_ms, model->num_vertices(), skin_ms);
+  std::printf("Skin, %d vertices: %s\n", model->num_vertices(),
+              Timing([&] { model->Skin(rig, pose, out.data()); }, 21, 100).c_str());
+  std::printf("Create (validate + factor): %.1f ms CPU\n", create_ms);
 }
 
 }  // namespace
