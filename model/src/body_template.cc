@@ -276,6 +276,8 @@ absl::Status BodyTemplate::Validate(double tolerance_m) const {
   return absl::OkStatus();
 }
 
+// A map that does not fit the mesh gives an empty result (and SymmetryError NaN) instead of
+// reading out of bounds.
 Vertices MirrorMesh(const Vertices& vertices, const std::vector<int>& vertex_mirror) {
   const int n = static_cast<int>(vertices.rows());
   if (static_cast<int>(vertex_mirror.size()) != n) return Vertices();
