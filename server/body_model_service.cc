@@ -6,6 +6,8 @@
 #include <string>
 #include <utility>
 
+#include <google/protobuf/arena.h>
+
 #include "absl/strings/str_cat.h"
 #include "server/benchmark.h"
 #include "server/grpc_status.h"
@@ -405,7 +407,8 @@ class AnimateReactor final
         context_(context),
         model_(*service->model_),
         log_(StartLog(service->NextCallId(), "Animate", context, 0)),
-        stop_(context, &cancelled_) {}
+        stop_(context, &cancelled_),
+        arena_(ArenaOnBlock(arena_block_, sizeof(arena_block_))) {}
 
   void Start() {
     absl::Status status = service_->Admit();
@@ -419,7 +422,7 @@ class AnimateReactor final
       }
     }
     if (!status.ok()) return RequestFinish(status);
-    StartRead(&request_);
+    ReadNext();
   }
 
   void OnReadDone(bool ok) override {
@@ -432,7 +435,7 @@ class AnimateReactor final
       DoFinish(absl::OkStatus());
       return;
     }
-    log_.request_bytes += request_.ByteSizeLong();
+    log_.request_bytes += request_->ByteSizeLong();
     absl::Status status =
         GuardedCall([&] { return streaming_ ? HandleFrame() : HandleStart(); });
     if (!status.ok()) RequestFinish(status);
@@ -460,7 +463,7 @@ class AnimateReactor final
       in_flight_ = b;
       lock.unlock();
       StartWrite(&out_[b]);
-      StartRead(&request_);
+      ReadNext();
       return;
     }
     if (read_closed_) {
@@ -472,7 +475,7 @@ class AnimateReactor final
     if (!first_read_started_) {  // `ready` went out: frames may come now
       first_read_started_ = true;
       lock.unlock();
-      StartRead(&request_);
+      ReadNext();
     }
   }
 
@@ -485,11 +488,11 @@ class AnimateReactor final
 
  private:
   absl::Status HandleStart() {
-    if (request_.message_case() != v1::AnimateRequest::kStart) {
+    if (request_->message_case() != v1::AnimateRequest::kStart) {
       return absl::InvalidArgumentError(
           "start: the first message of an Animate stream must be 'start' (shape and encoding)");
     }
-    SYMSCAPE_ASSIGN_OR_RETURN(setup_, DecodeAnimateStart(request_.start(), model_));
+    SYMSCAPE_ASSIGN_OR_RETURN(setup_, DecodeAnimateStart(request_->start(), model_));
     if (!service_->pool_.TrySchedule([this] { BuildRig(); })) return service_->QueueFullError();
     return absl::OkStatus();
   }
@@ -533,11 +536,11 @@ class AnimateReactor final
   // with itself.
   absl::Status HandleFrame() {
     const Clock::time_point t0 = Clock::now();
-    if (request_.message_case() != v1::AnimateRequest::kFrame) {
+    if (request_->message_case() != v1::AnimateRequest::kFrame) {
       return absl::InvalidArgumentError(
           "frame: every message after 'start' must be a 'frame' (got another 'start' or none)");
     }
-    const v1::AnimateFrame& frame = request_.frame();
+    const v1::AnimateFrame& frame = request_->frame();
     if (absl::Status s = DecodePoseInto(frame.pose(), model_.num_parts(), "frame.pose", &pose_);
         !s.ok()) {
       return absl::InvalidArgumentError(
@@ -585,8 +588,22 @@ class AnimateReactor final
     in_flight_ = b;
     lock.unlock();
     StartWrite(&out_[b]);
-    StartRead(&request_);
+    ReadNext();
     return absl::OkStatus();
+  }
+
+  // Requests are parsed into an arena that is reset before every read: a frame's pose lands in
+  // the arena's fixed first block, so reading a frame allocates nothing in our code.
+  static google::protobuf::ArenaOptions ArenaOnBlock(char* block, size_t size) {
+    google::protobuf::ArenaOptions options;
+    options.initial_block = block;
+    options.initial_block_size = size;
+    return options;
+  }
+  void ReadNext() {
+    arena_.Reset();
+    request_ = google::protobuf::Arena::CreateMessage<v1::AnimateRequest>(&arena_);
+    StartRead(request_);
   }
 
   // Finishes now, or after the write in flight completes.
@@ -624,7 +641,9 @@ class AnimateReactor final
   const StopCondition stop_;
   bool counted_ = false;
 
-  v1::AnimateRequest request_;
+  alignas(16) char arena_block_[4096];
+  google::protobuf::Arena arena_;
+  v1::AnimateRequest* request_ = nullptr;  // on arena_
   AnimateSetup setup_;
   SkinningRig rig_;
   int num_vertices_ = 0;
