@@ -59,10 +59,11 @@ constexpr double kEffectiveEdges = 2000;   // worth of the stitching energy in �
 constexpr double kPlaneWeight = 1.0;       // point-to-plane part of a point residual
 constexpr double kPointWeight = 0.3;       // point-to-point part
 constexpr double kJointWeight = 100;       // joints stay connected: ≫ the point terms
-constexpr double kJointPriorWeight = 1.0;  // weak pull of every joint towards the rest pose
+constexpr double kJointPriorWeight = 3.0;  // weak pull of every joint towards the rest pose
 constexpr double kVertexDataWeight = 2.0;  // V step: total point weight per vertex
 constexpr double kLearnedAsymPrior = 10;   // learned mode: prior on antisymmetric coefficients
 constexpr double kFreeAsymPrior = 0.01;    // free mode: weak prior
+constexpr double kDeadZoneSpacings = 0.7;  // model-to-scan dead zone, in sample spacings
 
 // --- Schedule.
 constexpr int kCoarseScanPoints = 1500;
@@ -73,6 +74,12 @@ constexpr int kStatsScanPoints = 20000;
 constexpr int kStatsModelPoints = 20000;
 constexpr int kFewComponents = 5;          // coarse iterations before all components are used
 constexpr int kFewComponentIterations = 3;
+constexpr double kInitialLossScaleM = 0.1;
+constexpr int kTrialIterations = 10;       // at most, articulated fit per close orientation
+constexpr double kTrialPruneRatio = 1.25;   // a trial this much worse than the best is dropped
+constexpr size_t kMaxOrientationTrials = 3;
+constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
+constexpr int kRigidIterations = 2;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
 constexpr int kMaxFineIterations = 12;
 
@@ -122,6 +129,8 @@ struct ModelMatch {
   int vertex = 0;
   int scan = 0;
   double distance = 0;
+  // The nearest scan point pulled back towards the vertex by the dead zone (see Correspond).
+  Eigen::Vector3d target = Eigen::Vector3d::Zero();
 };
 struct Matches {
   std::vector<ScanMatch> scan_to_model;
@@ -173,9 +182,11 @@ class Fitter {
   EdgeMatrix ComponentEdges(const Component& c) const;
 
   // --- Steps.
+  // `dead_zone_m` > 0 shortens model-to-scan pairs by that much and drops shorter ones.
   absl::Status Correspond(const Vertices& surface, int num_scan, int num_model, double gate,
-                          Matches* out);
-  absl::Status PoseStep(const Matches* matches, const Vertices* target, int* ceres_iterations);
+                          double dead_zone_m, Matches* out);
+  absl::Status PoseStep(const Matches* matches, const Vertices* target, bool rigid,
+                        int* ceres_iterations);
   absl::Status ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps);
   absl::Status ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps);
   absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
@@ -184,6 +195,12 @@ class Fitter {
   std::vector<Component> Components(int num_sym, bool with_asym) const;
   void Progress(const char* stage, int iteration, double mean_m) const;
   void PlaceOnto(const Vertices& target);
+  // One coarse iteration (number k from 0): correspondences on the mesh, pose, shape.
+  absl::Status CoarseIteration(int k, double dead_zone_m, double* mean_distance_m, double* moved_m);
+  // Places the scan in the model frame by `a` and resets the body to the mean shape at rest.
+  absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
+  // Truncated mean distance between mesh and scan (both directions unless partial).
+  absl::StatusOr<double> Score();
 
   const BodyModel& model_;
   const FitOptions& options_;
@@ -205,6 +222,9 @@ class Fitter {
   EdgeMatrix template_edges_, qe_, edges_;
   Vertices mesh_;
   std::unique_ptr<internal::VertexSolver> vertex_solver_;
+  // Robust loss scale of the point terms: annealed from large to the option's during the coarse
+  // stage, so that far-off parts are pulled in before they are treated as outliers.
+  double loss_scale_m_ = 0.02;
 };
 
 void Fitter::UpdateEdges() {
@@ -271,7 +291,7 @@ void Fitter::Progress(const char* stage, int iteration, double mean_m) const {
 }
 
 absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_model, double gate,
-                                Matches* out) {
+                                double dead_zone_m, Matches* out) {
   out->scan_to_model.clear();
   out->model_to_scan.clear();
   PointIndex index;
@@ -301,20 +321,33 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
     for (size_t q = 0; q < verts.size(); ++q) {
       const double d = std::sqrt(d2[q]);
       if (nearest[q] < 0 || d > gate) continue;
-      out->model_to_scan.push_back({verts[q], nearest[q], d});
+      // A vertex's nearest scan point lies, on average, half a sample spacing away even on a
+      // perfect fit, and on the inside of every convex bend: pulling the vertex all the way
+      // shrinks the body. Pairs within the dead zone carry no information and are dropped; the
+      // others pull only by the distance beyond it.
+      if (dead_zone_m > 0 && d <= dead_zone_m) continue;
+      const Eigen::Vector3d v = surface.row(verts[q]).transpose();
+      const Eigen::Vector3d z = scan_.row(nearest[q]).transpose();
+      const Eigen::Vector3d target = dead_zone_m > 0 ? Eigen::Vector3d(z + (v - z) * (dead_zone_m / d)) : z;
+      out->model_to_scan.push_back({verts[q], nearest[q], d, target});
     }
   }
   return absl::OkStatus();
 }
 
-absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
+// θ with β fixed. With points: every part moves by its own world rotation and translation, tied
+// at the joints (or, when `rigid`, the whole body moves with the root). With `target` (V): the
+// stitching energy against V's edges (Eq. 11, the paper's θ step).
+absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bool rigid,
                               int* ceres_iterations) {
   const PartTree& tree = body_.parts;
   const int nb = tree.size();
   const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
-  std::vector<Eigen::Isometry3d> rigid = PartTransforms(tree, body_.joints, pose_);
+  const std::vector<Eigen::Isometry3d> part_motion = PartTransforms(tree, body_.joints, pose_);
   Vertices fallback(nb, 3);
-  for (int b = 0; b < nb; ++b) fallback.row(b) = (rigid[b] * body_.joints.row(b).transpose()).transpose();
+  for (int b = 0; b < nb; ++b) {
+    fallback.row(b) = (part_motion[b] * body_.joints.row(b).transpose()).transpose();
+  }
   const Vertices pivots = internal::PartPivots(layout_, mesh_, fallback);
 
   std::vector<Eigen::Vector3d> omega(nb), trans(nb, Eigen::Vector3d::Zero());
@@ -322,10 +355,12 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
 
   ceres::Problem problem;
   const bool use_points = matches != nullptr;
-  for (int b = 0; b < nb; ++b) {
+  const int active_parts = rigid ? 1 : nb;
+  for (int b = 0; b < active_parts; ++b) {
     problem.AddParameterBlock(omega[b].data(), 3);
     if (use_points) problem.AddParameterBlock(trans[b].data(), 3);
   }
+  const auto part_of = [rigid](int b) { return rigid ? 0 : b; };
 
   if (use_points) {
     Normals face_normals, vertex_normals;
@@ -339,13 +374,13 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
                                                f * kPointWeight),
           loss, omega[part].data(), trans[part].data());
     };
-    const double scale = options_.robust_loss_scale_m;
+    const double scale = loss_scale_m_;
     if (!matches->scan_to_model.empty()) {
       const double f =
           std::sqrt(kEffectivePoints / matches->scan_to_model.size()) / kPointSigmaM;
       ceres::LossFunction* loss = new ceres::CauchyLoss(f * scale);
       for (const ScanMatch& m : matches->scan_to_model) {
-        add_point(body_.face_part[m.surface.face], m.surface.point, m.surface.normal,
+        add_point(part_of(body_.face_part[m.surface.face]), m.surface.point, m.surface.normal,
                   scan_.row(m.scan).transpose(), f, loss);
       }
     }
@@ -354,12 +389,12 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
           std::sqrt(kEffectivePoints / matches->model_to_scan.size()) / kPointSigmaM;
       ceres::LossFunction* loss = new ceres::CauchyLoss(f * scale);
       for (const ModelMatch& m : matches->model_to_scan) {
-        add_point(layout_.vertex_part[m.vertex], mesh_.row(m.vertex).transpose(),
-                  vertex_normals.row(m.vertex).transpose(), scan_.row(m.scan).transpose(), f, loss);
+        add_point(part_of(layout_.vertex_part[m.vertex]), mesh_.row(m.vertex).transpose(),
+                  vertex_normals.row(m.vertex).transpose(), m.target, f, loss);
       }
     }
     const double wj = std::sqrt(kJointWeight * kEffectivePoints) / kPointSigmaM;
-    for (int b = 1; b < nb; ++b) {
+    for (int b = 1; b < active_parts; ++b) {
       const int a = tree.parent[b];
       const Eigen::Vector3d pa = pivots.row(a).transpose(), pb = pivots.row(b).transpose();
       problem.AddResidualBlock(
@@ -367,7 +402,7 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
           nullptr, omega[a].data(), trans[a].data(), trans[b].data());
     }
   }
-  for (int b = 1; b < nb; ++b) {
+  for (int b = 1; b < active_parts; ++b) {
     const int a = tree.parent[b];
     problem.AddResidualBlock(
         internal::JointRotationPriorCost::Create(Eigen::Matrix3d::Identity(), kJointPriorWeight),
@@ -432,6 +467,10 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target,
 
   std::vector<Eigen::Matrix3d> world_new(nb);
   for (int b = 0; b < nb; ++b) world_new[b] = AxisAngleToMatrix(omega[b]);
+  if (rigid) {
+    const Eigen::Matrix3d delta = world_new[0] * world[0].transpose();
+    for (int b = 1; b < nb; ++b) world_new[b] = delta * world[b];
+  }
   Pose next = pose_;
   for (int b = 0; b < nb; ++b) {
     const int a = tree.parent[b];
@@ -507,7 +546,7 @@ absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<C
   Eigen::MatrixXd J(rows, n);
   Eigen::VectorXd r(rows);
   int row = 0;
-  const double scale = options_.robust_loss_scale_m;
+  const double scale = loss_scale_m_;
   const auto add = [&](const Eigen::Vector3d& p, const Eigen::Vector3d& normal,
                        const Eigen::Vector3d& z, double f, const auto& basis_at) {
     const Eigen::Vector3d e = p - z;
@@ -540,7 +579,7 @@ absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<C
     const double f = std::sqrt(kEffectivePoints / matches.model_to_scan.size()) / kPointSigmaM;
     for (const ModelMatch& m : matches.model_to_scan) {
       add(mesh_.row(m.vertex).transpose(), vertex_normals.row(m.vertex).transpose(),
-          scan_.row(m.scan).transpose(), f,
+          m.target, f,
           [&](int i) { return Eigen::Vector3d(basis[i].row(m.vertex).transpose()); });
     }
   }
@@ -571,7 +610,7 @@ absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Co
 
 absl::Status Fitter::VertexStep(const Matches& matches, Vertices* V) {
   std::vector<internal::PointConstraint> constraints;
-  const double scale = options_.robust_loss_scale_m;
+  const double scale = loss_scale_m_;
   const size_t total = matches.scan_to_model.size() + matches.model_to_scan.size();
   if (total == 0) return absl::OkStatus();
   const double w = kVertexDataWeight * model_.num_vertices() / static_cast<double>(total);
@@ -586,7 +625,7 @@ absl::Status Fitter::VertexStep(const Matches& matches, Vertices* V) {
   for (const ModelMatch& m : matches.model_to_scan) {
     internal::PointConstraint c;
     c.vertex = m.vertex;
-    c.target = scan_.row(m.scan).transpose();
+    c.target = m.target;
     c.weight = w * Cauchy(m.distance, scale);
     constraints.push_back(c);
   }
@@ -603,6 +642,53 @@ void Fitter::PlaceOnto(const Vertices& target) {
   const Eigen::RowVector3d shift = (target - mesh_).colwise().mean();
   pose_.translation += shift.transpose();
   mesh_.rowwise() += shift;
+}
+
+absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_distance_m,
+                                     double* moved_m) {
+  const double scale = options_.robust_loss_scale_m;
+  const double gate = std::max(5 * scale, 0.3 * std::pow(0.6, k));
+  loss_scale_m_ = std::max(scale, kInitialLossScaleM * std::pow(0.7, k));
+  Matches matches;
+  SYMSCAPE_RETURN_IF_ERROR(
+      Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints, gate, dead_zone_m, &matches));
+  const Vertices before = mesh_;
+  int ceres_iterations = 0;
+  SYMSCAPE_RETURN_IF_ERROR(PoseStep(&matches, nullptr, k < kRigidIterations, &ceres_iterations));
+  Synthesize();
+  if (!stopper_.stopped()) {
+    const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
+                                              : options_.shape_components;
+    SYMSCAPE_RETURN_IF_ERROR(ShapeStepPoints(matches, Components(n, /*with_asym=*/false)));
+    Synthesize();
+  }
+  *mean_distance_m = matches.mean_distance_m;
+  *moved_m = std::sqrt((mesh_ - before).rowwise().squaredNorm().mean());
+  return absl::OkStatus();
+}
+
+absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alignment& a) {
+  scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
+  SYMSCAPE_RETURN_IF_ERROR(scan_index_.Build(scan_));
+  pose_ = Pose::Rest(model_.num_parts());
+  shape_.coefficients.setZero();
+  shape_.asym_coefficients.setZero();
+  SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
+  UpdatePose();
+  Synthesize();
+  return absl::OkStatus();
+}
+
+absl::StatusOr<double> Fitter::Score() {
+  constexpr double kTruncationM = 0.05;
+  Matches matches;
+  SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints,
+                                      std::numeric_limits<double>::infinity(), 0.0, &matches));
+  double s2m = 0, m2s = 0;
+  for (const ScanMatch& m : matches.scan_to_model) s2m += std::min(m.surface.distance, kTruncationM);
+  for (const ModelMatch& m : matches.model_to_scan) m2s += std::min(m.distance, kTruncationM);
+  return s2m / std::max<size_t>(1, matches.scan_to_model.size()) +
+         (matches.model_to_scan.empty() ? 0.0 : m2s / matches.model_to_scan.size());
 }
 
 absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
@@ -643,23 +729,104 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   align_in.partial = options_.partial;
   align_in.num_threads = options_.num_threads;
   align_in.should_stop = [this] { return stopper_.Check(); };
-  SYMSCAPE_ASSIGN_OR_RETURN(const internal::Alignment alignment, internal::FindAlignment(align_in));
-  summary.scale = metres;
-  summary.rotation = alignment.rotation;
-  summary.translation = alignment.translation;
-  summary.units_used = units_used;
-  summary.up_axis_used = internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
-  scan_ = (scan_metric * alignment.rotation.transpose()).rowwise() + alignment.translation.transpose();
-  SYMSCAPE_RETURN_IF_ERROR(scan_index_.Build(scan_));
-  summary.stages.push_back({"align", alignment.iterations, Now() - t0});
+  SYMSCAPE_ASSIGN_OR_RETURN(const internal::AlignmentSearch search, internal::FindAlignment(align_in));
 
   std::mt19937 rng(7);
-  scan_order_.resize(scan_.rows());
+  scan_order_.resize(scan_metric.rows());
   std::iota(scan_order_.begin(), scan_order_.end(), 0);
   std::shuffle(scan_order_.begin(), scan_order_.end(), rng);
   vertex_order_.resize(model_.num_vertices());
   std::iota(vertex_order_.begin(), vertex_order_.end(), 0);
   std::shuffle(vertex_order_.begin(), vertex_order_.end(), rng);
+
+  // Dead zone of model-to-scan pairs: a sample spacing, from the body's area and the point count.
+  double area = 0;
+  for (int f = 0; f < model_.num_faces(); ++f) {
+    const Eigen::Vector3d a = mesh_.row(body_.faces(f, 0)), b = mesh_.row(body_.faces(f, 1)),
+                          c = mesh_.row(body_.faces(f, 2));
+    area += 0.5 * (b - a).cross(c - a).norm();
+  }
+  const double dead_zone_m = kDeadZoneSpacings * std::sqrt(area / scan_metric.rows());
+
+  // Orientations whose rigid scores are close are told apart by a short articulated fit each
+  // (facing forwards or backwards can differ by little more than the feet); the winner's fit
+  // goes on from where its trial stopped.
+  std::vector<internal::Alignment> trials;
+  for (const internal::Alignment& a : search.finalists) {
+    if (trials.size() < kMaxOrientationTrials &&
+        a.score_m <= kTrialScoreRatio * search.finalists.front().score_m) {
+      trials.push_back(a);
+    }
+  }
+  int align_iterations = search.iterations;
+  int coarse_iterations = 0;
+  internal::Alignment alignment = trials.front();
+  if (trials.size() > 1) {
+    // Trials advance in rounds of two iterations; one that falls clearly behind is dropped.
+    struct Trial {
+      internal::Alignment alignment;
+      ShapeParams shape;
+      Pose pose;
+      double score = std::numeric_limits<double>::infinity();
+      bool alive = true;
+    };
+    std::vector<Trial> states;
+    for (const internal::Alignment& a : trials) states.push_back({a, shape_, pose_});
+    int done = 0;
+    for (int alive = static_cast<int>(states.size()); alive > 1 && done < kTrialIterations;
+         done += 2) {
+      for (Trial& t : states) {
+        if (!t.alive || stopper_.Check()) continue;
+        SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, t.alignment));
+        if (done > 0) {
+          shape_ = t.shape;
+          pose_ = t.pose;
+          SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
+          UpdatePose();
+          Synthesize();
+        }
+        double mean = 0, moved = 0;
+        for (int k = done; k < done + 2; ++k) {
+          SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
+          ++align_iterations;
+        }
+        SYMSCAPE_ASSIGN_OR_RETURN(t.score, Score());
+        t.shape = shape_;
+        t.pose = pose_;
+      }
+      if (stopper_.stopped()) break;
+      double best = std::numeric_limits<double>::infinity();
+      for (const Trial& t : states) best = t.alive ? std::min(best, t.score) : best;
+      alive = 0;
+      for (Trial& t : states) {
+        t.alive = t.alive && t.score <= kTrialPruneRatio * best;
+        alive += t.alive;
+      }
+    }
+    const Trial* winner = &states.front();
+    for (const Trial& t : states) {
+      if (t.alive && t.score < winner->score) winner = &t;
+    }
+    alignment = winner->alignment;
+    SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
+    if (winner->pose.rotations.size() == static_cast<size_t>(nb) && done > 0) {
+      shape_ = winner->shape;
+      pose_ = winner->pose;
+      SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
+      UpdatePose();
+      Synthesize();
+      coarse_iterations = done;  // the schedule goes on after the trial's iterations
+    }
+  } else {
+    SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
+  }
+  summary.scale = metres;
+  summary.rotation = alignment.rotation;
+  summary.translation = alignment.translation;
+  summary.units_used = units_used;
+  summary.up_axis_used =
+      internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
+  summary.stages.push_back({"align", align_iterations, Now() - t0});
 
   // --- coarse
   t0 = Now();
@@ -667,38 +834,27 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   const int coarse_cap = std::max(1, (options_.max_iterations * 3 + 4) / 5);
   bool coarse_converged = false;
   double last_mean = -1;
-  int coarse_iterations = 0;
   const double scale = options_.robust_loss_scale_m;
-  while (!coarse_converged && coarse_iterations < coarse_cap && !stopper_.Check()) {
-    const double gate = std::max(5 * scale, 0.3 * std::pow(0.6, coarse_iterations));
-    Matches matches;
-    SYMSCAPE_RETURN_IF_ERROR(
-        Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints, gate, &matches));
-    const Vertices before = mesh_;
-    int ceres_iterations = 0;
-    SYMSCAPE_RETURN_IF_ERROR(PoseStep(&matches, nullptr, &ceres_iterations));
-    Synthesize();
-    if (!stopper_.stopped()) {
-      const int k = coarse_iterations < kFewComponentIterations
-                        ? std::min(options_.shape_components, kFewComponents)
-                        : options_.shape_components;
-      SYMSCAPE_RETURN_IF_ERROR(ShapeStepPoints(matches, Components(k, /*with_asym=*/false)));
-      Synthesize();
-    }
+  int coarse_done = 0;
+  while (!coarse_converged && coarse_done < coarse_cap && !stopper_.Check()) {
+    double mean = 0, moved = 0;
+    SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(coarse_iterations, dead_zone_m, &mean, &moved));
     ++coarse_iterations;
+    ++coarse_done;
     ++used;
-    Progress("coarse", coarse_iterations, matches.mean_distance_m);
-    const double moved = (mesh_ - before).rowwise().norm().maxCoeff();
-    if (coarse_iterations > kFewComponentIterations && last_mean > 0 &&
-        std::abs(last_mean - matches.mean_distance_m) < 0.01 * last_mean && moved < 0.003) {
+    Progress("coarse", coarse_done, mean);
+    // Converged when the matches stopped improving and the mesh barely moved (RMS over vertices).
+    if (coarse_iterations > kFewComponentIterations && loss_scale_m_ <= scale && last_mean > 0 &&
+        std::abs(last_mean - mean) < 0.02 * last_mean && moved < 0.0005) {
       coarse_converged = true;
     }
-    last_mean = matches.mean_distance_m;
+    last_mean = mean;
   }
-  summary.stages.push_back({"coarse", coarse_iterations, Now() - t0});
+  summary.stages.push_back({"coarse", coarse_done, Now() - t0});
 
   // --- fine
   t0 = Now();
+  loss_scale_m_ = scale;
   Vertices V = mesh_;
   bool fine_converged = false;
   int fine_iterations = 0;
@@ -706,18 +862,18 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   const std::vector<Component> all = Components(options_.shape_components, /*with_asym=*/true);
   while (!fine_converged && fine_iterations < fine_cap && !stopper_.Check()) {
     Matches matches;
-    SYMSCAPE_RETURN_IF_ERROR(Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, &matches));
+    SYMSCAPE_RETURN_IF_ERROR(Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
     const Vertices before = mesh_;
     SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
     int ceres_iterations = 0;
-    SYMSCAPE_RETURN_IF_ERROR(PoseStep(nullptr, &V, &ceres_iterations));
+    SYMSCAPE_RETURN_IF_ERROR(PoseStep(nullptr, &V, /*rigid=*/false, &ceres_iterations));
     SYMSCAPE_RETURN_IF_ERROR(ShapeStepEdges(V, all));
     Synthesize();
     PlaceOnto(V);
     ++fine_iterations;
     ++used;
     Progress("fine", fine_iterations, matches.mean_distance_m);
-    if ((mesh_ - before).rowwise().norm().maxCoeff() < 0.001) fine_converged = true;
+    if (std::sqrt((mesh_ - before).rowwise().squaredNorm().mean()) < 0.0003) fine_converged = true;
   }
   summary.stages.push_back({"fine", fine_iterations, Now() - t0});
 
@@ -728,7 +884,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     if (!stopper_.stopped()) {
       Matches matches;
       SYMSCAPE_RETURN_IF_ERROR(
-          Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, &matches));
+          Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
       SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
       reg_iterations = 1;
       Progress("registration", 1, matches.mean_distance_m);
@@ -740,7 +896,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   {
     Matches matches;
     SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kStatsScanPoints, options_.partial ? 0 : kStatsModelPoints,
-                                        std::numeric_limits<double>::infinity(), &matches));
+                                        std::numeric_limits<double>::infinity(), 0.0, &matches));
     std::vector<double> s2m, m2s;
     int outliers = 0;
     for (const ScanMatch& m : matches.scan_to_model) {
@@ -761,7 +917,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     summary.termination = Termination::kIterationLimit;
   }
   summary.message = absl::StrCat(TerminationName(summary.termination), " after ", used,
-                                 " iterations (", coarse_iterations, " coarse, ", fine_iterations,
+                                 " iterations (", coarse_done, " coarse, ", fine_iterations,
                                  " fine)");
 
   // --- outputs: scan frame and units for the meshes; the neutral body in metres.

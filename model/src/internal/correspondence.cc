@@ -2,17 +2,19 @@
 
 #include <algorithm>
 #include <exception>
-#include <thread>
 
-#include <pcl/kdtree/kdtree_flann.h>
-#include <pcl/point_cloud.h>
-#include <pcl/point_types.h>
+#include <flann/flann.hpp>
 
 namespace symscape::internal {
 
+// The FLANN single KD-tree that PCL's KdTreeFLANN wraps (same index, leaf size 15), used directly:
+// KdTreeFLANN answers one point per call and every call enters an OpenMP region inside FLANN, an
+// overhead that dominated the fit's correspondence search; here a whole batch is one knnSearch
+// (spread over `num_threads`).
 struct PointIndex::Impl {
-  pcl::KdTreeFLANN<pcl::PointXYZ> tree{/*sorted=*/false};
-  Vertices points;  // double copy, for exact distances
+  std::vector<float> data;  // row-major xyz, owned: FLANN keeps a pointer into it
+  std::unique_ptr<flann::Index<flann::L2_Simple<float>>> tree;
+  Vertices points;          // double copy, for exact distances
   int size = 0;
 };
 
@@ -24,17 +26,20 @@ int PointIndex::size() const { return impl_->size; }
 absl::Status PointIndex::Build(const Vertices& points) {
   if (points.rows() == 0) return absl::InvalidArgumentError("cannot index an empty point set");
   try {
-    auto cloud = std::make_shared<pcl::PointCloud<pcl::PointXYZ>>();
-    cloud->resize(points.rows());
+    impl_->tree.reset();
+    impl_->data.resize(3 * static_cast<size_t>(points.rows()));
     for (Eigen::Index i = 0; i < points.rows(); ++i) {
-      (*cloud)[i] = pcl::PointXYZ(static_cast<float>(points(i, 0)), static_cast<float>(points(i, 1)),
-                                  static_cast<float>(points(i, 2)));
+      for (int k = 0; k < 3; ++k) impl_->data[3 * i + k] = static_cast<float>(points(i, k));
     }
-    impl_->tree.setInputCloud(cloud);
+    const flann::Matrix<float> mat(impl_->data.data(), points.rows(), 3);
+    impl_->tree = std::make_unique<flann::Index<flann::L2_Simple<float>>>(
+        mat, flann::KDTreeSingleIndexParams(15));
+    impl_->tree->buildIndex();
     impl_->points = points;
     impl_->size = static_cast<int>(points.rows());
   } catch (const std::exception& e) {
     impl_->size = 0;
+    impl_->tree.reset();
     return absl::InternalError(std::string("KD-tree build failed: ") + e.what());
   }
   return absl::OkStatus();
@@ -45,32 +50,30 @@ void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which,
   const int n = which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
   index->assign(n, -1);
   squared_distance->assign(n, 0.0);
-  if (impl_->size == 0 || n == 0) return;
-  auto run = [&](int begin, int end) {
-    std::vector<int> k_index(1);
-    std::vector<float> k_dist(1);
-    for (int q = begin; q < end; ++q) {
-      const int row = which != nullptr ? (*which)[q] : q;
-      const pcl::PointXYZ p(static_cast<float>(queries(row, 0)), static_cast<float>(queries(row, 1)),
-                            static_cast<float>(queries(row, 2)));
-      if (impl_->tree.nearestKSearch(p, 1, k_index, k_dist) > 0) {
-        (*index)[q] = k_index[0];
-        // Recomputed in double: the tree's float distance loses precision far from the origin.
-        (*squared_distance)[q] = (queries.row(row) - impl_->points.row(k_index[0])).squaredNorm();
-      }
-    }
-  };
-  const int threads = std::max(1, std::min(num_threads, n / 256));
-  if (threads == 1) {
-    run(0, n);
-  } else {
-    std::vector<std::thread> pool;
-    const int chunk = (n + threads - 1) / threads;
-    for (int t = 0; t < threads; ++t) {
-      const int begin = t * chunk, end = std::min(n, begin + chunk);
-      if (begin < end) pool.emplace_back(run, begin, end);
-    }
-    for (auto& th : pool) th.join();
+  if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
+  std::vector<float> q(3 * static_cast<size_t>(n));
+  for (int i = 0; i < n; ++i) {
+    const int row = which != nullptr ? (*which)[i] : i;
+    for (int k = 0; k < 3; ++k) q[3 * i + k] = static_cast<float>(queries(row, k));
+  }
+  std::vector<int> nn(n, -1);
+  std::vector<float> nd(n, 0.0f);
+  const flann::Matrix<float> query_mat(q.data(), n, 3);
+  flann::Matrix<int> index_mat(nn.data(), n, 1);
+  flann::Matrix<float> dist_mat(nd.data(), n, 1);
+  flann::SearchParams params(-1, 0.0f, /*sorted=*/false);
+  params.cores = std::max(1, num_threads);
+  try {
+    impl_->tree->knnSearch(query_mat, index_mat, dist_mat, 1, params);
+  } catch (const std::exception&) {
+    return;  // leaves -1 indices: callers drop those queries
+  }
+  for (int i = 0; i < n; ++i) {
+    if (nn[i] < 0 || nn[i] >= impl_->size) continue;
+    const int row = which != nullptr ? (*which)[i] : i;
+    (*index)[i] = nn[i];
+    // Recomputed in double: the tree's float distance loses precision far from the origin.
+    (*squared_distance)[i] = (queries.row(row) - impl_->points.row(nn[i])).squaredNorm();
   }
 }
 

@@ -1,5 +1,5 @@
-// Nearest-neighbour search for the fit's correspondences. The only header whose implementation
-// includes PCL (KdTreeFLANN); nothing of PCL leaks out of it.
+// Nearest-neighbour search for the fit's correspondences: the KD-tree of PCL's KdTreeFLANN (FLANN),
+// queried in batches. Nothing of it leaks out of correspondence.cc.
 #ifndef SYMSCAPE_INTERNAL_CORRESPONDENCE_H_
 #define SYMSCAPE_INTERNAL_CORRESPONDENCE_H_
 

@@ -285,7 +285,7 @@ UpAxis NearestAxis(const Eigen::Vector3d& d) {
   }
 }
 
-absl::StatusOr<Alignment> FindAlignment(const AlignInputs& in) {
+absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
   const Vertices& scan = *in.scan;
   const Vertices& ref = *in.reference;
   // A reference subsample of at most ~2000 vertices keeps every ICP query cheap.
@@ -354,7 +354,7 @@ absl::StatusOr<Alignment> FindAlignment(const AlignInputs& in) {
     }
   }
 
-  Alignment out;
+  AlignmentSearch out;
   out.candidates = static_cast<int>(candidates.size());
   // Coarse pass over every candidate, then a longer one over the best few.
   for (Candidate& c : candidates) {
@@ -372,15 +372,26 @@ absl::StatusOr<Alignment> FindAlignment(const AlignInputs& in) {
   }
   std::sort(candidates.begin(), candidates.begin() + finalists,
             [](const Candidate& a, const Candidate& b) { return a.score < b.score; });
-  Similarity best = candidates.front().sim;
-  // The body's size is the shape's business: drop the scale, re-centre with a rigid ICP.
-  const Eigen::Vector3d scan_centre = pa.centre;
-  best.t = best.Apply(scan_centre) - best.R * scan_centre;
-  best.s = 1;
-  out.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &best);
-  out.iterations += 3;
-  out.rotation = best.R;
-  out.translation = best.t;
+  for (int k = 0; k < finalists; ++k) {
+    Similarity best = candidates[k].sim;
+    bool distinct = true;
+    for (const Alignment& a : out.finalists) {
+      const double angle = Eigen::AngleAxisd(a.rotation.transpose() * best.R).angle();
+      distinct = distinct && angle > M_PI / 6;
+    }
+    if (!distinct) continue;
+    // The body's size is the shape's business: drop the scale, re-centre with a rigid ICP.
+    best.t = best.Apply(pa.centre) - best.R * pa.centre;
+    best.s = 1;
+    Alignment a;
+    a.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &best);
+    out.iterations += 3;
+    a.rotation = best.R;
+    a.translation = best.t;
+    out.finalists.push_back(a);
+  }
+  std::sort(out.finalists.begin(), out.finalists.end(),
+            [](const Alignment& a, const Alignment& b) { return a.score_m < b.score_m; });
   return out;
 }
 

@@ -5,6 +5,7 @@
 #define SYMSCAPE_INTERNAL_FIT_ALIGN_H_
 
 #include <functional>
+#include <vector>
 
 #include <Eigen/Core>
 
@@ -34,7 +35,11 @@ absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Uni
 struct Alignment {
   Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();
-  double score_m = 0;       // truncated mean distance of the winner
+  double score_m = 0;       // truncated mean distance after the rigid ICP
+};
+struct AlignmentSearch {
+  // Distinct orientations (more than 30° apart), best score first; never empty.
+  std::vector<Alignment> finalists;
   int candidates = 0;       // orientations tried
   int iterations = 0;       // ICP iterations over all candidates
 };
@@ -48,7 +53,7 @@ struct AlignInputs {
   int num_threads = 1;
   std::function<bool()> should_stop;      // may be empty
 };
-absl::StatusOr<Alignment> FindAlignment(const AlignInputs& in);
+absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in);
 
 // The scan axis (with sign) closest to `direction` (scan frame).
 UpAxis NearestAxis(const Eigen::Vector3d& direction);

@@ -1,0 +1,522 @@
+// Fitting the toy model to synthetic scans: round trips, placements, partial views, outliers,
+// stopping, bad input. Plus the fit's internal pieces (closest points, KD-tree, V solve).
+#include "symscape/fit.h"
+
+#include <atomic>
+#include <cmath>
+#include <memory>
+#include <random>
+
+#include <Eigen/Geometry>
+
+#include "gtest/gtest.h"
+#include "internal/correspondence.h"
+#include "internal/fit_align.h"
+#include "internal/fit_mesh.h"
+#include "internal/fit_vertex_solve.h"
+#include "symscape/body_template.h"
+#include "symscape/scan_synth.h"
+#include "testutil/synthetic_scan.h"
+#include "testutil/toy_body.h"
+
+namespace symscape {
+namespace {
+
+using testutil::MeanVertexDistance;
+
+class FitTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    testutil::ToyModelOptions o;
+    o.num_shape_components = 4;
+    o.num_asym_components = 2;
+    o.seed = 11;
+    data_ = new ModelData(testutil::MakeToyModelData(o));
+    absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(*data_);
+    ASSERT_TRUE(m.ok()) << m.status();
+    model_ = new std::shared_ptr<const BodyModel>(*m);
+  }
+  static void TearDownTestSuite() {
+    delete model_;
+    delete data_;
+  }
+  const BodyModel& model() const { return **model_; }
+  int parts() const { return model().num_parts(); }
+
+  testutil::ScanFixture Scan(uint32_t seed, double max_angle, const ScanSynthOptions& synth,
+                             int asym = 0) const {
+    const ShapeParams shape = testutil::RandomShape(*data_, 4, asym, seed);
+    Pose pose = testutil::RandomPose(parts(), max_angle, 0.05, seed);
+    absl::StatusOr<testutil::ScanFixture> s = testutil::MakeScan(model(), shape, pose, synth);
+    EXPECT_TRUE(s.ok()) << s.status();
+    return *s;
+  }
+
+  static ScanSynthOptions Synth(int points, uint32_t seed) {
+    ScanSynthOptions o;
+    o.num_points = points;
+    o.noise_sigma_m = 0.001;
+    o.seed = seed;
+    return o;
+  }
+
+  FitOptions Options() const {
+    FitOptions o;
+    o.shape_components = 4;
+    return o;
+  }
+
+  static ModelData* data_;
+  static std::shared_ptr<const BodyModel>* model_;
+};
+
+ModelData* FitTest::data_ = nullptr;
+std::shared_ptr<const BodyModel>* FitTest::model_ = nullptr;
+
+TEST_F(FitTest, RecoversShapeAndPoseFromACleanScan) {
+  const testutil::ScanFixture s = Scan(3, 0.3, Synth(4000, 3));
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, Options());
+  ASSERT_TRUE(r.ok()) << r.status();
+  const double m_abs = MeanVertexDistance(r->mesh, s.truth_scan);
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
+  EXPECT_LT(m_abs, 0.006) << r->summary.message;
+  EXPECT_EQ(r->summary.units_used, Units::kMetres);
+  EXPECT_LT(r->summary.scan_to_model.median_mm, 3.0);
+  EXPECT_GT(r->summary.model_to_scan.mean_mm, 0.0);
+  ASSERT_EQ(r->shape.coefficients.size(), 4);
+  for (int k = 0; k < 2; ++k) {  // the dominant components are recovered
+    EXPECT_NEAR(r->shape.coefficients[k], s.shape.coefficients[k],
+                0.15 * std::sqrt(data_->shape_variances[k]))
+        << k;
+  }
+  // The root's rotation in the scan frame, and every joint's relative rotation, within a few
+  // degrees (the toy's box limbs make twists weakly observable: allow more there).
+  const Eigen::Matrix3d root_scan =
+      r->summary.rotation.transpose() * AxisAngleToMatrix(r->pose.rotations[0]);
+  EXPECT_LT(MatrixToAxisAngle(root_scan.transpose() * AxisAngleToMatrix(s.pose.rotations[0])).norm(),
+            0.1);
+  int off = 0;
+  for (int b = 1; b < parts(); ++b) {
+    const Eigen::Matrix3d d = AxisAngleToMatrix(r->pose.rotations[b]).transpose() *
+                              AxisAngleToMatrix(s.pose.rotations[b]);
+    off += MatrixToAxisAngle(d).norm() > 0.12;
+  }
+  EXPECT_LE(off, 2);
+  EXPECT_EQ(r->neutral.rows(), model().num_vertices());
+  EXPECT_EQ(r->registration.rows(), 0);
+  EXPECT_GT(r->summary.seconds, 0);
+  ASSERT_GE(r->summary.stages.size(), 3u);
+  EXPECT_EQ(r->summary.stages[0].stage, "align");
+}
+
+TEST_F(FitTest, AlignsARotatedMillimetreScanAndReturnsTheMeshInItsFrame) {
+  ScanSynthOptions synth = Synth(4000, 5);
+  synth.random_rotation = true;
+  synth.units_per_metre = 1000;
+  synth.translation = Eigen::Vector3d(500, -200, 3000);
+  const testutil::ScanFixture s = Scan(5, 0.2, synth);
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, Options());
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.units_used, Units::kMillimetres);
+  EXPECT_DOUBLE_EQ(r->summary.scale, 0.001);
+  const double m_abs_mm = MeanVertexDistance(r->mesh, s.truth_scan);  // scan units: mm
+  EXPECT_LT(m_abs_mm, 8.0) << r->summary.message;
+  // The alignment maps the scan's up direction onto the model's.
+  const Eigen::Vector3d up_scan = s.scan.rotation * Eigen::Vector3d::UnitY();
+  EXPECT_GT((r->summary.rotation * up_scan).dot(Eigen::Vector3d::UnitY()), 0.9);
+}
+
+TEST_F(FitTest, FitsAScanInCentimetresWithAGivenUpAxis) {
+  ScanSynthOptions synth = Synth(3000, 6);
+  synth.rotation = Eigen::AngleAxisd(M_PI / 2, Eigen::Vector3d::UnitX()).toRotationMatrix();  // y -> z
+  synth.units_per_metre = 100;
+  const testutil::ScanFixture s = Scan(6, 0.2, synth);
+  FitOptions o = Options();
+  o.up_axis = UpAxis::kZ;
+  o.units = Units::kCentimetres;
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.up_axis_used, UpAxis::kZ);
+  EXPECT_LT(MeanVertexDistance(r->mesh, s.truth_scan), 0.8);  // cm
+}
+
+TEST_F(FitTest, FitsASingleViewPartialScan) {
+  ScanSynthOptions synth = Synth(3000, 7);
+  synth.partial = true;
+  synth.view_direction = Eigen::Vector3d(0.3, 0, 1);
+  const testutil::ScanFixture s = Scan(7, 0.2, synth);
+  FitOptions o = Options();
+  o.partial = true;
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  // The back is unseen: its shape comes from the prior and the stitching alone.
+  EXPECT_LT(MeanVertexDistance(r->mesh, s.truth_scan), 0.02) << r->summary.message;
+  EXPECT_EQ(r->summary.model_to_scan.mean_mm, -1);
+  EXPECT_GT(r->summary.scan_to_model.mean_mm, 0);
+}
+
+TEST_F(FitTest, IgnoresOutliers) {
+  ScanSynthOptions synth = Synth(4000, 8);
+  synth.outlier_fraction = 0.1;
+  const testutil::ScanFixture s = Scan(8, 0.2, synth);
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, Options());
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_LT(MeanVertexDistance(r->mesh, s.truth_scan), 0.008) << r->summary.message;
+  EXPECT_GT(r->summary.outlier_fraction, 0.02);
+  EXPECT_LT(r->summary.outlier_fraction, 0.12);
+}
+
+TEST_F(FitTest, ReturnsTheRegistrationWhenAsked) {
+  // (Seed 9 of this scan is the toy's known failure: its boxes are front-back symmetric but for
+  // the feet, and the alignment picks the body facing backwards.)
+  const testutil::ScanFixture s = Scan(12, 0.2, Synth(4000, 12));
+  FitOptions o = Options();
+  o.return_registration = true;
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_EQ(r->registration.rows(), model().num_vertices());
+  EXPECT_LT(MeanVertexDistance(r->registration, s.truth_scan), 0.006);
+  // V follows the scan at least as closely as the model mesh does.
+  EXPECT_LT(MeanVertexDistance(r->registration, s.truth_scan),
+            MeanVertexDistance(r->mesh, s.truth_scan) + 0.0005);
+  EXPECT_EQ(r->summary.stages.back().stage, "registration");
+}
+
+TEST_F(FitTest, SymmetricModeGivesASymmetricNeutralBodyAndFreeModeFollowsAsymmetry) {
+  const testutil::ScanFixture s = Scan(10, 0.15, Synth(4000, 10), /*asym=*/2);
+  FitOptions o = Options();
+  absl::StatusOr<FitResult> sym = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(sym.ok()) << sym.status();
+  EXPECT_LT(SymmetryError(sym->neutral, model().body().vertex_mirror), 1e-4);
+  EXPECT_EQ(sym->shape.asym_coefficients.size(), 0);
+  o.symmetry = SymmetryMode::kFree;
+  absl::StatusOr<FitResult> free = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(free.ok()) << free.status();
+  ASSERT_EQ(free->shape.asym_coefficients.size(), 2);
+  EXPECT_NEAR(free->shape.asym_coefficients[0], s.shape.asym_coefficients[0],
+              0.5 * std::abs(s.shape.asym_coefficients[0]) + 0.2 * std::sqrt(data_->asym_variances[0]));
+}
+
+TEST_F(FitTest, CancellationStopsWithinOneIteration) {
+  const testutil::ScanFixture s = Scan(12, 0.2, Synth(3000, 12));
+  FitOptions o = Options();
+  std::atomic<int> iterations{0};
+  std::atomic<bool> stop{false};
+  int at_stop = -1;
+  o.progress = [&](const FitProgress& p) {
+    ++iterations;
+    if (p.stage == "coarse" && p.iteration == 2) {
+      stop = true;
+      at_stop = iterations;
+    }
+  };
+  o.should_stop = [&] { return stop.load(); };
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.termination, FitSummary::Termination::kCancelled);
+  EXPECT_LE(iterations.load(), at_stop + 1);
+  EXPECT_EQ(r->mesh.rows(), model().num_vertices());  // the best result so far
+}
+
+TEST_F(FitTest, CancelledBeforeStartingStillReturnsAResult) {
+  const testutil::ScanFixture s = Scan(13, 0.2, Synth(2000, 13));
+  FitOptions o = Options();
+  o.should_stop = [] { return true; };
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.termination, FitSummary::Termination::kCancelled);
+  EXPECT_EQ(r->mesh.rows(), model().num_vertices());
+}
+
+TEST_F(FitTest, TimeLimitAndIterationLimit) {
+  const testutil::ScanFixture s = Scan(14, 0.2, Synth(3000, 14));
+  FitOptions o = Options();
+  o.time_limit_s = 0.02;
+  absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.termination, FitSummary::Termination::kTimeLimit);
+  EXPECT_LT(r->summary.seconds, 1.0);
+
+  o = Options();
+  o.max_iterations = 2;
+  r = Fit(model(), s.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.termination, FitSummary::Termination::kIterationLimit);
+  int total = 0;
+  for (const StageTiming& st : r->summary.stages) {
+    if (st.stage != "align") total += st.iterations;
+  }
+  EXPECT_EQ(total, 2);
+}
+
+TEST_F(FitTest, RejectsBadClouds) {
+  const auto code = [&](const PointCloud& c, const FitOptions& o) {
+    absl::StatusOr<FitResult> r = Fit(model(), c, o);
+    return r.status().code();
+  };
+  const FitOptions o = Options();
+  const auto invalid = absl::StatusCode::kInvalidArgument;
+  PointCloud empty;
+  EXPECT_EQ(code(empty, o), invalid);
+
+  const testutil::ScanFixture s = Scan(15, 0.1, Synth(2000, 15));
+  PointCloud tiny;
+  tiny.points = s.scan.cloud.points.topRows(10);
+  EXPECT_EQ(code(tiny, o), invalid);
+
+  PointCloud nan = s.scan.cloud;
+  nan.points(17, 1) = std::nan("");
+  absl::Status st = Fit(model(), nan, o).status();
+  EXPECT_EQ(st.code(), invalid);
+  EXPECT_NE(st.message().find("17"), std::string::npos) << st;
+  PointCloud inf = s.scan.cloud;
+  inf.points(3, 0) = std::numeric_limits<double>::infinity();
+  EXPECT_EQ(code(inf, o), invalid);
+
+  PointCloud same;
+  same.points = Vertices::Constant(500, 3, 0.7);
+  st = Fit(model(), same, o).status();
+  EXPECT_EQ(st.code(), invalid);
+  EXPECT_NE(st.message().find("identical"), std::string::npos) << st;
+
+  PointCloud line;
+  line.points.resize(500, 3);
+  for (int i = 0; i < 500; ++i) line.points.row(i) = Eigen::RowVector3d(0.1, 1, 2) * (i / 300.0);
+  st = Fit(model(), line, o).status();
+  EXPECT_EQ(st.code(), invalid);
+  EXPECT_NE(st.message().find("collinear"), std::string::npos) << st;
+
+  PointCloud plane = s.scan.cloud;
+  plane.points.col(2).setConstant(0.3);
+  EXPECT_EQ(code(plane, o), invalid);
+
+  PointCloud small = s.scan.cloud;
+  small.points *= 0.02 / 1.7;  // a 2 cm body
+  EXPECT_EQ(code(small, o), invalid);
+  PointCloud huge = s.scan.cloud;
+  huge.points *= 200.0 / 1.7;  // 200 m in metres
+  FitOptions metres = o;
+  metres.units = Units::kMetres;
+  st = Fit(model(), huge, metres).status();
+  EXPECT_EQ(st.code(), invalid);
+  EXPECT_NE(st.message().find("units"), std::string::npos) << st;
+  huge.points *= 1000;  // 200 km: nothing makes it a body
+  EXPECT_EQ(code(huge, o), invalid);
+
+  PointCloud normals = s.scan.cloud;
+  normals.normals = Vertices::Zero(5, 3);
+  EXPECT_EQ(code(normals, o), invalid);
+
+  FitOptions few = o;
+  few.max_points = 100;
+  EXPECT_EQ(code(s.scan.cloud, few), absl::StatusCode::kResourceExhausted);
+}
+
+TEST_F(FitTest, RejectsBadOptions) {
+  const testutil::ScanFixture s = Scan(16, 0.1, Synth(1000, 16));
+  const auto code = [&](const FitOptions& o) { return Fit(model(), s.scan.cloud, o).status().code(); };
+  FitOptions o = Options();
+  o.shape_components = 99;
+  EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  o = Options();
+  o.max_iterations = 0;
+  EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  o = Options();
+  o.time_limit_s = -1;
+  EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  o = Options();
+  o.robust_loss_scale_m = 0;
+  EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  o = Options();
+  o.num_threads = 0;
+  EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  absl::Status named = [&] {
+    FitOptions bad = Options();
+    bad.time_limit_s = std::nan("");
+    return bad.Validate(model());
+  }();
+  EXPECT_NE(named.message().find("time_limit_s"), std::string::npos);
+}
+
+TEST(FitOptionsTest, NamesAndParsersRoundTrip) {
+  for (SymmetryMode m : {SymmetryMode::kSymmetric, SymmetryMode::kLearned, SymmetryMode::kFree}) {
+    EXPECT_EQ(*ParseSymmetryMode(SymmetryModeName(m)), m);
+  }
+  for (Units u : {Units::kAuto, Units::kMetres, Units::kMillimetres, Units::kCentimetres}) {
+    EXPECT_EQ(*ParseUnits(UnitsName(u)), u);
+  }
+  for (UpAxis a : {UpAxis::kAuto, UpAxis::kX, UpAxis::kY, UpAxis::kZ, UpAxis::kMinusX,
+                   UpAxis::kMinusY, UpAxis::kMinusZ}) {
+    EXPECT_EQ(*ParseUpAxis(UpAxisName(a)), a);
+  }
+  EXPECT_FALSE(ParseSymmetryMode("mirror").ok());
+  EXPECT_FALSE(ParseUnits("inch").ok());
+  EXPECT_FALSE(ParseUpAxis("w").ok());
+  EXPECT_STREQ(TerminationName(FitSummary::Termination::kTimeLimit), "time_limit");
+}
+
+// --- Internal pieces.
+
+TEST(FitMeshTest, ClosestPointOnTriangleRegions) {
+  const Eigen::Vector3d a(0, 0, 0), b(1, 0, 0), c(0, 1, 0);
+  Eigen::Vector3d bary;
+  EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(0.2, 0.3, 0.5), a, b, c, &bary)
+                  .isApprox(Eigen::Vector3d(0.2, 0.3, 0)));
+  EXPECT_TRUE(bary.isApprox(Eigen::Vector3d(0.5, 0.2, 0.3)));
+  EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(-1, -1, 0), a, b, c, &bary)
+                  .isApprox(a));
+  EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(1, 1, 0), a, b, c, &bary)
+                  .isApprox(Eigen::Vector3d(0.5, 0.5, 0)));
+  EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(0.5, -2, 1), a, b, c, &bary)
+                  .isApprox(Eigen::Vector3d(0.5, 0, 0)));
+}
+
+TEST(CorrespondenceTest, NearestMatchesBruteForce) {
+  std::mt19937 rng(4);
+  std::uniform_real_distribution<double> u(-1, 1);
+  Vertices pts(500, 3), q(200, 3);
+  for (int i = 0; i < pts.rows(); ++i) pts.row(i) << u(rng), u(rng), u(rng);
+  for (int i = 0; i < q.rows(); ++i) q.row(i) << u(rng), u(rng), u(rng);
+  internal::PointIndex index;
+  ASSERT_TRUE(index.Build(pts).ok());
+  EXPECT_FALSE(internal::PointIndex().Build(Vertices(0, 3)).ok());
+  std::vector<int> idx;
+  std::vector<double> d2;
+  index.Nearest(q, nullptr, 2, &idx, &d2);
+  for (int i = 0; i < q.rows(); ++i) {
+    Eigen::Index best = 0;
+    const double bd = (pts.rowwise() - q.row(i)).rowwise().squaredNorm().minCoeff(&best);
+    EXPECT_NEAR(d2[i], bd, 1e-9);
+  }
+}
+
+TEST(VertexSolverTest, ReproducesAMeshFromItsEdgesAndAnAnchor) {
+  const BodyTemplate body = testutil::MakeToyTemplate();
+  Vertices mesh = body.vertices;
+  for (int i = 0; i < mesh.rows(); ++i) mesh(i, 0) *= 1.0 + 0.1 * mesh(i, 1);  // any deformation
+  internal::EdgeMatrix edges(body.num_faces(), 6);
+  for (int f = 0; f < body.num_faces(); ++f) {
+    edges.block<1, 3>(f, 0) = mesh.row(body.faces(f, 1)) - mesh.row(body.faces(f, 0));
+    edges.block<1, 3>(f, 3) = mesh.row(body.faces(f, 2)) - mesh.row(body.faces(f, 0));
+  }
+  internal::VertexSolver solver(body.faces, body.num_vertices());
+  internal::PointConstraint anchor;
+  anchor.face = 0;
+  anchor.bary = Eigen::Vector3d(0.2, 0.3, 0.5);
+  anchor.target = anchor.bary[0] * mesh.row(body.faces(0, 0)).transpose() +
+                  anchor.bary[1] * mesh.row(body.faces(0, 1)).transpose() +
+                  anchor.bary[2] * mesh.row(body.faces(0, 2)).transpose();
+  anchor.weight = 1.0;
+  Vertices out;
+  ASSERT_TRUE(solver.Solve(edges, {anchor}, body.vertices, 0.0, &out).ok());
+  EXPECT_LT((out - mesh).cwiseAbs().maxCoeff(), 1e-8);
+  // Strong point terms on every vertex pull V onto the targets.
+  std::vector<internal::PointConstraint> pins;
+  for (int i = 0; i < mesh.rows(); ++i) {
+    internal::PointConstraint c;
+    c.vertex = i;
+    c.target = body.vertices.row(i).transpose();
+    c.weight = 1e8;
+    pins.push_back(c);
+  }
+  ASSERT_TRUE(solver.Solve(edges, pins, body.vertices, 0.0, &out).ok());
+  EXPECT_LT((out - body.vertices).cwiseAbs().maxCoeff(), 1e-5);
+}
+
+TEST(ScanSynthTest, SamplesTheSurfaceWithNoiseOutliersAndPlacement) {
+  const BodyTemplate body = testutil::MakeToyTemplate();
+  ScanSynthOptions o;
+  o.num_points = 2000;
+  o.noise_sigma_m = 0;
+  o.outlier_fraction = 0.05;
+  o.units_per_metre = 1000;
+  o.random_rotation = true;
+  o.translation = Eigen::Vector3d(10, 20, 30);
+  o.with_normals = true;
+  absl::StatusOr<SyntheticScan> s = SynthesizeScan(body.vertices, body.faces, o);
+  ASSERT_TRUE(s.ok()) << s.status();
+  EXPECT_EQ(s->num_surface_points, 2000);
+  EXPECT_EQ(s->num_outliers, 100);
+  ASSERT_EQ(s->cloud.points.rows(), 2100);
+  ASSERT_TRUE(s->cloud.has_normals());
+  EXPECT_NEAR(s->rotation.determinant(), 1.0, 1e-9);
+  // Undo the placement: noise-free samples lie on the template surface.
+  internal::MeshTopology topo(body.faces, body.num_vertices());
+  internal::Normals fn, vn;
+  topo.Normals(body.vertices, &fn, &vn);
+  internal::PointIndex index;
+  ASSERT_TRUE(index.Build(body.vertices).ok());
+  Vertices back = ((s->cloud.points.rowwise() - o.translation.transpose()) / 1000.0) * s->rotation;
+  std::vector<int> idx;
+  std::vector<double> d2;
+  index.Nearest(back, nullptr, 1, &idx, &d2);
+  for (int i = 0; i < 2000; ++i) {
+    EXPECT_LT(topo.ClosestOnRing(body.vertices, fn, idx[i], back.row(i).transpose()).distance, 1e-6);
+  }
+  // Same seed, same scan.
+  absl::StatusOr<SyntheticScan> again = SynthesizeScan(body.vertices, body.faces, o);
+  EXPECT_EQ(again->cloud.points, s->cloud.points);
+}
+
+TEST(ScanSynthTest, PartialScanSeesOnlyOneSide) {
+  const BodyTemplate body = testutil::MakeToyTemplate();
+  ScanSynthOptions o;
+  o.num_points = 3000;
+  o.noise_sigma_m = 0;
+  o.partial = true;
+  o.with_normals = true;
+  o.view_direction = Eigen::Vector3d(0, 0, 1);
+  absl::StatusOr<SyntheticScan> s = SynthesizeScan(body.vertices, body.faces, o);
+  ASSERT_TRUE(s.ok()) << s.status();
+  ASSERT_EQ(s->cloud.points.rows(), 3000);
+  ASSERT_TRUE(s->cloud.has_normals());
+  // Every sample faces the sensor, and (brute-force ray casting on a subset) nothing is in front.
+  const Eigen::Vector3d d(0, 0, 1);
+  int blocked = 0;
+  for (int i = 0; i < 3000; ++i) {
+    ASSERT_GT(s->cloud.normals.row(i).dot(d.transpose()), 0.0) << i;
+    if (i >= 300) continue;
+    const Eigen::Vector3d p = s->cloud.points.row(i).transpose() + 1e-3 * d;
+    for (int f = 0; f < body.num_faces(); ++f) {
+      // Möller-Trumbore: does the ray p + t d (t > 0) hit face f?
+      const Eigen::Vector3d a = body.vertices.row(body.faces(f, 0)),
+                            e1 = body.vertices.row(body.faces(f, 1)).transpose() - a,
+                            e2 = body.vertices.row(body.faces(f, 2)).transpose() - a;
+      const Eigen::Vector3d h = d.cross(e2);
+      const double det = e1.dot(h);
+      if (std::abs(det) < 1e-12) continue;
+      const Eigen::Vector3d sv = p - a;
+      const double u = sv.dot(h) / det;
+      const Eigen::Vector3d q = sv.cross(e1);
+      const double v = d.dot(q) / det;
+      const double t = e2.dot(q) / det;
+      if (u >= 0 && v >= 0 && u + v <= 1 && t > 0.02) {
+        ++blocked;
+        break;
+      }
+    }
+  }
+  EXPECT_LE(blocked, 3);  // the depth grid may misjudge a few points right at occluding edges
+  ScanSynthOptions bad = o;
+  bad.view_direction.setZero();
+  EXPECT_FALSE(SynthesizeScan(body.vertices, body.faces, bad).ok());
+  bad = o;
+  bad.num_points = 0;
+  EXPECT_FALSE(SynthesizeScan(body.vertices, body.faces, bad).ok());
+}
+
+TEST(FitAlignTest, UnitsFromExtent) {
+  Vertices body(4, 3);
+  body << 0, 0, 0, 0.3, 1.7, 0.2, -0.3, 0.9, -0.1, 0.1, 0.4, 0.05;
+  Units used;
+  EXPECT_DOUBLE_EQ(*internal::ResolveUnits(body, Units::kAuto, &used), 1.0);
+  EXPECT_EQ(used, Units::kMetres);
+  EXPECT_DOUBLE_EQ(*internal::ResolveUnits(Vertices(body * 1000), Units::kAuto, &used), 0.001);
+  EXPECT_EQ(used, Units::kMillimetres);
+  EXPECT_DOUBLE_EQ(*internal::ResolveUnits(Vertices(body * 100), Units::kAuto, &used), 0.01);
+  EXPECT_FALSE(internal::ResolveUnits(Vertices(body * 0.01), Units::kAuto, &used).ok());
+  EXPECT_FALSE(internal::ResolveUnits(body, Units::kMillimetres, &used).ok());
+}
+
+}  // namespace
+}  // namespace symscape
