@@ -1,6 +1,9 @@
 // `symscape-model fit`: one scan file in, the fitted meshes and a JSON report out.
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
+#include <random>
+#include <vector>
 #include <memory>
 #include <string>
 
@@ -8,9 +11,12 @@
 
 #include "commands.h"
 #include "symscape/array_file.h"
+#include "symscape/body_template.h"
+#include "symscape/dataset.h"
 #include "symscape/fit.h"
 #include "symscape/model_io.h"
 #include "symscape/scan_io.h"
+#include "symscape/scan_synth.h"
 
 namespace symscape::tools {
 namespace {
@@ -155,6 +161,121 @@ int RunFit(FitArgs args) {
   return 0;
 }
 
+
+struct BenchArgs {
+  std::string model, dataset, report;
+  std::string set = "both";  // shapes | poses | both
+  int count = 10;            // scans per set
+  int points = 30000;
+  double noise_mm = 2.0;
+  double outliers = 0.03;
+  bool partial = false;
+  int components = -1;
+  int threads = 1;
+  uint32_t seed = 1;
+};
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return -1;
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+// Benchmark over the dataset's held-out test registrations: each becomes a synthetic scan
+// (noise, outliers, random rotation, every other one in millimetres; single-view when partial),
+// is fitted, and is compared vertex to vertex with its registration (M_abs).
+int RunBench(BenchArgs args) {
+  const auto fail = [](const std::string& what, const absl::Status& status) {
+    std::fprintf(stderr, "fit-bench: error: %s: %s\n", what.c_str(),
+                 std::string(status.message()).c_str());
+    return 1;
+  };
+  absl::StatusOr<std::shared_ptr<const BodyModel>> model = LoadModel(args.model);
+  if (!model.ok()) return fail("--model", model.status());
+  absl::StatusOr<Dataset> data = LoadDataset(args.dataset);
+  if (!data.ok()) return fail("--dataset", data.status());
+  if (data->body.num_vertices() != (*model)->num_vertices()) {
+    return fail("--dataset", absl::InvalidArgumentError("dataset and model topologies differ"));
+  }
+  std::vector<std::pair<std::string, Vertices>> truths;
+  const auto take = [&](const MeshSet& set, const char* name) {
+    const int step = std::max(1, set.num_meshes / std::max(1, args.count));
+    for (int i = 0, n = 0; i < set.num_meshes && n < args.count; i += step, ++n) {
+      truths.emplace_back(std::string(name) + "#" + std::to_string(i), set.Mesh(i));
+    }
+  };
+  if (args.set == "shapes" || args.set == "both") take(data->shapes.test_raw, "shape");
+  if (args.set == "poses" || args.set == "both") take(data->poses.test, "pose");
+  if (args.components < 0) args.components = std::min(20, (*model)->num_shape_components());
+
+  std::mt19937 rng(args.seed);
+  std::uniform_real_distribution<double> uni(0, 2 * M_PI);
+  std::vector<double> m_abs, seconds, sym;
+  int oriented = 0;
+  nlohmann::json rows = nlohmann::json::array();
+  for (size_t i = 0; i < truths.size(); ++i) {
+    ScanSynthOptions so;
+    so.num_points = args.points;
+    so.noise_sigma_m = args.noise_mm / 1000.0;
+    so.outlier_fraction = args.outliers;
+    so.random_rotation = true;
+    so.units_per_metre = i % 2 == 1 ? 1000.0 : 1.0;
+    so.seed = args.seed + static_cast<uint32_t>(i);
+    so.partial = args.partial;
+    const double yaw = uni(rng);
+    so.view_direction = Eigen::Vector3d(std::sin(yaw), 0.0, std::cos(yaw));
+    absl::StatusOr<SyntheticScan> scan = SynthesizeScan(truths[i].second, (*model)->body().faces, so);
+    if (!scan.ok()) return fail(truths[i].first, scan.status());
+    FitOptions o;
+    o.shape_components = args.components;
+    o.partial = args.partial;
+    o.num_threads = args.threads;
+    o.max_points = std::max(o.max_points, scan->cloud.size());
+    absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
+    if (!r.ok()) return fail(truths[i].first, r.status());
+    const Vertices truth_scan =
+        ((truths[i].second * scan->rotation.transpose()) * so.units_per_metre).rowwise() +
+        scan->translation.transpose();
+    const double err_mm =
+        1000.0 * (r->mesh - truth_scan).rowwise().norm().mean() / so.units_per_metre;
+    // Right orientation: the alignment undoes the synthetic rotation up to a small residual.
+    const Eigen::Matrix3d undo = r->summary.rotation * scan->rotation;
+    const bool ok = undo(1, 1) > 0.9 && undo(2, 2) > 0.7;
+    oriented += ok;
+    const double sym_mm = 1000.0 * SymmetryError(r->neutral, (*model)->body().vertex_mirror);
+    m_abs.push_back(err_mm);
+    seconds.push_back(r->summary.seconds);
+    sym.push_back(sym_mm);
+    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm  %s  %6.3f s  %s\n",
+                truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
+                err_mm, r->summary.scan_to_model.median_mm, ok ? "oriented" : "MISORIENTED",
+                r->summary.seconds, r->summary.message.c_str());
+    std::fflush(stdout);
+    rows.push_back({{"scan", truths[i].first},
+                    {"points", scan->cloud.size()},
+                    {"m_abs_mm", err_mm},
+                    {"seconds", r->summary.seconds},
+                    {"oriented", ok},
+                    {"termination", TerminationName(r->summary.termination)},
+                    {"neutral_symmetry_mm", sym_mm}});
+  }
+  std::printf("scans %zu  median M_abs %.2f mm  median time %.3f s  oriented %d/%zu  "
+              "median neutral symmetry error %.4f mm\n",
+              truths.size(), Median(m_abs), Median(seconds), oriented, truths.size(), Median(sym));
+  if (!args.report.empty()) {
+    const nlohmann::json report = {{"scans", rows},
+                                   {"median_m_abs_mm", Median(m_abs)},
+                                   {"median_seconds", Median(seconds)},
+                                   {"oriented", oriented},
+                                   {"partial", args.partial},
+                                   {"points", args.points}};
+    if (absl::Status s = WriteFileAtomically(args.report, report.dump(2) + "\n"); !s.ok()) {
+      return fail("--report", s);
+    }
+  }
+  return 0;
+}
+
 }  // namespace
 
 void AddFitCommand(CLI::App& app, int* exit_code) {
@@ -180,6 +301,23 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--threads", args->threads, "threads for correspondences and Ceres")
       ->capture_default_str();
   cmd->callback([args, exit_code] { *exit_code = RunFit(*args); });
+
+  auto* bench = app.add_subcommand(
+      "fit-bench", "Fit synthetic scans of a dataset's held-out registrations and report M_abs");
+  auto b = std::make_shared<BenchArgs>();
+  bench->add_option("--model", b->model, "model file (.ssm)")->required();
+  bench->add_option("--dataset", b->dataset, "dataset folder (symscape-model prepare)")->required();
+  bench->add_option("--set", b->set, "shapes | poses | both")->capture_default_str();
+  bench->add_option("--count", b->count, "scans per set")->capture_default_str();
+  bench->add_option("--points", b->points, "surface points per scan")->capture_default_str();
+  bench->add_option("--noise-mm", b->noise_mm, "Gaussian noise sigma")->capture_default_str();
+  bench->add_option("--outliers", b->outliers, "outlier fraction")->capture_default_str();
+  bench->add_flag("--partial", b->partial, "single-view scans");
+  bench->add_option("--components", b->components, "shape components (default min(20, K))");
+  bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
+  bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
+  bench->add_option("--report", b->report, "JSON report");
+  bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 }
 
 }  // namespace symscape::tools
