@@ -11,6 +11,7 @@
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
+#include <grpcpp/generic/generic_stub.h>
 
 #include "client/body_model_client.h"
 #include "client/channel.h"
@@ -715,6 +716,54 @@ TEST(HealthTest, ServingOnceStartedAndNotServingWhenShuttingDown) {
   watch_context.TryCancel();
   watch->Finish();
   stopper.join();
+}
+
+// Waits for the next event of `cq` and checks it is `tag`, completed successfully.
+bool Await(grpc::CompletionQueue* cq, void* tag) {
+  void* got = nullptr;
+  bool ok = false;
+  return cq->Next(&got, &ok) && got == tag && ok;
+}
+
+TEST(ReflectionTest, ListsTheServiceForGrpcurlStyleTools) {
+  Harness h = StartServer(TestOptions("127.0.0.1:0"));
+  ASSERT_NE(h.server, nullptr);
+  // grpc.reflection.v1alpha.ServerReflectionInfo with a raw ServerReflectionRequest
+  // {list_services: ""} (field 7, length-delimited): no generated reflection stubs needed.
+  grpc::GenericStub stub(h.channel);
+  grpc::CompletionQueue cq;
+  grpc::ClientContext context;
+  SetDeadline(&context, std::chrono::seconds(10));
+  auto call = stub.PrepareCall(
+      &context, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", &cq);
+  int tags[5];
+  call->StartCall(&tags[0]);
+  ASSERT_TRUE(Await(&cq, &tags[0]));
+  const char request_bytes[] = {0x3a, 0x00};
+  grpc::Slice slice(request_bytes, sizeof(request_bytes));
+  grpc::ByteBuffer request(&slice, 1);
+  call->Write(request, &tags[1]);
+  ASSERT_TRUE(Await(&cq, &tags[1]));
+  grpc::ByteBuffer response;
+  call->Read(&response, &tags[2]);
+  ASSERT_TRUE(Await(&cq, &tags[2]));
+  call->WritesDone(&tags[3]);
+  ASSERT_TRUE(Await(&cq, &tags[3]));
+  grpc::Status status;
+  call->Finish(&status, &tags[4]);
+  ASSERT_TRUE(Await(&cq, &tags[4]));
+  EXPECT_TRUE(status.ok()) << status.error_message();
+  std::vector<grpc::Slice> slices;
+  ASSERT_TRUE(response.Dump(&slices).ok());
+  std::string bytes;
+  for (const grpc::Slice& s : slices) bytes.append(reinterpret_cast<const char*>(s.begin()), s.size());
+  EXPECT_THAT(bytes, HasSubstr(kServiceName));
+  EXPECT_THAT(bytes, HasSubstr("grpc.health.v1.Health"));
+  cq.Shutdown();
+  void* tag;
+  bool ok;
+  while (cq.Next(&tag, &ok)) {
+  }
 }
 
 TEST(ShutdownTest, InFlightFitFinishesAndNewCallsAreRefused) {
