@@ -538,6 +538,30 @@ TEST(SchedulingTest, CancellationMidFitFreesTheWorker) {
   EXPECT_TRUE(h.stub->Fit(&context, request, &response).ok());
 }
 
+TEST(SchedulingTest, RealFitStopsSoonAfterCancellation) {
+  ServerOptions options = TestOptions();
+  options.workers = 1;
+  Harness h = StartServer(options);  // the real symscape::Fit
+  ASSERT_NE(h.server, nullptr);
+  v1::FitRequest request = ToyFitRequest(20000, 8);
+  request.mutable_options()->set_max_iterations(1000);
+  request.mutable_options()->set_time_limit_s(600);
+  AsyncFit call;
+  StartAsyncFit(h.stub.get(), request, &call);
+  ASSERT_TRUE(WaitFor([&] { return h.server->service().busy_workers() == 1; }));
+  std::this_thread::sleep_for(std::chrono::milliseconds(150));  // well inside the solve
+  const auto t0 = std::chrono::steady_clock::now();
+  call.context.TryCancel();
+  EXPECT_EQ(call.done.get_future().get().error_code(), grpc::StatusCode::CANCELLED);
+  ASSERT_TRUE(WaitFor([&] { return h.server->service().busy_workers() == 0; },
+                      std::chrono::seconds(10)));
+  const double stop_ms = std::chrono::duration<double, std::milli>(
+                             std::chrono::steady_clock::now() - t0).count();
+  std::printf("[ measure  ] real fit (20000 points) freed its worker %.0f ms after cancel\n",
+              stop_ms);
+  EXPECT_LT(stop_ms, 3000.0);  // one solver iteration on the toy, with slack for a loaded machine
+}
+
 TEST(SchedulingTest, FitStreamCancellationFreesTheWorker) {
   ControlledFit fit;
   ServerOptions options = TestOptions();
