@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # Helpers sourced by the deploy/ scripts: paths, logging, the cache, the build.
 # Not meant to be executed on its own.
 
@@ -15,7 +16,13 @@ SYMSCAPE_MAKEHUMAN_VERSION="0.0.2"
 SYMSCAPE_MAKEHUMAN="$SYMSCAPE_CACHE/npm/node_modules/$SYMSCAPE_MAKEHUMAN_PACKAGE"
 export SYMSCAPE_MAKEHUMAN
 
-SYMSCAPE_BUILD_DIR="build"  # relative to SYMSCAPE_ROOT
+# The build tree, relative to SYMSCAPE_ROOT (or absolute); the executables land in its bin/.
+SYMSCAPE_BUILD_DIR="${SYMSCAPE_BUILD_DIR:-build}"
+case "$SYMSCAPE_BUILD_DIR" in
+  /*) SYMSCAPE_BUILD_PATH="$SYMSCAPE_BUILD_DIR" ;;
+  *) SYMSCAPE_BUILD_PATH="$SYMSCAPE_ROOT/$SYMSCAPE_BUILD_DIR" ;;
+esac
+SYMSCAPE_BIN="$SYMSCAPE_BUILD_PATH/bin"
 
 log() { printf '[symscape] %s\n' "$*" >&2; }
 die() {
@@ -34,16 +41,17 @@ as_root() {
   fi
 }
 
-# configure_and_build [target...]: Release build into build/ (all targets when none are given).
+# configure_and_build [target...]: Release build into $SYMSCAPE_BUILD_DIR (all targets when none
+# are given).
 configure_and_build() {
   local target_args=()
   local t
   for t in "$@"; do target_args+=(--target "$t"); done
   (
-    cd "$SYMSCAPE_ROOT"
+    cd "$SYMSCAPE_ROOT" || exit 1
     log "configuring $SYMSCAPE_BUILD_DIR/ (Release)"
-    cmake -S . -B "$SYMSCAPE_BUILD_DIR" -DCMAKE_BUILD_TYPE=Release
+    cmake -S . -B "$SYMSCAPE_BUILD_PATH" -DCMAKE_BUILD_TYPE=Release
     log "building ${*:-all targets} with $(nproc) jobs"
-    cmake --build "$SYMSCAPE_BUILD_DIR" -j"$(nproc)" "${target_args[@]}"
+    cmake --build "$SYMSCAPE_BUILD_PATH" -j"$(nproc)" "${target_args[@]}"
   )
 }

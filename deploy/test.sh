@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Sets the machine up, builds everything (Release, build/) and runs the whole test suite.
+# Sets the machine up, builds everything (Release, build/ or $SYMSCAPE_BUILD_DIR) and runs the
+# whole test suite.
 # Exit code: ctest's. A clang-format check over our sources reports but does not fail the run.
 set -euo pipefail
 
@@ -43,7 +44,7 @@ main() {
   configure_and_build
   check_format
   local rc=0
-  ctest --test-dir "$SYMSCAPE_ROOT/build" --output-on-failure -j2 || rc=$?
+  ctest --test-dir "$SYMSCAPE_BUILD_PATH" --output-on-failure -j2 || rc=$?
   exit "$rc"
 }
 

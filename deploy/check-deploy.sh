@@ -1,0 +1,280 @@
+#!/usr/bin/env bash
+# Checks what can be checked of the container and the manifests on a machine without Docker or
+# a Kubernetes cluster:
+#   1. the Dockerfile's runtime package list is exactly the Debian packages that own the shared
+#      libraries symscape-server and symscape-client link directly (their NEEDED entries,
+#      resolved with ldd, owners from dpkg);
+#   2. the Dockerfile's build packages are all in deploy/setup.sh's list;
+#   3. deploy/k8s/*.yaml parse, and agree with each other and with the server: probes and
+#      Services on the container's gRPC port, selectors matching the pod labels, the grace
+#      period above preStop + the server's --grace-s, an HTTP/2 upstream with gRPC health
+#      checks in envoy.yaml, every file listed in kustomization.yaml (needs python3 with PyYAML;
+#      reported as not checked without it), and kubectl kustomize builds them (when kubectl is
+#      installed; no cluster needed).
+# Exit 0 when everything checked holds, 1 otherwise. SYMSCAPE_BIN_DIR: the built executables.
+set -euo pipefail
+
+# shellcheck source=deploy/common.sh
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
+
+BIN_DIR="${SYMSCAPE_BIN_DIR:-$SYMSCAPE_BIN}"
+DOCKERFILE="$SYMSCAPE_ROOT/deploy/Dockerfile"
+K8S="$SYMSCAPE_ROOT/deploy/k8s"
+failures=0
+problem() {
+  log "FAIL: $*"
+  failures=$((failures + 1))
+}
+
+# Package names between "# NAME:begin" and "# NAME:end" in the Dockerfile, one per line, sorted.
+dockerfile_packages() {
+  sed -n "/^# $1:begin/,/^# $1:end/p" "$DOCKERFILE" |
+    sed -e 's/#.*//' -e 's/\\$//' |
+    tr ' ' '\n' |
+    { grep -E '^[a-z0-9][a-z0-9.+-]+$' || true; } |
+    { grep -vxE 'apt-get|update|install|rm' || true; } |
+    sort -u
+}
+
+# The Debian package owning library file $1 (dpkg records /lib or /usr/lib; Debian 12 merges them).
+owner_of() {
+  local path="$1" alt real
+  case "$path" in
+    /usr/lib/*) alt="${path#/usr}" ;;
+    /lib/*) alt="/usr$path" ;;
+    *) alt="$path" ;;
+  esac
+  real="$(readlink -f "$path")"
+  local p
+  for p in "$path" "$alt" "$real" "/usr${real#/usr}" "${real#/usr}"; do
+    if dpkg-query -S "$p" >/dev/null 2>&1; then
+      dpkg-query -S "$p" 2>/dev/null | head -n 1 | cut -d: -f1
+      return 0
+    fi
+  done
+  return 1
+}
+
+# ---- 1. runtime packages from ldd ------------------------------------------------------------
+check_runtime_packages() {
+  local exe needed resolved lib path owner want=()
+  for exe in symscape-server symscape-client; do
+    [ -x "$BIN_DIR/$exe" ] || {
+      problem "$BIN_DIR/$exe is not built"
+      return
+    }
+    if ldd "$BIN_DIR/$exe" | grep 'not found' >/dev/null; then
+      problem "$exe: ldd reports missing libraries: $(ldd "$BIN_DIR/$exe" | grep 'not found' | tr -s ' \t' ' ')"
+    fi
+    needed="$(objdump -p "$BIN_DIR/$exe" | awk '$1 == "NEEDED" { print $2 }')"
+    resolved="$(ldd "$BIN_DIR/$exe")"
+    for lib in $needed; do
+      # "libx.so.1 => /path (0x...)", or "/lib64/ld-linux-x86-64.so.2 (0x...)" for the loader
+      path="$(awk -v l="$lib" '
+        found { next }
+        $1 == l && $2 == "=>" { print $3; found = 1; next }
+        substr($1, length($1) - length(l)) == "/" l { print $1; found = 1 }' <<<"$resolved")"
+      if [ -z "$path" ] || [ ! -e "$path" ]; then
+        problem "$exe: ldd does not resolve $lib"
+        continue
+      fi
+      if ! owner="$(owner_of "$path")"; then
+        problem "$exe: no Debian package owns $path ($lib)"
+        continue
+      fi
+      want+=("$owner")
+    done
+  done
+  local expected actual
+  expected="$(printf '%s\n' "${want[@]}" | sort -u)"
+  actual="$(dockerfile_packages runtime-packages)"
+  if [ "$expected" != "$actual" ]; then
+    problem "deploy/Dockerfile runtime packages differ from what the binaries link" \
+      "(< ldd/dpkg, > Dockerfile):"
+    diff <(printf '%s\n' "$expected") <(printf '%s\n' "$actual") | grep '^[<>]' >&2 || true
+  else
+    log "runtime packages: $(printf '%s\n' "$expected" | wc -l) packages match ldd"
+  fi
+}
+
+# ---- 2. build packages within setup.sh's -----------------------------------------------------
+check_builder_packages() {
+  # shellcheck source=deploy/setup.sh
+  source "$SYMSCAPE_ROOT/deploy/setup.sh"
+  local p outside=0
+  for p in $(dockerfile_packages builder-packages); do
+    if ! printf '%s\n' "${SYMSCAPE_APT_PACKAGES[@]}" | grep -qxF "$p"; then
+      problem "deploy/Dockerfile build package $p is not in deploy/setup.sh"
+      outside=1
+    fi
+  done
+  [ "$outside" -eq 0 ] && log "build packages: all in deploy/setup.sh"
+  return 0
+}
+
+# ---- 3. manifests ----------------------------------------------------------------------------
+check_manifests() {
+  if ! python3 -c 'import yaml' >/dev/null 2>&1; then
+    log "manifests NOT checked: python3 with PyYAML is not installed"
+    return 0
+  fi
+  local out rc=0
+  out="$(python3 - "$K8S" <<'PY'
+import glob, os, re, sys
+import yaml
+
+k8s = sys.argv[1]
+errors = []
+docs = {}
+for path in sorted(glob.glob(os.path.join(k8s, "*.yaml"))):
+    name = os.path.basename(path)
+    try:
+        with open(path) as f:
+            docs[name] = [d for d in yaml.safe_load_all(f) if d is not None]
+    except yaml.YAMLError as e:
+        errors.append(f"{name}: does not parse: {e}")
+if errors:
+    print("\n".join(errors))
+    sys.exit(1)
+
+objects = {}
+for name, items in docs.items():
+    if name in ("envoy.yaml", "kustomization.yaml"):
+        continue
+    for o in items:
+        for key in ("apiVersion", "kind", "metadata"):
+            if key not in o:
+                errors.append(f"{name}: an object has no {key}")
+        objects[(o.get("kind"), o.get("metadata", {}).get("name"))] = (name, o)
+
+kust = docs.get("kustomization.yaml", [{}])[0]
+listed = set(kust.get("resources", [])) | {f for g in kust.get("configMapGenerator", [])
+                                           for f in g.get("files", [])}
+for name in docs:
+    if name != "kustomization.yaml" and name not in listed:
+        errors.append(f"kustomization.yaml does not list {name}")
+for name in listed:
+    if name not in docs:
+        errors.append(f"kustomization.yaml lists {name}, which does not exist")
+
+def get(kind, name):
+    if (kind, name) not in objects:
+        errors.append(f"no {kind} {name}")
+        return None
+    return objects[(kind, name)][1]
+
+dep = get("Deployment", "symscape")
+svc = get("Service", "symscape-headless")
+hpa = get("HorizontalPodAutoscaler", "symscape")
+pdb = get("PodDisruptionBudget", "symscape")
+if dep:
+    spec = dep["spec"]
+    labels = spec["template"]["metadata"]["labels"]
+    if spec["selector"]["matchLabels"].items() - labels.items():
+        errors.append("Deployment selector does not match its pod labels")
+    c = spec["template"]["spec"]["containers"][0]
+    args = c.get("args", [])
+    ports = {p["name"]: p["containerPort"] for p in c.get("ports", [])}
+    grpc_port = ports.get("grpc")
+    listen = args[args.index("--listen") + 1] if "--listen" in args else "0.0.0.0:50051"
+    if grpc_port is None or not listen.endswith(f":{grpc_port}"):
+        errors.append(f"container port grpc={grpc_port} is not the --listen port ({listen})")
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+        p = c.get(probe)
+        if not p or "grpc" not in p:
+            errors.append(f"{probe}: not a native grpc probe")
+        elif p["grpc"].get("port") != grpc_port:
+            errors.append(f"{probe}: port {p['grpc'].get('port')} is not the gRPC port {grpc_port}")
+        elif p["grpc"].get("service", "") not in ("", "symscape.v1.BodyModelService"):
+            errors.append(f"{probe}: unknown health service {p['grpc']['service']}")
+    grace = float(args[args.index("--grace-s") + 1]) if "--grace-s" in args else 10.0
+    pre_stop = 0.0
+    cmd = c.get("lifecycle", {}).get("preStop", {}).get("exec", {}).get("command", [])
+    if cmd[:1] == ["sleep"]:
+        pre_stop = float(cmd[1])
+    tgps = spec["template"]["spec"].get("terminationGracePeriodSeconds", 30)
+    if not tgps > pre_stop + grace:
+        errors.append(f"terminationGracePeriodSeconds {tgps} <= preStop {pre_stop} + --grace-s {grace}")
+    res = c.get("resources", {})
+    if "memory" not in res.get("requests", {}) or "memory" not in res.get("limits", {}):
+        errors.append("the server container has no memory request and limit")
+    if "--workers" not in args:
+        errors.append("no --workers: the server would size its pool from the node's CPUs")
+    sc = spec["template"]["spec"].get("securityContext", {})
+    if not sc.get("runAsNonRoot"):
+        errors.append("the pod does not require a non-root user")
+if svc and dep:
+    if svc["spec"].get("clusterIP") != "None":
+        errors.append("symscape-headless is not headless (clusterIP: None)")
+    if svc["spec"]["selector"].items() - labels.items():
+        errors.append("symscape-headless selects other pods than the Deployment's")
+    for p in svc["spec"]["ports"]:
+        if p.get("targetPort") not in ("grpc", grpc_port):
+            errors.append(f"symscape-headless targets port {p.get('targetPort')}")
+if hpa and hpa["spec"]["scaleTargetRef"]["name"] != "symscape":
+    errors.append("the HPA does not scale the symscape Deployment")
+if pdb and dep and pdb["spec"]["selector"]["matchLabels"].items() - labels.items():
+    errors.append("the PodDisruptionBudget selects other pods than the Deployment's")
+if hpa and pdb and "minAvailable" in pdb["spec"] and pdb["spec"]["minAvailable"] >= hpa["spec"]["minReplicas"]:
+    errors.append("PodDisruptionBudget minAvailable blocks every voluntary disruption at minReplicas")
+
+envoy = docs.get("envoy.yaml", [None])[0]
+if envoy is None:
+    errors.append("no envoy.yaml")
+else:
+    clusters = envoy["static_resources"]["clusters"]
+    for cl in clusters:
+        opts = cl.get("typed_extension_protocol_options", {}).get(
+            "envoy.extensions.upstreams.http.v3.HttpProtocolOptions", {})
+        if "http2_protocol_options" not in opts.get("explicit_http_config", {}):
+            errors.append(f"envoy cluster {cl['name']}: upstream is not HTTP/2")
+        if not any("grpc_health_check" in h for h in cl.get("health_checks", [])):
+            errors.append(f"envoy cluster {cl['name']}: no gRPC health check")
+        for ep in cl["load_assignment"]["endpoints"]:
+            for lb in ep["lb_endpoints"]:
+                sa = lb["endpoint"]["address"]["socket_address"]
+                if svc and sa["address"] == svc["metadata"]["name"] and \
+                        sa["port_value"] != svc["spec"]["ports"][0]["port"]:
+                    errors.append("envoy upstream port is not the headless Service's port")
+    names = {cl["name"] for cl in clusters}
+    for l in envoy["static_resources"]["listeners"]:
+        for fc in l["filter_chains"]:
+            for f in fc["filters"]:
+                for vh in f["typed_config"]["route_config"]["virtual_hosts"]:
+                    for r in vh["routes"]:
+                        if r["route"]["cluster"] not in names:
+                            errors.append(f"envoy route to unknown cluster {r['route']['cluster']}")
+print("\n".join(errors) if errors else f"{len(docs)} files, {len(objects)} objects consistent")
+sys.exit(1 if errors else 0)
+PY
+  )" || rc=$?
+  if [ "$rc" -ne 0 ]; then
+    while IFS= read -r line; do problem "deploy/k8s: $line"; done <<<"$out"
+  else
+    log "manifests: $out"
+  fi
+}
+
+# kubectl (when installed) builds the kustomization offline: the files exist and are resources.
+check_kustomize() {
+  if ! command -v kubectl >/dev/null 2>&1; then
+    log "kustomization NOT built: kubectl is not installed"
+    return 0
+  fi
+  local out
+  if out="$(kubectl kustomize "$K8S" 2>&1)"; then
+    log "kustomization: kubectl kustomize builds $(grep -c '^kind:' <<<"$out") objects"
+  else
+    problem "kubectl kustomize deploy/k8s failed: $out"
+  fi
+}
+
+check_runtime_packages
+check_builder_packages
+check_manifests
+check_kustomize
+if [ "$failures" -gt 0 ]; then
+  log "$failures problem(s)"
+  exit 1
+fi
+log "deploy checks passed"
