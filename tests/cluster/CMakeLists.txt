@@ -1,0 +1,19 @@
+# The local cluster (deploy/local-cluster.sh) on the real binaries: replicas, round_robin spread,
+# a drained and a killed replica under load, clean stop. A shell test; needs the MakeHuman
+# package (skipped without it) and builds its own tiny model.
+add_test(NAME cluster.local_cluster
+         COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cluster_test.sh)
+set_tests_properties(cluster.local_cluster PROPERTIES
+  TIMEOUT 600
+  SKIP_RETURN_CODE 77
+  RUN_SERIAL TRUE
+  LABELS "cluster;deploy"
+  ENVIRONMENT "SYMSCAPE_BIN_DIR=${CMAKE_RUNTIME_OUTPUT_DIRECTORY}")
+
+# What can be checked of the container and the manifests without Docker or a cluster: the
+# Dockerfile's runtime packages against ldd of the built binaries, the manifests' consistency.
+add_test(NAME deploy.check COMMAND bash ${PROJECT_SOURCE_DIR}/deploy/check-deploy.sh)
+set_tests_properties(deploy.check PROPERTIES
+  TIMEOUT 120
+  LABELS "deploy"
+  ENVIRONMENT "SYMSCAPE_BIN_DIR=${CMAKE_RUNTIME_OUTPUT_DIRECTORY}")
