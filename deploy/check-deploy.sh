@@ -36,38 +36,27 @@ dockerfile_packages() {
     sort -u
 }
 
-# The Debian package owning library file $1 (dpkg records /lib or /usr/lib; Debian 12 merges them).
-owner_of() {
-  local path="$1" alt real
-  case "$path" in
-    /usr/lib/*) alt="${path#/usr}" ;;
-    /lib/*) alt="/usr$path" ;;
-    *) alt="$path" ;;
-  esac
+# The paths under which dpkg may have recorded library file $1 (Debian 12 merges /lib into
+# /usr/lib, and packages record either; the file may be a symlink), one per line.
+candidate_paths() {
+  local path="$1" real
   real="$(readlink -f "$path")"
-  local p
-  for p in "$path" "$alt" "$real" "/usr${real#/usr}" "${real#/usr}"; do
-    if dpkg-query -S "$p" >/dev/null 2>&1; then
-      dpkg-query -S "$p" 2>/dev/null | head -n 1 | cut -d: -f1
-      return 0
-    fi
-  done
-  return 1
+  printf '%s\n' "$path" "/usr${path#/usr}" "${path#/usr}" "$real" "/usr${real#/usr}" "${real#/usr}"
 }
 
 # ---- 1. runtime packages from ldd ------------------------------------------------------------
 check_runtime_packages() {
-  local exe needed resolved lib path owner want=()
+  local exe needed resolved lib path libs=() paths=()
   for exe in symscape-server symscape-client; do
     [ -x "$BIN_DIR/$exe" ] || {
       problem "$BIN_DIR/$exe is not built"
       return
     }
-    if ldd "$BIN_DIR/$exe" | grep 'not found' >/dev/null; then
-      problem "$exe: ldd reports missing libraries: $(ldd "$BIN_DIR/$exe" | grep 'not found' | tr -s ' \t' ' ')"
+    resolved="$(ldd "$BIN_DIR/$exe")"
+    if grep 'not found' >/dev/null <<<"$resolved"; then
+      problem "$exe: ldd reports missing libraries: $(grep 'not found' <<<"$resolved" | tr -s ' \t' ' ')"
     fi
     needed="$(objdump -p "$BIN_DIR/$exe" | awk '$1 == "NEEDED" { print $2 }')"
-    resolved="$(ldd "$BIN_DIR/$exe")"
     for lib in $needed; do
       # "libx.so.1 => /path (0x...)", or "/lib64/ld-linux-x86-64.so.2 (0x...)" for the loader
       path="$(awk -v l="$lib" '
@@ -78,13 +67,28 @@ check_runtime_packages() {
         problem "$exe: ldd does not resolve $lib"
         continue
       fi
-      if ! owner="$(owner_of "$path")"; then
-        problem "$exe: no Debian package owns $path ($lib)"
-        continue
-      fi
-      want+=("$owner")
+      local cands
+      cands="$(candidate_paths "$path" | tr '\n' ' ')"
+      libs+=("$exe $lib $cands")
+      # shellcheck disable=SC2206  # the candidates are paths without spaces
+      paths+=($cands)
     done
   done
+  # One dpkg query for every candidate path ("pkg[:arch][, pkg2...]: /path" for those it knows),
+  # then each library's owner: the package of its first candidate path dpkg knows.
+  local owners table want=() exe_name lib_name first owner
+  owners="$(dpkg-query -S "${paths[@]}" 2>/dev/null || true)"
+  table="$(awk '
+    NR == FNR { pkg = $1; sub(/[:,].*/, "", pkg); if (!($NF in own)) own[$NF] = pkg; next }
+    { o = "-"; for (i = 3; i <= NF; i++) if ($i in own) { o = own[$i]; break }
+      print $1, $2, $3, o }' <(printf '%s\n' "$owners") <(printf '%s\n' "${libs[@]}"))"
+  while read -r exe_name lib_name first owner; do
+    if [ "$owner" = "-" ]; then
+      problem "$exe_name: no Debian package owns $first ($lib_name)"
+      continue
+    fi
+    want+=("$owner")
+  done <<<"$table"
   local expected actual
   expected="$(printf '%s\n' "${want[@]}" | sort -u)"
   actual="$(dockerfile_packages runtime-packages)"
