@@ -73,13 +73,13 @@ constexpr int kFineModelPoints = 6000;
 constexpr int kStatsScanPoints = 20000;
 constexpr int kStatsModelPoints = 20000;
 constexpr int kFewComponents = 5;          // coarse iterations before all components are used
-constexpr int kFewComponentIterations = 3;
+constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
 constexpr int kTrialIterations = 10;       // at most, articulated fit per close orientation
 constexpr double kTrialPruneRatio = 1.25;   // a trial this much worse than the best is dropped
 constexpr size_t kMaxOrientationTrials = 3;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
-constexpr int kRigidIterations = 2;        // first coarse iterations move the body rigidly
+constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
 constexpr int kMaxFineIterations = 12;
 

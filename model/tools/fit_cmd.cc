@@ -29,6 +29,7 @@ struct FitArgs {
   int max_iterations = FitOptions().max_iterations;
   double time_limit_s = FitOptions().time_limit_s;
   int threads = 1;
+  double shape_prior = FitOptions().shape_prior_weight;
 };
 
 nlohmann::json StatsJson(const DistanceStats& s) {
@@ -117,6 +118,7 @@ int RunFit(FitArgs args) {
   options.max_iterations = args.max_iterations;
   options.time_limit_s = args.time_limit_s;
   options.num_threads = args.threads;
+  options.shape_prior_weight = args.shape_prior;
   options.return_registration = !args.out_registration.empty();
   options.max_points = std::max(options.max_points, scan->size());
 
@@ -173,6 +175,7 @@ struct BenchArgs {
   int components = -1;
   int threads = 1;
   uint32_t seed = 1;
+  double shape_prior = FitOptions().shape_prior_weight;
 };
 
 double Median(std::vector<double> v) {
@@ -230,6 +233,7 @@ int RunBench(BenchArgs args) {
     o.shape_components = args.components;
     o.partial = args.partial;
     o.num_threads = args.threads;
+    o.shape_prior_weight = args.shape_prior;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
     if (!r.ok()) return fail(truths[i].first, r.status());
@@ -250,6 +254,9 @@ int RunBench(BenchArgs args) {
                 truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
                 err_mm, r->summary.scan_to_model.median_mm, ok ? "oriented" : "MISORIENTED",
                 r->summary.seconds, r->summary.message.c_str());
+    for (const StageTiming& st : r->summary.stages) {
+      std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
+    }
     std::fflush(stdout);
     rows.push_back({{"scan", truths[i].first},
                     {"points", scan->cloud.size()},
@@ -300,6 +307,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   cmd->add_option("--threads", args->threads, "threads for correspondences and Ceres")
       ->capture_default_str();
+  cmd->add_option("--shape-prior", args->shape_prior, "weight of the Gaussian shape prior, >= 0")
+      ->capture_default_str();
   cmd->callback([args, exit_code] { *exit_code = RunFit(*args); });
 
   auto* bench = app.add_subcommand(
@@ -316,6 +325,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--components", b->components, "shape components (default min(20, K))");
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
+  bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 }
