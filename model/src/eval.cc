@@ -120,10 +120,35 @@ Pose FitPoseToRegistration(const BodyModel& model, const ShapeParams& shape, con
                            Pose pose, int iterations, double* cost_out) {
   const int np = model.num_parts();
   const int nr = 3 * np;
+  // SCAPE variants: S_f(β) once, then per evaluation only R_f Q_f (the pose part) and the stitch.
+  using FaceMat = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+  using RowMat3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+  const BodyTemplate& body = model.body();
+  const int nf = model.num_faces();
+  absl::StatusOr<FaceMat> S = model.variant() == Variant::kVertex
+                                  ? absl::StatusOr<FaceMat>(absl::FailedPreconditionError("vertex"))
+                                  : model.FaceShapes(shape);
+  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> tmpl(nf, 6), edges(nf, 6);
+  for (int f = 0; f < nf; ++f)
+    for (int e = 0; e < 2; ++e)
+      tmpl.block<1, 3>(f, 3 * e) = body.vertices.row(body.faces(f, 1 + e)) - body.vertices.row(body.faces(f, 0));
   auto residual = [&](const Pose& p) -> Eigen::VectorXd {
-    auto v = model.Synthesize(shape, p);
-    if (!v.ok()) return Eigen::VectorXd();
-    return Flat(*v) - Flat(target);
+    if (!S.ok()) {
+      auto v = model.Synthesize(shape, p);
+      if (!v.ok()) return Eigen::VectorXd();
+      return Flat(*v) - Flat(target);
+    }
+    FaceMat Q, R;
+    model.FacePoseDeformations(p, &Q, &R);
+    if (Q.rows() != nf) return Eigen::VectorXd();
+    for (int f = 0; f < nf; ++f) {
+      const RowMat3 D = Eigen::Map<const RowMat3>(R.row(f).data()) *
+                        Eigen::Map<const RowMat3>(S->row(f).data()) *
+                        Eigen::Map<const RowMat3>(Q.row(f).data());
+      for (int e = 0; e < 2; ++e)
+        edges.block<1, 3>(f, 3 * e) = (D * tmpl.block<1, 3>(f, 3 * e).transpose()).transpose();
+    }
+    return Flat(model.Stitch(edges, model.RootCentroid(p))) - Flat(target);
   };
   Eigen::VectorXd r = residual(pose);
   if (r.size() == 0) return pose;
@@ -176,6 +201,7 @@ Pose FitPoseToRegistration(const BodyModel& model, const ShapeParams& shape, con
 // Shape and pose of one registration: alternate pose LM and the linear shape fit.
 void FitShapeAndPose(const BodyModel& model, const Vertices& target, int k, int iterations,
                      ShapeParams* shape, Pose* pose) {
+
   *shape = ShapeParams{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
   *pose = EstimatePose(model.body(), target);
   for (int round = 0; round < 3; ++round) {

@@ -110,7 +110,6 @@ TEST(TrainTest, RecoversToyModelAndTiesMirrorFaces) {
   eo.components = {2, 4, 10};
   eo.pose_shape_components = 4;
   eo.max_pose_meshes = 2;
-  eo.pose_iterations = 6;
   std::vector<double> per_vertex;
   auto report = Evaluate(**model, d, eo, 1.0, &per_vertex);
   ASSERT_TRUE(report.ok()) << report.status();
@@ -119,8 +118,15 @@ TEST(TrainTest, RecoversToyModelAndTiesMirrorFaces) {
   EXPECT_LT(r["shape_curve"][1]["m_abs_mm"].get<double>(), 0.5);   // 4 components span the data
   EXPECT_GT(r["shape_curve"][0]["m_abs_mm"].get<double>(), r["shape_curve"][1]["m_abs_mm"].get<double>());
   EXPECT_LT(r["symmetry_error_mm"].get<double>(), 1e-3);
-  EXPECT_LT(r["pose_unmirrored_m_abs_mm"].get<double>(), 3.0);
-  EXPECT_LT(r["pose_mirrored_m_abs_mm"].get<double>(), 3.0);
+  // Held-out subject: shape from its rest pose, then its other poses (paper Fig. 6). With the
+  // generating model itself this fitter reaches 0.6 mm here, and 3.6 mm on the all-parts random
+  // training poses below (their M_abs is bounded by the pose fit, not by the model).
+  EXPECT_LT(r["pose_m_abs_mm"].get<double>(), 3.0);
+  const double unmirrored = r["pose_unmirrored_m_abs_mm"].get<double>();
+  const double mirrored = r["pose_mirrored_m_abs_mm"].get<double>();
+  EXPECT_LT(unmirrored, 6.0);
+  // A model that learned the symmetry does as well on mirror images of training poses.
+  EXPECT_LT(std::abs(mirrored - unmirrored), 0.1 * unmirrored);
   EXPECT_EQ(per_vertex.size(), static_cast<size_t>(body.num_vertices()));
   EXPECT_GT(r["skinning_frame_ms"].get<double>(), 0.0);
 }

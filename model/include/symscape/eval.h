@@ -18,7 +18,7 @@ struct EvalOptions {
   int max_test_bodies = 0;        // shape experiments on at most this many test bodies (0 = all)
   int pose_shape_components = 50; // components used to estimate a subject's shape from one pose
   int max_pose_meshes = 40;       // per pose experiment (0 = all)
-  int pose_iterations = 8;        // Levenberg-Marquardt iterations per pose fit, >= 1
+  int pose_iterations = 15;       // Levenberg-Marquardt iterations per pose fit, >= 1
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;
 
