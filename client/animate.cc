@@ -99,20 +99,20 @@ absl::StatusOr<PoseSource> PoseFile(const std::string& path, int num_parts) {
     const size_t hash = line.find('#');
     if (hash != std::string::npos) line.resize(hash);
     std::vector<double> values;
-    for (absl::string_view token : absl::StrSplit(line, absl::ByAnyChar(" \t,\r"),
-                                                  absl::SkipEmpty())) {
+    for (absl::string_view token :
+         absl::StrSplit(line, absl::ByAnyChar(" \t,\r"), absl::SkipEmpty())) {
       double v;
       if (!absl::SimpleAtod(token, &v) || !std::isfinite(v)) {
-        return absl::InvalidArgumentError(absl::StrCat(path, ":", line_number, ": '", token,
-                                                       "' is not a finite number"));
+        return absl::InvalidArgumentError(
+            absl::StrCat(path, ":", line_number, ": '", token, "' is not a finite number"));
       }
       values.push_back(v);
     }
     if (values.empty()) continue;
     if (values.size() != want) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(path, ":", line_number, ": ", values.size(), " values, need 3 * ",
-                       num_parts, " rotations + 3 translation = ", want));
+      return absl::InvalidArgumentError(absl::StrCat(path, ":", line_number, ": ", values.size(),
+                                                     " values, need 3 * ", num_parts,
+                                                     " rotations + 3 translation = ", want));
     }
     frames->push_back(std::move(values));
   }
@@ -201,8 +201,8 @@ absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateC
     const v1::AnimateFrameResult& frame = response.frame();
     {
       std::lock_guard<std::mutex> lock(mu);
-      latency_ms.push_back(std::chrono::duration<double, std::milli>(
-                               now - sent[frame.frame_id() % ring]).count());
+      latency_ms.push_back(
+          std::chrono::duration<double, std::milli>(now - sent[frame.frame_id() % ring]).count());
       --in_flight;
     }
     cv.notify_one();

@@ -29,31 +29,31 @@ PoseSource BuiltInPoses(const v1::GetModelInfoResponse& info, double motion_fps)
 absl::StatusOr<PoseSource> PoseFile(const std::string& path, int num_parts);
 
 struct AnimateConfig {
-  int64_t frames = 600;     // frames to send, >= 1
-  double fps = 0;           // send rate; 0 = as fast as the stream allows
+  int64_t frames = 600;  // frames to send, >= 1
+  double fps = 0;        // send rate; 0 = as fast as the stream allows
   v1::VertexEncoding encoding = v1::VERTEX_ENCODING_INT16;
-  int window = 2;           // frames in flight at most, >= 1
-  v1::ShapeParams shape;    // empty: the neutral body
-  double timeout_s = 0;     // whole stream; 0 = none
+  int window = 2;         // frames in flight at most, >= 1
+  v1::ShapeParams shape;  // empty: the neutral body
+  double timeout_s = 0;   // whole stream; 0 = none
 };
 
 struct AnimateReport {
-  int64_t frames = 0;             // frames received
-  double seconds = 0;             // first frame sent to last frame received
-  double fps = 0;                 // frames / seconds
-  LatencyStats latency_ms;        // send to receive, per frame
-  LatencyStats server_us;         // server time per frame
+  int64_t frames = 0;       // frames received
+  double seconds = 0;       // first frame sent to last frame received
+  double fps = 0;           // frames / seconds
+  LatencyStats latency_ms;  // send to receive, per frame
+  LatencyStats server_us;   // server time per frame
   double rig_ms = 0;
   int num_vertices = 0;
   v1::VertexEncoding encoding = v1::VERTEX_ENCODING_FLOAT32;
   double quantization_step_m = 0;
   uint64_t bytes_per_frame = 0;
-  uint64_t clamped = 0;           // int16 coordinates clamped over the run
+  uint64_t clamped = 0;  // int16 coordinates clamped over the run
 };
 
 // Called with every received frame, in order (on the reading thread); an error ends the stream.
-using FrameSink = std::function<absl::Status(const v1::AnimateFrameResult& frame,
-                                             const v1::AnimateReady& ready)>;
+using FrameSink =
+    std::function<absl::Status(const v1::AnimateFrameResult& frame, const v1::AnimateReady& ready)>;
 
 // Runs one stream. Errors: the stream's status, or InvalidArgument for a bad config.
 absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateConfig& config,

@@ -21,9 +21,12 @@ using Clock = std::chrono::steady_clock;
 enum class Op { kFit, kAnimate, kSynth };
 const char* OpName(Op op) {
   switch (op) {
-    case Op::kFit: return "fit";
-    case Op::kAnimate: return "animate";
-    case Op::kSynth: return "synth";
+    case Op::kFit:
+      return "fit";
+    case Op::kAnimate:
+      return "animate";
+    case Op::kSynth:
+      return "synth";
   }
   return "?";
 }
@@ -103,8 +106,8 @@ absl::StatusOr<BenchReport> RunBench(BodyModelClient& client, const BenchConfig&
   std::map<std::string, std::vector<double>> op_ms;
   std::vector<double> all_ms;
   const Clock::time_point t0 = Clock::now();
-  const Clock::time_point end =
-      t0 + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(config.duration_s));
+  const Clock::time_point end = t0 + std::chrono::duration_cast<Clock::duration>(
+                                         std::chrono::duration<double>(config.duration_s));
 
   auto worker = [&](int index) {
     std::mt19937 rng(config.seed * 7919u + static_cast<uint32_t>(index));
@@ -175,9 +178,8 @@ nlohmann::json ToJson(const BenchReport& report) {
   j["errors"] = nlohmann::json::object();
   for (const auto& [code, n] : report.errors) j["errors"][code] = n;
   for (const auto& [name, op] : report.ops) {
-    j["ops"][name] = {{"requests", op.requests},
-                      {"errors", op.errors},
-                      {"latency_ms", ToJson(op.latency_ms)}};
+    j["ops"][name] = {
+        {"requests", op.requests}, {"errors", op.errors}, {"latency_ms", ToJson(op.latency_ms)}};
   }
   return j;
 }

@@ -4,9 +4,8 @@
 
 #include <cstdint>
 #include <map>
-#include <string>
-
 #include <nlohmann/json.hpp>
+#include <string>
 
 #include "absl/status/statusor.h"
 #include "client/body_model_client.h"
@@ -15,13 +14,13 @@
 namespace symscape::client {
 
 struct BenchConfig {
-  int concurrency = 4;        // closed-loop workers, each with one request outstanding, >= 1
-  double duration_s = 10;     // > 0
+  int concurrency = 4;     // closed-loop workers, each with one request outstanding, >= 1
+  double duration_s = 10;  // > 0
   // Relative weights of the operations, >= 0, not all zero.
   double fit_weight = 1, animate_weight = 1, synth_weight = 1;
-  int animate_frames = 30;    // frames per Animate stream (one request)
-  int fit_points = 5000;      // points of the synthetic scan fitted
-  double timeout_s = 120;     // per request
+  int animate_frames = 30;  // frames per Animate stream (one request)
+  int fit_points = 5000;    // points of the synthetic scan fitted
+  double timeout_s = 120;   // per request
   uint32_t seed = 1;
 };
 
@@ -35,7 +34,7 @@ struct OpStats {
 };
 
 struct BenchReport {
-  int64_t requests = 0;                   // finished requests, failed ones included
+  int64_t requests = 0;  // finished requests, failed ones included
   double seconds = 0;
   double throughput_rps = 0;              // successful requests per second
   LatencyStats latency_ms;                // successful requests

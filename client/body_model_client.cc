@@ -7,7 +7,8 @@
 
 namespace symscape::client {
 
-static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__, "packed arrays assume a little-endian host");
+static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__,
+              "packed arrays assume a little-endian host");
 
 absl::Status FromGrpcStatus(const grpc::Status& status) {
   if (status.ok()) return absl::OkStatus();
@@ -115,8 +116,8 @@ void PackPoints(const Vertices& points, std::string* bytes) {
 absl::StatusOr<Vertices> UnpackMesh(const v1::Mesh& mesh) {
   const size_t n = mesh.num_vertices();
   if (mesh.xyz().size() != 12 * n) {
-    return absl::InvalidArgumentError(absl::StrCat("mesh: ", mesh.xyz().size(), " bytes for ", n,
-                                                   " vertices"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("mesh: ", mesh.xyz().size(), " bytes for ", n, " vertices"));
   }
   Vertices v(static_cast<Eigen::Index>(n), 3);
   const char* p = mesh.xyz().data();
@@ -131,15 +132,15 @@ absl::StatusOr<Vertices> UnpackMesh(const v1::Mesh& mesh) {
 absl::StatusOr<Faces> FacesFromInfo(const v1::GetModelInfoResponse& info) {
   const int n = info.triangles_size();
   if (n % 3 != 0 || static_cast<uint32_t>(n / 3) != info.num_faces()) {
-    return absl::InvalidArgumentError(absl::StrCat("model info: ", n, " triangle indices for ",
-                                                   info.num_faces(), " faces"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("model info: ", n, " triangle indices for ", info.num_faces(), " faces"));
   }
   Faces faces(n / 3, 3);
   for (int i = 0; i < n; ++i) {
     const uint32_t index = info.triangles(i);
     if (index >= info.num_vertices()) {
-      return absl::InvalidArgumentError(absl::StrCat("model info: triangle index ", index,
-                                                     " out of range"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("model info: triangle index ", index, " out of range"));
     }
     faces(i / 3, i % 3) = static_cast<int>(index);
   }
@@ -147,16 +148,14 @@ absl::StatusOr<Faces> FacesFromInfo(const v1::GetModelInfoResponse& info) {
 }
 
 absl::StatusOr<Vertices> DecodeFrame(const v1::AnimateFrameResult& frame,
-                                     v1::VertexEncoding encoding, double step_m,
-                                     int num_vertices) {
+                                     v1::VertexEncoding encoding, double step_m, int num_vertices) {
   const std::string& bytes = frame.vertices();
   const size_t n = static_cast<size_t>(num_vertices);
   Vertices v(num_vertices, 3);
   if (encoding == v1::VERTEX_ENCODING_INT16) {
     if (bytes.size() != 6 * n) {
-      return absl::InvalidArgumentError(absl::StrCat("frame ", frame.frame_id(), ": ",
-                                                     bytes.size(), " bytes for ", n,
-                                                     " int16 vertices"));
+      return absl::InvalidArgumentError(absl::StrCat("frame ", frame.frame_id(), ": ", bytes.size(),
+                                                     " bytes for ", n, " int16 vertices"));
     }
     const double origin[3] = {frame.origin().x(), frame.origin().y(), frame.origin().z()};
     for (size_t i = 0; i < n; ++i) {

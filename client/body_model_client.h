@@ -3,11 +3,11 @@
 #ifndef SYMSCAPE_CLIENT_BODY_MODEL_CLIENT_H_
 #define SYMSCAPE_CLIENT_BODY_MODEL_CLIENT_H_
 
+#include <grpcpp/grpcpp.h>
+
 #include <functional>
 #include <memory>
 #include <string>
-
-#include <grpcpp/grpcpp.h>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -58,8 +58,7 @@ absl::StatusOr<Vertices> UnpackMesh(const v1::Mesh& mesh);
 absl::StatusOr<Faces> FacesFromInfo(const v1::GetModelInfoResponse& info);
 // Posed vertices of one Animate frame (float32 or int16 with `step_m`), metres.
 absl::StatusOr<Vertices> DecodeFrame(const v1::AnimateFrameResult& frame,
-                                     v1::VertexEncoding encoding, double step_m,
-                                     int num_vertices);
+                                     v1::VertexEncoding encoding, double step_m, int num_vertices);
 
 }  // namespace symscape::client
 

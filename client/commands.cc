@@ -8,7 +8,6 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
-
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
@@ -45,17 +44,17 @@ nlohmann::json DistancesJson(const v1::DistanceStats& d) {
   return {{"mean_mm", d.mean_mm()}, {"median_mm", d.median_mm()}, {"p95_mm", d.p95_mm()}};
 }
 
-nlohmann::json FitReportJson(const FitCommand& command, int num_points,
-                             const v1::FitResponse& r, double round_trip_ms) {
+nlohmann::json FitReportJson(const FitCommand& command, int num_points, const v1::FitResponse& r,
+                             double round_trip_ms) {
   nlohmann::json j;
   j["scan"] = command.scan;
   j["points"] = num_points;
-  j["shape"]["coefficients"] = std::vector<double>(r.shape().coefficients().begin(),
-                                                   r.shape().coefficients().end());
+  j["shape"]["coefficients"] =
+      std::vector<double>(r.shape().coefficients().begin(), r.shape().coefficients().end());
   j["shape"]["asym_coefficients"] = std::vector<double>(r.shape().asym_coefficients().begin(),
                                                         r.shape().asym_coefficients().end());
-  j["pose"]["rotations"] = std::vector<double>(r.pose().rotations().begin(),
-                                               r.pose().rotations().end());
+  j["pose"]["rotations"] =
+      std::vector<double>(r.pose().rotations().begin(), r.pose().rotations().end());
   j["pose"]["translation"] = {r.pose().translation().x(), r.pose().translation().y(),
                               r.pose().translation().z()};
   const v1::FitSummary& s = r.summary();
@@ -142,20 +141,17 @@ absl::Status RunInfo(BodyModelClient& client, double timeout_s, std::ostream& ou
       << "parts (" << info->num_parts() << "):\n";
   for (int b = 0; b < info->parts_size(); ++b) {
     const v1::Part& p = info->parts(b);
-    out << absl::StrFormat("  %2d %-12s parent %-12s mirror %s\n", b, p.name(),
-                           p.parent() >= 0 && p.parent() < info->parts_size()
-                               ? info->parts(p.parent()).name()
-                               : "-",
-                           p.mirror() >= 0 && p.mirror() < info->parts_size()
-                               ? info->parts(p.mirror()).name()
-                               : "?");
+    out << absl::StrFormat(
+        "  %2d %-12s parent %-12s mirror %s\n", b, p.name(),
+        p.parent() >= 0 && p.parent() < info->parts_size() ? info->parts(p.parent()).name() : "-",
+        p.mirror() >= 0 && p.mirror() < info->parts_size() ? info->parts(p.mirror()).name() : "?");
   }
   out << "model digest:     " << info->model_digest() << "\n"
       << "manifest digest:  " << info->manifest_digest() << "\n"
       << "limits:           max_points " << info->limits().max_points() << ", max_message "
-      << (info->limits().max_message_bytes() >> 20) << " MiB, workers "
-      << info->limits().workers() << ", queue " << info->limits().queue_capacity()
-      << ", streams " << info->limits().max_streams() << "\n";
+      << (info->limits().max_message_bytes() >> 20) << " MiB, workers " << info->limits().workers()
+      << ", queue " << info->limits().queue_capacity() << ", streams "
+      << info->limits().max_streams() << "\n";
   if (!info->training_info().empty()) out << "training:         " << info->training_info() << "\n";
   return absl::OkStatus();
 }
@@ -195,8 +191,7 @@ absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ost
   if (command.progress) {
     result = client.FitStream(request, command.timeout_s, [&](const v1::FitProgress& p) {
       progress_out << absl::StrFormat("\r%-12s iteration %3d  scan-to-model %8.2f mm  %6.2f s",
-                                      p.stage(), p.iteration(), p.scan_to_model_mm(),
-                                      p.elapsed_s())
+                                      p.stage(), p.iteration(), p.scan_to_model_mm(), p.elapsed_s())
                    << std::flush;
     });
     progress_out << "\n";
@@ -204,8 +199,7 @@ absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ost
     result = client.Fit(request, command.timeout_s);
   }
   if (!result.ok()) return result.status();
-  const double round_trip_ms =
-      std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+  const double round_trip_ms = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 
   const v1::FitSummary& s = result->summary();
   out << absl::StrFormat(
@@ -277,12 +271,11 @@ absl::Status RunAnimateCommand(BodyModelClient& client, const AnimateCommand& co
     if (!f.ok()) return f.status();
     faces = std::move(*f);
     sink = [&](const v1::AnimateFrameResult& frame, const v1::AnimateReady& ready) {
-      absl::StatusOr<Vertices> v = DecodeFrame(frame, ready.encoding(),
-                                               ready.quantization_step_m(),
+      absl::StatusOr<Vertices> v = DecodeFrame(frame, ready.encoding(), ready.quantization_step_m(),
                                                static_cast<int>(ready.num_vertices()));
       if (!v.ok()) return v.status();
-      return WriteMesh(absl::StrFormat("%s/frame_%06d.ply", command.out_dir, frame.frame_id()),
-                       *v, faces);
+      return WriteMesh(absl::StrFormat("%s/frame_%06d.ply", command.out_dir, frame.frame_id()), *v,
+                       faces);
     };
   }
   absl::StatusOr<AnimateReport> report = RunAnimate(client, config, poses, sink);
@@ -333,9 +326,9 @@ absl::Status RunBenchCommand(BodyModelClient& client, const BenchCommand& comman
   out << absl::StrFormat(
       "bench: %d requests in %.2f s (concurrency %d, mix %s): %.1f ok/s\n"
       "  latency p50 %.2f ms, p90 %.2f ms, p99 %.2f ms, max %.2f ms\n",
-      report->requests, report->seconds, config.concurrency, command.mix,
-      report->throughput_rps, report->latency_ms.p50, report->latency_ms.p90,
-      report->latency_ms.p99, report->latency_ms.max);
+      report->requests, report->seconds, config.concurrency, command.mix, report->throughput_rps,
+      report->latency_ms.p50, report->latency_ms.p90, report->latency_ms.p99,
+      report->latency_ms.max);
   for (const auto& [name, op] : report->ops) {
     out << absl::StrFormat("  %-8s %6d requests, %d errors, p50 %.2f ms, p99 %.2f ms\n", name,
                            op.requests, op.errors, op.latency_ms.p50, op.latency_ms.p99);

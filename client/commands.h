@@ -20,10 +20,10 @@ absl::Status RunHealth(BodyModelClient& client, double timeout_s, std::ostream& 
 absl::Status RunInfo(BodyModelClient& client, double timeout_s, std::ostream& out);
 
 struct FitCommand {
-  std::string scan;         // PLY/PCD/OBJ/XYZ, read on the client
-  std::string out_mesh;     // .ply or .obj; empty: not written
-  std::string report_json;  // empty: not written
-  bool progress = false;    // FitStream with live progress on `progress_out`
+  std::string scan;              // PLY/PCD/OBJ/XYZ, read on the client
+  std::string out_mesh;          // .ply or .obj; empty: not written
+  std::string report_json;       // empty: not written
+  bool progress = false;         // FitStream with live progress on `progress_out`
   std::string units = "auto";    // auto|m|mm|cm
   std::string up_axis = "auto";  // auto|x|y|z|-x|-y|-z
   int shape_components = -1;     // < 0: server default
@@ -37,12 +37,12 @@ absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ost
                     std::ostream& progress_out);
 
 struct AnimateCommand {
-  std::string poses_file;   // empty: built-in walk cycle
+  std::string poses_file;  // empty: built-in walk cycle
   double fps = 0;
   int64_t frames = 600;
   std::string encoding = "i16";  // f32|i16
-  std::string out_dir;      // empty: frames not written; else frame_000000.ply ...
-  std::string json;         // empty: not written
+  std::string out_dir;           // empty: frames not written; else frame_000000.ply ...
+  std::string json;              // empty: not written
   int window = 2;
   double timeout_s = 0;
 };

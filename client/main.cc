@@ -1,9 +1,8 @@
 // symscape-client: health | info | fit | animate | bench against one or several symscape servers.
+#include <CLI/CLI.hpp>
 #include <cstdio>
 #include <iostream>
 #include <string>
-
-#include <CLI/CLI.hpp>
 
 #include "client/body_model_client.h"
 #include "client/channel.h"
@@ -22,7 +21,8 @@ int main(int argc, char** argv) {
                  "host:port, a gRPC target, or a comma-separated list (round_robin)")
       ->capture_default_str();
   app.add_option("--max-message-mb", channel_config.max_message_mb, "Message size limit, MiB")
-      ->capture_default_str()->check(CLI::Range(1, 2047));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 2047));
 
   CLI::App* health = app.add_subcommand("health", "Health of the server (exit 0 when SERVING)");
   health->add_option("--timeout", timeout_s, "Seconds")->capture_default_str();
@@ -50,29 +50,37 @@ int main(int argc, char** argv) {
   animate_cmd->add_option("--poses", animate.poses_file,
                           "Text file, one pose per line (default: built-in walk cycle)");
   animate_cmd->add_option("--fps", animate.fps, "Send rate (0 = as fast as possible)")
-      ->capture_default_str()->check(CLI::Range(0.0, 1e6));
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1e6));
   animate_cmd->add_option("--frames", animate.frames, "Frames to send")
-      ->capture_default_str()->check(CLI::Range(int64_t{1}, int64_t{100000000}));
+      ->capture_default_str()
+      ->check(CLI::Range(int64_t{1}, int64_t{100000000}));
   animate_cmd->add_option("--encoding", animate.encoding, "f32|i16")
-      ->capture_default_str()->check(CLI::IsMember({"f32", "i16"}));
+      ->capture_default_str()
+      ->check(CLI::IsMember({"f32", "i16"}));
   animate_cmd->add_option("--out", animate.out_dir, "Write every frame as DIR/frame_NNNNNN.ply");
   animate_cmd->add_option("--json", animate.json, "JSON report");
   animate_cmd->add_option("--window", animate.window, "Frames in flight at most")
-      ->capture_default_str()->check(CLI::Range(1, 1024));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1024));
   animate_cmd->add_option("--timeout", animate.timeout_s, "Whole stream, seconds (0 = none)");
 
   BenchCommand bench;
   CLI::App* bench_cmd = app.add_subcommand("bench", "Closed-loop load over fit/animate/synth");
   bench_cmd->add_option("--concurrency", bench.config.concurrency, "Requests in flight")
-      ->capture_default_str()->check(CLI::Range(1, 4096));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 4096));
   bench_cmd->add_option("--duration", bench.config.duration_s, "Seconds")
-      ->capture_default_str()->check(CLI::Range(0.001, 86400.0));
+      ->capture_default_str()
+      ->check(CLI::Range(0.001, 86400.0));
   bench_cmd->add_option("--mix", bench.mix, "Weights, e.g. fit=1,animate=2,synth=1")
       ->capture_default_str();
   bench_cmd->add_option("--animate-frames", bench.config.animate_frames, "Frames per stream")
-      ->capture_default_str()->check(CLI::Range(1, 1000000));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000000));
   bench_cmd->add_option("--fit-points", bench.config.fit_points, "Points of the benchmark scan")
-      ->capture_default_str()->check(CLI::Range(10, 10000000));
+      ->capture_default_str()
+      ->check(CLI::Range(10, 10000000));
   bench_cmd->add_option("--timeout", bench.config.timeout_s, "Per request, seconds")
       ->capture_default_str();
   bench_cmd->add_option("--json", bench.json, "JSON report");

@@ -13,7 +13,7 @@ namespace symscape::server {
 namespace {
 
 constexpr int kRandomShapeComponents = 10;
-constexpr double kShapeScale = 0.5;    // of each component's standard deviation
+constexpr double kShapeScale = 0.5;     // of each component's standard deviation
 constexpr double kPoseSigmaRad = 0.15;  // per axis, non-root parts
 constexpr int kSkinPoses = 64;          // distinct poses cycled through by the skinning runs
 
@@ -38,7 +38,8 @@ class RandomBodies {
   Pose RandomPose() {
     Pose pose = Pose::Rest(model_.num_parts());
     for (size_t b = 1; b < pose.rotations.size(); ++b) {
-      pose.rotations[b] = kPoseSigmaRad * Eigen::Vector3d(normal_(rng_), normal_(rng_), normal_(rng_));
+      pose.rotations[b] =
+          kPoseSigmaRad * Eigen::Vector3d(normal_(rng_), normal_(rng_), normal_(rng_));
     }
     return pose;
   }

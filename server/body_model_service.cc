@@ -1,12 +1,12 @@
 #include "server/body_model_service.h"
 
+#include <google/protobuf/arena.h>
+
 #include <algorithm>
 #include <limits>
 #include <mutex>
 #include <string>
 #include <utility>
-
-#include <google/protobuf/arena.h>
 
 #include "absl/strings/str_cat.h"
 #include "server/benchmark.h"
@@ -95,9 +95,9 @@ absl::Status BodyModelServiceImpl::Admit() const {
 }
 
 absl::Status BodyModelServiceImpl::QueueFullError() const {
-  return absl::ResourceExhaustedError(
-      absl::StrCat("work queue is full (", options_.workers, " workers busy, ",
-                   options_.queue_capacity, " requests waiting); retry with backoff"));
+  return absl::ResourceExhaustedError(absl::StrCat("work queue is full (", options_.workers,
+                                                   " workers busy, ", options_.queue_capacity,
+                                                   " requests waiting); retry with backoff"));
 }
 
 absl::Status BodyModelServiceImpl::RunFit(const StopCondition& stop, FitJob* job,
@@ -107,7 +107,8 @@ absl::Status BodyModelServiceImpl::RunFit(const StopCondition& stop, FitJob* job
   job->options.should_stop = [&stop] { return stop.ShouldStop(); };
   job->options.progress = std::move(progress);
   // The solver's own budget never outlives the call.
-  job->options.time_limit_s = std::min(job->options.time_limit_s, std::max(1e-3, stop.RemainingS()));
+  job->options.time_limit_s =
+      std::min(job->options.time_limit_s, std::max(1e-3, stop.RemainingS()));
   const Clock::time_point t0 = Clock::now();
   absl::StatusOr<FitResult> result = fit_(*model_, job->scan, job->options);
   log->compute_ms = MillisecondsSince(t0);
@@ -124,8 +125,8 @@ absl::Status BodyModelServiceImpl::RunFit(const StopCondition& stop, FitJob* job
   timing->set_decode_ms(log->decode_ms);
   timing->set_compute_ms(log->compute_ms);
   timing->set_encode_ms(log->encode_ms);
-  log->detail = absl::StrCat(log->detail, " termination=",
-                             TerminationName(result->summary.termination));
+  log->detail =
+      absl::StrCat(log->detail, " termination=", TerminationName(result->summary.termination));
   return absl::OkStatus();
 }
 
@@ -147,8 +148,8 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::Fit(grpc::CallbackServerContext*
                                                     const v1::FitRequest* request,
                                                     v1::FitResponse* response) {
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  auto log = std::make_shared<CallLog>(
-      StartLog(NextCallId(), "Fit", context, request->ByteSizeLong()));
+  auto log =
+      std::make_shared<CallLog>(StartLog(NextCallId(), "Fit", context, request->ByteSizeLong()));
   auto job = std::make_shared<FitJob>();
   const absl::Status status = GuardedCall([&]() -> absl::Status {
     SYMSCAPE_RETURN_IF_ERROR(Admit());
@@ -166,8 +167,8 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::Fit(grpc::CallbackServerContext*
   const bool scheduled = pool_.TrySchedule([this, context, reactor, response, log, job, queued_at] {
     log->queue_ms = MillisecondsSince(queued_at);
     const StopCondition stop(context, nullptr);
-    const absl::Status s = GuardedCall(
-        [&] { return RunFit(stop, job.get(), nullptr, response, log.get()); });
+    const absl::Status s =
+        GuardedCall([&] { return RunFit(stop, job.get(), nullptr, response, log.get()); });
     FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
   });
   if (!scheduled) FinishUnary(context, reactor, log.get(), QueueFullError(), 0);
@@ -227,9 +228,9 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::Benchmark(grpc::CallbackServerCo
   const absl::Status status = GuardedCall([&]() -> absl::Status {
     SYMSCAPE_RETURN_IF_ERROR(Admit());
     SYMSCAPE_ASSIGN_OR_RETURN(*plan, DecodeBenchmarkRequest(*request, limits_));
-    log->detail = absl::StrCat("synthesize_runs=", plan->synthesize_runs, " rig_runs=",
-                               plan->rig_runs, " skin_runs=", plan->skin_runs,
-                               " fit_runs=", plan->fit_runs);
+    log->detail =
+        absl::StrCat("synthesize_runs=", plan->synthesize_runs, " rig_runs=", plan->rig_runs,
+                     " skin_runs=", plan->skin_runs, " fit_runs=", plan->fit_runs);
     return absl::OkStatus();
   });
   if (!status.ok()) {
@@ -237,15 +238,16 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::Benchmark(grpc::CallbackServerCo
     return reactor;
   }
   const Clock::time_point queued_at = Clock::now();
-  const bool scheduled = pool_.TrySchedule([this, context, reactor, response, log, plan, queued_at] {
-    log->queue_ms = MillisecondsSince(queued_at);
-    const StopCondition stop(context, nullptr);
-    const Clock::time_point t0 = Clock::now();
-    const absl::Status s =
-        GuardedCall([&] { return RunBenchmark(*model_, *plan, fit_, stop, response); });
-    log->compute_ms = MillisecondsSince(t0);
-    FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
-  });
+  const bool scheduled =
+      pool_.TrySchedule([this, context, reactor, response, log, plan, queued_at] {
+        log->queue_ms = MillisecondsSince(queued_at);
+        const StopCondition stop(context, nullptr);
+        const Clock::time_point t0 = Clock::now();
+        const absl::Status s =
+            GuardedCall([&] { return RunBenchmark(*model_, *plan, fit_, stop, response); });
+        log->compute_ms = MillisecondsSince(t0);
+        FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
+      });
   if (!scheduled) FinishUnary(context, reactor, log.get(), QueueFullError(), 0);
   return reactor;
 }
@@ -268,8 +270,8 @@ class FitStreamReactor final : public grpc::ServerWriteReactor<v1::FitStreamResp
     const absl::Status status = GuardedCall([&]() -> absl::Status {
       SYMSCAPE_RETURN_IF_ERROR(service_->Admit());
       const Clock::time_point t0 = Clock::now();
-      SYMSCAPE_ASSIGN_OR_RETURN(job_, DecodeFitRequest(*request_, *service_->model_,
-                                                       service_->limits_));
+      SYMSCAPE_ASSIGN_OR_RETURN(job_,
+                                DecodeFitRequest(*request_, *service_->model_, service_->limits_));
       log_.decode_ms = MillisecondsSince(t0);
       log_.detail = absl::StrCat("points=", job_.scan.points.rows());
       return absl::OkStatus();
@@ -416,9 +418,8 @@ class AnimateReactor final
       counted_ = true;
       const int open = service_->open_streams_.fetch_add(1) + 1;
       if (open > service_->options_.max_streams) {
-        status = absl::ResourceExhaustedError(
-            absl::StrCat("too many open Animate streams (limit ",
-                         service_->options_.max_streams, ")"));
+        status = absl::ResourceExhaustedError(absl::StrCat("too many open Animate streams (limit ",
+                                                           service_->options_.max_streams, ")"));
       }
     }
     if (!status.ok()) return RequestFinish(status);
@@ -436,8 +437,7 @@ class AnimateReactor final
       return;
     }
     log_.request_bytes += request_->ByteSizeLong();
-    absl::Status status =
-        GuardedCall([&] { return streaming_ ? HandleFrame() : HandleStart(); });
+    absl::Status status = GuardedCall([&] { return streaming_ ? HandleFrame() : HandleStart(); });
     if (!status.ok()) RequestFinish(status);
   }
 
@@ -518,8 +518,8 @@ class AnimateReactor final
       ready->set_encoding(setup_.encoding);
       ready->set_quantization_step_m(setup_.quantization_step_m);
       ready->set_rig_ms(rig_ms);
-      log_.detail = absl::StrCat("vertices=", num_vertices_, " encoding=",
-                                 int16 ? "int16" : "float32");
+      log_.detail =
+          absl::StrCat("vertices=", num_vertices_, " encoding=", int16 ? "int16" : "float32");
       return absl::OkStatus();
     });
     if (!status.ok()) return RequestFinish(status);
@@ -558,8 +558,8 @@ class AnimateReactor final
       model_.Skin(rig_, pose_, scratch_.data());
       vertices->resize(static_cast<size_t>(num_vertices_) * 6);
       Eigen::Vector3f origin;
-      result->set_clamped(QuantizeInt16(scratch_.data(), num_vertices_,
-                                        setup_.quantization_step_m, vertices->data(), &origin));
+      result->set_clamped(QuantizeInt16(scratch_.data(), num_vertices_, setup_.quantization_step_m,
+                                        vertices->data(), &origin));
       v1::Vec3* o = result->mutable_origin();
       o->set_x(origin.x());
       o->set_y(origin.y());
@@ -624,9 +624,9 @@ class AnimateReactor final
   void DoFinish(const absl::Status& status) {
     const int64_t frames = frames_.load();
     const double mean_us = frames > 0 ? frame_ns_total_.load() / 1e3 / frames : 0.0;
-    log_.detail = absl::StrCat(log_.detail, " frames=", frames, " frame_mean_us=",
-                               absl::SixDigits(mean_us),
-                               " frame_max_us=", absl::SixDigits(frame_ns_max_.load() / 1e3));
+    log_.detail =
+        absl::StrCat(log_.detail, " frames=", frames, " frame_mean_us=", absl::SixDigits(mean_us),
+                     " frame_max_us=", absl::SixDigits(frame_ns_max_.load() / 1e3));
     log_.response_bytes = response_bytes_.load();
     context_->AddTrailingMetadata(kRequestIdKey, std::to_string(log_.id));
     log_.Write(status);

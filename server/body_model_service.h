@@ -4,16 +4,16 @@
 #ifndef SYMSCAPE_SERVER_BODY_MODEL_SERVICE_H_
 #define SYMSCAPE_SERVER_BODY_MODEL_SERVICE_H_
 
+#include <grpcpp/grpcpp.h>
+
 #include <atomic>
 #include <chrono>
 #include <cstdint>
 #include <functional>
 #include <memory>
-#include "absl/strings/string_view.h"
-
-#include <grpcpp/grpcpp.h>
 
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "server/call_log.h"
 #include "server/proto_conversions.h"
 #include "server/server_options.h"
@@ -57,8 +57,7 @@ class BodyModelServiceImpl final : public v1::BodyModelService::CallbackService 
   grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext* context,
                                          const v1::GetModelInfoRequest* request,
                                          v1::GetModelInfoResponse* response) override;
-  grpc::ServerUnaryReactor* Fit(grpc::CallbackServerContext* context,
-                                const v1::FitRequest* request,
+  grpc::ServerUnaryReactor* Fit(grpc::CallbackServerContext* context, const v1::FitRequest* request,
                                 v1::FitResponse* response) override;
   grpc::ServerWriteReactor<v1::FitStreamResponse>* FitStream(
       grpc::CallbackServerContext* context, const v1::FitRequest* request) override;

@@ -4,9 +4,9 @@ namespace symscape::server {
 namespace {
 
 // absl::StatusCode and grpc::StatusCode both follow google.rpc.Code: the conversion is a cast.
-#define SYMSCAPE_SAME_CODE(absl_code, grpc_code)                                    \
-  static_assert(static_cast<int>(absl::StatusCode::absl_code) ==                    \
-                    static_cast<int>(grpc::StatusCode::grpc_code),                  \
+#define SYMSCAPE_SAME_CODE(absl_code, grpc_code)                   \
+  static_assert(static_cast<int>(absl::StatusCode::absl_code) ==   \
+                    static_cast<int>(grpc::StatusCode::grpc_code), \
                 "absl::StatusCode::" #absl_code " != grpc::StatusCode::" #grpc_code)
 SYMSCAPE_SAME_CODE(kOk, OK);
 SYMSCAPE_SAME_CODE(kCancelled, CANCELLED);

@@ -1,15 +1,14 @@
 // symscape-server: loads one trained model and serves symscape.v1.BodyModelService over gRPC.
 #include <pthread.h>
 #include <signal.h>
+#include <spdlog/spdlog.h>
 
+#include <CLI/CLI.hpp>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <string>
 #include <thread>
-
-#include <CLI/CLI.hpp>
-#include <spdlog/spdlog.h>
 
 #include "absl/strings/str_format.h"
 #include "server/call_log.h"
@@ -43,24 +42,34 @@ int main(int argc, char** argv) {
   std::string log_level = "info";
   options.workers = std::max(1u, std::thread::hardware_concurrency());
 
-  CLI::App app{"symscape-server: fit, synthesize and animate the symmetricSCAPE body model over gRPC"};
+  CLI::App app{
+      "symscape-server: fit, synthesize and animate the symmetricSCAPE body model over gRPC"};
   app.add_option("--model", model_path, "Trained model file (.ssm)")->capture_default_str();
   app.add_option("--listen", options.listen_address, "Address to listen on")->capture_default_str();
   app.add_option("--workers", options.workers, "Worker threads for fits and syntheses")
-      ->capture_default_str()->check(CLI::Range(1, 1024));
-  app.add_option("--queue", options.queue_capacity, "Requests waiting for a worker before "
-                 "RESOURCE_EXHAUSTED")->capture_default_str()->check(CLI::Range(0, 100000));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1024));
+  app.add_option("--queue", options.queue_capacity,
+                 "Requests waiting for a worker before "
+                 "RESOURCE_EXHAUSTED")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 100000));
   app.add_option("--max-message-mb", max_message_mb, "Message size limit, MiB, both directions")
-      ->capture_default_str()->check(CLI::Range(1, 2047));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 2047));
   app.add_option("--max-points", options.max_points, "Points per scan")
-      ->capture_default_str()->check(CLI::Range(1, 10000000));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 10000000));
   app.add_option("--max-streams", options.max_streams, "Open Animate streams")
-      ->capture_default_str()->check(CLI::Range(1, 100000));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 100000));
   app.add_option("--fit-threads", options.fit_threads, "Solver threads per fit")
-      ->capture_default_str()->check(CLI::Range(1, 256));
+      ->capture_default_str()
+      ->check(CLI::Range(1, 256));
   app.add_option("--grace-s", options.shutdown_grace_s,
                  "On SIGTERM/SIGINT, seconds in-flight calls get to finish")
-      ->capture_default_str()->check(CLI::Range(0.0, 3600.0));
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 3600.0));
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error, critical, off")
       ->capture_default_str()
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
@@ -69,7 +78,8 @@ int main(int argc, char** argv) {
   spdlog::set_level(spdlog::level::from_str(log_level));
 
   const Clock::time_point load_start = Clock::now();
-  absl::StatusOr<std::shared_ptr<const symscape::BodyModel>> model = symscape::LoadModel(model_path);
+  absl::StatusOr<std::shared_ptr<const symscape::BodyModel>> model =
+      symscape::LoadModel(model_path);
   if (!model.ok()) {
     std::fprintf(stderr, "symscape-server: cannot load model '%s': %s\n", model_path.c_str(),
                  std::string(model.status().message()).c_str());
@@ -78,8 +88,8 @@ int main(int argc, char** argv) {
   const double load_ms = symscape::server::MillisecondsSince(load_start);
   if (absl::StatusOr<symscape::ModelFileInfo> info = symscape::ReadModelFileInfo(model_path);
       info.ok()) {
-    options.model_digest = absl::StrFormat("ssm-v%u-%u-%08x", info->version, info->payload_bytes,
-                                           info->payload_crc32);
+    options.model_digest =
+        absl::StrFormat("ssm-v%u-%u-%08x", info->version, info->payload_bytes, info->payload_crc32);
   }
 
   absl::StatusOr<std::unique_ptr<symscape::server::Server>> server =
@@ -88,13 +98,12 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "symscape-server: %s\n", std::string(server.status().message()).c_str());
     return 1;
   }
-  spdlog::info("serving {} on {} (port {}): model {} ({} vertices, {} parts, {} shape components) "
-               "loaded in {:.1f} ms, SERVING {:.1f} ms after start; {} workers, queue {}",
-               symscape::server::kServiceName, options.listen_address, (*server)->port(),
-               model_path, (*model)->num_vertices(), (*model)->num_parts(),
-               (*model)->num_shape_components(), load_ms,
-               symscape::server::MillisecondsSince(process_start), options.workers,
-               options.queue_capacity);
+  spdlog::info(
+      "serving {} on {} (port {}): model {} ({} vertices, {} parts, {} shape components) "
+      "loaded in {:.1f} ms, SERVING {:.1f} ms after start; {} workers, queue {}",
+      symscape::server::kServiceName, options.listen_address, (*server)->port(), model_path,
+      (*model)->num_vertices(), (*model)->num_parts(), (*model)->num_shape_components(), load_ms,
+      symscape::server::MillisecondsSince(process_start), options.workers, options.queue_capacity);
 
   // Shutdown runs here, on an ordinary thread: never inside a signal handler.
   std::thread signal_thread([&signals, &server, &options] {

@@ -16,7 +16,8 @@ namespace symscape::server {
 namespace {
 
 // The wire layout is little-endian float32/int16; on this (little-endian) host that is memcpy.
-static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__, "packed arrays assume a little-endian host");
+static_assert(__BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__,
+              "packed arrays assume a little-endian host");
 constexpr int kBytesPerPoint = 3 * sizeof(float);
 constexpr int kMaxIterations = 1000;
 constexpr double kMaxTimeLimitS = 600.0;
@@ -50,66 +51,97 @@ absl::Status DecodePacked(const std::string& bytes, absl::string_view field, Ver
 
 absl::Status CheckPackedLength(const std::string& bytes, absl::string_view field) {
   if (bytes.size() % kBytesPerPoint != 0) {
-    return FieldError(field, absl::StrCat(bytes.size(), " bytes is not a multiple of 12 (float32 x, y, z per point)"));
+    return FieldError(
+        field,
+        absl::StrCat(bytes.size(), " bytes is not a multiple of 12 (float32 x, y, z per point)"));
   }
   return absl::OkStatus();
 }
 
 absl::StatusOr<Units> ToUnits(v1::Units u, absl::string_view field) {
   switch (u) {
-    case v1::UNITS_AUTO: return Units::kAuto;
-    case v1::UNITS_METRES: return Units::kMetres;
-    case v1::UNITS_MILLIMETRES: return Units::kMillimetres;
-    case v1::UNITS_CENTIMETRES: return Units::kCentimetres;
-    default: break;
+    case v1::UNITS_AUTO:
+      return Units::kAuto;
+    case v1::UNITS_METRES:
+      return Units::kMetres;
+    case v1::UNITS_MILLIMETRES:
+      return Units::kMillimetres;
+    case v1::UNITS_CENTIMETRES:
+      return Units::kCentimetres;
+    default:
+      break;
   }
   return FieldError(field, absl::StrCat("unknown value ", static_cast<int>(u)));
 }
 
 absl::StatusOr<UpAxis> ToUpAxis(v1::UpAxis a, absl::string_view field) {
   switch (a) {
-    case v1::UP_AXIS_AUTO: return UpAxis::kAuto;
-    case v1::UP_AXIS_X: return UpAxis::kX;
-    case v1::UP_AXIS_Y: return UpAxis::kY;
-    case v1::UP_AXIS_Z: return UpAxis::kZ;
-    case v1::UP_AXIS_MINUS_X: return UpAxis::kMinusX;
-    case v1::UP_AXIS_MINUS_Y: return UpAxis::kMinusY;
-    case v1::UP_AXIS_MINUS_Z: return UpAxis::kMinusZ;
-    default: break;
+    case v1::UP_AXIS_AUTO:
+      return UpAxis::kAuto;
+    case v1::UP_AXIS_X:
+      return UpAxis::kX;
+    case v1::UP_AXIS_Y:
+      return UpAxis::kY;
+    case v1::UP_AXIS_Z:
+      return UpAxis::kZ;
+    case v1::UP_AXIS_MINUS_X:
+      return UpAxis::kMinusX;
+    case v1::UP_AXIS_MINUS_Y:
+      return UpAxis::kMinusY;
+    case v1::UP_AXIS_MINUS_Z:
+      return UpAxis::kMinusZ;
+    default:
+      break;
   }
   return FieldError(field, absl::StrCat("unknown value ", static_cast<int>(a)));
 }
 
 v1::Units FromUnits(Units u) {
   switch (u) {
-    case Units::kAuto: return v1::UNITS_AUTO;
-    case Units::kMetres: return v1::UNITS_METRES;
-    case Units::kMillimetres: return v1::UNITS_MILLIMETRES;
-    case Units::kCentimetres: return v1::UNITS_CENTIMETRES;
+    case Units::kAuto:
+      return v1::UNITS_AUTO;
+    case Units::kMetres:
+      return v1::UNITS_METRES;
+    case Units::kMillimetres:
+      return v1::UNITS_MILLIMETRES;
+    case Units::kCentimetres:
+      return v1::UNITS_CENTIMETRES;
   }
   return v1::UNITS_AUTO;
 }
 
 v1::UpAxis FromUpAxis(UpAxis a) {
   switch (a) {
-    case UpAxis::kAuto: return v1::UP_AXIS_AUTO;
-    case UpAxis::kX: return v1::UP_AXIS_X;
-    case UpAxis::kY: return v1::UP_AXIS_Y;
-    case UpAxis::kZ: return v1::UP_AXIS_Z;
-    case UpAxis::kMinusX: return v1::UP_AXIS_MINUS_X;
-    case UpAxis::kMinusY: return v1::UP_AXIS_MINUS_Y;
-    case UpAxis::kMinusZ: return v1::UP_AXIS_MINUS_Z;
+    case UpAxis::kAuto:
+      return v1::UP_AXIS_AUTO;
+    case UpAxis::kX:
+      return v1::UP_AXIS_X;
+    case UpAxis::kY:
+      return v1::UP_AXIS_Y;
+    case UpAxis::kZ:
+      return v1::UP_AXIS_Z;
+    case UpAxis::kMinusX:
+      return v1::UP_AXIS_MINUS_X;
+    case UpAxis::kMinusY:
+      return v1::UP_AXIS_MINUS_Y;
+    case UpAxis::kMinusZ:
+      return v1::UP_AXIS_MINUS_Z;
   }
   return v1::UP_AXIS_AUTO;
 }
 
 v1::Termination FromTermination(FitSummary::Termination t) {
   switch (t) {
-    case FitSummary::Termination::kNotRun: return v1::TERMINATION_UNSPECIFIED;
-    case FitSummary::Termination::kConverged: return v1::TERMINATION_CONVERGED;
-    case FitSummary::Termination::kIterationLimit: return v1::TERMINATION_ITERATION_LIMIT;
-    case FitSummary::Termination::kTimeLimit: return v1::TERMINATION_TIME_LIMIT;
-    case FitSummary::Termination::kCancelled: return v1::TERMINATION_CANCELLED;
+    case FitSummary::Termination::kNotRun:
+      return v1::TERMINATION_UNSPECIFIED;
+    case FitSummary::Termination::kConverged:
+      return v1::TERMINATION_CONVERGED;
+    case FitSummary::Termination::kIterationLimit:
+      return v1::TERMINATION_ITERATION_LIMIT;
+    case FitSummary::Termination::kTimeLimit:
+      return v1::TERMINATION_TIME_LIMIT;
+    case FitSummary::Termination::kCancelled:
+      return v1::TERMINATION_CANCELLED;
   }
   return v1::TERMINATION_UNSPECIFIED;
 }
@@ -127,12 +159,13 @@ constexpr double kMaxShapeSigmas = 50.0;
 constexpr double kMaxRotationRad = 100.0;
 constexpr double kMaxTranslationM = 1000.0;
 
-absl::Status DecodeCoefficients(const google::protobuf::RepeatedField<double>& values, int max_count,
-                                const Eigen::VectorXf& variances, absl::string_view field,
-                                absl::string_view what, Eigen::VectorXd* out) {
+absl::Status DecodeCoefficients(const google::protobuf::RepeatedField<double>& values,
+                                int max_count, const Eigen::VectorXf& variances,
+                                absl::string_view field, absl::string_view what,
+                                Eigen::VectorXd* out) {
   if (values.size() > max_count) {
-    return FieldError(field, absl::StrCat(values.size(), " values exceed the model's ", max_count, " ",
-                                          what));
+    return FieldError(
+        field, absl::StrCat(values.size(), " values exceed the model's ", max_count, " ", what));
   }
   out->resize(values.size());
   for (int i = 0; i < values.size(); ++i) {
@@ -194,17 +227,24 @@ absl::StatusOr<FitOptions> DecodeFitOptions(const v1::FitOptions& proto, const B
   if (proto.has_shape_components()) {
     const int k = proto.shape_components();
     if (k < 0 || k > model_components) {
-      return FieldError(absl::StrCat(field, ".shape_components"),
-                        absl::StrCat(k, " is outside 0..", model_components,
-                                     " (the model's shape components)"));
+      return FieldError(
+          absl::StrCat(field, ".shape_components"),
+          absl::StrCat(k, " is outside 0..", model_components, " (the model's shape components)"));
     }
     options.shape_components = k;
   }
   switch (proto.symmetry()) {
-    case v1::SYMMETRY_MODE_UNSPECIFIED: break;
-    case v1::SYMMETRY_MODE_SYMMETRIC: options.symmetry = SymmetryMode::kSymmetric; break;
-    case v1::SYMMETRY_MODE_LEARNED: options.symmetry = SymmetryMode::kLearned; break;
-    case v1::SYMMETRY_MODE_FREE: options.symmetry = SymmetryMode::kFree; break;
+    case v1::SYMMETRY_MODE_UNSPECIFIED:
+      break;
+    case v1::SYMMETRY_MODE_SYMMETRIC:
+      options.symmetry = SymmetryMode::kSymmetric;
+      break;
+    case v1::SYMMETRY_MODE_LEARNED:
+      options.symmetry = SymmetryMode::kLearned;
+      break;
+    case v1::SYMMETRY_MODE_FREE:
+      options.symmetry = SymmetryMode::kFree;
+      break;
     default:
       return FieldError(absl::StrCat(field, ".symmetry"),
                         absl::StrCat("unknown value ", static_cast<int>(proto.symmetry())));
@@ -261,15 +301,13 @@ absl::StatusOr<FitJob> DecodeFitRequest(const v1::FitRequest& request, const Bod
 absl::StatusOr<ShapeParams> DecodeShape(const v1::ShapeParams& proto, const BodyModel& model,
                                         absl::string_view field) {
   ShapeParams shape;
-  SYMSCAPE_RETURN_IF_ERROR(DecodeCoefficients(proto.coefficients(), model.num_shape_components(),
-                                              model.data().shape_variances,
-                                              absl::StrCat(field, ".coefficients"),
-                                              "shape components", &shape.coefficients));
-  SYMSCAPE_RETURN_IF_ERROR(DecodeCoefficients(proto.asym_coefficients(),
-                                              model.num_asym_components(),
-                                              model.data().asym_variances,
-                                              absl::StrCat(field, ".asym_coefficients"),
-                                              "antisymmetric components", &shape.asym_coefficients));
+  SYMSCAPE_RETURN_IF_ERROR(DecodeCoefficients(
+      proto.coefficients(), model.num_shape_components(), model.data().shape_variances,
+      absl::StrCat(field, ".coefficients"), "shape components", &shape.coefficients));
+  SYMSCAPE_RETURN_IF_ERROR(
+      DecodeCoefficients(proto.asym_coefficients(), model.num_asym_components(),
+                         model.data().asym_variances, absl::StrCat(field, ".asym_coefficients"),
+                         "antisymmetric components", &shape.asym_coefficients));
   return shape;
 }
 
@@ -287,21 +325,21 @@ absl::Status DecodePoseInto(const v1::Pose& proto, int num_parts, absl::string_v
   } else {
     for (int i = 0; i < r.size(); ++i) {
       if (!(std::abs(r[i]) <= kMaxRotationRad)) {  // also NaN
-        return absl::InvalidArgumentError(absl::StrCat(field, ".rotations: value ", i, " (part ",
-                                                       i / 3, ") = ", r[i],
-                                                       " is not a finite angle within ±",
-                                                       kMaxRotationRad, " rad"));
+        return absl::InvalidArgumentError(
+            absl::StrCat(field, ".rotations: value ", i, " (part ", i / 3, ") = ", r[i],
+                         " is not a finite angle within ±", kMaxRotationRad, " rad"));
       }
     }
     for (int b = 0; b < num_parts; ++b) {
-      pose->rotations[static_cast<size_t>(b)] = Eigen::Vector3d(r[3 * b], r[3 * b + 1], r[3 * b + 2]);
+      pose->rotations[static_cast<size_t>(b)] =
+          Eigen::Vector3d(r[3 * b], r[3 * b + 1], r[3 * b + 2]);
     }
   }
   const v1::Vec3& t = proto.translation();
   if (!(std::abs(t.x()) <= kMaxTranslationM && std::abs(t.y()) <= kMaxTranslationM &&
         std::abs(t.z()) <= kMaxTranslationM)) {
-    return absl::InvalidArgumentError(absl::StrCat(field, ".translation: not finite within ±",
-                                                   kMaxTranslationM, " m"));
+    return absl::InvalidArgumentError(
+        absl::StrCat(field, ".translation: not finite within ±", kMaxTranslationM, " m"));
   }
   pose->translation = Eigen::Vector3d(t.x(), t.y(), t.z());
   return absl::OkStatus();
@@ -322,8 +360,12 @@ absl::StatusOr<AnimateSetup> DecodeAnimateStart(const v1::AnimateStart& start,
   SYMSCAPE_ASSIGN_OR_RETURN(setup.shape, DecodeShape(start.shape(), model, "start.shape"));
   switch (start.encoding()) {
     case v1::VERTEX_ENCODING_UNSPECIFIED:
-    case v1::VERTEX_ENCODING_FLOAT32: setup.encoding = v1::VERTEX_ENCODING_FLOAT32; break;
-    case v1::VERTEX_ENCODING_INT16: setup.encoding = v1::VERTEX_ENCODING_INT16; break;
+    case v1::VERTEX_ENCODING_FLOAT32:
+      setup.encoding = v1::VERTEX_ENCODING_FLOAT32;
+      break;
+    case v1::VERTEX_ENCODING_INT16:
+      setup.encoding = v1::VERTEX_ENCODING_INT16;
+      break;
     default:
       return FieldError("start.encoding",
                         absl::StrCat("unknown value ", static_cast<int>(start.encoding())));
@@ -361,8 +403,8 @@ absl::StatusOr<BenchmarkPlan> DecodeBenchmarkRequest(const v1::BenchmarkRequest&
                                 "synthesize_runs", &plan.synthesize_runs));
   SYMSCAPE_RETURN_IF_ERROR(
       take(request.has_rig_runs(), request.rig_runs(), 0, 1000, "rig_runs", &plan.rig_runs));
-  SYMSCAPE_RETURN_IF_ERROR(take(request.has_skin_runs(), request.skin_runs(), 0, 100000,
-                                "skin_runs", &plan.skin_runs));
+  SYMSCAPE_RETURN_IF_ERROR(
+      take(request.has_skin_runs(), request.skin_runs(), 0, 100000, "skin_runs", &plan.skin_runs));
   SYMSCAPE_RETURN_IF_ERROR(
       take(request.has_fit_runs(), request.fit_runs(), 0, 50, "fit_runs", &plan.fit_runs));
   plan.fit_points = std::min(plan.fit_points, limits.max_points);

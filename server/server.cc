@@ -15,7 +15,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const Body
   if (model == nullptr) return absl::InvalidArgumentError("model: is null");
   SYMSCAPE_RETURN_IF_ERROR(options.Validate());
   std::unique_ptr<Server> server(new Server());
-  server->service_ = std::make_unique<BodyModelServiceImpl>(std::move(model), options, std::move(fit));
+  server->service_ =
+      std::make_unique<BodyModelServiceImpl>(std::move(model), options, std::move(fit));
 
   // Both are global switches that must precede the builder.
   grpc::EnableDefaultHealthCheckService(true);
@@ -32,8 +33,7 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const Body
   }
   builder.RegisterService(server->service_.get());
   server->grpc_server_ = builder.BuildAndStart();
-  if (server->grpc_server_ == nullptr ||
-      (!options.listen_address.empty() && server->port_ == 0)) {
+  if (server->grpc_server_ == nullptr || (!options.listen_address.empty() && server->port_ == 0)) {
     server->service_->ShutdownWorkers();
     return absl::UnavailableError(
         absl::StrCat("cannot listen on ", options.listen_address, " (address in use or invalid)"));
@@ -73,9 +73,8 @@ void Server::Shutdown(std::chrono::duration<double> grace) {
     health->Shutdown();
   }
   service_->StartDraining();
-  const auto deadline =
-      std::chrono::system_clock::now() +
-      std::chrono::duration_cast<std::chrono::system_clock::duration>(grace);
+  const auto deadline = std::chrono::system_clock::now() +
+                        std::chrono::duration_cast<std::chrono::system_clock::duration>(grace);
   grpc_server_->Shutdown(deadline);  // waits for in-flight calls, cancels them at the deadline
   grpc_server_->Wait();
   service_->ShutdownWorkers();

@@ -25,7 +25,8 @@ struct ServerOptions {
   int max_streams = 64;
   // Threads each fit may use inside the solver, >= 1.
   int fit_threads = 1;
-  // SIGTERM/SIGINT: in-flight calls get this long to finish before they are cancelled. Seconds, >= 0.
+  // SIGTERM/SIGINT: in-flight calls get this long to finish before they are cancelled. Seconds, >=
+  // 0.
   double shutdown_grace_s = 10.0;
 
   // Reported by GetModelInfo; empty for a model not loaded from a file.

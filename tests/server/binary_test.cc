@@ -1,6 +1,8 @@
 // The real binaries: symscape-server start-up failures, SERVING time, a client session, and
 // SIGTERM draining to exit 0.
 #include <fcntl.h>
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
 #include <netinet/in.h>
 #include <signal.h>
 #include <spawn.h>
@@ -13,12 +15,9 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <thread>
-
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
-#include <nlohmann/json.hpp>
 
 #include "client/body_model_client.h"
 #include "client/channel.h"
@@ -108,8 +107,8 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   const std::string address = "127.0.0.1:" + std::to_string(FreePort());
   const std::string log = (dir_ / "server.log").string();
 
-  std::vector<std::string> args = {server_, "--model", model, "--listen", address,
-                                   "--workers", "1", "--grace-s", "5"};
+  std::vector<std::string> args = {server_,     "--model", model,       "--listen", address,
+                                   "--workers", "1",       "--grace-s", "5"};
   std::vector<char*> argv;
   for (std::string& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
@@ -134,8 +133,8 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
     serving = health.ok() && *health == grpc::health::v1::HealthCheckResponse::SERVING;
     if (!serving) std::this_thread::sleep_for(std::chrono::milliseconds(5));
   }
-  const double serving_ms = std::chrono::duration<double, std::milli>(
-                                std::chrono::steady_clock::now() - t0).count();
+  const double serving_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   ASSERT_TRUE(serving);
   std::printf("[ measure  ] symscape-server start to SERVING (toy model): %.0f ms\n", serving_ms);
 
@@ -146,12 +145,14 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("pelvis"));
   const std::string json = (dir_ / "animate.json").string();
-  r = RunCommand(client_ + " --server " + address + " animate --frames 300 --encoding i16 --json " + json);
+  r = RunCommand(client_ + " --server " + address + " animate --frames 300 --encoding i16 --json " +
+                 json);
   EXPECT_EQ(r.exit_code, 0) << r.output;
   std::ifstream json_file(json);
   ASSERT_TRUE(json_file.good());
   EXPECT_EQ(nlohmann::json::parse(json_file)["frames"], 300);
-  r = RunCommand(client_ + " --server " + address + " bench --duration 0.5 --mix synth=1 --concurrency 2");
+  r = RunCommand(client_ + " --server " + address +
+                 " bench --duration 0.5 --mix synth=1 --concurrency 2");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("errors: none"));
 
@@ -160,8 +161,9 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   client::BodyModelClient client(*client::MakeChannel(config));
   v1::FitRequest request;
   const auto toy = *BodyModel::Create(testutil::MakeToyModelData(4, 3));
-  client::PackPoints(testutil::SampleSurface(toy->body().vertices, toy->body().faces, 3000, 0.001, 2),
-                     request.mutable_scan()->mutable_xyz());
+  client::PackPoints(
+      testutil::SampleSurface(toy->body().vertices, toy->body().faces, 3000, 0.001, 2),
+      request.mutable_scan()->mutable_xyz());
   bool signalled = false;
   absl::StatusOr<v1::FitResponse> fit = client.FitStream(request, 60, [&](const v1::FitProgress&) {
     if (!signalled) signalled = kill(pid, SIGTERM) == 0;

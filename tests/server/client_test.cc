@@ -1,12 +1,12 @@
 // The client library against real servers: address lists and round_robin, animate, bench and
 // the fit command with files.
-#include <filesystem>
-#include <fstream>
-#include <sstream>
-
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
 #include <nlohmann/json.hpp>
+#include <sstream>
 
 #include "client/animate.h"
 #include "client/bench.h"
@@ -21,10 +21,10 @@
 namespace symscape::client {
 namespace {
 
-using ::testing::HasSubstr;
 using server::Server;
 using server::TestOptions;
 using server::ToyModel;
+using ::testing::HasSubstr;
 
 std::unique_ptr<Server> StartLoopback(server::ServerOptions options = TestOptions("127.0.0.1:0")) {
   absl::StatusOr<std::unique_ptr<Server>> s = Server::Start(ToyModel(), options);
@@ -71,8 +71,8 @@ TEST(ChannelTest, RoundRobinSpreadsCallsOverEveryServer) {
   std::unique_ptr<Server> a = StartLoopback();
   std::unique_ptr<Server> b = StartLoopback();
   ASSERT_TRUE(a && b);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" +
-                                   std::to_string(b->port()));
+  BodyModelClient client =
+      Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" + std::to_string(b->port()));
   for (int i = 0; i < 20; ++i) {
     absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
     ASSERT_TRUE(info.ok()) << info.status();
@@ -86,8 +86,8 @@ TEST(ChannelTest, HealthCheckedBalancingSkipsADrainingServer) {
   std::unique_ptr<Server> a = StartLoopback();
   std::unique_ptr<Server> b = StartLoopback();
   ASSERT_TRUE(a && b);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" +
-                                   std::to_string(b->port()));
+  BodyModelClient client =
+      Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" + std::to_string(b->port()));
   ASSERT_TRUE(client.GetModelInfo(10).ok());
   std::thread stopper([&] { a->Shutdown(std::chrono::seconds(5)); });
   ASSERT_TRUE(server::WaitFor([&] { return a->service().draining(); }));
@@ -136,8 +136,7 @@ TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
     config.encoding = encoding;
     int64_t seen = 0;
     absl::StatusOr<AnimateReport> report = RunAnimate(
-        client, config, poses,
-        [&](const v1::AnimateFrameResult& frame, const v1::AnimateReady&) {
+        client, config, poses, [&](const v1::AnimateFrameResult& frame, const v1::AnimateReady&) {
           EXPECT_EQ(frame.frame_id(), static_cast<uint64_t>(seen));
           ++seen;
           return absl::OkStatus();
@@ -147,14 +146,13 @@ TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
     EXPECT_EQ(seen, 2000);
     EXPECT_GT(report->fps, 0);
     EXPECT_LE(report->latency_ms.p50, report->latency_ms.p99);
-    EXPECT_EQ(report->bytes_per_frame,
-              static_cast<uint64_t>(info->num_vertices()) *
-                  (encoding == v1::VERTEX_ENCODING_INT16 ? 6 : 12));
-    std::printf("[ measure  ] toy Animate %s, %d vertices, loopback: %.0f frames/s, p50 %.3f ms, "
-                "p99 %.3f ms, server %.1f us/frame\n",
-                encoding == v1::VERTEX_ENCODING_INT16 ? "int16" : "float32",
-                report->num_vertices, report->fps, report->latency_ms.p50,
-                report->latency_ms.p99, report->server_us.mean);
+    EXPECT_EQ(report->bytes_per_frame, static_cast<uint64_t>(info->num_vertices()) *
+                                           (encoding == v1::VERTEX_ENCODING_INT16 ? 6 : 12));
+    std::printf(
+        "[ measure  ] toy Animate %s, %d vertices, loopback: %.0f frames/s, p50 %.3f ms, "
+        "p99 %.3f ms, server %.1f us/frame\n",
+        encoding == v1::VERTEX_ENCODING_INT16 ? "int16" : "float32", report->num_vertices,
+        report->fps, report->latency_ms.p50, report->latency_ms.p99, report->server_us.mean);
   }
 }
 
@@ -189,8 +187,8 @@ TEST(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
   AnimateConfig config;
   config.frames = 500;
   int seen = 0;
-  absl::StatusOr<AnimateReport> report =
-      RunAnimate(client, config, *poses, [&](const v1::AnimateFrameResult&, const v1::AnimateReady&) {
+  absl::StatusOr<AnimateReport> report = RunAnimate(
+      client, config, *poses, [&](const v1::AnimateFrameResult&, const v1::AnimateReady&) {
         return ++seen == 10 ? absl::DataLossError("disk full") : absl::OkStatus();
       });
   EXPECT_EQ(report.status().code(), absl::StatusCode::kDataLoss);
@@ -232,8 +230,8 @@ TEST(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
   const std::shared_ptr<const BodyModel> model = ToyModel();
   PointCloud cloud;
   // In millimetres, as many scanners write: the client sends the declared units.
-  cloud.points = 1000.0 * testutil::SampleSurface(model->body().vertices, model->body().faces,
-                                                  3000, 0.001, 4);
+  cloud.points =
+      1000.0 * testutil::SampleSurface(model->body().vertices, model->body().faces, 3000, 0.001, 4);
   ASSERT_TRUE(WritePointCloud((dir / "scan.ply").string(), cloud).ok());
   FitCommand command;
   command.scan = (dir / "scan.ply").string();

@@ -1,12 +1,12 @@
 // Measurements behind the README's serving numbers, on toy bodies: per-frame Animate cost at a
 // full body's vertex count, and the overhead of Fit over RPC against the same fit in-process.
 // Bounds are loose (CI machines are shared); the printed numbers are the point.
+#include <gtest/gtest.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <vector>
-
-#include <gtest/gtest.h>
 
 #include "client/animate.h"
 #include "client/body_model_client.h"
@@ -61,11 +61,12 @@ TEST(PerformanceTest, AnimateAtFullBodyVertexCount) {
     config.encoding = encoding;
     absl::StatusOr<client::AnimateReport> report = client::RunAnimate(client, config, poses);
     ASSERT_TRUE(report.ok()) << report.status();
-    std::printf("[ measure  ] Animate %s, %d vertices, loopback, window 2: %.0f frames/s, "
-                "latency p50 %.3f ms p99 %.3f ms; server per frame p50 %.1f us p99 %.1f us\n",
-                encoding == v1::VERTEX_ENCODING_INT16 ? "int16" : "float32", report->num_vertices,
-                report->fps, report->latency_ms.p50, report->latency_ms.p99, report->server_us.p50,
-                report->server_us.p99);
+    std::printf(
+        "[ measure  ] Animate %s, %d vertices, loopback, window 2: %.0f frames/s, "
+        "latency p50 %.3f ms p99 %.3f ms; server per frame p50 %.1f us p99 %.1f us\n",
+        encoding == v1::VERTEX_ENCODING_INT16 ? "int16" : "float32", report->num_vertices,
+        report->fps, report->latency_ms.p50, report->latency_ms.p99, report->server_us.p50,
+        report->server_us.p99);
     EXPECT_EQ(report->frames, 3000);
     EXPECT_LT(report->server_us.p50, 500.0);  // goal 100 us; 5x slack for a loaded machine
   }
@@ -98,10 +99,11 @@ TEST(PerformanceTest, FitOverRpcCostsLittleMoreThanInProcess) {
                 1e-6);
   }
   const double local = Median(local_s), rpc = Median(rpc_s);
-  std::printf("[ measure  ] Fit of 5000 points on the toy model: in-process %.1f ms, over loopback "
-              "RPC %.1f ms (%+.1f%%); server decode+queue+encode %.2f ms next to %.1f ms solving\n",
-              1e3 * local, 1e3 * rpc, 100.0 * (rpc - local) / local, Median(overhead_ms),
-              Median(compute_ms));
+  std::printf(
+      "[ measure  ] Fit of 5000 points on the toy model: in-process %.1f ms, over loopback "
+      "RPC %.1f ms (%+.1f%%); server decode+queue+encode %.2f ms next to %.1f ms solving\n",
+      1e3 * local, 1e3 * rpc, 100.0 * (rpc - local) / local, Median(overhead_ms),
+      Median(compute_ms));
   // What the server adds around the solver is well under the 5% budget; the wall-clock
   // comparison gets slack for a shared machine.
   EXPECT_LT(Median(overhead_ms), 0.05 * Median(compute_ms));

@@ -1,12 +1,12 @@
 #include "server/proto_conversions.h"
 
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
 #include <cmath>
 #include <cstring>
 #include <limits>
 #include <random>
-
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
 
 #include "client/body_model_client.h"
 #include "server/grpc_status.h"
@@ -123,8 +123,7 @@ TEST_F(ConversionsTest, RejectsEveryOutOfRangeOption) {
       {[](v1::FitOptions* o) { o->set_time_limit_s(0); }, "options.time_limit_s"},
       {[](v1::FitOptions* o) { o->set_time_limit_s(std::nan("")); }, "options.time_limit_s"},
       {[](v1::FitOptions* o) { o->set_time_limit_s(601); }, "options.time_limit_s"},
-      {[](v1::FitOptions* o) { o->set_robust_loss_scale_m(-0.01); },
-       "options.robust_loss_scale_m"},
+      {[](v1::FitOptions* o) { o->set_robust_loss_scale_m(-0.01); }, "options.robust_loss_scale_m"},
       {[](v1::FitOptions* o) { o->set_robust_loss_scale_m(INFINITY); },
        "options.robust_loss_scale_m"},
   };

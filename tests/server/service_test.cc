@@ -1,21 +1,20 @@
 // BodyModelService over in-process channels and loopback ports: happy paths, bad input, queue,
 // cancellation, deadlines, streams, shutdown and health.
-#include "server/body_model_service.h"
+#include <gmock/gmock.h>
+#include <grpcpp/generic/generic_stub.h>
+#include <gtest/gtest.h>
 
-#include <chrono>
 #include <array>
+#include <chrono>
 #include <cstring>
 #include <functional>
 #include <future>
 #include <thread>
 
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
-#include <grpcpp/generic/generic_stub.h>
-
 #include "client/body_model_client.h"
 #include "client/channel.h"
 #include "grpc/health/v1/health.grpc.pb.h"
+#include "server/body_model_service.h"
 #include "server/server.h"
 #include "test_server.h"
 
@@ -243,8 +242,8 @@ void AnimateAndCheck(v1::BodyModelService::Stub* stub, const BodyModel& model,
     EXPECT_GT(frame.server_time_ns(), 0);
     if (received % 97 == 0) {  // spot-check the vertices against the library
       for (int b = 0; b < model.num_parts(); ++b) {
-        pose.rotations[static_cast<size_t>(b)] =
-            Eigen::Vector3d(0.3 * std::sin(0.01 * received + b), 0.0, 0.2 * std::cos(0.02 * received));
+        pose.rotations[static_cast<size_t>(b)] = Eigen::Vector3d(
+            0.3 * std::sin(0.01 * received + b), 0.0, 0.2 * std::cos(0.02 * received));
       }
       model.Skin(*rig, pose, expected.data());
       absl::StatusOr<Vertices> got = client::DecodeFrame(
@@ -255,7 +254,8 @@ void AnimateAndCheck(v1::BodyModelService::Stub* stub, const BodyModel& model,
       double worst = 0;
       for (int v = 0; v < model.num_vertices(); ++v) {
         for (int c = 0; c < 3; ++c) {
-          worst = std::max(worst, std::abs((*got)(v, c) - expected[static_cast<size_t>(3 * v + c)]));
+          worst =
+              std::max(worst, std::abs((*got)(v, c) - expected[static_cast<size_t>(3 * v + c)]));
         }
       }
       EXPECT_LE(worst, tolerance) << "frame " << received;
@@ -352,10 +352,22 @@ TEST_F(BadInputTest, DegenerateCloudsAreRejectedNotCrashedOn) {
     return request;
   };
   const std::vector<v1::FitRequest> requests = {
-      cloud(1, [](int) { return std::array<float, 3>{0, 1, 0}; }),
-      cloud(500, [](int) { return std::array<float, 3>{0.1f, 1, 0.2f}; }),       // one point
-      cloud(500, [](int i) { return std::array<float, 3>{0.001f * i, 0, 0}; }),  // a line
-      cloud(500, [](int i) { return std::array<float, 3>{1e30f, -1e30f, 1e29f * i}; }),
+      cloud(1,
+            [](int) {
+              return std::array<float, 3>{0, 1, 0};
+            }),
+      cloud(500,
+            [](int) {
+              return std::array<float, 3>{0.1f, 1, 0.2f};
+            }),  // one point
+      cloud(500,
+            [](int i) {
+              return std::array<float, 3>{0.001f * i, 0, 0};
+            }),  // a line
+      cloud(500,
+            [](int i) {
+              return std::array<float, 3>{1e30f, -1e30f, 1e29f * i};
+            }),
   };
   for (const v1::FitRequest& request : requests) {
     const grpc::Status status = Fit(request);
@@ -410,8 +422,8 @@ TEST_F(BadInputTest, BenchmarkOutOfRangeRuns) {
   request.set_skin_runs(100001);
   grpc::ClientContext context;
   v1::BenchmarkResponse response;
-  ExpectStatus(h_.stub->Benchmark(&context, request, &response),
-               grpc::StatusCode::INVALID_ARGUMENT, "skin_runs");
+  ExpectStatus(h_.stub->Benchmark(&context, request, &response), grpc::StatusCode::INVALID_ARGUMENT,
+               "skin_runs");
 }
 
 TEST_F(BadInputTest, AnimateMustStartWithStart) {
@@ -498,8 +510,8 @@ TEST(SchedulingTest, FullQueueIsRefusedAtOnce) {
   grpc::ClientContext context;
   v1::FitResponse response;
   const grpc::Status refused = h.stub->Fit(&context, request, &response);
-  const double refused_ms = std::chrono::duration<double, std::milli>(
-                                std::chrono::steady_clock::now() - t0).count();
+  const double refused_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   ExpectStatus(refused, grpc::StatusCode::RESOURCE_EXHAUSTED, "work queue is full");
   EXPECT_LT(refused_ms, 500.0);
   // Synthesize shares the pool.
@@ -553,10 +565,10 @@ TEST(SchedulingTest, RealFitStopsSoonAfterCancellation) {
   const auto t0 = std::chrono::steady_clock::now();
   call.context.TryCancel();
   EXPECT_EQ(call.done.get_future().get().error_code(), grpc::StatusCode::CANCELLED);
-  ASSERT_TRUE(WaitFor([&] { return h.server->service().busy_workers() == 0; },
-                      std::chrono::seconds(10)));
-  const double stop_ms = std::chrono::duration<double, std::milli>(
-                             std::chrono::steady_clock::now() - t0).count();
+  ASSERT_TRUE(
+      WaitFor([&] { return h.server->service().busy_workers() == 0; }, std::chrono::seconds(10)));
+  const double stop_ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   std::printf("[ measure  ] real fit (20000 points) freed its worker %.0f ms after cancel\n",
               stop_ms);
   EXPECT_LT(stop_ms, 3000.0);  // one solver iteration on the toy, with slack for a loaded machine
@@ -607,8 +619,8 @@ TEST(SchedulingTest, ExpiredDeadlineOnARealFit) {
   v1::FitResponse response;
   EXPECT_EQ(h.stub->Fit(&context, ToyFitRequest(5000, 9), &response).error_code(),
             grpc::StatusCode::DEADLINE_EXCEEDED);
-  ASSERT_TRUE(WaitFor([&] { return h.server->service().busy_workers() == 0; },
-                      std::chrono::seconds(30)));
+  ASSERT_TRUE(
+      WaitFor([&] { return h.server->service().busy_workers() == 0; }, std::chrono::seconds(30)));
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -780,7 +792,8 @@ TEST(ReflectionTest, ListsTheServiceForGrpcurlStyleTools) {
   std::vector<grpc::Slice> slices;
   ASSERT_TRUE(response.Dump(&slices).ok());
   std::string bytes;
-  for (const grpc::Slice& s : slices) bytes.append(reinterpret_cast<const char*>(s.begin()), s.size());
+  for (const grpc::Slice& s : slices)
+    bytes.append(reinterpret_cast<const char*>(s.begin()), s.size());
   EXPECT_THAT(bytes, HasSubstr(kServiceName));
   EXPECT_THAT(bytes, HasSubstr("grpc.health.v1.Health"));
   cq.Shutdown();
@@ -856,8 +869,7 @@ TEST(ShutdownTest, DrainingServiceRefusesEveryMethod) {
 TEST(ServerStartTest, BadOptionsAndBusyPortAreErrors) {
   ServerOptions options = TestOptions();
   options.workers = 0;
-  EXPECT_EQ(Server::Start(ToyModel(), options).status().code(),
-            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(Server::Start(ToyModel(), options).status().code(), absl::StatusCode::kInvalidArgument);
   Harness h = StartServer(TestOptions("127.0.0.1:0"));
   ASSERT_NE(h.server, nullptr);
   const absl::StatusOr<std::unique_ptr<Server>> second =
