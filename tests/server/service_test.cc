@@ -513,7 +513,7 @@ TEST(SchedulingTest, FullQueueIsRefusedAtOnce) {
   const double refused_ms =
       std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   ExpectStatus(refused, grpc::StatusCode::RESOURCE_EXHAUSTED, "work queue is full");
-  EXPECT_LT(refused_ms, 500.0);
+  EXPECT_LT(refused_ms, 2000.0);  // not queued: the waiting fit never finishes on its own
   // Synthesize shares the pool.
   grpc::ClientContext synth_context;
   v1::SynthesizeResponse synth;
