@@ -75,6 +75,7 @@ constexpr int kStatsModelPoints = 20000;
 constexpr int kFewComponents = 5;          // coarse iterations before all components are used
 constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
+constexpr double kInitialGateM = 0.5;
 constexpr int kTrialIterations = 10;       // at most, articulated fit per close orientation
 constexpr double kTrialPruneRatio = 1.25;   // a trial this much worse than the best is dropped
 constexpr size_t kMaxOrientationTrials = 3;
@@ -647,8 +648,11 @@ void Fitter::PlaceOnto(const Vertices& target) {
 absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_distance_m,
                                      double* moved_m) {
   const double scale = options_.robust_loss_scale_m;
-  const double gate = std::max(5 * scale, 0.3 * std::pow(0.6, k));
-  loss_scale_m_ = std::max(scale, kInitialLossScaleM * std::pow(0.7, k));
+  // The gate and the loss scale shrink from the first articulated iteration on: far-off limbs
+  // must still be matched when they first may move.
+  const int art = std::max(0, k - kRigidIterations);
+  const double gate = std::max(5 * scale, kInitialGateM * std::pow(0.6, art));
+  loss_scale_m_ = std::max(scale, kInitialLossScaleM * std::pow(0.7, art));
   Matches matches;
   SYMSCAPE_RETURN_IF_ERROR(
       Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints, gate, dead_zone_m, &matches));

@@ -176,6 +176,7 @@ struct BenchArgs {
   int threads = 1;
   uint32_t seed = 1;
   double shape_prior = FitOptions().shape_prior_weight;
+  int only = -1;  // a single test mesh of the set
 };
 
 double Median(std::vector<double> v) {
@@ -202,6 +203,10 @@ int RunBench(BenchArgs args) {
   }
   std::vector<std::pair<std::string, Vertices>> truths;
   const auto take = [&](const MeshSet& set, const char* name) {
+    if (args.only >= 0) {
+      if (args.only < set.num_meshes) truths.emplace_back(std::string(name) + "#" + std::to_string(args.only), set.Mesh(args.only));
+      return;
+    }
     const int step = std::max(1, set.num_meshes / std::max(1, args.count));
     for (int i = 0, n = 0; i < set.num_meshes && n < args.count; i += step, ++n) {
       truths.emplace_back(std::string(name) + "#" + std::to_string(i), set.Mesh(i));
@@ -326,6 +331,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
+  bench->add_option("--only", b->only, "fit only this test mesh of each set");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 }
