@@ -13,6 +13,7 @@ int main(int argc, char** argv) {
   symscape::tools::AddTrainCommand(app, &exit_code);
   symscape::tools::AddEvalCommand(app, &exit_code);
   symscape::tools::AddFitCommand(app, &exit_code);
+  symscape::tools::AddExportCommand(app, &exit_code);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
