@@ -7,6 +7,8 @@
 #include <memory>
 #include <string>
 
+#include <time.h>
+
 #include <nlohmann/json.hpp>
 
 #include "commands.h"
@@ -179,6 +181,13 @@ struct BenchArgs {
   int only = -1;  // a single test mesh of the set
 };
 
+// CPU time of the calling thread: on a shared machine wall time measures the neighbours too.
+double ThreadCpuSeconds() {
+  timespec ts{};
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+}
+
 double Median(std::vector<double> v) {
   if (v.empty()) return -1;
   std::sort(v.begin(), v.end());
@@ -218,7 +227,7 @@ int RunBench(BenchArgs args) {
 
   std::mt19937 rng(args.seed);
   std::uniform_real_distribution<double> uni(0, 2 * M_PI);
-  std::vector<double> m_abs, seconds, sym;
+  std::vector<double> m_abs, seconds, cpu, sym;
   int oriented = 0;
   nlohmann::json rows = nlohmann::json::array();
   for (size_t i = 0; i < truths.size(); ++i) {
@@ -240,7 +249,9 @@ int RunBench(BenchArgs args) {
     o.num_threads = args.threads;
     o.shape_prior_weight = args.shape_prior;
     o.max_points = std::max(o.max_points, scan->cloud.size());
+    const double cpu0 = ThreadCpuSeconds();
     absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
+    const double cpu_s = ThreadCpuSeconds() - cpu0;
     if (!r.ok()) return fail(truths[i].first, r.status());
     const Vertices truth_scan =
         ((truths[i].second * scan->rotation.transpose()) * so.units_per_metre).rowwise() +
@@ -254,11 +265,12 @@ int RunBench(BenchArgs args) {
     const double sym_mm = 1000.0 * SymmetryError(r->neutral, (*model)->body().vertex_mirror);
     m_abs.push_back(err_mm);
     seconds.push_back(r->summary.seconds);
+    cpu.push_back(cpu_s);
     sym.push_back(sym_mm);
-    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm  %s  %6.3f s  %s\n",
+    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm  %s  %6.3f s (cpu %.3f s)  %s\n",
                 truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
                 err_mm, r->summary.scan_to_model.median_mm, ok ? "oriented" : "MISORIENTED",
-                r->summary.seconds, r->summary.message.c_str());
+                r->summary.seconds, cpu_s, r->summary.message.c_str());
     for (const StageTiming& st : r->summary.stages) {
       std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
     }
@@ -267,17 +279,20 @@ int RunBench(BenchArgs args) {
                     {"points", scan->cloud.size()},
                     {"m_abs_mm", err_mm},
                     {"seconds", r->summary.seconds},
+                    {"cpu_seconds", cpu_s},
                     {"oriented", ok},
                     {"termination", TerminationName(r->summary.termination)},
                     {"neutral_symmetry_mm", sym_mm}});
   }
-  std::printf("scans %zu  median M_abs %.2f mm  median time %.3f s  oriented %d/%zu  "
+  std::printf("scans %zu  median M_abs %.2f mm  median time %.3f s (cpu %.3f s)  oriented %d/%zu  "
               "median neutral symmetry error %.4f mm\n",
-              truths.size(), Median(m_abs), Median(seconds), oriented, truths.size(), Median(sym));
+              truths.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, truths.size(),
+              Median(sym));
   if (!args.report.empty()) {
     const nlohmann::json report = {{"scans", rows},
                                    {"median_m_abs_mm", Median(m_abs)},
                                    {"median_seconds", Median(seconds)},
+                                   {"median_cpu_seconds", Median(cpu)},
                                    {"oriented", oriented},
                                    {"partial", args.partial},
                                    {"points", args.points}};
