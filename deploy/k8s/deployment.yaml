@@ -5,11 +5,10 @@
 # it to your registry and set `image` below. For the model-less image, mount the .ssm file at
 # /models/default.ssm instead (a read-only volume; see the commented volume below).
 #
-# Memory (measured, README "Running in production"): with the full default model (13,380
-# vertices, 300 shape components, a 358 MB .ssm) and --workers 2, VmRSS is 532 MiB idle,
-# 651 MiB under mixed fit/animate/synthesize load, and peaks at 811 MiB (VmHWM) with four
-# concurrent 200,000-point fits (the server's --max-points). The request covers the peak; the
-# limit leaves headroom above it.
+# Memory (measured, README "Running in production"): on the default model (13,380 vertices,
+# 300 + 50 components, a 358 MB .ssm) with 2 workers, VmRSS is 532 MiB idle, VmHWM 650 MiB
+# under mixed fit/animate/synthesize load and 808 MiB with four clients sending 200,000-point
+# fits (the server's --max-points). The request covers that peak; the limit leaves headroom.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
