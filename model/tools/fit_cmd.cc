@@ -179,6 +179,7 @@ struct BenchArgs {
   uint32_t seed = 1;
   double shape_prior = FitOptions().shape_prior_weight;
   int only = -1;  // a single test mesh of the set
+  std::string write_scans;  // folder for the synthetic scans (PLY), if set
 };
 
 // CPU time of the calling thread: on a shared machine wall time measures the neighbours too.
@@ -243,6 +244,12 @@ int RunBench(BenchArgs args) {
     so.view_direction = Eigen::Vector3d(std::sin(yaw), 0.0, std::cos(yaw));
     absl::StatusOr<SyntheticScan> scan = SynthesizeScan(truths[i].second, (*model)->body().faces, so);
     if (!scan.ok()) return fail(truths[i].first, scan.status());
+    if (!args.write_scans.empty()) {
+      std::string name = truths[i].first;
+      std::replace(name.begin(), name.end(), '#', '_');
+      const std::string path = args.write_scans + "/" + name + ".ply";
+      if (absl::Status s = WritePointCloud(path, scan->cloud); !s.ok()) return fail(path, s);
+    }
     FitOptions o;
     o.shape_components = args.components;
     o.partial = args.partial;
@@ -347,6 +354,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
   bench->add_option("--only", b->only, "fit only this test mesh of each set");
+  bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 }
