@@ -43,6 +43,15 @@ absl::Status Malformed(const std::string& path, const std::string& what) {
   return absl::InvalidArgumentError(absl::StrCat(path, ": malformed: ", what));
 }
 
+// Reads a JSON input file, recording it in mh->inputs for the manifest's digest.
+absl::StatusOr<json> ReadJsonInput(const std::string& path, MakeHuman* mh) {
+  MakeHuman::InputFile info;
+  auto text = ReadFile(path, &info);
+  if (!text.ok()) return text.status();
+  mh->inputs.push_back(info);
+  return ParseJson(path, *text);
+}
+
 // Target file path -> (group key, macro variable tokens), as makehuman-data.md §6 describes.
 void SplitTargetName(const std::string& path, const std::map<std::string, std::string>& categories,
                      std::string* key, std::vector<std::string>* variables) {
@@ -66,11 +75,7 @@ void SplitTargetName(const std::string& path, const std::map<std::string, std::s
 }
 
 absl::Status LoadModelJson(const std::string& path, MakeHuman* mh) {
-  MakeHuman::InputFile info;
-  auto text = ReadFile(path, &info);
-  if (!text.ok()) return text.status();
-  mh->inputs.push_back(info);
-  auto parsed = ParseJson(path, *text);
+  auto parsed = ReadJsonInput(path, mh);
   if (!parsed.ok()) return parsed.status();
   const json& m = *parsed;
   for (const char* key : {"vertices", "faces", "bones", "skinIndices", "skinWeights", "metadata"}) {
@@ -198,11 +203,7 @@ absl::Status LoadModelJson(const std::string& path, MakeHuman* mh) {
 
 absl::Status LoadTargets(const std::string& list_path, const std::string& bin_path,
                          const std::string& category_path, MakeHuman* mh) {
-  MakeHuman::InputFile info;
-  auto cat_text = ReadFile(category_path, &info);
-  if (!cat_text.ok()) return cat_text.status();
-  mh->inputs.push_back(info);
-  auto cat = ParseJson(category_path, *cat_text);
+  auto cat = ReadJsonInput(category_path, mh);
   if (!cat.ok()) return cat.status();
   if (!cat->is_object() || cat->empty()) return Malformed(category_path, "expected an object");
   for (auto it = cat->begin(); it != cat->end(); ++it) {
@@ -210,10 +211,7 @@ absl::Status LoadTargets(const std::string& list_path, const std::string& bin_pa
     mh->macro_token_category[it.key()] = it.value().get<std::string>();
   }
 
-  auto list_text = ReadFile(list_path, &info);
-  if (!list_text.ok()) return list_text.status();
-  mh->inputs.push_back(info);
-  auto list = ParseJson(list_path, *list_text);
+  auto list = ReadJsonInput(list_path, mh);
   if (!list.ok()) return list.status();
   if (!list->contains("targets") || !(*list)["targets"].is_object())
     return Malformed(list_path, "no \"targets\" object");
@@ -222,6 +220,7 @@ absl::Status LoadTargets(const std::string& list_path, const std::string& bin_pa
   // Row order of targets.bin is the byte-wise sort of the full keys (".target" included).
   std::sort(mh->target_names.begin(), mh->target_names.end());
 
+  MakeHuman::InputFile info;
   auto bin = ReadFile(bin_path, &info);
   if (!bin.ok()) return bin.status();
   mh->inputs.push_back(info);
@@ -236,11 +235,7 @@ absl::Status LoadTargets(const std::string& list_path, const std::string& bin_pa
 }
 
 absl::Status LoadModifiers(const std::string& path, MakeHuman* mh) {
-  MakeHuman::InputFile info;
-  auto text = ReadFile(path, &info);
-  if (!text.ok()) return text.status();
-  mh->inputs.push_back(info);
-  auto parsed = ParseJson(path, *text);
+  auto parsed = ReadJsonInput(path, mh);
   if (!parsed.ok()) return parsed.status();
   if (!parsed->is_array()) return Malformed(path, "expected a list of groups");
   auto find = [&](const std::string& group, const std::string& stem) {
@@ -276,11 +271,7 @@ absl::Status LoadModifiers(const std::string& path, MakeHuman* mh) {
 }
 
 absl::Status LoadPoses(const std::string& path, MakeHuman* mh) {
-  MakeHuman::InputFile info;
-  auto text = ReadFile(path, &info);
-  if (!text.ok()) return text.status();
-  mh->inputs.push_back(info);
-  auto parsed = ParseJson(path, *text);
+  auto parsed = ReadJsonInput(path, mh);
   if (!parsed.ok()) return parsed.status();
   if (!parsed->is_object() || parsed->empty()) return Malformed(path, "expected an object of poses");
   std::map<std::string, int> bone_index;
