@@ -86,7 +86,11 @@ on_signal() {
   local name="$1" code="$2"
   [ "$STOPPING" -eq 1 ] && return 0
   STOPPING=1
-  log "$name: stopping ${#PIDS[@]} replicas"
+  local pid running=0
+  for pid in "${PIDS[@]}"; do
+    if [ -n "$pid" ]; then running=$((running + 1)); fi
+  done
+  log "$name: stopping $running running replicas"
   stop_replicas
   log "all replicas stopped"
   trap - EXIT
@@ -138,7 +142,7 @@ wait_serving() {
     if [ -z "${ADDRS[$((i - 1))]}" ]; then  # port 0: learn the port from the server's log
       local port
       port="$(reported_port "$i")"
-      [ -n "$port" ] && ADDRS[i - 1]="$HOST:$port"
+      if [ -n "$port" ]; then ADDRS[i - 1]="$HOST:$port"; fi
     fi
     sleep 0.2
   done
@@ -197,7 +201,9 @@ main() {
   local live pid rc j
   while :; do
     live=()
-    for pid in "${PIDS[@]}"; do [ -n "$pid" ] && live+=("$pid"); done
+    for pid in "${PIDS[@]}"; do
+      if [ -n "$pid" ]; then live+=("$pid"); fi
+    done
     [ "${#live[@]}" -gt 0 ] || break
     rc=0
     pid=""

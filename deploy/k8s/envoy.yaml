@@ -38,10 +38,11 @@ static_resources:
                             max_stream_duration:
                               grpc_timeout_header_max: 0s
                             # Every symscape rpc is a pure function of its request, so a call a
-                            # replica refused or never answered (draining, killed) may go to
-                            # another one. A stream is not retried once it has responded.
+                            # replica refused, cancelled (both while draining) or never answered
+                            # (killed) may go to another one. A stream is not retried once it has
+                            # responded; a call the client itself cancelled is not retried.
                             retry_policy:
-                              retry_on: "unavailable,refused-stream,connect-failure,reset"
+                              retry_on: "unavailable,cancelled,refused-stream,connect-failure,reset"
                               num_retries: 2
                               retry_host_predicate:
                                 - name: envoy.retry_host_predicates.previous_hosts

@@ -4,7 +4,10 @@
 #   2. start 3 replicas with deploy/local-cluster.sh and check its "replica I pid P addr A" lines;
 #   3. load all of them through one round_robin client (`bench --mix synth=1`) and check from
 #      each replica's log (one line per request) that every replica served a fair share;
-#   4. SIGTERM one replica mid-load: it drains and exits 0, and the client loses no request;
+#   4. SIGTERM one replica mid-load: it drains (every call it had started finishes OK) and exits
+#      0; the load goes on on the others. A call that reaches the replica in the moment between
+#      its NOT_SERVING and its GOAWAY can fail (refused UNAVAILABLE by the server, or CANCELLED
+#      by gRPC's shutdown) and is not retried: at most DRAIN_LOSS_BOUND of them;
 #   5. SIGKILL another replica mid-load: the load goes on on the survivor, and a new client over
 #      the same address list (the dead one included) loses nothing. The calls the killed replica
 #      had taken fail with UNAVAILABLE: symscape-client's service config has round_robin and
@@ -29,6 +32,8 @@ CONCURRENCY=4
 # Calls that may fail when a replica is SIGKILLed under load: those in flight on it, plus those
 # a closed-loop worker starts in the moment before the channel sees the connection drop.
 KILL_LOSS_BOUND=$((2 * CONCURRENCY))
+# Calls that may fail when a replica drains under load: those that race its shutdown (see 4.).
+DRAIN_LOSS_BOUND=$CONCURRENCY
 
 say() { printf '[cluster_test] %s\n' "$*" >&2; }
 fail() {
@@ -180,8 +185,18 @@ while kill -0 "${REPLICA_PIDS[0]}" 2>/dev/null; do
 done
 requests="$(json "$WORK/bench-drain.json" 'r.requests')"
 errors="$(json "$WORK/bench-drain.json" 'Object.values(r.errors).reduce((a, b) => a + b, 0)')"
-say "drain: replica 1 got SIGTERM 2 s into a 6 s run: $requests requests, $errors errors"
-[ "$errors" -eq 0 ] || fail "requests failed while replica 1 drained: $(json "$WORK/bench-drain.json" 'JSON.stringify(r.errors)')"
+raced="$(json "$WORK/bench-drain.json" '(r.errors.UNAVAILABLE || 0) + (r.errors.CANCELLED || 0)')"
+say "drain: replica 1 got SIGTERM 2 s into a 6 s run: $requests requests, $errors failed" \
+  "$(json "$WORK/bench-drain.json" 'JSON.stringify(r.errors)')"
+[ "$errors" -eq "$raced" ] ||
+  fail "failures other than UNAVAILABLE/CANCELLED while replica 1 drained: $(json "$WORK/bench-drain.json" 'JSON.stringify(r.errors)')"
+[ "$errors" -le "$DRAIN_LOSS_BOUND" ] ||
+  fail "$errors calls failed while replica 1 drained (expected at most $DRAIN_LOSS_BOUND)"
+# The drain itself: after SIGTERM, replica 1 finished every call it had started; the only other
+# outcome is a call it refused up front because it was already shutting down.
+bad="$(sed -n '/received SIGTERM/,$p' "$WORK/logs/replica-1.log" | grep ' method=' |
+  grep -v ' status=OK' | grep -cv 'status=UNAVAILABLE .*error="the server is shutting down"' || true)"
+[ "$bad" -eq 0 ] || fail "replica 1 failed $bad calls it had started while it drained"
 grep -q 'received SIGTERM' "$WORK/logs/replica-1.log" || fail "replica 1 did not log the SIGTERM"
 grep -q 'stopped' "$WORK/logs/replica-1.log" || fail "replica 1 did not finish its shutdown"
 # reported_exit I PID ADDR STATUS: local-cluster.sh logged that replica I exited with STATUS.
