@@ -15,7 +15,7 @@
 # ---- build -----------------------------------------------------------------------------------
 FROM debian:12 AS builder
 ARG DEBIAN_FRONTEND=noninteractive
-# deploy/setup.sh's packages without the test-only ones (GoogleTest) and the data tools (npm).
+# What the build needs from deploy/setup.sh's packages (not GoogleTest, git, npm, PyYAML).
 # builder-packages:begin
 RUN apt-get update && apt-get install -y --no-install-recommends \
       build-essential cmake pkg-config \

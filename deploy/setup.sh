@@ -16,6 +16,7 @@ SYMSCAPE_APT_PACKAGES=(
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libpcl-dev libspdlog-dev libgtest-dev libgmock-dev nlohmann-json3-dev libcli11-dev
   zlib1g-dev openssl ca-certificates
+  python3-yaml  # deploy/check-deploy.sh parses the Kubernetes manifests with it
 )
 
 apt_installed() {
