@@ -112,7 +112,7 @@ absl::Status WriteFileAtomically(const std::string& path, const std::string& con
 
 absl::Status RunHealth(BodyModelClient& client, double timeout_s, std::ostream& out) {
   absl::Status first_error;
-  for (const std::string service : {std::string(), std::string(kServiceName)}) {
+  for (const std::string& service : {std::string(), std::string(kServiceName)}) {
     absl::StatusOr<grpc::health::v1::HealthCheckResponse::ServingStatus> status =
         client.Health(service, timeout_s);
     const std::string name = service.empty() ? "(server)" : service;

@@ -22,6 +22,13 @@ namespace {
 
 using Clock = std::chrono::steady_clock;
 
+// Sanitizer builds run the same tests several times slower; their bounds scale with it.
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+constexpr double kSlowdown = 10.0;
+#else
+constexpr double kSlowdown = 1.0;
+#endif
+
 client::BodyModelClient Connect(const Server& server) {
   client::ChannelConfig config;
   config.server = "127.0.0.1:" + std::to_string(server.port());
@@ -68,7 +75,8 @@ TEST(PerformanceTest, AnimateAtFullBodyVertexCount) {
         report->fps, report->latency_ms.p50, report->latency_ms.p99, report->server_us.p50,
         report->server_us.p99);
     EXPECT_EQ(report->frames, 3000);
-    EXPECT_LT(report->server_us.p50, 500.0);  // goal 100 us; 5x slack for a loaded machine
+    // Goal 100 us; 5x slack for a loaded machine.
+    EXPECT_LT(report->server_us.p50, 500.0 * kSlowdown);
   }
 }
 

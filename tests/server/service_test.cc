@@ -259,7 +259,9 @@ void AnimateAndCheck(v1::BodyModelService::Stub* stub, const BodyModel& model,
         }
       }
       EXPECT_LE(worst, tolerance) << "frame " << received;
-      if (encoding == v1::VERTEX_ENCODING_INT16) EXPECT_EQ(frame.clamped(), 0u);
+      if (encoding == v1::VERTEX_ENCODING_INT16) {
+        EXPECT_EQ(frame.clamped(), 0u);
+      }
     }
     ++received;
   }
@@ -278,8 +280,8 @@ TEST_P(ServiceTest, AnimateThousandsOfInt16Frames) {
 }
 
 INSTANTIATE_TEST_SUITE_P(InProcessAndLoopback, ServiceTest, ::testing::Bool(),
-                         [](const ::testing::TestParamInfo<bool>& info) {
-                           return info.param ? "Loopback" : "InProcess";
+                         [](const ::testing::TestParamInfo<bool>& param_info) {
+                           return param_info.param ? "Loopback" : "InProcess";
                          });
 
 // ---------------------------------------------------------------------------------------------
@@ -645,7 +647,9 @@ TEST(AnimateLifetimeTest, ClientVanishingMidStreamReleasesTheStream) {
     for (int i = 0; i < 200; ++i) {
       frame.mutable_frame()->set_frame_id(static_cast<uint64_t>(i));
       if (!stream->Write(frame)) break;
-      if (i % 10 == 0) ASSERT_TRUE(stream->Read(&response));
+      if (i % 10 == 0) {
+        ASSERT_TRUE(stream->Read(&response));
+      }
     }
     EXPECT_EQ(h.server->service().open_streams(), 1);
     context->TryCancel();
@@ -820,8 +824,12 @@ TEST(ShutdownTest, InFlightFitFinishesAndNewCallsAreRefused) {
   grpc::ClientContext late_context;
   SetDeadline(&late_context, std::chrono::seconds(5));
   v1::GetModelInfoResponse info;
-  EXPECT_EQ(h.stub->GetModelInfo(&late_context, v1::GetModelInfoRequest(), &info).error_code(),
-            grpc::StatusCode::UNAVAILABLE);
+  // UNAVAILABLE from the drain flag; CANCELLED when the call races gRPC's own shutdown of the
+  // listener (the drain race noted in the README). Either way it is refused, never served.
+  const grpc::StatusCode late =
+      h.stub->GetModelInfo(&late_context, v1::GetModelInfoRequest(), &info).error_code();
+  EXPECT_TRUE(late == grpc::StatusCode::UNAVAILABLE || late == grpc::StatusCode::CANCELLED)
+      << "late call answered with code " << late;
 
   std::this_thread::sleep_for(std::chrono::milliseconds(100));
   fit.Release();  // the in-flight fit completes normally within the grace period
