@@ -1,12 +1,8 @@
 # symscape_client_lib: channels, the client wrapper, animate/bench/fit commands (testable);
 # symscape-client: flag parsing only.
-add_library(symscape_client_lib STATIC
-  animate.cc
-  bench.cc
-  body_model_client.cc
-  channel.cc
-  commands.cc
-  stats.cc)
+file(GLOB SYMSCAPE_CLIENT_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cc)
+list(REMOVE_ITEM SYMSCAPE_CLIENT_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/main.cc)
+add_library(symscape_client_lib STATIC ${SYMSCAPE_CLIENT_SOURCES})
 target_include_directories(symscape_client_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(symscape_client_lib
   PUBLIC symscape::proto symscape::model gRPC::grpc++ nlohmann_json::nlohmann_json

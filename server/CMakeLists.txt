@@ -1,13 +1,7 @@
 # symscape_server_lib: the service (testable in-process); symscape-server: flags, signals, main.
-add_library(symscape_server_lib STATIC
-  benchmark.cc
-  body_model_service.cc
-  call_log.cc
-  grpc_status.cc
-  proto_conversions.cc
-  server.cc
-  server_options.cc
-  worker_pool.cc)
+file(GLOB SYMSCAPE_SERVER_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cc)
+list(REMOVE_ITEM SYMSCAPE_SERVER_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/main.cc)
+add_library(symscape_server_lib STATIC ${SYMSCAPE_SERVER_SOURCES})
 target_include_directories(symscape_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(symscape_server_lib
   PUBLIC symscape::model symscape::proto gRPC::grpc++ absl::status absl::statusor absl::strings
