@@ -1,17 +1,12 @@
 #include "client/commands.h"
 
-#include <unistd.h>
-
-#include <cerrno>
 #include <chrono>
-#include <cstdio>
-#include <cstring>
 #include <filesystem>
-#include <fstream>
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "symscape/array_file.h"
 #include "symscape/scan_io.h"
 
 namespace symscape::client {
@@ -44,10 +39,12 @@ nlohmann::json DistancesJson(const v1::DistanceStats& d) {
   return {{"mean_mm", d.mean_mm()}, {"median_mm", d.median_mm()}, {"p95_mm", d.p95_mm()}};
 }
 
-nlohmann::json FitReportJson(const FitCommand& command, int num_points, const v1::FitResponse& r,
+}  // namespace
+
+nlohmann::json FitReportJson(const std::string& scan, int num_points, const v1::FitResponse& r,
                              double round_trip_ms) {
   nlohmann::json j;
-  j["scan"] = command.scan;
+  j["scan"] = scan;
   j["points"] = num_points;
   j["shape"]["coefficients"] =
       std::vector<double>(r.shape().coefficients().begin(), r.shape().coefficients().end());
@@ -82,32 +79,23 @@ nlohmann::json FitReportJson(const FitCommand& command, int num_points, const v1
   return j;
 }
 
-}  // namespace
-
-absl::Status WriteFileAtomically(const std::string& path, const std::string& content) {
-  const std::string tmp = absl::StrCat(path, ".tmp.", getpid());
-  {
-    std::ofstream out(tmp, std::ios::binary | std::ios::trunc);
-    if (!out) {
-      return absl::PermissionDeniedError(
-          absl::StrCat("cannot write '", tmp, "': ", std::strerror(errno)));
-    }
-    out << content;
-    out.flush();
-    if (!out) {
-      const std::string reason = std::strerror(errno);
-      out.close();
-      std::remove(tmp.c_str());
-      return absl::ResourceExhaustedError(absl::StrCat("writing '", tmp, "' failed: ", reason));
-    }
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    const std::string reason = std::strerror(errno);
-    std::remove(tmp.c_str());
-    return absl::PermissionDeniedError(
-        absl::StrCat("cannot rename '", tmp, "' to '", path, "': ", reason));
-  }
-  return absl::OkStatus();
+absl::StatusOr<v1::FitRequest> MakeFitRequest(const FitCommand& command, const PointCloud& cloud) {
+  absl::StatusOr<v1::Units> units = ParseUnitsFlag(command.units);
+  if (!units.ok()) return units.status();
+  absl::StatusOr<v1::UpAxis> up_axis = ParseUpAxisFlag(command.up_axis);
+  if (!up_axis.ok()) return up_axis.status();
+  v1::FitRequest request;
+  PackPoints(cloud.points, request.mutable_scan()->mutable_xyz());
+  if (cloud.has_normals()) PackPoints(cloud.normals, request.mutable_scan()->mutable_normals());
+  request.mutable_scan()->set_units(*units);
+  request.mutable_scan()->set_up_axis(*up_axis);
+  v1::FitOptions* options = request.mutable_options();
+  if (command.shape_components >= 0) options->set_shape_components(command.shape_components);
+  if (command.max_iterations >= 0) options->set_max_iterations(command.max_iterations);
+  if (command.time_limit_s >= 0) options->set_time_limit_s(command.time_limit_s);
+  if (command.partial) options->set_partial(true);
+  if (command.registration) options->set_return_registration(true);
+  return request;
 }
 
 absl::Status RunHealth(BodyModelClient& client, double timeout_s, std::ostream& out) {
@@ -158,24 +146,13 @@ absl::Status RunInfo(BodyModelClient& client, double timeout_s, std::ostream& ou
 
 absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ostream& out,
                     std::ostream& progress_out) {
-  absl::StatusOr<v1::Units> units = ParseUnitsFlag(command.units);
-  if (!units.ok()) return units.status();
-  absl::StatusOr<v1::UpAxis> up_axis = ParseUpAxisFlag(command.up_axis);
-  if (!up_axis.ok()) return up_axis.status();
+  // Flags first: a typo should not cost a scan read.
+  if (absl::Status st = MakeFitRequest(command, PointCloud()).status(); !st.ok()) return st;
   absl::StatusOr<PointCloud> cloud = ReadPointCloud(command.scan);
   if (!cloud.ok()) return cloud.status();
-
-  v1::FitRequest request;
-  PackPoints(cloud->points, request.mutable_scan()->mutable_xyz());
-  if (cloud->has_normals()) PackPoints(cloud->normals, request.mutable_scan()->mutable_normals());
-  request.mutable_scan()->set_units(*units);
-  request.mutable_scan()->set_up_axis(*up_axis);
-  v1::FitOptions* options = request.mutable_options();
-  if (command.shape_components >= 0) options->set_shape_components(command.shape_components);
-  if (command.max_iterations >= 0) options->set_max_iterations(command.max_iterations);
-  if (command.time_limit_s >= 0) options->set_time_limit_s(command.time_limit_s);
-  if (command.partial) options->set_partial(true);
-  if (command.registration) options->set_return_registration(true);
+  absl::StatusOr<v1::FitRequest> request_or = MakeFitRequest(command, *cloud);
+  if (!request_or.ok()) return request_or.status();
+  const v1::FitRequest& request = *request_or;
 
   Faces faces;
   if (!command.out_mesh.empty()) {  // fail before the fit, not after it
@@ -222,7 +199,7 @@ absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ost
     out << "  mesh written to " << command.out_mesh << "\n";
   }
   if (!command.report_json.empty()) {
-    const nlohmann::json report = FitReportJson(command, cloud->size(), *result, round_trip_ms);
+    const nlohmann::json report = FitReportJson(command.scan, cloud->size(), *result, round_trip_ms);
     if (absl::Status st = WriteFileAtomically(command.report_json, report.dump(2) + "\n");
         !st.ok()) {
       return st;

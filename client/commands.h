@@ -3,13 +3,16 @@
 #ifndef SYMSCAPE_CLIENT_COMMANDS_H_
 #define SYMSCAPE_CLIENT_COMMANDS_H_
 
+#include <nlohmann/json.hpp>
 #include <ostream>
 #include <string>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
 #include "client/animate.h"
 #include "client/bench.h"
 #include "client/body_model_client.h"
+#include "symscape/point_cloud.h"
 
 namespace symscape::client {
 
@@ -19,6 +22,7 @@ absl::Status RunHealth(BodyModelClient& client, double timeout_s, std::ostream& 
 
 absl::Status RunInfo(BodyModelClient& client, double timeout_s, std::ostream& out);
 
+// One scan (RunFit), and the per-scan options of a batch (client/batch_fit.h).
 struct FitCommand {
   std::string scan;              // PLY/PCD/OBJ/XYZ, read on the client
   std::string out_mesh;          // .ply or .obj; empty: not written
@@ -35,6 +39,14 @@ struct FitCommand {
 };
 absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ostream& out,
                     std::ostream& progress_out);
+
+// The FitRequest for `cloud` with the command's units, up axis and fit options (unset flags leave
+// the server's defaults). InvalidArgument naming the flag for a bad --units or --up-axis.
+absl::StatusOr<v1::FitRequest> MakeFitRequest(const FitCommand& command, const PointCloud& cloud);
+
+// The JSON report of one fit: shape, pose, summary, server timing and the round trip.
+nlohmann::json FitReportJson(const std::string& scan, int num_points, const v1::FitResponse& r,
+                             double round_trip_ms);
 
 struct AnimateCommand {
   std::string poses_file;  // empty: built-in walk cycle
@@ -56,9 +68,6 @@ struct BenchCommand {
 };
 absl::Status RunBenchCommand(BodyModelClient& client, const BenchCommand& command,
                              std::ostream& out);
-
-// Writes `content` to `path` through a temporary file renamed into place.
-absl::Status WriteFileAtomically(const std::string& path, const std::string& content);
 
 }  // namespace symscape::client
 

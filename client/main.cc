@@ -1,9 +1,12 @@
 // symscape-client: health | info | fit | animate | bench against one or several symscape servers.
 #include <CLI/CLI.hpp>
+#include <unistd.h>
+
 #include <cstdio>
 #include <iostream>
 #include <string>
 
+#include "client/batch_fit.h"
 #include "client/body_model_client.h"
 #include "client/channel.h"
 #include "client/commands.h"
@@ -30,9 +33,32 @@ int main(int argc, char** argv) {
   CLI::App* info = app.add_subcommand("info", "Model topology, components, provenance, limits");
   info->add_option("--timeout", timeout_s, "Seconds")->capture_default_str();
 
-  FitCommand fit;
-  CLI::App* fit_cmd = app.add_subcommand("fit", "Fit the model to a scan (PLY/PCD/OBJ/XYZ)");
-  fit_cmd->add_option("scan", fit.scan, "Scan file")->required()->check(CLI::ExistingFile);
+  symscape::client::BatchFitCommand fit_batch;
+  FitCommand& fit = fit_batch.fit;
+  CLI::App* fit_cmd = app.add_subcommand(
+      "fit", "Fit the model to a scan (PLY/PCD/OBJ/XYZ), or to a batch of scans with --out-dir");
+  fit_cmd->add_option("scans", fit_batch.inputs, "Scan files, directories, @list files");
+  fit_cmd->add_option("--list", fit_batch.list_files, "File with one scan path per line")
+      ->expected(1)
+      ->allow_extra_args(false)
+      ->multi_option_policy(CLI::MultiOptionPolicy::TakeAll);
+  fit_cmd->add_flag("--recursive", fit_batch.recursive, "Walk directories recursively");
+  fit_cmd->add_option("--out-dir", fit_batch.out_dir,
+                      "Batch outputs: <stem>.ply, <stem>.json, summary.csv");
+  fit_cmd->add_option("--in-flight", fit_batch.in_flight,
+                      "Batch calls in flight (0: per server, its workers + 1)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1024));
+  fit_cmd->add_flag("--force", fit_batch.force, "Refit scans whose outputs are complete");
+  fit_cmd->add_option("--summary", fit_batch.summary, "Batch summary .csv or .tsv");
+  fit_cmd->add_option("--retries", fit_batch.retries,
+                      "More attempts per scan on RESOURCE_EXHAUSTED/UNAVAILABLE")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 10));
+  fit_cmd->add_option("--progress-interval", fit_batch.progress_interval_s,
+                      "Batch progress line period when stderr is not a terminal, seconds")
+      ->capture_default_str()
+      ->check(CLI::Range(0.001, 86400.0));
   fit_cmd->add_option("--out", fit.out_mesh, "Fitted mesh (.ply or .obj), scan frame and units");
   fit_cmd->add_option("--report", fit.report_json, "JSON report");
   fit_cmd->add_flag("--progress", fit.progress, "Stream live progress (FitStream)");
@@ -103,7 +129,11 @@ int main(int argc, char** argv) {
   } else if (info->parsed()) {
     status = symscape::client::RunInfo(client, timeout_s, std::cout);
   } else if (fit_cmd->parsed()) {
-    status = symscape::client::RunFit(client, fit, std::cout, std::cerr);
+    fit_batch.server = channel_config.server;
+    fit_batch.progress_style = isatty(STDERR_FILENO)
+                                   ? symscape::client::ProgressReporter::Style::kBar
+                                   : symscape::client::ProgressReporter::Style::kLines;
+    status = symscape::client::RunFitCommand(client, fit_batch, std::cout, std::cerr);
   } else if (animate_cmd->parsed()) {
     status = symscape::client::RunAnimateCommand(client, animate, std::cout);
   } else if (bench_cmd->parsed()) {
