@@ -19,6 +19,11 @@ file(GLOB SYMSCAPE_MODEL_TESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/mod
 symscape_add_test(symscape_model_test SOURCES ${SYMSCAPE_MODEL_TESTS}
                   DEPS symscape::model Ceres::ceres nlohmann_json::nlohmann_json)
 target_include_directories(symscape_model_test SYSTEM PRIVATE ${PCL_INCLUDE_DIRS})
+# GCC 12 reports a null memmove argument inside libstdc++'s vector::assign as inlined into
+# Ceres' gradient checker at -O2/-O3 (a false positive: the range is empty there).
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+  set_source_files_properties(model/cost_test.cc PROPERTIES COMPILE_OPTIONS -Wno-nonnull)
+endif()
 target_link_libraries(symscape_model_test PRIVATE ${PCL_LIBRARIES})
 
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/server/CMakeLists.txt)

@@ -13,6 +13,7 @@
 
 #include "gmock/gmock.h"
 #include "gtest/gtest.h"
+#include "testutil/files.h"
 
 namespace symscape {
 namespace {
@@ -20,32 +21,9 @@ namespace {
 using ::testing::AllOf;
 using ::testing::HasSubstr;
 
-// A fresh directory per test (tests run as separate processes under ctest -j).
-class ArrayFileTest : public ::testing::Test {
- protected:
-  void SetUp() override {
-    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
-    dir_ = std::filesystem::path(::testing::TempDir()) /
-           ("symscape_array_" + std::string(info->name()) + "_" + std::to_string(getpid()));
-    std::filesystem::remove_all(dir_);
-    std::filesystem::create_directories(dir_);
-  }
-  void TearDown() override { std::filesystem::remove_all(dir_); }
-
-  std::string Path(const std::string& name) const { return (dir_ / name).string(); }
-
-  std::filesystem::path dir_;
-};
-
-std::string ReadAll(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-}
-
-void WriteAll(const std::string& path, const std::string& bytes) {
-  std::ofstream out(path, std::ios::binary | std::ios::trunc);
-  out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
-}
+using ArrayFileTest = testutil::TempDirTest;
+using testutil::ReadFileBytes;
+using testutil::WriteFileBytes;
 
 template <typename T>
 void Put(std::string* out, T value) {
@@ -137,8 +115,8 @@ TEST_F(ArrayFileTest, RoundTripIsBitExact) {
     raw.push_back({name, static_cast<uint32_t>(array.dtype), array.dims,
                    std::string(array.bytes.begin(), array.bytes.end())});
   }
-  EXPECT_EQ(ReadAll(Path("a.ssa")), BuildRaw(raw));
-  EXPECT_EQ(ReadAll(Path("a.ssa")).size(), 20u + 5 * 12 + 25 + 8 * 6 + 65);
+  EXPECT_EQ(ReadFileBytes(Path("a.ssa")), BuildRaw(raw));
+  EXPECT_EQ(ReadFileBytes(Path("a.ssa")).size(), 20u + 5 * 12 + 25 + 8 * 6 + 65);
 }
 
 TEST_F(ArrayFileTest, EmptyBundleRoundTrips) {
@@ -155,7 +133,7 @@ TEST_F(ArrayFileTest, MissingFileIsNotFound) {
 }
 
 TEST_F(ArrayFileTest, BadMagicIsDataLoss) {
-  WriteAll(Path("m.ssa"), "this is not an array file at all");
+  WriteFileBytes(Path("m.ssa"), "this is not an array file at all");
   const absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("m.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()),
@@ -163,7 +141,7 @@ TEST_F(ArrayFileTest, BadMagicIsDataLoss) {
 }
 
 TEST_F(ArrayFileTest, UnsupportedVersionIsDataLoss) {
-  WriteAll(Path("v.ssa"), BuildRaw({}, true, /*version=*/99));
+  WriteFileBytes(Path("v.ssa"), BuildRaw({}, true, /*version=*/99));
   const absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("v.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()),
@@ -172,23 +150,23 @@ TEST_F(ArrayFileTest, UnsupportedVersionIsDataLoss) {
 
 TEST_F(ArrayFileTest, TruncationNamesTheEntryAndTheBytesExpected) {
   ASSERT_TRUE(WriteArrayBundle(SampleBundle(), Path("t.ssa")).ok());
-  const std::string full = ReadAll(Path("t.ssa"));
+  const std::string full = ReadFileBytes(Path("t.ssa"));
   // Entries are stored in name order: empty, floats, ints, scalar, text. Cut inside the data of
   // "text" (21 bytes, followed by the 4-byte checksum): 10 of its bytes remain.
-  WriteAll(Path("t.ssa"), full.substr(0, full.size() - 4 - 11));
+  WriteFileBytes(Path("t.ssa"), full.substr(0, full.size() - 4 - 11));
   absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("t.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()),
               AllOf(HasSubstr("t.ssa"), HasSubstr("truncated"), HasSubstr("entry #4 'text'"),
                     HasSubstr("needs 21 data bytes"), HasSubstr("only 10 remain")));
   // Only the checksum missing.
-  WriteAll(Path("t.ssa"), full.substr(0, full.size() - 2));
+  WriteFileBytes(Path("t.ssa"), full.substr(0, full.size() - 2));
   read = ReadArrayBundle(Path("t.ssa"));
   EXPECT_THAT(std::string(read.status().message()),
               AllOf(HasSubstr("truncated"), HasSubstr("checksum needs 4 bytes")));
   // Every possible cut is rejected as DataLoss.
   for (size_t n = 0; n < full.size(); ++n) {
-    WriteAll(Path("t.ssa"), full.substr(0, n));
+    WriteFileBytes(Path("t.ssa"), full.substr(0, n));
     read = ReadArrayBundle(Path("t.ssa"));
     EXPECT_TRUE(absl::IsDataLoss(read.status())) << "cut at " << n << ": " << read.status();
   }
@@ -196,9 +174,9 @@ TEST_F(ArrayFileTest, TruncationNamesTheEntryAndTheBytesExpected) {
 
 TEST_F(ArrayFileTest, FlippedDataByteIsChecksumMismatch) {
   ASSERT_TRUE(WriteArrayBundle(SampleBundle(), Path("c.ssa")).ok());
-  std::string bytes = ReadAll(Path("c.ssa"));
+  std::string bytes = ReadFileBytes(Path("c.ssa"));
   bytes[bytes.size() - 10] ^= 0x20;  // inside the "text" data
-  WriteAll(Path("c.ssa"), bytes);
+  WriteFileBytes(Path("c.ssa"), bytes);
   const absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("c.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()),
@@ -206,13 +184,13 @@ TEST_F(ArrayFileTest, FlippedDataByteIsChecksumMismatch) {
 }
 
 TEST_F(ArrayFileTest, UnknownDtypeIsReportedWhenTheChecksumHolds) {
-  WriteAll(Path("d.ssa"), BuildRaw({{"x", 7, {2}, "ab"}}));
+  WriteFileBytes(Path("d.ssa"), BuildRaw({{"x", 7, {2}, "ab"}}));
   absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("d.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()),
               AllOf(HasSubstr("unknown dtype 7"), HasSubstr("'x'")));
   // With a broken checksum the odd field is reported as a symptom of the corruption.
-  WriteAll(Path("d.ssa"), BuildRaw({{"x", 7, {2}, "ab"}}, /*valid_crc=*/false));
+  WriteFileBytes(Path("d.ssa"), BuildRaw({{"x", 7, {2}, "ab"}}, /*valid_crc=*/false));
   read = ReadArrayBundle(Path("d.ssa"));
   EXPECT_THAT(std::string(read.status().message()),
               AllOf(HasSubstr("checksum mismatch"), HasSubstr("unknown dtype 7")));
@@ -220,30 +198,30 @@ TEST_F(ArrayFileTest, UnknownDtypeIsReportedWhenTheChecksumHolds) {
 
 TEST_F(ArrayFileTest, AbsurdDimsAreRejectedWithoutAllocating) {
   const uint64_t huge = uint64_t{1} << 62;
-  WriteAll(Path("a.ssa"), BuildRaw({{"big", 0, {huge, huge}, ""}}));
+  WriteFileBytes(Path("a.ssa"), BuildRaw({{"big", 0, {huge, huge}, ""}}));
   absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("a.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()),
               AllOf(HasSubstr("absurd dims"), HasSubstr("'big'")));
-  WriteAll(Path("a.ssa"), BuildRaw({{"deep", 0, std::vector<uint64_t>(9, 1), "abcd"}}));
+  WriteFileBytes(Path("a.ssa"), BuildRaw({{"deep", 0, std::vector<uint64_t>(9, 1), "abcd"}}));
   read = ReadArrayBundle(Path("a.ssa"));
   EXPECT_THAT(std::string(read.status().message()), HasSubstr("absurd dims in entry #0 'deep': 9"));
   // Plausible dims that merely exceed the file are a truncation.
-  WriteAll(Path("a.ssa"), BuildRaw({{"long", 0, {1000000}, "abcd"}}));
+  WriteFileBytes(Path("a.ssa"), BuildRaw({{"long", 0, {1000000}, "abcd"}}));
   read = ReadArrayBundle(Path("a.ssa"));
   EXPECT_THAT(std::string(read.status().message()),
               AllOf(HasSubstr("truncated"), HasSubstr("needs 4000000 data bytes")));
 }
 
 TEST_F(ArrayFileTest, DuplicateNamesAndTrailingBytesAreDataLoss) {
-  WriteAll(Path("d.ssa"), BuildRaw({{"x", 2, {1}, "a"}, {"x", 2, {1}, "b"}}));
+  WriteFileBytes(Path("d.ssa"), BuildRaw({{"x", 2, {1}, "a"}, {"x", 2, {1}, "b"}}));
   absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("d.ssa"));
   EXPECT_THAT(std::string(read.status().message()), HasSubstr("duplicate array name"));
   std::string bytes = BuildRaw({{"x", 2, {1}, "a"}});
   bytes.insert(bytes.size() - 4, "zz");
   const uint32_t crc = Crc32(bytes.data(), bytes.size() - 4);
   std::memcpy(&bytes[bytes.size() - 4], &crc, 4);
-  WriteAll(Path("d.ssa"), bytes);
+  WriteFileBytes(Path("d.ssa"), bytes);
   read = ReadArrayBundle(Path("d.ssa"));
   EXPECT_TRUE(absl::IsDataLoss(read.status())) << read.status();
   EXPECT_THAT(std::string(read.status().message()), HasSubstr("2 unexpected bytes"));
@@ -287,7 +265,7 @@ TEST_F(ArrayFileTest, RandomBytesNeverCrash) {
         break;
       }
     }
-    WriteAll(Path("r.ssa"), bytes);
+    WriteFileBytes(Path("r.ssa"), bytes);
     const absl::StatusOr<ArrayBundle> read = ReadArrayBundle(Path("r.ssa"));
     if (!read.ok()) {
       EXPECT_TRUE(absl::IsDataLoss(read.status())) << "trial " << trial << ": " << read.status();
@@ -301,9 +279,9 @@ TEST_F(ArrayFileTest, RandomBytesNeverCrash) {
 TEST_F(ArrayFileTest, WriteFileAtomicallyReplacesAndLeavesNoTemporaries) {
   ASSERT_TRUE(WriteFileAtomically(Path("f.txt"), "first").ok());
   ASSERT_TRUE(WriteFileAtomically(Path("f.txt"), "second, longer").ok());
-  EXPECT_EQ(ReadAll(Path("f.txt")), "second, longer");
+  EXPECT_EQ(ReadFileBytes(Path("f.txt")), "second, longer");
   int files = 0;
-  for (const auto& entry : std::filesystem::directory_iterator(dir_)) {
+  for (const auto& entry : std::filesystem::directory_iterator(dir())) {
     ++files;
     EXPECT_EQ(entry.path().filename(), "f.txt");
   }

@@ -16,6 +16,7 @@
 #include "gmock/gmock.h"
 #include "gtest/gtest.h"
 #include "symscape/array_file.h"
+#include "testutil/files.h"
 #include "testutil/toy_body.h"
 
 namespace symscape {
@@ -34,30 +35,9 @@ constexpr size_t kPayloadBytesOffset = 88;
 constexpr size_t kCrcOffset = 96;
 constexpr size_t kHeaderBytes = 100;
 
-class ModelIoTest : public ::testing::Test {
- protected:
-  void SetUp() override {
-    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
-    dir_ = std::filesystem::path(::testing::TempDir()) /
-           ("symscape_model_io_" + std::string(info->name()) + "_" + std::to_string(getpid()));
-    std::filesystem::remove_all(dir_);
-    std::filesystem::create_directories(dir_);
-  }
-  void TearDown() override { std::filesystem::remove_all(dir_); }
-  std::string Path(const std::string& name) const { return (dir_ / name).string(); }
-
-  std::filesystem::path dir_;
-};
-
-std::string ReadAll(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-}
-
-void WriteAll(const std::string& path, const std::string& bytes) {
-  std::ofstream out(path, std::ios::binary | std::ios::trunc);
-  out.write(bytes.data(), static_cast<std::streamsize>(bytes.size()));
-}
+using ModelIoTest = testutil::TempDirTest;
+using testutil::ReadFileBytes;
+using testutil::WriteFileBytes;
 
 template <typename T>
 void Poke(std::string* bytes, size_t offset, T value) {
@@ -201,7 +181,7 @@ TEST_F(ModelIoTest, RoundTripIsBitExact) {
   ExpectBitExact(data, *read);
   // Saving what was read reproduces the file byte for byte.
   ASSERT_TRUE(SaveModel(*read, Path("again.ssm")).ok());
-  EXPECT_EQ(ReadAll(Path("m.ssm")), ReadAll(Path("again.ssm")));
+  EXPECT_EQ(ReadFileBytes(Path("m.ssm")), ReadFileBytes(Path("again.ssm")));
 }
 
 TEST_F(ModelIoTest, EmptyOptionalArraysRoundTrip) {
@@ -234,7 +214,7 @@ TEST_F(ModelIoTest, FileInfoReadsTheHeader) {
   EXPECT_EQ(info->num_parts, 3);
   EXPECT_EQ(info->num_shape_components, 2);
   EXPECT_EQ(info->num_asym_components, 1);
-  const std::string bytes = ReadAll(Path("m.ssm"));
+  const std::string bytes = ReadFileBytes(Path("m.ssm"));
   EXPECT_EQ(info->payload_bytes, bytes.size() - kHeaderBytes);
   EXPECT_EQ(info->payload_crc32, Crc32(bytes.data() + kHeaderBytes, bytes.size() - kHeaderBytes));
   // The vertex-offset variant counts its components in the vertex basis.
@@ -256,24 +236,24 @@ TEST_F(ModelIoTest, MissingFileIsNotFound) {
 
 TEST_F(ModelIoTest, WrongMagicIsDataLoss) {
   ASSERT_TRUE(SaveModel(MakeSampleData(1), Path("m.ssm")).ok());
-  std::string bytes = ReadAll(Path("m.ssm"));
+  std::string bytes = ReadFileBytes(Path("m.ssm"));
   bytes[0] = 'X';
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   const absl::Status s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), AllOf(HasSubstr("m.ssm"), HasSubstr("wrong magic")));
-  WriteAll(Path("short.ssm"), "SYM");
+  WriteFileBytes(Path("short.ssm"), "SYM");
   EXPECT_THAT(Message(ReadModelData(Path("short.ssm")).status()),
               AllOf(HasSubstr("truncated"), HasSubstr("header needs 100 bytes, file has 3")));
-  WriteAll(Path("text.ssm"), "hello");
+  WriteFileBytes(Path("text.ssm"), "hello");
   EXPECT_THAT(Message(ReadModelData(Path("text.ssm")).status()), HasSubstr("wrong magic"));
 }
 
 TEST_F(ModelIoTest, OtherVersionIsRejected) {
   ASSERT_TRUE(SaveModel(MakeSampleData(1), Path("m.ssm")).ok());
-  std::string bytes = ReadAll(Path("m.ssm"));
+  std::string bytes = ReadFileBytes(Path("m.ssm"));
   Poke<uint32_t>(&bytes, kVersionOffset, 99);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   for (const absl::Status& s :
        {ReadModelData(Path("m.ssm")).status(), ReadModelFileInfo(Path("m.ssm")).status()}) {
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
@@ -283,29 +263,29 @@ TEST_F(ModelIoTest, OtherVersionIsRejected) {
 
 TEST_F(ModelIoTest, UnknownVariantIsRejected) {
   ASSERT_TRUE(SaveModel(MakeSampleData(1), Path("m.ssm")).ok());
-  std::string bytes = ReadAll(Path("m.ssm"));
+  std::string bytes = ReadFileBytes(Path("m.ssm"));
   Poke<uint32_t>(&bytes, kVariantOffset, 17);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   EXPECT_THAT(Message(ReadModelData(Path("m.ssm")).status()), HasSubstr("unknown variant 17"));
 }
 
 TEST_F(ModelIoTest, TruncatedAndOverlongFilesAreRejected) {
   ASSERT_TRUE(SaveModel(MakeSampleData(2), Path("m.ssm")).ok());
-  const std::string full = ReadAll(Path("m.ssm"));
+  const std::string full = ReadFileBytes(Path("m.ssm"));
   const size_t payload = full.size() - kHeaderBytes;
-  WriteAll(Path("m.ssm"), full.substr(0, full.size() - 10));
+  WriteFileBytes(Path("m.ssm"), full.substr(0, full.size() - 10));
   absl::Status s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), HasSubstr("truncated: header says " + std::to_string(payload) +
                                     " payload bytes, file has " + std::to_string(payload - 10)));
   EXPECT_THAT(Message(ReadModelFileInfo(Path("m.ssm")).status()), HasSubstr("truncated"));
-  WriteAll(Path("m.ssm"), full + "extra");
+  WriteFileBytes(Path("m.ssm"), full + "extra");
   s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), HasSubstr("file has " + std::to_string(payload + 5)));
   // Every cut through the header and the first payload fields, then every 23rd, is DataLoss.
   for (size_t n = 0; n < full.size(); n += n < 2 * kHeaderBytes ? 1 : 23) {
-    WriteAll(Path("m.ssm"), full.substr(0, n));
+    WriteFileBytes(Path("m.ssm"), full.substr(0, n));
     s = ReadModelData(Path("m.ssm")).status();
     EXPECT_TRUE(absl::IsDataLoss(s)) << "cut at " << n << ": " << s;
   }
@@ -313,7 +293,7 @@ TEST_F(ModelIoTest, TruncatedAndOverlongFilesAreRejected) {
 
 TEST_F(ModelIoTest, FlippedPayloadByteIsChecksumMismatch) {
   ASSERT_TRUE(SaveModel(MakeSampleData(3), Path("m.ssm")).ok());
-  const std::string full = ReadAll(Path("m.ssm"));
+  const std::string full = ReadFileBytes(Path("m.ssm"));
   // Every byte of the first 600 payload bytes (the template arrays, with the dims and length
   // fields that the parser reads: a corrupted length must be reported as the corruption, not as
   // its symptom), then every 7th byte to the end.
@@ -321,7 +301,7 @@ TEST_F(ModelIoTest, FlippedPayloadByteIsChecksumMismatch) {
        offset += offset < kHeaderBytes + 600 ? 1 : 7) {
     std::string bytes = full;
     bytes[offset] ^= 0x10;
-    WriteAll(Path("m.ssm"), bytes);
+    WriteFileBytes(Path("m.ssm"), bytes);
     const absl::Status s = ReadModelData(Path("m.ssm")).status();
     ASSERT_TRUE(absl::IsDataLoss(s)) << offset << ": " << s;
     ASSERT_THAT(Message(s), HasSubstr("checksum mismatch")) << offset;
@@ -331,12 +311,12 @@ TEST_F(ModelIoTest, FlippedPayloadByteIsChecksumMismatch) {
 TEST_F(ModelIoTest, InconsistentCountsWithAValidChecksum) {
   const ModelData data = MakeSampleData(4);
   ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
-  const std::string full = ReadAll(Path("m.ssm"));
+  const std::string full = ReadFileBytes(Path("m.ssm"));
 
   // A header count that disagrees with the (intact, checksummed) payload.
   std::string bytes = full;
   Poke<int64_t>(&bytes, kFacesCountOffset, 5);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   absl::Status s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), HasSubstr("inconsistent counts: template faces: 4, but the header says "
@@ -355,7 +335,7 @@ TEST_F(ModelIoTest, InconsistentCountsWithAValidChecksum) {
   Poke<uint64_t>(&bytes, at, 3);
   bytes.erase(at + 8 + 12, 4);
   ResealPayload(&bytes);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s),
@@ -364,7 +344,7 @@ TEST_F(ModelIoTest, InconsistentCountsWithAValidChecksum) {
   // A well-formed payload with bytes left over after the last field.
   bytes = full + std::string(3, '\0');
   ResealPayload(&bytes);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   EXPECT_THAT(Message(ReadModelData(Path("m.ssm")).status()),
               HasSubstr("3 bytes left after the last field"));
 }
@@ -372,24 +352,24 @@ TEST_F(ModelIoTest, InconsistentCountsWithAValidChecksum) {
 TEST_F(ModelIoTest, AbsurdLengthsWithAValidChecksumDoNotAllocate) {
   const ModelData data = MakeSampleData(5);
   ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
-  std::string bytes = ReadAll(Path("m.ssm"));
+  std::string bytes = ReadFileBytes(Path("m.ssm"));
   // The first payload field is the rows of the template vertices.
   Poke<uint64_t>(&bytes, kHeaderBytes, uint64_t{1} << 60);
   ResealPayload(&bytes);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   absl::Status s = ReadModelData(Path("m.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), AllOf(HasSubstr("template vertices"), HasSubstr("absurd dims")));
   Poke<uint64_t>(&bytes, kHeaderBytes, uint64_t{1} << 30);  // plausible, but not in this file
   ResealPayload(&bytes);
-  WriteAll(Path("m.ssm"), bytes);
+  WriteFileBytes(Path("m.ssm"), bytes);
   s = ReadModelData(Path("m.ssm")).status();
   EXPECT_THAT(Message(s), AllOf(HasSubstr("template vertices"), HasSubstr("payload bytes remain")));
 }
 
 TEST_F(ModelIoTest, RandomBytesNeverCrash) {
   ASSERT_TRUE(SaveModel(MakeSampleData(6), Path("valid.ssm")).ok());
-  const std::string valid = ReadAll(Path("valid.ssm"));
+  const std::string valid = ReadFileBytes(Path("valid.ssm"));
   std::mt19937 rng(4321);
   for (int trial = 0; trial < 600; ++trial) {
     std::string bytes;
@@ -413,7 +393,7 @@ TEST_F(ModelIoTest, RandomBytesNeverCrash) {
         if (rng() % 4 == 0) bytes.resize(rng() % bytes.size());
         break;
     }
-    WriteAll(Path("r.ssm"), bytes);
+    WriteFileBytes(Path("r.ssm"), bytes);
     const absl::StatusOr<ModelData> read = ReadModelData(Path("r.ssm"));
     const absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("r.ssm"));
     if (!read.ok()) {
@@ -434,22 +414,22 @@ TEST_F(ModelIoTest, SaveRefusesInconsistentDataAndWritesNothing) {
   const absl::Status s = SaveModel(data, Path("m.ssm"));
   EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
   EXPECT_THAT(Message(s), HasSubstr("vertex mirror: 5, but the header says 6 vertices"));
-  EXPECT_TRUE(std::filesystem::is_empty(dir_));
+  EXPECT_TRUE(std::filesystem::is_empty(dir()));
 }
 
 TEST_F(ModelIoTest, SaveIsAtomic) {
   ASSERT_TRUE(SaveModel(MakeSampleData(11), Path("m.ssm")).ok());
-  const std::string first = ReadAll(Path("m.ssm"));
+  const std::string first = ReadFileBytes(Path("m.ssm"));
   ModelData second = MakeSampleData(12);
   second.training_info = "second";
   ASSERT_TRUE(SaveModel(second, Path("m.ssm")).ok());
-  EXPECT_NE(ReadAll(Path("m.ssm")), first);
+  EXPECT_NE(ReadFileBytes(Path("m.ssm")), first);
   absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
   ASSERT_TRUE(read.ok()) << read.status();
   EXPECT_EQ(read->training_info, "second");
   // Nothing but the model itself is left in the directory.
   std::vector<std::string> names;
-  for (const auto& e : std::filesystem::directory_iterator(dir_)) {
+  for (const auto& e : std::filesystem::directory_iterator(dir())) {
     names.push_back(e.path().filename().string());
   }
   EXPECT_EQ(names, std::vector<std::string>{"m.ssm"});

@@ -5,23 +5,18 @@
 #include <unistd.h>
 
 #include <cstdio>
+#include <filesystem>
 #include <fstream>
 #include <string>
 
 #include "gtest/gtest.h"
+#include "testutil/files.h"
 
 namespace symscape {
 namespace {
 
-class ScanIoTest : public ::testing::Test {
+class ScanIoTest : public testutil::TempDirTest {
  protected:
-  void SetUp() override {
-    char tmpl[] = "/tmp/symscape_scan_io_XXXXXX";
-    ASSERT_NE(mkdtemp(tmpl), nullptr);
-    dir_ = tmpl;
-  }
-  void TearDown() override { std::system(("rm -rf '" + dir_ + "'").c_str()); }
-  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
   std::string Write(const std::string& name, const std::string& contents) const {
     std::ofstream(Path(name), std::ios::binary) << contents;
     return Path(name);
@@ -37,8 +32,6 @@ class ScanIoTest : public ::testing::Test {
     }
     return c;
   }
-
-  std::string dir_;
 };
 
 TEST_F(ScanIoTest, FormatFromExtension) {
@@ -129,12 +122,7 @@ TEST_F(ScanIoTest, WritesLeaveNoTemporaryFiles) {
   ASSERT_TRUE(WriteMesh(Path("t.ply"), v, f).ok());
   ASSERT_TRUE(WriteMesh(Path("t.ply"), v, f).ok());  // overwrite
   int files = 0;
-  for (FILE* ls = popen(("ls '" + dir_ + "'").c_str(), "r"); ls != nullptr;) {
-    char line[256];
-    while (fgets(line, sizeof(line), ls) != nullptr) ++files;
-    pclose(ls);
-    break;
-  }
+  for ([[maybe_unused]] const auto& entry : std::filesystem::directory_iterator(dir())) ++files;
   EXPECT_EQ(files, 1);
 }
 
