@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
+#include <algorithm>
 #include <fstream>
 #include <map>
 #include <memory>
@@ -126,14 +127,35 @@ absl::StatusOr<PoseSource> PoseFile(const std::string& path, int num_parts) {
   });
 }
 
-absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateConfig& config,
-                                         const PoseSource& poses, const FrameSink& sink) {
-  if (config.frames < 1) return absl::InvalidArgumentError("frames: must be >= 1");
-  if (config.window < 1) return absl::InvalidArgumentError("window: must be >= 1");
-  if (!(config.fps >= 0)) return absl::InvalidArgumentError("fps: must be >= 0");
+namespace {
 
+// What the streams of one RunAnimate have achieved so far; a resumed stream continues it.
+struct AnimateProgress {
+  int64_t next_frame = 0;  // first frame not yet received
+  bool have_ready = false;
+  v1::AnimateReady ready;  // of the first stream
+  AnimateReport report;
+  std::vector<double> latency_ms, server_us;
+  Clock::time_point last;
+};
+
+// A stream ended by the server side rather than by us: the replica went away (UNAVAILABLE) or
+// cancelled the stream at the end of its shutdown grace (CANCELLED, which we never cause
+// ourselves without also having an error of our own to return).
+bool Resumable(const grpc::Status& status) {
+  return status.error_code() == grpc::StatusCode::UNAVAILABLE ||
+         status.error_code() == grpc::StatusCode::CANCELLED;
+}
+
+// One Animate stream: sends the shape, then frames from progress->next_frame on, and records what
+// comes back. Returns the stream's final status; `local` gets an error of our own (a frame the
+// sink rejected, a malformed reply), which is never resumed.
+grpc::Status RunOneStream(BodyModelClient& client, const AnimateConfig& config,
+                          const PoseSource& poses, const FrameSink& sink, Clock::time_point t0,
+                          std::chrono::system_clock::time_point deadline,
+                          AnimateProgress* progress, absl::Status* local) {
   grpc::ClientContext context;
-  SetTimeout(&context, config.timeout_s);
+  if (config.timeout_s > 0) context.set_deadline(deadline);
   auto stream = client.stub().Animate(&context);
 
   v1::AnimateRequest start;
@@ -142,17 +164,26 @@ absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateC
   v1::AnimateResponse response;
   if (!stream->Write(start) || !stream->Read(&response) || !response.has_ready()) {
     stream->WritesDone();
-    const grpc::Status status = stream->Finish();
-    if (!status.ok()) return FromGrpcStatus(status);
-    return absl::InternalError("Animate: the server did not answer 'start' with 'ready'");
+    grpc::Status status = stream->Finish();
+    if (status.ok()) {
+      *local = absl::InternalError("Animate: the server did not answer 'start' with 'ready'");
+    }
+    return status;
   }
-  const v1::AnimateReady ready = response.ready();
-
-  AnimateReport report;
-  report.num_vertices = static_cast<int>(ready.num_vertices());
-  report.encoding = ready.encoding();
-  report.quantization_step_m = ready.quantization_step_m();
-  report.rig_ms = ready.rig_ms();
+  if (!progress->have_ready) {
+    progress->ready = response.ready();
+    progress->have_ready = true;
+  } else if (response.ready().num_vertices() != progress->ready.num_vertices() ||
+             response.ready().encoding() != progress->ready.encoding() ||
+             response.ready().quantization_step_m() != progress->ready.quantization_step_m()) {
+    // Frames from before and after would not belong to one sequence.
+    *local = absl::FailedPreconditionError(
+        "Animate: the replica the stream resumed on serves a different model or encoding");
+    context.TryCancel();
+    stream->Finish();
+    return grpc::Status::OK;
+  }
+  const v1::AnimateReady& ready = progress->ready;
 
   // Send times by frame id; at most `window` frames are in flight, so a ring of that size holds
   // every outstanding one.
@@ -162,15 +193,16 @@ absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateC
   std::condition_variable cv;
   int in_flight = 0;
   bool stop_writing = false;
-  const Clock::time_point t0 = Clock::now();
+  const int64_t first = progress->next_frame;
 
   std::thread writer([&] {
     v1::AnimateRequest request;
     v1::AnimateFrame* frame = request.mutable_frame();
-    for (int64_t i = 0; i < config.frames; ++i) {
+    for (int64_t i = first; i < config.frames; ++i) {
       poses(i, frame->mutable_pose());
       frame->set_frame_id(static_cast<uint64_t>(i));
       if (config.fps > 0) {
+        // Paced on the whole sequence's clock: after a resume, late frames go out at once.
         std::this_thread::sleep_until(
             t0 + std::chrono::duration_cast<Clock::duration>(
                      std::chrono::duration<double>(static_cast<double>(i) / config.fps)));
@@ -187,55 +219,101 @@ absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateC
     stream->WritesDone();
   });
 
-  std::vector<double> latency_ms, server_us;
-  latency_ms.reserve(static_cast<size_t>(config.frames));
-  server_us.reserve(static_cast<size_t>(config.frames));
-  absl::Status sink_status;
-  Clock::time_point last = t0;
-  while (report.frames < config.frames && stream->Read(&response)) {
+  bool read_failed = false;
+  while (progress->next_frame < config.frames) {
+    if (!stream->Read(&response)) {
+      read_failed = true;
+      break;
+    }
     const Clock::time_point now = Clock::now();
     if (!response.has_frame()) {
-      sink_status = absl::InternalError("Animate: expected a frame");
+      *local = absl::InternalError("Animate: expected a frame");
       break;
     }
     const v1::AnimateFrameResult& frame = response.frame();
+    if (frame.frame_id() < static_cast<uint64_t>(progress->next_frame) ||
+        frame.frame_id() >= static_cast<uint64_t>(config.frames)) {
+      *local = absl::InternalError(absl::StrCat("Animate: got frame ", frame.frame_id(),
+                                                " while expecting ", progress->next_frame));
+      break;
+    }
     {
       std::lock_guard<std::mutex> lock(mu);
-      latency_ms.push_back(
+      progress->latency_ms.push_back(
           std::chrono::duration<double, std::milli>(now - sent[frame.frame_id() % ring]).count());
       --in_flight;
     }
     cv.notify_one();
-    server_us.push_back(static_cast<double>(frame.server_time_ns()) / 1e3);
-    report.bytes_per_frame = frame.vertices().size();
-    report.clamped += frame.clamped();
-    last = now;
-    ++report.frames;
+    progress->server_us.push_back(static_cast<double>(frame.server_time_ns()) / 1e3);
+    progress->report.bytes_per_frame = frame.vertices().size();
+    progress->report.clamped += frame.clamped();
+    progress->last = now;
+    ++progress->report.frames;
+    progress->next_frame = static_cast<int64_t>(frame.frame_id()) + 1;
     if (sink) {
-      sink_status = sink(frame, ready);
-      if (!sink_status.ok()) break;
+      *local = sink(frame, ready);
+      if (!local->ok()) break;
     }
   }
-  if (report.frames < config.frames) {  // error: unblock and stop the writer
+  if (progress->next_frame < config.frames) {  // unblock and stop the writer
     {
       std::lock_guard<std::mutex> lock(mu);
       stop_writing = true;
     }
     cv.notify_one();
-    context.TryCancel();
+    if (!read_failed) context.TryCancel();  // our own error: end the call now
   }
   writer.join();
-  const grpc::Status status = stream->Finish();
-  if (!sink_status.ok()) return sink_status;
-  if (!status.ok()) return FromGrpcStatus(status);
-  if (report.frames < config.frames) {
-    return absl::InternalError(absl::StrCat("Animate: the stream ended after ", report.frames,
-                                            " of ", config.frames, " frames"));
+  return stream->Finish();
+}
+
+}  // namespace
+
+absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateConfig& config,
+                                         const PoseSource& poses, const FrameSink& sink) {
+  if (config.frames < 1) return absl::InvalidArgumentError("frames: must be >= 1");
+  if (config.window < 1) return absl::InvalidArgumentError("window: must be >= 1");
+  if (!(config.fps >= 0)) return absl::InvalidArgumentError("fps: must be >= 0");
+  if (config.max_resumes < 0) return absl::InvalidArgumentError("max_resumes: must be >= 0");
+
+  // The timeout bounds the whole sequence, resumed streams included.
+  const auto deadline = std::chrono::system_clock::now() +
+                        std::chrono::duration_cast<std::chrono::system_clock::duration>(
+                            std::chrono::duration<double>(std::max(0.0, config.timeout_s)));
+  const Clock::time_point t0 = Clock::now();
+  AnimateProgress progress;
+  progress.last = t0;
+  progress.latency_ms.reserve(static_cast<size_t>(config.frames));
+  progress.server_us.reserve(static_cast<size_t>(config.frames));
+  for (int attempt = 0;; ++attempt) {
+    absl::Status local;
+    const int64_t before = progress.next_frame;
+    const grpc::Status status =
+        RunOneStream(client, config, poses, sink, t0, deadline, &progress, &local);
+    if (!local.ok()) return local;
+    if (progress.next_frame >= config.frames) break;
+    if (status.ok()) {
+      return absl::InternalError(absl::StrCat("Animate: the stream ended after ",
+                                              progress.report.frames, " of ", config.frames,
+                                              " frames"));
+    }
+    // A stream that made progress resets the budget: it is the consecutive failures that count.
+    if (progress.next_frame > before) attempt = 0;
+    if (!Resumable(status) || attempt >= config.max_resumes) return FromGrpcStatus(status);
+    ++progress.report.resumes;
+    // The channel's balancer picks a replica anew; back off a little so that a replica that is
+    // going away has been marked down by then.
+    std::this_thread::sleep_for(std::chrono::milliseconds(100 << std::min(attempt, 4)));
   }
-  report.seconds = std::chrono::duration<double>(last - t0).count();
+  AnimateReport report = std::move(progress.report);
+  report.num_vertices = static_cast<int>(progress.ready.num_vertices());
+  report.encoding = progress.ready.encoding();
+  report.quantization_step_m = progress.ready.quantization_step_m();
+  report.rig_ms = progress.ready.rig_ms();
+  report.seconds = std::chrono::duration<double>(progress.last - t0).count();
   report.fps = report.seconds > 0 ? static_cast<double>(report.frames) / report.seconds : 0;
-  report.latency_ms = Summarize(&latency_ms);
-  report.server_us = Summarize(&server_us);
+  report.latency_ms = Summarize(&progress.latency_ms);
+  report.server_us = Summarize(&progress.server_us);
   return report;
 }
 

@@ -34,7 +34,12 @@ struct AnimateConfig {
   v1::VertexEncoding encoding = v1::VERTEX_ENCODING_INT16;
   int window = 2;         // frames in flight at most, >= 1
   v1::ShapeParams shape;  // empty: the neutral body
-  double timeout_s = 0;   // whole stream; 0 = none
+  double timeout_s = 0;   // whole sequence, resumed streams included; 0 = none
+  // A stream the server side ends (UNAVAILABLE: the replica went away; CANCELLED: it was
+  // cancelled at the end of a shutdown) is reopened up to this many times in a row, on whichever
+  // replica the channel picks: the shape is sent again and the sequence continues from the first
+  // frame not yet received. 0 = fail with the stream's status.
+  int max_resumes = 3;
 };
 
 struct AnimateReport {
@@ -49,13 +54,16 @@ struct AnimateReport {
   double quantization_step_m = 0;
   uint64_t bytes_per_frame = 0;
   uint64_t clamped = 0;  // int16 coordinates clamped over the run
+  int resumes = 0;       // streams reopened after the server side ended one
 };
 
 // Called with every received frame, in order (on the reading thread); an error ends the stream.
 using FrameSink =
     std::function<absl::Status(const v1::AnimateFrameResult& frame, const v1::AnimateReady& ready)>;
 
-// Runs one stream. Errors: the stream's status, or InvalidArgument for a bad config.
+// Runs the sequence on one stream, resuming it on another when the server side ends it (see
+// max_resumes). Errors: the last stream's status, FailedPrecondition when the stream resumed on a
+// replica with another model, or InvalidArgument for a bad config.
 absl::StatusOr<AnimateReport> RunAnimate(BodyModelClient& client, const AnimateConfig& config,
                                          const PoseSource& poses, const FrameSink& sink = nullptr);
 

@@ -4,8 +4,16 @@
 #include <netdb.h>
 #include <sys/socket.h>
 
+#include <grpcpp/support/client_interceptor.h>
+
+#include <cerrno>
+#include <cstdio>
+#include <cstring>
+#include <iterator>
 #include <set>
 
+#include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
@@ -74,6 +82,67 @@ absl::Status Resolve(const std::string& host, std::vector<std::string>* v4,
   return absl::OkStatus();
 }
 
+constexpr size_t kMaxTokenBytes = 4096;
+
+// The whole of `path`, at most `max_bytes`; `what` names the flag in errors.
+absl::StatusOr<std::string> ReadSmallFile(const char* what, const std::string& path,
+                                          size_t max_bytes) {
+  std::unique_ptr<FILE, int (*)(FILE*)> file(std::fopen(path.c_str(), "rb"), &std::fclose);
+  if (file == nullptr) {
+    const int error = errno;
+    const std::string message = absl::StrCat(what, " '", path, "': ", std::strerror(error));
+    if (error == EACCES) return absl::PermissionDeniedError(message);
+    return absl::NotFoundError(message);
+  }
+  std::string contents;
+  char buffer[8192];
+  size_t n;
+  while ((n = std::fread(buffer, 1, sizeof(buffer), file.get())) > 0) {
+    contents.append(buffer, n);
+    if (contents.size() > max_bytes) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(what, " '", path, "': larger than ", max_bytes, " bytes"));
+    }
+  }
+  if (std::ferror(file.get())) {
+    return absl::NotFoundError(absl::StrCat(what, " '", path, "': read error"));
+  }
+  return contents;
+}
+
+// Adds the authorization header to every call made on the channel: unary, streaming, and the
+// calls of every command, without each of them having to remember it. The header travels in
+// the call's initial metadata only; it is never logged.
+class BearerTokenInterceptor final : public grpc::experimental::Interceptor {
+ public:
+  explicit BearerTokenInterceptor(std::shared_ptr<const std::string> header)
+      : header_(std::move(header)) {}
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    if (methods->QueryInterceptionHookPoint(
+            grpc::experimental::InterceptionHookPoints::PRE_SEND_INITIAL_METADATA)) {
+      methods->GetSendInitialMetadata()->emplace("authorization", *header_);
+    }
+    methods->Proceed();
+  }
+
+ private:
+  std::shared_ptr<const std::string> header_;
+};
+
+class BearerTokenInterceptorFactory final
+    : public grpc::experimental::ClientInterceptorFactoryInterface {
+ public:
+  explicit BearerTokenInterceptorFactory(std::shared_ptr<const std::string> header)
+      : header_(std::move(header)) {}
+  grpc::experimental::Interceptor* CreateClientInterceptor(
+      grpc::experimental::ClientRpcInfo* /*info*/) override {
+    return new BearerTokenInterceptor(header_);
+  }
+
+ private:
+  std::shared_ptr<const std::string> header_;
+};
+
 }  // namespace
 
 absl::StatusOr<std::string> ResolveTarget(const std::string& server) {
@@ -100,11 +169,51 @@ absl::StatusOr<std::string> ResolveTarget(const std::string& server) {
   return absl::InvalidArgumentError(absl::StrCat("server: no addresses for '", server, "'"));
 }
 
-std::string ServiceConfigJson(bool lb_health_check) {
+std::string ServiceConfigJson(bool lb_health_check, int max_attempts) {
   std::string json = R"({"loadBalancingConfig":[{"round_robin":{}}])";
   if (lb_health_check) absl::StrAppend(&json, R"(,"healthCheckConfig":{"serviceName":""})");
+  if (max_attempts > 1) {
+    // gRFC A6 retries. Every method listed is a pure function of its request (a fit, a synthesis,
+    // the model's description, a benchmark), so running it twice is harmless. UNAVAILABLE is the
+    // one code meaning "this replica could not take the call" (gone, draining, unreachable);
+    // RESOURCE_EXHAUSTED (queue full) is left to the caller, retrying it would only add load.
+    // A streaming call is committed at its first response, so FitStream is retried only before
+    // any progress arrived; Animate carries its own resume logic (client/animate.cc).
+    absl::StrAppend(&json, R"(,"methodConfig":[{"name":[)");
+    const char* methods[] = {"GetModelInfo", "Fit", "FitStream", "Synthesize", "Benchmark"};
+    for (size_t i = 0; i < std::size(methods); ++i) {
+      absl::StrAppend(&json, i > 0 ? "," : "", R"({"service":"symscape.v1.BodyModelService",)",
+                      R"("method":")", methods[i], R"("})");
+    }
+    absl::StrAppend(&json, R"(],"retryPolicy":{"maxAttempts":)", max_attempts,
+                    R"(,"initialBackoff":"0.1s","maxBackoff":"1s","backoffMultiplier":2,)",
+                    R"("retryableStatusCodes":["UNAVAILABLE"]}}])");
+  }
   absl::StrAppend(&json, "}");
   return json;
+}
+
+absl::StatusOr<std::string> ReadAuthToken(const std::string& path) {
+  absl::StatusOr<std::string> contents =
+      ReadSmallFile("auth-token-file", path, kMaxTokenBytes + 64);
+  if (!contents.ok()) return contents.status();
+  const absl::string_view token = absl::StripAsciiWhitespace(*contents);
+  if (token.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("auth-token-file '", path, "': is empty"));
+  }
+  if (token.size() > kMaxTokenBytes) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "auth-token-file '", path, "': the token is over ", kMaxTokenBytes, " characters"));
+  }
+  for (size_t i = 0; i < token.size(); ++i) {
+    const unsigned char c = static_cast<unsigned char>(token[i]);
+    if (c < 0x21 || c > 0x7e) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("auth-token-file '", path, "': character ", i + 1,
+                       " of the token is not visible ASCII (tokens are one line without spaces)"));
+    }
+  }
+  return std::string(token);
 }
 
 absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ChannelConfig& config) {
@@ -113,12 +222,49 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ChannelConfig& 
   if (config.max_message_mb < 1 || config.max_message_mb > 2047) {
     return absl::InvalidArgumentError("max_message_mb: must be in 1 .. 2047");
   }
+  if (config.max_attempts < 1 || config.max_attempts > 5) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_attempts: ", config.max_attempts, " must be in 1 .. 5"));
+  }
   grpc::ChannelArguments args;
-  args.SetServiceConfigJSON(ServiceConfigJson(config.lb_health_check));
+  args.SetServiceConfigJSON(ServiceConfigJson(config.lb_health_check, config.max_attempts));
   const int max_bytes = config.max_message_mb << 20;
   args.SetMaxReceiveMessageSize(max_bytes);
   args.SetMaxSendMessageSize(max_bytes);
-  return grpc::CreateCustomChannel(*target, grpc::InsecureChannelCredentials(), args);
+  // gRPC keeps a call retryable only while its sent messages fit the per-call retry buffer
+  // (default 256 KiB): a 200k-point scan is 2.4 MB, so without this the fits that matter most
+  // would never be retried.
+  args.SetInt(GRPC_ARG_PER_RPC_RETRY_BUFFER_SIZE, max_bytes);
+
+  std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials();
+  if (config.tls || !config.tls_ca_file.empty()) {
+    grpc::SslCredentialsOptions ssl;  // empty roots: gRPC's default (system) roots
+    if (!config.tls_ca_file.empty()) {
+      absl::StatusOr<std::string> roots = ReadSmallFile("tls-ca", config.tls_ca_file, 4 << 20);
+      if (!roots.ok()) return roots.status();
+      if (!absl::StrContains(*roots, "-----BEGIN CERTIFICATE-----")) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("tls-ca '", config.tls_ca_file, "': no PEM certificate in it"));
+      }
+      ssl.pem_root_certs = *std::move(roots);
+    }
+    credentials = grpc::SslCredentials(ssl);
+    if (!config.tls_server_name.empty()) {
+      args.SetSslTargetNameOverride(config.tls_server_name);
+    }
+  } else if (!config.tls_server_name.empty()) {
+    return absl::InvalidArgumentError("tls_server_name: given without TLS (--tls or --tls-ca)");
+  }
+
+  std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> interceptors;
+  if (!config.auth_token_file.empty()) {
+    absl::StatusOr<std::string> token = ReadAuthToken(config.auth_token_file);
+    if (!token.ok()) return token.status();
+    interceptors.push_back(std::make_unique<BearerTokenInterceptorFactory>(
+        std::make_shared<const std::string>(absl::StrCat("Bearer ", *token))));
+  }
+  return grpc::experimental::CreateCustomChannelWithInterceptors(*target, credentials, args,
+                                                                 std::move(interceptors));
 }
 
 }  // namespace symscape::client

@@ -26,6 +26,18 @@ int main(int argc, char** argv) {
   app.add_option("--max-message-mb", channel_config.max_message_mb, "Message size limit, MiB")
       ->capture_default_str()
       ->check(CLI::Range(1, 2047));
+  app.add_option("--max-attempts", channel_config.max_attempts,
+                 "Attempts per idempotent call on UNAVAILABLE (1 = no retries)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 5));
+  app.add_flag("--tls", channel_config.tls, "Use TLS, verifying the server with the system roots");
+  app.add_option("--tls-ca", channel_config.tls_ca_file,
+                 "Use TLS, verifying the server with the PEM root certificates in FILE");
+  app.add_option("--tls-server-name", channel_config.tls_server_name,
+                 "Name to verify the server certificate against instead of the target host");
+  app.add_option("--auth-token-file", channel_config.auth_token_file,
+                 "Send 'authorization: Bearer <token>' with the token in FILE on every call")
+      ->envname("SYMSCAPE_AUTH_TOKEN_FILE");
 
   CLI::App* health = app.add_subcommand("health", "Health of the server (exit 0 when SERVING)");
   health->add_option("--timeout", timeout_s, "Seconds")->capture_default_str();

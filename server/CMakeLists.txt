@@ -6,7 +6,7 @@ target_include_directories(symscape_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(symscape_server_lib
   PUBLIC symscape::model symscape::proto gRPC::grpc++ absl::status absl::statusor absl::strings
          absl::any_invocable Threads::Threads
-  PRIVATE gRPC::grpc++_reflection spdlog::spdlog)
+  PRIVATE gRPC::grpc++_reflection spdlog::spdlog OpenSSL::Crypto)
 symscape_set_warnings(symscape_server_lib)
 
 add_executable(symscape-server main.cc)

@@ -11,6 +11,7 @@
 #include <thread>
 
 #include "absl/strings/str_format.h"
+#include "server/auth.h"
 #include "server/call_log.h"
 #include "server/server.h"
 #include "symscape/model_io.h"
@@ -70,12 +71,48 @@ int main(int argc, char** argv) {
                  "On SIGTERM/SIGINT, seconds in-flight calls get to finish")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 3600.0));
+  app.add_option("--drain-s", options.drain_s,
+                 "On SIGTERM/SIGINT, seconds between NOT_SERVING and refusing new calls (calls "
+                 "racing the health change are served)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 3600.0));
+  CLI::Option* tls_cert =
+      app.add_option("--tls-cert", options.tls_cert_file,
+                     "PEM certificate chain: serve TLS only (needs --tls-key; default plaintext)");
+  CLI::Option* tls_key =
+      app.add_option("--tls-key", options.tls_key_file, "Unencrypted PEM private key of --tls-cert");
+  tls_cert->needs(tls_key);
+  tls_key->needs(tls_cert);
+  app.add_option("--auth-token-file", options.auth_token_file,
+                 "File holding the bearer token BodyModelService calls must carry (health and "
+                 "reflection stay open)")
+      ->envname("SYMSCAPE_AUTH_TOKEN_FILE");
   app.add_option("--log-level", log_level, "trace, debug, info, warn, error, critical, off")
       ->capture_default_str()
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error", "critical", "off"}));
   CLI11_PARSE(app, argc, argv);
   options.max_message_bytes = static_cast<int64_t>(max_message_mb) << 20;
   spdlog::set_level(spdlog::level::from_str(log_level));
+
+  // The TLS and token files are checked before the (possibly long) model load, so that a wrong
+  // path fails in milliseconds; Server::Start reads them again for use.
+  if (absl::Status valid = options.Validate(); !valid.ok()) {
+    std::fprintf(stderr, "symscape-server: %s\n", std::string(valid.message()).c_str());
+    return 1;
+  }
+  if (!options.tls_cert_file.empty()) {
+    if (auto pair = symscape::server::LoadTlsKeyPair(options.tls_cert_file, options.tls_key_file);
+        !pair.ok()) {
+      std::fprintf(stderr, "symscape-server: %s\n", std::string(pair.status().message()).c_str());
+      return 1;
+    }
+  }
+  if (!options.auth_token_file.empty()) {
+    if (auto token = symscape::server::ReadTokenFile(options.auth_token_file); !token.ok()) {
+      std::fprintf(stderr, "symscape-server: %s\n", std::string(token.status().message()).c_str());
+      return 1;
+    }
+  }
 
   const Clock::time_point load_start = Clock::now();
   absl::StatusOr<std::shared_ptr<const symscape::BodyModel>> model =
@@ -99,9 +136,11 @@ int main(int argc, char** argv) {
     return 1;
   }
   spdlog::info(
-      "serving {} on {} (port {}): model {} ({} vertices, {} parts, {} shape components) "
+      "serving {} on {} (port {}, {}, {}): model {} ({} vertices, {} parts, {} shape components) "
       "loaded in {:.1f} ms, SERVING {:.1f} ms after start; {} workers, queue {}",
-      symscape::server::kServiceName, options.listen_address, (*server)->port(), model_path,
+      symscape::server::kServiceName, options.listen_address, (*server)->port(),
+      options.tls_cert_file.empty() ? "plaintext" : "TLS",
+      options.auth_token_file.empty() ? "no token" : "bearer token required", model_path,
       (*model)->num_vertices(), (*model)->num_parts(), (*model)->num_shape_components(), load_ms,
       symscape::server::MillisecondsSince(process_start), options.workers, options.queue_capacity);
 
@@ -109,9 +148,13 @@ int main(int argc, char** argv) {
   std::thread signal_thread([&signals, &server, &options] {
     int signal_number = 0;
     if (sigwait(&signals, &signal_number) != 0) return;
-    spdlog::info("received {}: NOT_SERVING, draining for up to {} s",
-                 signal_number == SIGTERM ? "SIGTERM" : "SIGINT", options.shutdown_grace_s);
-    (*server)->Shutdown(std::chrono::duration<double>(options.shutdown_grace_s));
+    spdlog::info(
+        "received {}: NOT_SERVING; serving new calls for {} s more, then refusing them and "
+        "draining in-flight calls for up to {} s",
+        signal_number == SIGTERM ? "SIGTERM" : "SIGINT", options.drain_s,
+        options.shutdown_grace_s);
+    (*server)->Shutdown(std::chrono::duration<double>(options.shutdown_grace_s),
+                        std::chrono::duration<double>(options.drain_s));
   });
   (*server)->Wait();
   signal_thread.join();

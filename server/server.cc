@@ -4,6 +4,8 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <spdlog/spdlog.h>
 
+#include <thread>
+
 #include "absl/strings/str_cat.h"
 #include "symscape/status_macros.h"
 
@@ -14,6 +16,20 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const Body
                                                       FitFunction fit) {
   if (model == nullptr) return absl::InvalidArgumentError("model: is null");
   SYMSCAPE_RETURN_IF_ERROR(options.Validate());
+  // Files first: a bad certificate or token file must stop the start with its name, before any
+  // worker thread exists.
+  std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
+  if (!options.tls_cert_file.empty()) {
+    SYMSCAPE_ASSIGN_OR_RETURN(TlsKeyPair pair,
+                              LoadTlsKeyPair(options.tls_cert_file, options.tls_key_file));
+    grpc::SslServerCredentialsOptions ssl;
+    ssl.pem_key_cert_pairs.push_back({std::move(pair.private_key_pem), std::move(pair.cert_chain_pem)});
+    credentials = grpc::SslServerCredentials(ssl);
+  }
+  std::string token;
+  if (!options.auth_token_file.empty()) {
+    SYMSCAPE_ASSIGN_OR_RETURN(token, ReadTokenFile(options.auth_token_file));
+  }
   std::unique_ptr<Server> server(new Server());
   server->service_ =
       std::make_unique<BodyModelServiceImpl>(std::move(model), options, std::move(fit));
@@ -28,10 +44,14 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const Body
   // A second server on the same port must fail to start, not silently share the port.
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   if (!options.listen_address.empty()) {
-    builder.AddListeningPort(options.listen_address, grpc::InsecureServerCredentials(),
-                             &server->port_);
+    builder.AddListeningPort(options.listen_address, credentials, &server->port_);
   }
-  builder.RegisterService(server->service_.get());
+  if (!token.empty()) {
+    server->authenticated_ = std::make_unique<AuthenticatedService>(server->service_.get(), token);
+    builder.RegisterService(server->authenticated_.get());
+  } else {
+    builder.RegisterService(server->service_.get());
+  }
   server->grpc_server_ = builder.BuildAndStart();
   if (server->grpc_server_ == nullptr || (!options.listen_address.empty() && server->port_ == 0)) {
     server->service_->ShutdownWorkers();
@@ -52,7 +72,7 @@ std::shared_ptr<grpc::Channel> Server::InProcessChannel(const grpc::ChannelArgum
   return grpc_server_->InProcessChannel(args);
 }
 
-void Server::Shutdown(std::chrono::duration<double> grace) {
+void Server::Shutdown(std::chrono::duration<double> grace, std::chrono::duration<double> drain) {
   {
     std::unique_lock<std::mutex> lock(mu_);
     if (shutting_down_) {
@@ -72,6 +92,10 @@ void Server::Shutdown(std::chrono::duration<double> grace) {
   if (grpc::HealthCheckServiceInterface* health = grpc_server_->GetHealthCheckService()) {
     health->Shutdown();
   }
+  // Clients learn NOT_SERVING one health round trip later (their Watch streams) and may already
+  // have picked this replica for calls in flight on the wire: serve those during the drain
+  // instead of refusing them. A plain sleep: this is the shutdown thread, not a gRPC thread.
+  if (drain.count() > 0) std::this_thread::sleep_for(drain);
   service_->StartDraining();
   const auto deadline = std::chrono::system_clock::now() +
                         std::chrono::duration_cast<std::chrono::system_clock::duration>(grace);

@@ -11,6 +11,7 @@
 #include <string>
 
 #include "absl/status/statusor.h"
+#include "server/auth.h"
 #include "server/body_model_service.h"
 #include "server/server_options.h"
 #include "symscape/body_model.h"
@@ -23,8 +24,10 @@ inline constexpr char kServiceName[] = "symscape.v1.BodyModelService";
 class Server {
  public:
   // Starts serving `model` (already loaded and validated) on options.listen_address; an empty
-  // address serves in-process channels only. InvalidArgument for bad options, Unavailable when
-  // the address cannot be bound.
+  // address serves in-process channels only. With options.tls_cert_file/tls_key_file the port
+  // speaks TLS only; with options.auth_token_file BodyModelService calls need the bearer token.
+  // InvalidArgument for bad options, NotFound/PermissionDenied/InvalidArgument naming the TLS or
+  // token file that cannot be read or used, Unavailable when the address cannot be bound.
   static absl::StatusOr<std::unique_ptr<Server>> Start(std::shared_ptr<const BodyModel> model,
                                                        const ServerOptions& options,
                                                        FitFunction fit = nullptr);
@@ -34,11 +37,18 @@ class Server {
   int port() const { return port_; }
   std::shared_ptr<grpc::Channel> InProcessChannel(const grpc::ChannelArguments& args = {});
   BodyModelServiceImpl& service() { return *service_; }
+  // Calls rejected for a missing or wrong token (0 without a token).
+  uint64_t unauthenticated_calls() const {
+    return authenticated_ != nullptr ? authenticated_->rejected() : 0;
+  }
 
-  // Graceful stop: health NOT_SERVING, new calls refused (UNAVAILABLE), in-flight calls get
-  // `grace` to finish and are cancelled after it, then the workers stop. Thread-safe and
+  // Graceful stop: health NOT_SERVING; for `drain` new calls are still served (so that calls
+  // racing the health change, before clients and balancers have seen it, are not lost); then new
+  // calls are refused (UNAVAILABLE, which clients retry elsewhere) and in-flight calls get
+  // `grace` to finish and are cancelled after it; then the workers stop. Thread-safe and
   // idempotent; blocks until done. Never call it from a signal handler.
-  void Shutdown(std::chrono::duration<double> grace);
+  void Shutdown(std::chrono::duration<double> grace,
+                std::chrono::duration<double> drain = std::chrono::duration<double>(0));
   // Blocks until Shutdown() has completed (on any thread).
   void Wait();
 
@@ -46,6 +56,7 @@ class Server {
   Server() = default;
 
   std::unique_ptr<BodyModelServiceImpl> service_;
+  std::unique_ptr<AuthenticatedService> authenticated_;  // registered instead when a token is set
   std::unique_ptr<grpc::Server> grpc_server_;
   int port_ = 0;
   std::mutex mu_;

@@ -23,6 +23,14 @@ absl::Status ServerOptions::Validate() const {
   if (!(shutdown_grace_s >= 0) || !std::isfinite(shutdown_grace_s)) {
     return bad("shutdown_grace_s", shutdown_grace_s, "must be a finite number >= 0");
   }
+  if (!(drain_s >= 0) || !std::isfinite(drain_s)) {
+    return bad("drain_s", drain_s, "must be a finite number >= 0");
+  }
+  if (tls_cert_file.empty() != tls_key_file.empty()) {
+    return absl::InvalidArgumentError(
+        tls_cert_file.empty() ? "tls_key_file: given without tls_cert_file (TLS needs both)"
+                              : "tls_cert_file: given without tls_key_file (TLS needs both)");
+  }
   return absl::OkStatus();
 }
 

@@ -28,6 +28,20 @@ struct ServerOptions {
   // SIGTERM/SIGINT: in-flight calls get this long to finish before they are cancelled. Seconds, >=
   // 0.
   double shutdown_grace_s = 10.0;
+  // SIGTERM/SIGINT: seconds between reporting NOT_SERVING and refusing new calls, >= 0. Clients
+  // with health-checked round_robin (and balancers polling health) stop picking this replica
+  // within a health round trip, so 1 s covers the loopback and in-cluster case; calls that race the
+  // health change in that window are still served. Kubernetes endpoint removal can lag by more:
+  // raise it there (and terminationGracePeriodSeconds > drain_s + shutdown_grace_s).
+  double drain_s = 1.0;
+
+  // TLS: PEM certificate chain and unencrypted PEM private key, both or neither (plaintext).
+  std::string tls_cert_file;
+  std::string tls_key_file;
+  // When set, BodyModelService calls need "authorization: Bearer <token>" with the token in
+  // this file (health and reflection stay open). A file, never a flag value, so the token does
+  // not show in `ps`.
+  std::string auth_token_file;
 
   // Reported by GetModelInfo; empty for a model not loaded from a file.
   std::string model_digest;
