@@ -2,6 +2,7 @@
 #include "symscape/eval.h"
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <map>
@@ -114,87 +115,215 @@ absl::StatusOr<Eigen::MatrixXd> ComponentFields(const BodyModel& model, const Sh
   return F;
 }
 
-// Levenberg-Marquardt on the vertex residual T(β, θ) − X over the part rotations (numeric
-// Jacobian) and the translation (analytic), with β fixed.
+// Levenberg-Marquardt on the vertex residual T(β, θ) − X over the part rotations and the
+// translation, with β fixed. S_f(β) is computed once. The Jacobian's rotation columns are forward
+// differences, but each one re-evaluates only what the perturbed joint changes: perturbing part
+// k's rotation left-multiplies the world rotation of every part below k by the same Δ, so a face
+// whose blend parts all lie below k (and whose Q does not read joint k) just has its edges turned
+// by Δ; the faces near the joint get R_f and Q_f updated by their linear increments; every other
+// face keeps its edges. Then one stitch (a back-substitution) per column. Accepted steps always
+// use the model's own full evaluation, so the cost is exact whatever the Jacobian.
+class PoseFitter {
+ public:
+  using FaceMat = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+  using EdgeMat = Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>;
+  using RowMat3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+
+  PoseFitter(const BodyModel& model, const ShapeParams& shape, const Vertices& target)
+      : model_(model), tree_(model.body().parts), target_(Flat(target)), np_(model.num_parts()),
+        nf_(model.num_faces()) {
+    if (model.variant() != Variant::kVertex) {
+      auto S = model.FaceShapes(shape);
+      if (S.ok()) S_ = std::move(*S);
+    }
+    if (S_.rows() != nf_) {
+      shape_ = shape;  // kVertex (or a shape the model rejects): full synthesis per evaluation
+      return;
+    }
+    const BodyTemplate& body = model.body();
+    tmpl_.resize(nf_, 6);
+    for (int f = 0; f < nf_; ++f)
+      for (int e = 0; e < 2; ++e)
+        tmpl_.block<1, 3>(f, 3 * e) = body.vertices.row(body.faces(f, 1 + e)) - body.vertices.row(body.faces(f, 0));
+    // below[k][b]: part b is k or one of its descendants.
+    std::vector<std::vector<char>> below(np_, std::vector<char>(np_, 0));
+    for (int b = 0; b < np_; ++b)
+      for (int a = b; a >= 0; a = tree_.parent[a]) below[a][b] = 1;
+    const ModelData& d = model.data();
+    has_blend_ = d.blend_parts.rows() == nf_;
+    has_q_ = d.pose_coeffs.rows() == nf_ && d.face_joints.rows() == nf_;
+    rigid_.resize(np_);
+    mixed_.resize(np_);
+    for (int f = 0; f < nf_; ++f)
+      for (int k = 0; k < np_; ++k) {
+        int n_below = 0, n_parts = 0;
+        for (int slot = 0; slot < kMaxBlendParts; ++slot) {
+          const int p = has_blend_ ? d.blend_parts(f, slot) : (slot == 0 ? body.face_part[f] : -1);
+          if (p < 0) continue;
+          ++n_parts;
+          n_below += below[k][p];
+        }
+        bool reads_joint = false;
+        for (int j = 0; has_q_ && j < kJointsPerFace; ++j) reads_joint |= d.face_joints(f, j) == k;
+        if (n_below == n_parts && n_parts > 0 && !reads_joint) {
+          rigid_[k].push_back(f);
+        } else if (n_below > 0 || reads_joint) {
+          mixed_[k].push_back(f);
+        }
+      }
+    below_ = std::move(below);
+  }
+
+  // Fits from `pose`; `*cost_out` (if given) receives the final squared residual.
+  Pose Fit(Pose pose, int iterations, double* cost_out) {
+    State st;
+    if (!Evaluate(pose, &st)) return pose;
+    // Start with the best translation.
+    pose.translation -= Unflat(st.r).colwise().mean().transpose();
+    if (!Evaluate(pose, &st)) return pose;
+    const int nr = 3 * np_, nv = static_cast<int>(target_.size() / 3);
+    double cost = st.r.squaredNorm(), mu = 1e-3;
+    Eigen::MatrixXd J(st.r.size(), nr + 3);
+    for (int it = 0; it < iterations; ++it) {
+      Jacobian(pose, st, &J);
+      J.rightCols(3).setZero();
+      for (int c = 0; c < 3; ++c) J.col(nr + c).segment(c * nv, nv).setOnes();
+      const Eigen::MatrixXd H = J.transpose() * J;
+      const Eigen::VectorXd g = J.transpose() * st.r;
+      bool improved = false;
+      double previous = cost;
+      for (int attempt = 0; attempt < 8 && !improved; ++attempt) {
+        Eigen::MatrixXd A = H;
+        A.diagonal().array() += mu * (H.diagonal().array() + 1e-9);
+        const Eigen::VectorXd step = -A.ldlt().solve(g);
+        Pose q = pose;
+        for (int k = 0; k < nr; ++k) q.rotations[k / 3][k % 3] += step[k];
+        for (int c = 0; c < 3; ++c) q.translation[c] += step[nr + c];
+        State sq;
+        if (Evaluate(q, &sq) && sq.r.squaredNorm() < cost) {
+          pose = q;
+          st = std::move(sq);
+          cost = st.r.squaredNorm();
+          mu = std::max(1e-7, mu * 0.3);
+          improved = true;
+        } else {
+          mu *= 10;
+        }
+      }
+      // Converged: no decrease, or one too small to move the error (1e-9 relative).
+      if (!improved || previous - cost < 1e-9 * previous) break;
+    }
+    if (cost_out) *cost_out = cost;
+    return pose;
+  }
+
+ private:
+  struct State {
+    FaceMat Q, R;
+    EdgeMat edges;
+    std::vector<Eigen::Matrix3d> world;
+    Eigen::VectorXd r;
+  };
+
+  bool Evaluate(const Pose& p, State* st) const {
+    if (S_.rows() != nf_) {
+      auto v = model_.Synthesize(shape_, p);
+      if (!v.ok()) return false;
+      st->r = Flat(*v) - target_;
+      return true;
+    }
+    model_.FacePoseDeformations(p, &st->Q, &st->R);
+    if (st->Q.rows() != nf_ || st->R.rows() != nf_) return false;
+    st->edges.resize(nf_, 6);
+    for (int f = 0; f < nf_; ++f) {
+      const RowMat3 D = Eigen::Map<const RowMat3>(st->R.row(f).data()) *
+                        Eigen::Map<const RowMat3>(S_.row(f).data()) *
+                        Eigen::Map<const RowMat3>(st->Q.row(f).data());
+      for (int e = 0; e < 2; ++e)
+        st->edges.block<1, 3>(f, 3 * e) = (D * tmpl_.block<1, 3>(f, 3 * e).transpose()).transpose();
+    }
+    st->world = WorldRotations(tree_, p);
+    st->r = Flat(model_.Stitch(st->edges, model_.RootCentroid(p))) - target_;
+    return st->r.allFinite();
+  }
+
+  void Jacobian(const Pose& pose, const State& st, Eigen::MatrixXd* J) const {
+    const double h = 1e-6;
+    const int nr = 3 * np_;
+    if (S_.rows() != nf_) {
+      for (int k = 0; k < nr; ++k) {
+        Pose q = pose;
+        q.rotations[k / 3][k % 3] += h;
+        State sq;
+        J->col(k) = Evaluate(q, &sq) ? Eigen::VectorXd((sq.r - st.r) / h) : Eigen::VectorXd::Zero(st.r.size());
+      }
+      return;
+    }
+    const ModelData& d = model_.data();
+    EdgeMat edges;
+    for (int col = 0; col < nr; ++col) {
+      const int k = col / 3;
+      Pose q = pose;
+      q.rotations[k][col % 3] += h;
+      const Eigen::Matrix3d rel_old = AxisAngleToMatrix(pose.rotations[k]);
+      const Eigen::Matrix3d rel_new = AxisAngleToMatrix(q.rotations[k]);
+      const Eigen::Matrix3d parent =
+          tree_.parent[k] < 0 ? Eigen::Matrix3d::Identity() : st.world[tree_.parent[k]];
+      const Eigen::Matrix3d delta = parent * rel_new * rel_old.transpose() * parent.transpose();
+      edges = st.edges;
+      for (int f : rigid_[k])
+        for (int e = 0; e < 2; ++e)
+          edges.block<1, 3>(f, 3 * e) = (delta * st.edges.block<1, 3>(f, 3 * e).transpose()).transpose();
+      const Eigen::Matrix3d dfeat = rel_new - rel_old;  // change of the features (R_rel − I)
+      for (int f : mixed_[k]) {
+        Eigen::Matrix3d R = Eigen::Map<const RowMat3>(st.R.row(f).data());
+        for (int slot = 0; slot < kMaxBlendParts; ++slot) {
+          const int p = has_blend_ ? d.blend_parts(f, slot) : (slot == 0 ? model_.body().face_part[f] : -1);
+          if (p < 0 || !below_[k][p]) continue;
+          const double w = has_blend_ ? static_cast<double>(d.blend_weights(f, slot)) : 1.0;
+          R += w * (delta - Eigen::Matrix3d::Identity()) * st.world[p];
+        }
+        Eigen::Matrix3d Q = Eigen::Map<const RowMat3>(st.Q.row(f).data());
+        for (int j = 0; has_q_ && j < kJointsPerFace; ++j) {
+          if (d.face_joints(f, j) != k) continue;
+          for (int i = 0; i < kFeaturesPerJoint; ++i) {
+            const double df = dfeat(i / 3, i % 3);
+            if (df == 0) continue;
+            const float* c = d.pose_coeffs.row(f).data() + 9 * (1 + j * kFeaturesPerJoint + i);
+            for (int e = 0; e < 9; ++e) Q(e / 3, e % 3) += df * static_cast<double>(c[e]);
+          }
+        }
+        const Eigen::Matrix3d D = R * Eigen::Map<const RowMat3>(S_.row(f).data()) * Q;
+        for (int e = 0; e < 2; ++e)
+          edges.block<1, 3>(f, 3 * e) = (D * tmpl_.block<1, 3>(f, 3 * e).transpose()).transpose();
+      }
+      const Eigen::VectorXd rk = Flat(model_.Stitch(edges, model_.RootCentroid(q))) - target_;
+      J->col(col) = (rk - st.r) / h;
+    }
+  }
+
+  const BodyModel& model_;
+  const PartTree& tree_;
+  Eigen::VectorXd target_;
+  int np_, nf_;
+  ShapeParams shape_;
+  FaceMat S_;
+  EdgeMat tmpl_;
+  bool has_blend_ = false, has_q_ = false;
+  std::vector<std::vector<char>> below_;
+  std::vector<std::vector<int>> rigid_, mixed_;  // per part: faces turned rigidly / updated
+};
+
 Pose FitPoseToRegistration(const BodyModel& model, const ShapeParams& shape, const Vertices& target,
                            Pose pose, int iterations, double* cost_out) {
-  const int np = model.num_parts();
-  const int nr = 3 * np;
-  // SCAPE variants: S_f(β) once, then per evaluation only R_f Q_f (the pose part) and the stitch.
-  using FaceMat = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
-  using RowMat3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
-  const BodyTemplate& body = model.body();
-  const int nf = model.num_faces();
-  absl::StatusOr<FaceMat> S = model.variant() == Variant::kVertex
-                                  ? absl::StatusOr<FaceMat>(absl::FailedPreconditionError("vertex"))
-                                  : model.FaceShapes(shape);
-  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> tmpl(nf, 6), edges(nf, 6);
-  for (int f = 0; f < nf; ++f)
-    for (int e = 0; e < 2; ++e)
-      tmpl.block<1, 3>(f, 3 * e) = body.vertices.row(body.faces(f, 1 + e)) - body.vertices.row(body.faces(f, 0));
-  auto residual = [&](const Pose& p) -> Eigen::VectorXd {
-    if (!S.ok()) {
-      auto v = model.Synthesize(shape, p);
-      if (!v.ok()) return Eigen::VectorXd();
-      return Flat(*v) - Flat(target);
-    }
-    FaceMat Q, R;
-    model.FacePoseDeformations(p, &Q, &R);
-    if (Q.rows() != nf) return Eigen::VectorXd();
-    for (int f = 0; f < nf; ++f) {
-      const RowMat3 D = Eigen::Map<const RowMat3>(R.row(f).data()) *
-                        Eigen::Map<const RowMat3>(S->row(f).data()) *
-                        Eigen::Map<const RowMat3>(Q.row(f).data());
-      for (int e = 0; e < 2; ++e)
-        edges.block<1, 3>(f, 3 * e) = (D * tmpl.block<1, 3>(f, 3 * e).transpose()).transpose();
-    }
-    return Flat(model.Stitch(edges, model.RootCentroid(p))) - Flat(target);
-  };
-  Eigen::VectorXd r = residual(pose);
-  if (r.size() == 0) return pose;
-  // Start with the best translation.
-  {
-    const Vertices rv = Unflat(r);
-    pose.translation -= rv.colwise().mean().transpose();
-    r = residual(pose);
-  }
-  double cost = r.squaredNorm(), mu = 1e-3;
-  const int nv = static_cast<int>(target.rows());
-  for (int it = 0; it < iterations; ++it) {
-    Eigen::MatrixXd J(r.size(), nr + 3);
-    const double h = 1e-5;
-    for (int k = 0; k < nr; ++k) {
-      Pose q = pose;
-      q.rotations[k / 3][k % 3] += h;
-      Eigen::VectorXd rk = residual(q);
-      J.col(k) = (rk - r) / h;
-    }
-    J.rightCols(3).setZero();
-    for (int c = 0; c < 3; ++c) J.col(nr + c).segment(c * nv, nv).setOnes();
-    const Eigen::MatrixXd H = J.transpose() * J;
-    const Eigen::VectorXd g = J.transpose() * r;
-    bool improved = false;
-    for (int attempt = 0; attempt < 6 && !improved; ++attempt) {
-      Eigen::MatrixXd A = H;
-      A.diagonal().array() += mu * (H.diagonal().array() + 1e-9);
-      const Eigen::VectorXd step = -A.ldlt().solve(g);
-      Pose q = pose;
-      for (int k = 0; k < nr; ++k) q.rotations[k / 3][k % 3] += step[k];
-      for (int c = 0; c < 3; ++c) q.translation[c] += step[nr + c];
-      Eigen::VectorXd rq = residual(q);
-      if (rq.size() && rq.squaredNorm() < cost) {
-        pose = q;
-        r = rq;
-        cost = rq.squaredNorm();
-        mu = std::max(1e-7, mu * 0.3);
-        improved = true;
-      } else {
-        mu *= 10;
-      }
-    }
-    if (!improved) break;
-  }
-  if (cost_out) *cost_out = cost;
+  return PoseFitter(model, shape, target).Fit(std::move(pose), iterations, cost_out);
+}
+
+// `pose` with the translation that minimises the vertex error against `target` (the stitched
+// mesh moves rigidly with the translation, so the best one is the mean residual).
+Pose BestTranslation(const BodyModel& model, const ShapeParams& shape, const Vertices& target, Pose pose) {
+  auto v = model.Synthesize(shape, pose);
+  if (v.ok()) pose.translation -= (*v - target).colwise().mean().transpose();
   return pose;
 }
 
@@ -405,30 +534,78 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     subject_shape[shape_jobs[i].first] = sh;
   });
   say(absl::StrFormat("pose experiment: %zu subject shapes", shape_jobs.size()));
+  // Each pose set is fitted from the Procrustes start (the reported numbers) and, to separate the
+  // fitter's error from the model's, with the ground-truth part rotations the dataset stores:
+  // the truth itself (only the translation fitted), the LM started from the truth, and the truth
+  // with the shape refitted on the mesh itself (the model's floor at that pose: no fitter and no
+  // shape-transfer error left).
+  struct PoseErrors {
+    std::vector<double> lm, oracle_pose, oracle_start, oracle_refit, lm_refit;
+  };
   auto pose_error = [&](const MeshSet& set, const std::vector<PoseRecord>& recs,
                         const std::vector<int>& idx) {
-    std::vector<double> errs(idx.size(), -1);
-    ParallelFor(static_cast<int>(idx.size()), threads, [&](int i) {
+    const size_t n = idx.size();
+    std::vector<std::array<double, 5>> errs(n, {-1, -1, -1, -1, -1});
+    ParallelFor(static_cast<int>(n), threads, [&](int i) {
       const Vertices x = set.Mesh(idx[i]);
       auto it = subject_shape.find(recs[idx[i]].subject);
       if (it == subject_shape.end()) return;
-      const Pose p = FitPoseToRegistration(model, it->second, x, EstimatePose(model.body(), x),
-                                           o.pose_iterations, nullptr);
-      auto v = model.Synthesize(it->second, p);
-      if (v.ok()) errs[i] = VertexErrors(*v, x).mean_mm;
+      const ShapeParams& sh = it->second;
+      auto error_at = [&](const ShapeParams& s, const Pose& p) {
+        auto v = model.Synthesize(s, p);
+        return v.ok() ? VertexErrors(*v, x).mean_mm : -1.0;
+      };
+      const Pose p = FitPoseToRegistration(model, sh, x, EstimatePose(model.body(), x), o.pose_iterations,
+                                           nullptr);
+      errs[i][0] = error_at(sh, p);
+      if (!o.pose_oracle) return;
+      auto refit_at = [&](const Pose& at) {
+        Eigen::VectorXd fbase;
+        ShapeParams zero_k{Eigen::VectorXd::Zero(kp), Eigen::VectorXd()};
+        auto F = ComponentFields(model, zero_k, at, kp, false, &fbase, 1);
+        return F.ok() ? VertexErrors(Unflat(FieldFit(fbase, *F).Fit(Flat(x), kp)), x).mean_mm : -1.0;
+      };
+      errs[i][4] = refit_at(p);
+      const Pose truth = BestTranslation(model, sh, x, recs[idx[i]].truth);
+      errs[i][1] = error_at(sh, truth);
+      errs[i][2] = error_at(sh, FitPoseToRegistration(model, sh, x, truth, o.pose_iterations, nullptr));
+      errs[i][3] = refit_at(truth);
     });
-    errs.erase(std::remove(errs.begin(), errs.end(), -1.0), errs.end());
-    return errs;
+    PoseErrors out;
+    for (const auto& e : errs) {
+      if (e[0] >= 0) out.lm.push_back(e[0]);
+      if (e[1] >= 0) out.oracle_pose.push_back(e[1]);
+      if (e[2] >= 0) out.oracle_start.push_back(e[2]);
+      if (e[3] >= 0) out.oracle_refit.push_back(e[3]);
+      if (e[4] >= 0) out.lm_refit.push_back(e[4]);
+    }
+    return out;
+  };
+  nlohmann::json diagnostics;
+  auto diagnose = [&](const std::string& name, const PoseErrors& e) {
+    diagnostics[name] = {{"lm_from_procrustes_m_abs_mm", Mean(e.lm)},
+                         {"truth_pose_m_abs_mm", Mean(e.oracle_pose)},
+                         {"lm_from_truth_m_abs_mm", Mean(e.oracle_start)},
+                         {"truth_pose_refit_shape_m_abs_mm", Mean(e.oracle_refit)},
+                         {"lm_pose_refit_shape_m_abs_mm", Mean(e.lm_refit)},
+                         {"meshes", e.lm.size()}};
   };
   const auto e_heldout = pose_error(data.poses.test, data.poses.test_records, heldout_targets);
-  report["pose_m_abs_mm"] = Mean(e_heldout);
-  report["pose_meshes"] = e_heldout.size();
+  report["pose_m_abs_mm"] = Mean(e_heldout.lm);
+  report["pose_meshes"] = e_heldout.lm.size();
+  diagnose("heldout_subject", e_heldout);
+  say("pose experiment: held-out subjects");
   const auto e_mirror = pose_error(data.poses.test, data.poses.test_records, mirrored);
-  report["pose_mirrored_m_abs_mm"] = Mean(e_mirror);
+  report["pose_mirrored_m_abs_mm"] = Mean(e_mirror.lm);
+  diagnose("mirrored", e_mirror);
   const auto e_unmirror = pose_error(data.poses.train, data.poses.train_records, unmirrored);
-  report["pose_unmirrored_m_abs_mm"] = Mean(e_unmirror);
+  report["pose_unmirrored_m_abs_mm"] = Mean(e_unmirror.lm);
+  diagnose("unmirrored", e_unmirror);
+  say("pose experiment: mirrored and unmirrored");
   const auto e_hpose = pose_error(data.poses.test, data.poses.test_records, heldout_pose);
-  report["pose_heldout_m_abs_mm"] = Mean(e_hpose);
+  report["pose_heldout_m_abs_mm"] = Mean(e_hpose.lm);
+  diagnose("heldout_pose", e_hpose);
+  if (o.pose_oracle) report["pose_diagnostics"] = diagnostics;
   report["pose_shape_components"] = kp;
   say("pose experiments done");
 

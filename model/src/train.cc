@@ -389,9 +389,15 @@ class PoseTrainer {
   }
 
   // Eq. 6 as a ridge regression per face: Q_f(θ_j) ē_k ≈ (R_f S_f)⁻¹ e_k over all samples.
+  // With fix_rest_q, Q⁰ = I and only the pose coefficients are regressed (on the residual
+  // u − ē): the subject shapes S_f were solved from the rest registrations with Q = I, and the
+  // shape space is solved with ẽ = Q⁰ ē, so a free Q⁰ would make training's R S_subj Q(θ) and
+  // the runtime's R S(β) Q(θ) disagree by Q⁰ away from the rest pose (S(β) ≈ S_subj Q⁰⁻¹).
   void QStep(int threads) {
     constexpr int kPhi = 1 + kJointsPerFace * kFeaturesPerJoint;
     constexpr int kY = 3 * kPhi;
+    constexpr int kS = kY - 3;  // pose coefficients only
+    const bool fixed_rest = o_.fix_rest_q;
     ParallelFor(body_.num_faces(), threads, [&](int f) {
       if (!Trains(f)) return;
       const Edges32 eb = FaceEdges(body_.vertices, body_.faces, f);
@@ -404,7 +410,7 @@ class PoseTrainer {
         const double det = M.determinant();
         if (!(std::abs(det) > 1e-6)) continue;
         const Edges32 e = FaceEdges(MeshView{s.mesh}, body_.faces, f);
-        const Edges32 u = M.inverse() * e;
+        const Edges32 u = M.inverse() * e - (fixed_rest ? eb : Edges32::Zero());
         const Eigen::Matrix3d U = u * eb.transpose();
         const auto phi = Phi(f, s);
         Eigen::Map<const Eigen::Matrix<double, kPhi, 1>> ph(phi.data());
@@ -418,13 +424,21 @@ class PoseTrainer {
         for (int b = 0; b < kPhi; ++b) Nm.block<3, 3>(3 * a, 3 * b) = G(a, b) * E;
       const double base = std::max(1, used) * E.trace();
       Eigen::Matrix<double, 3, kY> prior = Eigen::Matrix<double, 3, kY>::Zero();
-      prior.block<3, 3>(0, 0).setIdentity();
+      if (!fixed_rest) prior.block<3, 3>(0, 0).setIdentity();
       for (int i = 0; i < kY; ++i) {
         const double lambda = base * (i < 3 ? 1e-4 : o_.pose_ridge);
         Nm(i, i) += lambda;
         B.col(i) += lambda * prior.col(i);
       }
-      const Eigen::Matrix<double, kY, 3> Yt = Nm.ldlt().solve(B.transpose());
+      Eigen::Matrix<double, kY, 3> Yt = Eigen::Matrix<double, kY, 3>::Zero();
+      if (fixed_rest) {
+        const Eigen::Matrix<double, kS, kS> Ns = Nm.template bottomRightCorner<kS, kS>();
+        const Eigen::Matrix<double, 3, kS> Bs = B.template rightCols<kS>();
+        Yt.template bottomRows<kS>() = Ns.ldlt().solve(Bs.transpose());
+        Yt.template topRows<3>().setIdentity();
+      } else {
+        Yt = Nm.ldlt().solve(B.transpose());
+      }
       for (int q = 0; q < kPhi; ++q)
         for (int i = 0; i < 9; ++i)
           m_->pose_coeffs(f, 9 * q + i) = static_cast<float>(Yt(3 * q + i % 3, i / 3));
@@ -726,7 +740,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"alternations", o.alternations},
                            {"lambda_smooth", o.lambda_smooth},
                            {"lambda_sym", symmetric ? o.lambda_sym : 0.0},
-                           {"pose_ridge", o.pose_ridge}}}};
+                           {"pose_ridge", o.pose_ridge},
+                           {"fix_rest_q", o.fix_rest_q}}}};
 
   const int n_shape = o.max_shape_bodies > 0 ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)
                                              : data.shapes.train_sym.num_meshes;

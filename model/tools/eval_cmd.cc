@@ -38,6 +38,9 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   cmd->add_option("--pose-iterations", a->options.pose_iterations, "Levenberg-Marquardt iterations per pose fit")
       ->capture_default_str();
+  cmd->add_flag("--pose-oracle,!--no-pose-oracle", a->options.pose_oracle,
+               "also fit each pose mesh from its ground-truth rotations (pose_diagnostics)")
+      ->capture_default_str();
   cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
   cmd->callback([a, exit_code] {
     auto fail = [&](const absl::Status& s) {
@@ -87,6 +90,13 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
     std::printf("pose M_abs           %.2f mm (held-out subjects), %.2f mirrored, %.2f unmirrored, %.2f held-out poses\n",
                 r["pose_m_abs_mm"].get<double>(), r["pose_mirrored_m_abs_mm"].get<double>(),
                 r["pose_unmirrored_m_abs_mm"].get<double>(), r["pose_heldout_m_abs_mm"].get<double>());
+    if (r.contains("pose_diagnostics"))
+      for (const auto& [name, d] : r["pose_diagnostics"].items())
+        std::printf("  %-16s   LM %.2f mm | truth pose %.2f | LM from truth %.2f | truth pose, shape refit %.2f | LM pose, shape refit %.2f (%d meshes)\n",
+                    name.c_str(), d["lm_from_procrustes_m_abs_mm"].get<double>(),
+                    d["truth_pose_m_abs_mm"].get<double>(), d["lm_from_truth_m_abs_mm"].get<double>(),
+                    d["truth_pose_refit_shape_m_abs_mm"].get<double>(),
+                    d["lm_pose_refit_shape_m_abs_mm"].get<double>(), d["meshes"].get<int>());
     std::printf("timings              synthesis %.2f ms (10), %.2f ms (all), skinning %.4f ms, load %.0f ms\n",
                 r["synthesis_ms"].get<double>(), r["synthesis_all_ms"].get<double>(),
                 r["skinning_frame_ms"].get<double>(), r["load_ms"].get<double>());

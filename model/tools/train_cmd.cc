@@ -29,6 +29,9 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
                   "use at most this many training bodies (0 = all)")
       ->capture_default_str();
   cmd->add_option("--alternations", a->options.alternations, "W/Q alternations")->capture_default_str();
+  cmd->add_flag("--fix-rest-q,!--free-rest-q", a->options.fix_rest_q,
+               "Q at the rest pose fixed to I (else regressed with a ridge towards I)")
+      ->capture_default_str();
   cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
   cmd->callback([a, exit_code] {
     auto fail = [&](const absl::Status& s) {

@@ -19,6 +19,9 @@ struct EvalOptions {
   int pose_shape_components = 50; // components used to estimate a subject's shape from one pose
   int max_pose_meshes = 40;       // per pose experiment (0 = all)
   int pose_iterations = 15;       // Levenberg-Marquardt iterations per pose fit, >= 1
+  // Also fit every pose mesh with its ground-truth part rotations (fixed, as the LM start, and
+  // with the shape refitted), reported as pose_diagnostics: separates fitter from model error.
+  bool pose_oracle = true;
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;
 

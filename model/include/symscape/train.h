@@ -21,6 +21,9 @@ struct TrainOptions {
   double lambda_smooth = 0.1;     // λ1 of Eq. 9, scaled by the mean squared edge length
   double lambda_sym = 1000.0;     // λ2 of Eq. 10 (kSymmetric only), same scaling
   double pose_ridge = 0.01;       // ridge of the pose coefficients Q^q towards 0 (relative)
+  // Q⁰ = I (Q(0) = I: the rest-pose geometry belongs to S, as the subject shapes the pose training
+  // uses were solved with Q = I). False regresses Q⁰ too (ridge towards I); kept for comparison.
+  bool fix_rest_q = true;
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
 

@@ -1,0 +1,190 @@
+// The eval's measures on a tiny hand-constructed set whose values follow in closed form.
+//
+// The model has no shape components, so every reconstruction is the model's mean body plus the
+// least-squares translation. A test body that is the mean body with one vertex moved by d then
+// has the residual d − d/n at that vertex and −d/n at the n − 1 others (n vertices): M_abs,
+// max, min and the symmetry error are short formulas of |d|, n and the translation.
+#include <cmath>
+
+#include <gtest/gtest.h>
+
+#include <nlohmann/json.hpp>
+
+#include "symscape/body_model.h"
+#include "symscape/dataset.h"
+#include "symscape/eval.h"
+#include "testutil/toy_body.h"
+
+namespace symscape {
+namespace {
+
+std::shared_ptr<const BodyModel> MeanOnlyModel() {
+  testutil::ToyModelOptions o;
+  o.num_shape_components = 0;
+  o.num_asym_components = 0;
+  o.pose_coeff_scale = 0.0;  // Q = I: posed meshes are the blended-rotation stitch only
+  o.seed = 5;
+  auto model = BodyModel::Create(testutil::MakeToyModelData(o));
+  EXPECT_TRUE(model.ok()) << model.status();
+  return *model;
+}
+
+Dataset EmptyDataset(const BodyModel& model) {
+  Dataset d;
+  d.body = model.body();
+  d.manifest_digest = "test";
+  const int nv = model.num_vertices();
+  for (MeshSet* s : {&d.shapes.train_raw, &d.shapes.train_sym, &d.shapes.test_raw, &d.shapes.test_sym,
+                     &d.poses.train, &d.poses.test, &d.poses.subject_rest})
+    s->num_vertices = nv;
+  d.shapes.train_joints.num_vertices = d.shapes.test_joints.num_vertices = model.num_parts();
+  return d;
+}
+
+// A vertex off the midline (its mirror is another vertex), so moving it breaks the symmetry at
+// exactly two vertices.
+int OffMidlineVertex(const BodyTemplate& body) {
+  for (int v = 0; v < body.num_vertices(); ++v)
+    if (body.vertex_mirror[v] != v && body.vertices(v, 0) > 0.05) return v;
+  return -1;
+}
+
+// Meshes are stored as float32, so "exact" means to float precision of metre coordinates
+// (~1e-7 m = 1e-4 mm).
+constexpr double kTolMm = 2e-4;
+
+TEST(EvalTest, ShapeMeasuresMatchHandComputedValues) {
+  const auto model = MeanOnlyModel();
+  Dataset d = EmptyDataset(*model);
+  const Vertices base = *model->Synthesize(ShapeParams{}, Pose::Rest(model->num_parts()));
+  const int n = model->num_vertices();
+  const int i = OffMidlineVertex(model->body());
+  ASSERT_GE(i, 0);
+
+  // Body 0: vertex i moved by d = (3, 4, 0) mm, |d| = 5 mm. Body 1: the mean body translated by
+  // t = (2, -7, 1) mm (reconstructed exactly, but its x shift breaks the mirror symmetry by 2|t_x|
+  // at every vertex).
+  const Eigen::RowVector3d dv(0.003, 0.004, 0.0), t(0.002, -0.007, 0.001);
+  Vertices body0 = base, body1 = base;
+  body0.row(i) += dv;
+  body1.rowwise() += t;
+  for (const Vertices* b : {&body0, &body1}) {
+    d.shapes.test_sym.Append(*b);
+    d.shapes.test_raw.Append(*b);
+  }
+
+  EvalOptions o;
+  o.components = {0, 2};  // both clamp to the model's 0 components
+  o.threads = 1;
+  auto report = Evaluate(*model, d, o, -1, nullptr);
+  ASSERT_TRUE(report.ok()) << report.status();
+  const nlohmann::json r = nlohmann::json::parse(*report);
+
+  const double dn = 5.0;  // |d| in mm
+  // Body 0: one vertex at |d|(n−1)/n, n−1 vertices at |d|/n; body 1: 0 everywhere.
+  const double body0_mean = 2.0 * dn * (n - 1) / (static_cast<double>(n) * n);
+  const double body0_max = dn * (n - 1) / n, body0_min = dn / n;
+  ASSERT_EQ(r["shape_curve"].size(), 2u);
+  for (const auto& p : r["shape_curve"]) {
+    EXPECT_EQ(p["components_used"].get<int>(), 0);
+    EXPECT_NEAR(p["m_abs_mm"].get<double>(), body0_mean / 2, kTolMm);
+    EXPECT_NEAR(p["max_mm"].get<double>(), body0_max / 2, kTolMm);
+    EXPECT_NEAR(p["min_mm"].get<double>(), body0_min / 2, kTolMm);
+  }
+  EXPECT_EQ(r["shape_test_bodies"].get<int>(), 2);
+  // Symmetry of the test bodies: body 0 is off by |A d| = |d| at i and at σ(i); body 1 by
+  // |A t − t| = 2|t_x| everywhere. Mean over the two bodies.
+  const double gt_sym = 0.5 * (2.0 * dn / n + 2.0 * 2.0);
+  EXPECT_NEAR(r["ground_truth_symmetry_error_mm"].get<double>(), gt_sym, kTolMm);
+  // The neutral reconstruction (mean body, no translation) is mirror-exact.
+  EXPECT_NEAR(r["symmetry_error_mm"].get<double>(), 0.0, kTolMm);
+  // No pose meshes: the pose experiments report -1 (no data), not 0.
+  EXPECT_EQ(r["pose_m_abs_mm"].get<double>(), -1.0);
+  EXPECT_EQ(r["pose_meshes"].get<int>(), 0);
+}
+
+TEST(EvalTest, MaxTestBodiesBoundsTheShapeSet) {
+  const auto model = MeanOnlyModel();
+  Dataset d = EmptyDataset(*model);
+  const Vertices base = *model->Synthesize(ShapeParams{}, Pose::Rest(model->num_parts()));
+  Vertices moved = base;
+  moved.rowwise() += Eigen::RowVector3d(0.01, 0.0, 0.0);
+  d.shapes.test_sym.Append(moved);  // reconstructed exactly: M_abs 0
+  Vertices bent = base;
+  bent.row(0) += Eigen::RowVector3d(0.0, 1.0, 0.0);  // never used below
+  d.shapes.test_sym.Append(bent);
+  for (int k = 0; k < 2; ++k) d.shapes.test_raw.Append(base);
+  EvalOptions o;
+  o.components = {2};
+  o.max_test_bodies = 1;
+  o.threads = 1;
+  auto report = Evaluate(*model, d, o, -1, nullptr);
+  ASSERT_TRUE(report.ok()) << report.status();
+  const nlohmann::json r = nlohmann::json::parse(*report);
+  EXPECT_EQ(r["shape_test_bodies"].get<int>(), 1);
+  EXPECT_NEAR(r["shape_curve"][0]["m_abs_mm"].get<double>(), 0.0, kTolMm);
+  EXPECT_NEAR(r["shape_curve"][0]["max_mm"].get<double>(), 0.0, kTolMm);
+  // |A t − t| = 2 · 10 mm at every vertex.
+  EXPECT_NEAR(r["ground_truth_symmetry_error_mm"].get<double>(), 20.0, kTolMm);
+}
+
+// Pose diagnostics: a held-out subject whose second mesh is the model's own posed body with one
+// vertex moved. With the ground-truth pose fixed only the translation is fitted, so the error is
+// the same closed form as above; the fits starting from the truth can only do as well or better.
+TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
+  const auto model = MeanOnlyModel();
+  Dataset d = EmptyDataset(*model);
+  const int np = model->num_parts(), n = model->num_vertices();
+  const Pose rest = Pose::Rest(np);
+  Pose truth = testutil::RandomPose(np, 0.3, 0.0, 17);
+  const Vertices rest_mesh = *model->Synthesize(ShapeParams{}, rest);
+  Vertices posed = *model->Synthesize(ShapeParams{}, truth);
+  const int i = OffMidlineVertex(model->body());
+  posed.row(i) += Eigen::RowVector3d(0.0, 0.0, 0.006);  // |d| = 6 mm
+  // The stored translation is ignored by design (translation 0 in the dataset): shift the mesh
+  // and expect the same numbers.
+  posed.rowwise() += Eigen::RowVector3d(0.05, 0.0, -0.02);
+  d.poses.subject_rest.Append(rest_mesh);
+  d.poses.test.Append(rest_mesh);
+  d.poses.test.Append(posed);
+  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  d.poses.test_records.push_back({0, "p1", "heldout_subject", truth});
+  d.shapes.test_sym.Append(rest_mesh);
+  d.shapes.test_raw.Append(rest_mesh);
+
+  EvalOptions o;
+  o.components = {0};
+  o.pose_iterations = 5;
+  o.threads = 1;
+  auto report = Evaluate(*model, d, o, -1, nullptr);
+  ASSERT_TRUE(report.ok()) << report.status();
+  const nlohmann::json r = nlohmann::json::parse(*report);
+  ASSERT_TRUE(r.contains("pose_diagnostics"));
+  const auto& h = r["pose_diagnostics"]["heldout_subject"];
+  EXPECT_EQ(h["meshes"].get<int>(), 1);
+  const double expected = 2.0 * 6.0 * (n - 1) / (static_cast<double>(n) * n);
+  EXPECT_NEAR(h["truth_pose_m_abs_mm"].get<double>(), expected, kTolMm);
+  EXPECT_NEAR(h["truth_pose_refit_shape_m_abs_mm"].get<double>(), expected, kTolMm);
+  // LM from the truth minimises the squared error, so its mean error stays within a hair of it.
+  EXPECT_LT(h["lm_from_truth_m_abs_mm"].get<double>(), expected + 0.05);
+  EXPECT_NEAR(r["pose_m_abs_mm"].get<double>(), h["lm_from_procrustes_m_abs_mm"].get<double>(), 1e-12);
+  // Other sets are empty.
+  EXPECT_EQ(r["pose_diagnostics"]["mirrored"]["meshes"].get<int>(), 0);
+  EXPECT_EQ(r["pose_diagnostics"]["mirrored"]["truth_pose_m_abs_mm"].get<double>(), -1.0);
+}
+
+TEST(EvalTest, RejectsBadOptions) {
+  const auto model = MeanOnlyModel();
+  const Dataset d = EmptyDataset(*model);
+  EvalOptions o;
+  o.pose_iterations = 0;
+  auto report = Evaluate(*model, d, o, -1, nullptr);
+  ASSERT_FALSE(report.ok());
+  EXPECT_NE(report.status().message().find("pose_iterations"), std::string::npos);
+  o = EvalOptions();
+  o.components = {-1};
+  EXPECT_FALSE(Evaluate(*model, d, o, -1, nullptr).ok());
+}
+
+}  // namespace
+}  // namespace symscape
