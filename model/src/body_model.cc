@@ -4,10 +4,13 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <memory>
 #include <string>
+#include <thread>
 #include <utility>
 #include <vector>
 
@@ -16,7 +19,9 @@
 #endif
 
 #include "absl/strings/str_cat.h"
+#include "internal/file_io.h"
 #include "internal/kinematics.h"
+#include "internal/parallel.h"
 #include "internal/stitching.h"
 #include "symscape/status_macros.h"
 
@@ -35,10 +40,24 @@ constexpr int64_t kAxpyBlock = 32768;
 
 absl::Status Invalid(const std::string& message) { return absl::InvalidArgumentError(message); }
 
-// Index of the first non-finite value, or -1.
+// Index of the first non-finite value, or -1. Validation scans every float of a 358 MB model at
+// load: the scan is branch-free over blocks (the compiler vectorises the OR of exponent tests) and
+// only a block that holds a NaN/Inf is searched element by element.
 int64_t FirstNonFinite(const float* data, int64_t n) {
-  for (int64_t i = 0; i < n; ++i) {
-    if (!std::isfinite(data[i])) return i;
+  constexpr int64_t kBlock = 1024;
+  constexpr uint32_t kExponent = 0x7f800000u;  // all ones: Inf or NaN
+  for (int64_t start = 0; start < n; start += kBlock) {
+    const int64_t len = std::min(kBlock, n - start);
+    uint32_t any = 0;
+    for (int64_t i = 0; i < len; ++i) {
+      uint32_t bits;
+      std::memcpy(&bits, data + start + i, sizeof(bits));
+      any |= static_cast<uint32_t>((bits & kExponent) == kExponent);
+    }
+    if (any == 0) continue;
+    for (int64_t i = start; i < start + len; ++i) {
+      if (!std::isfinite(data[i])) return i;
+    }
   }
   return -1;
 }
@@ -199,33 +218,57 @@ struct CompactShapeSpace {
 // Sign of entry e (row-major) of A M A.
 constexpr float kMirrorSign[9] = {1, -1, -1, -1, 1, 1, -1, 1, 1};
 
-// True when each of the `rows` rows of 9|F| floats at `data` satisfies
-// row_{σf} = sign · A row_f A exactly.
-bool IsMirrorExact(const float* data, int64_t rows, const std::vector<int>& face_mirror,
-                   float sign) {
-  const int64_t nf = static_cast<int64_t>(face_mirror.size());
-  for (int64_t r = 0; r < rows; ++r) {
+// Copies the kept faces of each of the `rows` rows of 9|F| floats at `data` into `out` (rows of
+// 9 * faces.size()), checking on the way that row_{σf} = sign · A row_f A exactly. One pass over
+// the source (it is read once, for the check and the copy); false at the first mismatch.
+bool CompactRowsIfMirrorExact(const float* data, int64_t row_begin, int64_t row_end,
+                              const std::vector<int>& faces, const std::vector<int>& mirror,
+                              int64_t nf, float sign, float* out) {
+  const int64_t nc = 9 * static_cast<int64_t>(faces.size());
+  for (int64_t r = row_begin; r < row_end; ++r) {
     const float* row = data + r * 9 * nf;
-    for (int64_t f = 0; f < nf; ++f) {
-      const int64_t g = face_mirror[f];
-      if (g < f) continue;
+    float* dst = out + r * nc;
+    for (size_t k = 0; k < faces.size(); ++k) {
+      const float* f = row + 9 * static_cast<int64_t>(faces[k]);
+      const float* g = row + 9 * static_cast<int64_t>(mirror[k]);
+      bool same = true;
       for (int e = 0; e < 9; ++e) {
-        if (row[9 * g + e] != sign * kMirrorSign[e] * row[9 * f + e]) return false;
+        same &= g[e] == sign * kMirrorSign[e] * f[e];
+        dst[9 * k + e] = f[e];
       }
+      if (!same) return false;
     }
   }
   return true;
 }
 
+// Fills `out` (rows x 9 * faces.size()) from `rows` rows of `data`; false when the rows are not
+// mirror-exact. Two threads for a large basis: at load the copy is bound by the first-touch page
+// faults of `out`, which the kernel serves on the faulting thread.
+template <typename M>
+bool CompactIfMirrorExact(const float* data, int64_t rows, const std::vector<int>& faces,
+                          const std::vector<int>& mirror, int64_t nf, float sign, M* out) {
+  out->resize(rows, 9 * static_cast<int64_t>(faces.size()));
+  if (rows == 0) return true;
+  internal::AdviseHugePages(out->data(), static_cast<size_t>(out->size()) * sizeof(float));
+  // Small bases (toys, tests) are not worth a thread.
+  const int threads = out->size() >= (int64_t{1} << 21) ? 2 : 1;
+  const int chunks = static_cast<int>(std::min<int64_t>(rows, 4 * threads));
+  std::atomic<bool> exact{true};
+  internal::ParallelFor(chunks, threads, [&](int c) {
+    if (!exact.load(std::memory_order_relaxed)) return;
+    const int64_t begin = rows * c / chunks, end = rows * (c + 1) / chunks;
+    if (!CompactRowsIfMirrorExact(data, begin, end, faces, mirror, nf, sign, out->data())) {
+      exact.store(false, std::memory_order_relaxed);
+    }
+  });
+  return exact.load();
+}
+
 CompactShapeSpace MakeCompactShapeSpace(const ModelData& d) {
   CompactShapeSpace c;
+  if (d.variant == Variant::kVertex || d.shape_basis.rows() + d.asym_basis.rows() == 0) return c;
   const std::vector<int>& mirror = d.body.face_mirror;
-  if (d.variant == Variant::kVertex || d.shape_basis.rows() + d.asym_basis.rows() == 0 ||
-      !IsMirrorExact(d.shape_mean.data(), 1, mirror, 1.0f) ||
-      !IsMirrorExact(d.shape_basis.data(), d.shape_basis.rows(), mirror, 1.0f) ||
-      !IsMirrorExact(d.asym_basis.data(), d.asym_basis.rows(), mirror, -1.0f)) {
-    return c;
-  }
   const int nf = d.body.num_faces();
   for (int f = 0; f < nf; ++f) {
     if (f <= mirror[f]) {
@@ -233,21 +276,15 @@ CompactShapeSpace MakeCompactShapeSpace(const ModelData& d) {
       c.mirror.push_back(mirror[f]);
     }
   }
-  const int64_t n = 9 * static_cast<int64_t>(c.faces.size());
-  auto compact = [&](const float* row, float* out) {
-    for (size_t k = 0; k < c.faces.size(); ++k) {
-      std::copy(row + 9 * static_cast<int64_t>(c.faces[k]),
-                row + 9 * static_cast<int64_t>(c.faces[k]) + 9, out + 9 * k);
-    }
-  };
-  c.mean.resize(n);
-  compact(d.shape_mean.data(), c.mean.data());
-  c.basis.resize(d.shape_basis.rows(), n);
-  for (int64_t r = 0; r < d.shape_basis.rows(); ++r)
-    compact(d.shape_basis.row(r).data(), c.basis.row(r).data());
-  c.asym.resize(d.asym_basis.rows(), n);
-  for (int64_t r = 0; r < d.asym_basis.rows(); ++r)
-    compact(d.asym_basis.row(r).data(), c.asym.row(r).data());
+  Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> mean;
+  if (!CompactIfMirrorExact(d.shape_mean.data(), 1, c.faces, c.mirror, nf, 1.0f, &mean) ||
+      !CompactIfMirrorExact(d.shape_basis.data(), d.shape_basis.rows(), c.faces, c.mirror, nf,
+                            1.0f, &c.basis) ||
+      !CompactIfMirrorExact(d.asym_basis.data(), d.asym_basis.rows(), c.faces, c.mirror, nf,
+                            -1.0f, &c.asym)) {
+    return CompactShapeSpace();
+  }
+  c.mean.assign(mean.data(), mean.data() + mean.size());
   c.enabled = true;
   return c;
 }
@@ -451,20 +488,28 @@ absl::Status ValidateModelData(const ModelData& d) {
 BodyModel::BodyModel(ModelData data) : data_(std::move(data)) {}
 
 absl::StatusOr<std::shared_ptr<const BodyModel>> BodyModel::Create(ModelData data) {
-  SYMSCAPE_RETURN_IF_ERROR(ValidateModelData(data));
   std::shared_ptr<BodyModel> model(new BodyModel(std::move(data)));
   SYMSCAPE_RETURN_IF_ERROR(model->Prepare());
   return std::shared_ptr<const BodyModel>(std::move(model));
 }
 
 absl::Status BodyModel::Prepare() {
-  auto impl = std::make_shared<Impl>();
   const BodyTemplate& body = data_.body;
+  // The stitching factor depends on the faces alone and checks their indices itself, so it is
+  // computed on a second thread while this one validates the rest (server start-up waits for
+  // both). Validation errors take precedence, as if the two ran in order.
+  absl::StatusOr<internal::Stitcher> stitcher = absl::UnknownError("stitching not run");
+  std::thread factor(
+      [&] { stitcher = internal::Stitcher::Create(body.faces, body.num_vertices()); });
+  const absl::Status valid = ValidateModelData(data_);
+  factor.join();
+  SYMSCAPE_RETURN_IF_ERROR(valid);
+
+  auto impl = std::make_shared<Impl>();
   const int nv = body.num_vertices();
   const int nf = body.num_faces();
   const int nb = body.num_parts();
 
-  absl::StatusOr<internal::Stitcher> stitcher = internal::Stitcher::Create(body.faces, nv);
   if (!stitcher.ok()) {
     return stitcher.status().code() == absl::StatusCode::kInvalidArgument
                ? Invalid(absl::StrCat("body.", stitcher.status().message()))

@@ -19,15 +19,17 @@
 // Reading never trusts a length before checking it against the payload bytes that remain (so a
 // corrupt file cannot make us allocate more than its own size), streams each array straight into
 // its destination buffer, and folds the checksum in chunk by chunk while the bytes are in cache.
+// Arrays of 32 MiB and more (the shape bases) are read and hashed by two threads, one per half.
 #include "symscape/model_io.h"
 
-#include <sys/mman.h>
+#include <zlib.h>
 
 #include <array>
 #include <cstdint>
 #include <cstring>
 #include <limits>
 #include <string>
+#include <thread>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -67,9 +69,8 @@ static_assert(kHeaderBytes == 100);
 // Chunk size for streaming reads: big enough to amortise the syscall, small enough that the
 // checksum pass finds the bytes still in cache.
 constexpr size_t kReadChunk = size_t{4} << 20;
-// Arrays from this size on are read into transparent huge pages (see AdviseHugePages).
-constexpr size_t kHugePageHintBytes = size_t{8} << 20;
-constexpr uintptr_t kHugePageBytes = uintptr_t{2} << 20;
+// Arrays from this size on are read by two threads (see PayloadReader::SplitRead).
+constexpr size_t kSplitReadBytes = size_t{32} << 20;
 // No matrix dimension is this large, even an empty one's.
 constexpr uint64_t kMaxDim = uint64_t{1} << 40;
 
@@ -84,24 +85,6 @@ T GetPod(const uint8_t** p) {
   std::memcpy(&value, *p, sizeof(T));
   *p += sizeof(T);
   return value;
-}
-
-// Asks the kernel to back a freshly allocated, not yet touched buffer with transparent huge pages
-// (Debian's THP default is "madvise": nothing happens without this hint). Measured on the
-// development VM for a 320 MB model: reading into 4 KiB pages spent ~1.3 s in page faults and
-// made a pass over the data (the checksum here, every fit later) ~8x slower through TLB misses;
-// with the hint the whole load takes ~0.15 s. Only a hint: failure changes nothing.
-void AdviseHugePages(void* data, size_t size) {
-#ifdef MADV_HUGEPAGE
-  if (size < kHugePageHintBytes) return;
-  const uintptr_t first = reinterpret_cast<uintptr_t>(data);
-  const uintptr_t begin = (first + kHugePageBytes - 1) & ~(kHugePageBytes - 1);
-  const uintptr_t end = (first + size) & ~(kHugePageBytes - 1);
-  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
-#else
-  (void)data;
-  (void)size;
-#endif
 }
 
 std::string EncodeHeader(const Header& h) {
@@ -297,7 +280,7 @@ class PayloadReader {
     if (!Fits(rows, cols, sizeof(Scalar), what)) return;
     m->resize(static_cast<Eigen::Index>(rows), static_cast<Eigen::Index>(cols));
     const size_t bytes = static_cast<size_t>(rows * cols) * sizeof(Scalar);
-    AdviseHugePages(m->data(), bytes);
+    internal::AdviseHugePages(m->data(), bytes);
     Bytes(m->data(), bytes, what);
   }
   template <typename T>
@@ -448,6 +431,7 @@ class PayloadReader {
       return false;
     }
     auto* p = static_cast<uint8_t*>(data);
+    if (size >= kSplitReadBytes) return SplitRead(p, size);
     while (size > 0) {
       const size_t n = size < kReadChunk ? size : kReadChunk;
       if (absl::Status s = file_->Read(p, n); !s.ok()) {
@@ -460,6 +444,42 @@ class PayloadReader {
       remaining_ -= n;
     }
     return true;
+  }
+
+  // A big array is read as two halves on two threads. Reading into fresh memory is bound by the
+  // kernel's first-touch work (zeroing pages, then copying from the page cache), which runs on the
+  // reading thread: two readers halve the wall time when a second core is free. Each half is
+  // hashed chunk by chunk as it arrives; crc32_combine joins the halves' checksums in order.
+  bool SplitRead(uint8_t* p, size_t size) {
+    const uint64_t offset = file_->position();
+    const size_t first = (size / 2 + kReadChunk - 1) / kReadChunk * kReadChunk;
+    const size_t second = size - first;
+    uint32_t crc_first = 0, crc_second = 0;
+    absl::Status status_second;
+    std::thread reader(
+        [&] { status_second = ReadHashed(offset + first, p + first, second, &crc_second); });
+    const absl::Status status_first = ReadHashed(offset, p, first, &crc_first);
+    reader.join();
+    if (!status_first.ok() || !status_second.ok()) {
+      io_error_ = status_first.ok() ? status_second : status_first;
+      return false;
+    }
+    file_->Skip(size);
+    remaining_ -= size;
+    crc_ = static_cast<uint32_t>(crc32_combine(crc_, crc_first, static_cast<z_off_t>(first)));
+    crc_ = static_cast<uint32_t>(crc32_combine(crc_, crc_second, static_cast<z_off_t>(second)));
+    return true;
+  }
+  absl::Status ReadHashed(uint64_t offset, uint8_t* p, size_t size, uint32_t* crc) const {
+    while (size > 0) {
+      const size_t n = size < kReadChunk ? size : kReadChunk;
+      if (absl::Status s = file_->ReadAt(offset, p, n); !s.ok()) return s;
+      *crc = Crc32(p, n, *crc);
+      p += n;
+      offset += n;
+      size -= n;
+    }
+    return absl::OkStatus();
   }
 
   internal::FileReader* file_;

@@ -1,6 +1,7 @@
 #include "internal/file_io.h"
 
 #include <fcntl.h>
+#include <sys/mman.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -9,6 +10,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "symscape/status_macros.h"
 
 namespace symscape::internal {
 namespace {
@@ -22,6 +24,8 @@ std::string DirectoryOf(const std::string& path) {
 
 // The kernel caps one read()/write() at a little under 2 GiB; stay well below.
 constexpr size_t kMaxIoChunk = size_t{1} << 30;
+constexpr size_t kHugePageHintBytes = size_t{8} << 20;
+constexpr uintptr_t kHugePageBytes = uintptr_t{2} << 20;
 
 }  // namespace
 
@@ -169,22 +173,53 @@ absl::Status FileReader::Read(void* data, size_t size) {
     return absl::DataLossError(absl::StrCat(path_, ": read of ", size, " bytes at offset ",
                                             position_, " past the end (", size_, " bytes)"));
   }
+  // pread at our own position, not read(): ReadAt() and Skip() leave the descriptor's offset
+  // where it was.
+  SYMSCAPE_RETURN_IF_ERROR(ReadAt(position_, data, size));
+  position_ += size;
+  return absl::OkStatus();
+}
+
+absl::Status FileReader::ReadAt(uint64_t offset, void* data, size_t size) const {
+  if (fd_ < 0) return absl::FailedPreconditionError("FileReader::ReadAt before Open");
+  if (offset > size_ || size > size_ - offset) {
+    return absl::DataLossError(absl::StrCat(path_, ": read of ", size, " bytes at offset ", offset,
+                                            " past the end (", size_, " bytes)"));
+  }
   char* p = static_cast<char*>(data);
   while (size > 0) {
-    const ssize_t n = read(fd_, p, size < kMaxIoChunk ? size : kMaxIoChunk);
+    const ssize_t n =
+        pread(fd_, p, size < kMaxIoChunk ? size : kMaxIoChunk, static_cast<off_t>(offset));
     if (n < 0) {
       if (errno == EINTR) continue;
       return absl::ErrnoToStatus(errno, absl::StrCat("cannot read ", path_));
     }
     if (n == 0) {
       return absl::DataLossError(
-          absl::StrCat(path_, ": file ended at offset ", position_, " while being read"));
+          absl::StrCat(path_, ": file ended at offset ", offset, " while being read"));
     }
     p += n;
     size -= static_cast<size_t>(n);
-    position_ += static_cast<uint64_t>(n);
+    offset += static_cast<uint64_t>(n);
   }
   return absl::OkStatus();
+}
+
+// ----------------------------------------------------------------------------------------------
+// AdviseHugePages
+
+void AdviseHugePages(void* data, size_t size) {
+#ifdef MADV_HUGEPAGE
+  if (size < kHugePageHintBytes) return;
+  // Only whole huge pages inside the buffer: the hint must not reach memory that is not ours.
+  const uintptr_t first = reinterpret_cast<uintptr_t>(data);
+  const uintptr_t begin = (first + kHugePageBytes - 1) & ~(kHugePageBytes - 1);
+  const uintptr_t end = (first + size) & ~(kHugePageBytes - 1);
+  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
+#else
+  (void)data;
+  (void)size;
+#endif
 }
 
 }  // namespace symscape::internal

@@ -56,6 +56,11 @@ class FileReader {
   // Reads exactly `size` bytes. The caller checks `size <= remaining()` first; a short read
   // (the file shrank underneath us) is DataLoss, an OS error keeps its errno-derived code.
   absl::Status Read(void* data, size_t size);
+  // Reads exactly `size` bytes at `offset` without moving the position; safe to call from several
+  // threads at once (pread). Same errors as Read().
+  absl::Status ReadAt(uint64_t offset, void* data, size_t size) const;
+  // Moves the position forward by `size` bytes (<= remaining()), e.g. past bytes read by ReadAt.
+  void Skip(uint64_t size) { position_ += size < remaining() ? size : remaining(); }
 
  private:
   std::string path_;
@@ -63,6 +68,13 @@ class FileReader {
   uint64_t size_ = 0;
   uint64_t position_ = 0;
 };
+
+// Asks the kernel to back a freshly allocated, not yet touched buffer of `size` bytes with
+// transparent huge pages (Debian's THP default is "madvise": nothing happens without this hint).
+// Measured on the development VM for a 320 MB model: reading into 4 KiB pages spent ~1.3 s in page
+// faults and made a pass over the data (the checksum, every fit later) ~8x slower through TLB
+// misses. Buffers under 8 MiB are left alone. Only a hint: failure changes nothing.
+void AdviseHugePages(void* data, size_t size);
 
 }  // namespace symscape::internal
 
