@@ -144,19 +144,20 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::GetModelInfo(grpc::CallbackServe
   return reactor;
 }
 
-grpc::ServerUnaryReactor* BodyModelServiceImpl::Fit(grpc::CallbackServerContext* context,
-                                                    const v1::FitRequest* request,
-                                                    v1::FitResponse* response) {
+template <typename Decode, typename Work>
+grpc::ServerUnaryReactor* BodyModelServiceImpl::AdmitAndSchedule(
+    const char* method, grpc::CallbackServerContext* context,
+    const google::protobuf::Message& request, google::protobuf::Message* response, Decode decode,
+    Work work) {
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  // Shared with the worker task, which outlives this handler.
   auto log =
-      std::make_shared<CallLog>(StartLog(NextCallId(), "Fit", context, request->ByteSizeLong()));
-  auto job = std::make_shared<FitJob>();
+      std::make_shared<CallLog>(StartLog(NextCallId(), method, context, request.ByteSizeLong()));
   const absl::Status status = GuardedCall([&]() -> absl::Status {
     SYMSCAPE_RETURN_IF_ERROR(Admit());
     const Clock::time_point t0 = Clock::now();
-    SYMSCAPE_ASSIGN_OR_RETURN(*job, DecodeFitRequest(*request, *model_, limits_));
+    SYMSCAPE_RETURN_IF_ERROR(decode(log.get()));
     log->decode_ms = MillisecondsSince(t0);
-    log->detail = absl::StrCat("points=", job->scan.points.rows());
     return absl::OkStatus();
   });
   if (!status.ok()) {
@@ -164,92 +165,79 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::Fit(grpc::CallbackServerContext*
     return reactor;
   }
   const Clock::time_point queued_at = Clock::now();
-  const bool scheduled = pool_.TrySchedule([this, context, reactor, response, log, job, queued_at] {
-    log->queue_ms = MillisecondsSince(queued_at);
-    const StopCondition stop(context, nullptr);
-    const absl::Status s =
-        GuardedCall([&] { return RunFit(stop, job.get(), nullptr, response, log.get()); });
-    FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
-  });
+  const bool scheduled = pool_.TrySchedule(
+      [context, reactor, response, log, queued_at, work = std::move(work)]() mutable {
+        log->queue_ms = MillisecondsSince(queued_at);
+        const StopCondition stop(context, nullptr);
+        const absl::Status s = GuardedCall([&] { return work(stop, log.get()); });
+        FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
+      });
   if (!scheduled) FinishUnary(context, reactor, log.get(), QueueFullError(), 0);
   return reactor;
+}
+
+grpc::ServerUnaryReactor* BodyModelServiceImpl::Fit(grpc::CallbackServerContext* context,
+                                                    const v1::FitRequest* request,
+                                                    v1::FitResponse* response) {
+  auto job = std::make_shared<FitJob>();
+  return AdmitAndSchedule(
+      "Fit", context, *request, response,
+      [&](CallLog* log) -> absl::Status {
+        SYMSCAPE_ASSIGN_OR_RETURN(*job, DecodeFitRequest(*request, *model_, limits_));
+        log->detail = absl::StrCat("points=", job->scan.points.rows());
+        return absl::OkStatus();
+      },
+      [this, job, response](const StopCondition& stop, CallLog* log) {
+        return RunFit(stop, job.get(), nullptr, response, log);
+      });
 }
 
 grpc::ServerUnaryReactor* BodyModelServiceImpl::Synthesize(grpc::CallbackServerContext* context,
                                                            const v1::SynthesizeRequest* request,
                                                            v1::SynthesizeResponse* response) {
-  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  auto log = std::make_shared<CallLog>(
-      StartLog(NextCallId(), "Synthesize", context, request->ByteSizeLong()));
   auto job = std::make_shared<SynthesizeJob>();
-  const absl::Status status = GuardedCall([&]() -> absl::Status {
-    SYMSCAPE_RETURN_IF_ERROR(Admit());
-    const Clock::time_point t0 = Clock::now();
-    SYMSCAPE_ASSIGN_OR_RETURN(*job, DecodeSynthesizeRequest(*request, *model_));
-    log->decode_ms = MillisecondsSince(t0);
-    return absl::OkStatus();
-  });
-  if (!status.ok()) {
-    FinishUnary(context, reactor, log.get(), status, 0);
-    return reactor;
-  }
-  const Clock::time_point queued_at = Clock::now();
-  const bool scheduled = pool_.TrySchedule([this, context, reactor, response, log, job, queued_at] {
-    log->queue_ms = MillisecondsSince(queued_at);
-    const StopCondition stop(context, nullptr);
-    const absl::Status s = GuardedCall([&]() -> absl::Status {
-      if (stop.ShouldStop()) return stop.StoppedStatus("synthesis (while queued)");
-      const Clock::time_point t0 = Clock::now();
-      SYMSCAPE_ASSIGN_OR_RETURN(const Vertices mesh, model_->Synthesize(job->shape, job->pose));
-      log->compute_ms = MillisecondsSince(t0);
-      const Clock::time_point t1 = Clock::now();
-      EncodeVertices(mesh, response->mutable_mesh());
-      log->encode_ms = MillisecondsSince(t1);
-      v1::ServerTiming* timing = response->mutable_timing();
-      timing->set_queue_ms(log->queue_ms);
-      timing->set_decode_ms(log->decode_ms);
-      timing->set_compute_ms(log->compute_ms);
-      timing->set_encode_ms(log->encode_ms);
-      return absl::OkStatus();
-    });
-    FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
-  });
-  if (!scheduled) FinishUnary(context, reactor, log.get(), QueueFullError(), 0);
-  return reactor;
+  return AdmitAndSchedule(
+      "Synthesize", context, *request, response,
+      [&](CallLog*) -> absl::Status {
+        SYMSCAPE_ASSIGN_OR_RETURN(*job, DecodeSynthesizeRequest(*request, *model_));
+        return absl::OkStatus();
+      },
+      [this, job, response](const StopCondition& stop, CallLog* log) -> absl::Status {
+        if (stop.ShouldStop()) return stop.StoppedStatus("synthesis (while queued)");
+        const Clock::time_point t0 = Clock::now();
+        SYMSCAPE_ASSIGN_OR_RETURN(const Vertices mesh, model_->Synthesize(job->shape, job->pose));
+        log->compute_ms = MillisecondsSince(t0);
+        const Clock::time_point t1 = Clock::now();
+        EncodeVertices(mesh, response->mutable_mesh());
+        log->encode_ms = MillisecondsSince(t1);
+        v1::ServerTiming* timing = response->mutable_timing();
+        timing->set_queue_ms(log->queue_ms);
+        timing->set_decode_ms(log->decode_ms);
+        timing->set_compute_ms(log->compute_ms);
+        timing->set_encode_ms(log->encode_ms);
+        return absl::OkStatus();
+      });
 }
 
 grpc::ServerUnaryReactor* BodyModelServiceImpl::Benchmark(grpc::CallbackServerContext* context,
                                                           const v1::BenchmarkRequest* request,
                                                           v1::BenchmarkResponse* response) {
-  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  auto log = std::make_shared<CallLog>(
-      StartLog(NextCallId(), "Benchmark", context, request->ByteSizeLong()));
   auto plan = std::make_shared<BenchmarkPlan>();
-  const absl::Status status = GuardedCall([&]() -> absl::Status {
-    SYMSCAPE_RETURN_IF_ERROR(Admit());
-    SYMSCAPE_ASSIGN_OR_RETURN(*plan, DecodeBenchmarkRequest(*request, limits_));
-    log->detail =
-        absl::StrCat("synthesize_runs=", plan->synthesize_runs, " rig_runs=", plan->rig_runs,
-                     " skin_runs=", plan->skin_runs, " fit_runs=", plan->fit_runs);
-    return absl::OkStatus();
-  });
-  if (!status.ok()) {
-    FinishUnary(context, reactor, log.get(), status, 0);
-    return reactor;
-  }
-  const Clock::time_point queued_at = Clock::now();
-  const bool scheduled =
-      pool_.TrySchedule([this, context, reactor, response, log, plan, queued_at] {
-        log->queue_ms = MillisecondsSince(queued_at);
-        const StopCondition stop(context, nullptr);
+  return AdmitAndSchedule(
+      "Benchmark", context, *request, response,
+      [&](CallLog* log) -> absl::Status {
+        SYMSCAPE_ASSIGN_OR_RETURN(*plan, DecodeBenchmarkRequest(*request, limits_));
+        log->detail =
+            absl::StrCat("synthesize_runs=", plan->synthesize_runs, " rig_runs=", plan->rig_runs,
+                         " skin_runs=", plan->skin_runs, " fit_runs=", plan->fit_runs);
+        return absl::OkStatus();
+      },
+      [this, plan, response](const StopCondition& stop, CallLog* log) {
         const Clock::time_point t0 = Clock::now();
-        const absl::Status s =
-            GuardedCall([&] { return RunBenchmark(*model_, *plan, fit_, stop, response); });
+        const absl::Status s = RunBenchmark(*model_, *plan, fit_, stop, response);
         log->compute_ms = MillisecondsSince(t0);
-        FinishUnary(context, reactor, log.get(), s, s.ok() ? response->ByteSizeLong() : 0);
+        return s;
       });
-  if (!scheduled) FinishUnary(context, reactor, log.get(), QueueFullError(), 0);
-  return reactor;
 }
 
 // ----------------------------------------------------------------------------------------------

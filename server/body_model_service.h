@@ -4,6 +4,7 @@
 #ifndef SYMSCAPE_SERVER_BODY_MODEL_SERVICE_H_
 #define SYMSCAPE_SERVER_BODY_MODEL_SERVICE_H_
 
+#include <google/protobuf/message.h>
 #include <grpcpp/grpcpp.h>
 
 #include <atomic>
@@ -93,6 +94,16 @@ class BodyModelServiceImpl final : public v1::BodyModelService::CallbackService 
   absl::Status RunFit(const StopCondition& stop, FitJob* job,
                       std::function<void(const FitProgress&)> progress, v1::FitResponse* response,
                       CallLog* log) const;
+  // The path every unary rpc with a long operation shares: on the gRPC thread, admission and
+  // `decode(CallLog*) -> absl::Status` (timed as decode_ms); then on a worker,
+  // `work(const StopCondition&, CallLog*) -> absl::Status`, which fills `response`. The call is
+  // logged and finished exactly once on every path (refused, bad request, queue full, done).
+  template <typename Decode, typename Work>
+  grpc::ServerUnaryReactor* AdmitAndSchedule(const char* method,
+                                             grpc::CallbackServerContext* context,
+                                             const google::protobuf::Message& request,
+                                             google::protobuf::Message* response, Decode decode,
+                                             Work work);
   uint64_t NextCallId() { return next_call_id_.fetch_add(1) + 1; }
   // UNAVAILABLE while draining; else OK.
   absl::Status Admit() const;
