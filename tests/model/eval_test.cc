@@ -5,6 +5,7 @@
 // has the residual d − d/n at that vertex and −d/n at the n − 1 others (n vertices): M_abs,
 // max, min and the symmetry error are short formulas of |d|, n and the translation.
 #include <cmath>
+#include <string>
 
 #include <gtest/gtest.h>
 
@@ -171,6 +172,48 @@ TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
   // Other sets are empty.
   EXPECT_EQ(r["pose_diagnostics"]["mirrored"]["meshes"].get<int>(), 0);
   EXPECT_EQ(r["pose_diagnostics"]["mirrored"]["truth_pose_m_abs_mm"].get<double>(), -1.0);
+}
+
+// The pose fit (Levenberg-Marquardt from the Procrustes start, shape fixed) on meshes the model
+// generated itself: a held-out subject with shape from its rest mesh, then two random poses. The
+// model can represent the targets exactly, so what remains is the fitter's error.
+TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
+  testutil::ToyModelOptions to;
+  to.num_shape_components = 4;
+  to.pose_coeff_scale = 0.01;
+  to.seed = 3;
+  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
+  ASSERT_TRUE(model_or.ok()) << model_or.status();
+  const BodyModel& model = **model_or;
+  Dataset d = EmptyDataset(model);
+  const int np = model.num_parts();
+  const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 21);
+  const Pose rest = Pose::Rest(np);
+  d.poses.subject_rest.Append(*model.Synthesize(shape, rest));
+  d.poses.test.Append(*model.Synthesize(shape, rest));
+  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  for (int k = 0; k < 2; ++k) {
+    const Pose p = testutil::RandomPose(np, 0.4, 0.0, 40 + k);
+    d.poses.test.Append(*model.Synthesize(shape, p));
+    d.poses.test_records.push_back({0, "p" + std::to_string(k), "heldout_subject", p});
+  }
+  d.shapes.test_sym.Append(*model.Synthesize(shape, rest));
+  d.shapes.test_raw.Append(*model.Synthesize(shape, rest));
+  EvalOptions o;
+  o.components = {4};
+  o.pose_shape_components = 4;
+  o.pose_iterations = 30;
+  o.threads = 1;
+  auto report = Evaluate(model, d, o, -1, nullptr);
+  ASSERT_TRUE(report.ok()) << report.status();
+  const nlohmann::json r = nlohmann::json::parse(*report);
+  EXPECT_EQ(r["pose_meshes"].get<int>(), 2);
+  // Measured 0.054 mm (the shape estimated from the rest mesh is not exact: with the true pose
+  // and the shape refitted on the mesh itself the error is 2e-5 mm).
+  const auto& h = r["pose_diagnostics"]["heldout_subject"];
+  EXPECT_LT(r["pose_m_abs_mm"].get<double>(), 0.2) << h.dump();
+  EXPECT_LT(h["lm_from_truth_m_abs_mm"].get<double>(), 0.2);
+  EXPECT_LT(h["truth_pose_refit_shape_m_abs_mm"].get<double>(), 1e-3);
 }
 
 TEST(EvalTest, RejectsBadOptions) {

@@ -118,9 +118,10 @@ TEST(TrainTest, RecoversToyModelAndTiesMirrorFaces) {
   EXPECT_LT(r["shape_curve"][1]["m_abs_mm"].get<double>(), 0.5);   // 4 components span the data
   EXPECT_GT(r["shape_curve"][0]["m_abs_mm"].get<double>(), r["shape_curve"][1]["m_abs_mm"].get<double>());
   EXPECT_LT(r["symmetry_error_mm"].get<double>(), 1e-3);
-  // Held-out subject: shape from its rest pose, then its other poses (paper Fig. 6). With the
-  // generating model itself this fitter reaches 0.6 mm here, and 3.6 mm on the all-parts random
-  // training poses below (their M_abs is bounded by the pose fit, not by the model).
+  // Held-out subject: shape from its rest pose, then its other poses (paper Fig. 6). Measured with
+  // this trained model: 1.9 mm here and 5.4 mm on the all-parts random (0.6 rad) training poses
+  // below; the fitter itself reaches 0.05 mm on the generating model (eval_test), so what is left
+  // is the trained model's error.
   EXPECT_LT(r["pose_m_abs_mm"].get<double>(), 3.0);
   const double unmirrored = r["pose_unmirrored_m_abs_mm"].get<double>();
   const double mirrored = r["pose_mirrored_m_abs_mm"].get<double>();
@@ -155,6 +156,31 @@ TEST(TrainTest, SymmetricTrainingEqualsMirrorAugmentedTraining) {
   }
   EXPECT_LT(max_w, 1e-4);
   EXPECT_LT(max_q, 1e-4);
+  // Q(0) = Q⁰ = I exactly (fix_rest_q, the default), while the pose coefficients are learned.
+  double max_slope = 0;
+  for (int f = 0; f < d.body.num_faces(); ++f) {
+    for (int i = 0; i < 9; ++i) ASSERT_EQ(sym->pose_coeffs(f, i), i % 4 == 0 ? 1.0f : 0.0f) << "face " << f;
+    for (int i = 9; i < kQCoeffsPerFace; ++i)
+      max_slope = std::max(max_slope, static_cast<double>(std::abs(sym->pose_coeffs(f, i))));
+  }
+  EXPECT_GT(max_slope, 1e-3);
+}
+
+// With fix_rest_q off, Q⁰ is regressed (ridge towards I) and picks up the data's residue.
+TEST(TrainTest, FreeRestQIsRegressed) {
+  const auto truth = ToyTruth();
+  const Dataset d = MakeToyDataset(*truth, 8, 3, 3, 5);
+  TrainOptions o;
+  o.asym_components = 0;
+  o.fix_rest_q = false;
+  auto m = Train(d, o);
+  ASSERT_TRUE(m.ok()) << m.status();
+  double max_dev = 0;
+  for (int f = 0; f < d.body.num_faces(); ++f)
+    for (int i = 0; i < 9; ++i)
+      max_dev = std::max(max_dev, std::abs(static_cast<double>(m->pose_coeffs(f, i)) - (i % 4 == 0 ? 1.0 : 0.0)));
+  EXPECT_GT(max_dev, 1e-4);
+  EXPECT_NE(m->training_info.find("\"fix_rest_q\":false"), std::string::npos);
 }
 
 TEST(TrainTest, RejectsBadOptionsAndTinyData) {
