@@ -136,8 +136,9 @@ int main(int argc, char** argv) {
     return 1;
   }
   spdlog::info(
-      "serving {} on {} (port {}, {}, {}): model {} ({} vertices, {} parts, {} shape components) "
-      "loaded in {:.1f} ms, SERVING {:.1f} ms after start; {} workers, queue {}",
+      // deploy/local-cluster.sh and tests read the port from "(port P)": keep that form.
+      "serving {} on {} (port {}) over {}, {}: model {} ({} vertices, {} parts, {} shape "
+      "components) loaded in {:.1f} ms, SERVING {:.1f} ms after start; {} workers, queue {}",
       symscape::server::kServiceName, options.listen_address, (*server)->port(),
       options.tls_cert_file.empty() ? "plaintext" : "TLS",
       options.auth_token_file.empty() ? "no token" : "bearer token required", model_path,
