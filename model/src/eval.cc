@@ -491,9 +491,15 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     if (r.kind == "mirrored") mirrored.push_back(i);
     if (r.kind == "heldout_pose") heldout_pose.push_back(i);
   }
-  auto cap = [&](std::vector<int> v) {
-    if (o.max_pose_meshes > 0 && static_cast<int>(v.size()) > o.max_pose_meshes) v.resize(o.max_pose_meshes);
-    return v;
+  // At most max_pose_meshes per experiment, evenly spaced through the list: the lists are
+  // ordered by subject, so the first N would all come from one or two subjects.
+  auto cap = [&](const std::vector<int>& v) {
+    const int n = static_cast<int>(v.size());
+    if (o.max_pose_meshes <= 0 || n <= o.max_pose_meshes) return v;
+    std::vector<int> out(o.max_pose_meshes);
+    for (int k = 0; k < o.max_pose_meshes; ++k)
+      out[k] = v[static_cast<size_t>(static_cast<int64_t>(k) * n / o.max_pose_meshes)];
+    return out;
   };
   // Subject shapes: held-out subjects from their first test registration; training subjects from
   // their rest registration in the training split.
