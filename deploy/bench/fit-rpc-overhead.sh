@@ -5,17 +5,17 @@
 #                                    [--only I] [--threads T]
 #
 # The scan: `symscape-model fit-bench` turns held-out test shape I of DIR into a synthetic scan
-# (P points, noise, outliers, a random rotation) and writes it as PLY. The same scan is then
-# fitted N times each way, interleaved so that both see the same machine load:
-#   in-process: `symscape-model fit-bench --only I` (the library's Fit on the loaded model);
-#   RPC:        `symscape-client fit` against a symscape-server on loopback (--workers 1,
+# (P points, noise, outliers, a random rotation) and writes it as PLY. That file is then fitted
+# N times each way, interleaved so that both see the same machine load:
+#   in-process: `symscape-model fit --scan FILE` (the library's Fit on the loaded model);
+#   RPC:        `symscape-client fit FILE` against a symscape-server on loopback (--workers 1,
 #               --fit-threads T), which sends the scan as packed float32 and gets the fit back.
-# Both use the fitter's defaults with min(20, K) shape components and T solver threads. Reported:
-# the median in-process fit time (the fitter's own clock), the median RPC round trip seen by the
-# client, the server's own per-stage times (decode, queue, fit, encode) and the server's CPU time
-# per call (all its threads), next to the in-process fit's thread CPU time; then the overhead of
-# the round trip over the in-process fit. Iterations and residuals are printed for both, so that
-# a difference in the fit itself (not in the transport) shows.
+# Both read the same float32 PLY, so the fitter sees the same numbers, and both use its defaults
+# with min(20, K) shape components and T solver threads: the iterations and residuals printed
+# for both must agree. Reported: the in-process fit time (the fitter's own clock), the RPC round
+# trip seen by the client, the server's own per-stage times (decode, queue, fit, encode), the
+# server's CPU time per call (all its threads) and the in-process tool's CPU time (which includes
+# loading the model); then the medians and the overhead of the round trip over the in-process fit.
 # Environment: SYMSCAPE_BIN_DIR (default $SYMSCAPE_BUILD_DIR/bin, build/bin).
 set -euo pipefail
 
@@ -44,6 +44,7 @@ done
 for exe in symscape-model symscape-server symscape-client; do
   [ -x "$BIN/$exe" ] || die "$BIN/$exe is not built"
 done
+[ -x /usr/bin/time ] || die "/usr/bin/time is needed for the in-process CPU time (apt-get install time)"
 command -v node >/dev/null || die "node is needed to read the JSON reports (deploy/setup.sh installs it)"
 
 WORK="$(mktemp -d /tmp/symscape-fit-overhead.XXXXXX)"
@@ -64,11 +65,11 @@ TCK="$(getconf CLK_TCK)"
 
 # Long fits on a loaded machine must not be cut short by the default wall-clock budget.
 TIME_LIMIT=600
-BENCH=("$BIN/symscape-model" fit-bench --model "$MODEL" --dataset "$DATASET" --set shapes
-  --only "$ONLY" --points "$POINTS" --threads "$THREADS" --time-limit "$TIME_LIMIT")
 
 log "writing the scan (test shape $ONLY, $POINTS points)"
-"${BENCH[@]}" --write-scans "$WORK" --report "$WORK/inproc-0.json" >"$WORK/bench-0.txt" 2>&1 ||
+# fit-bench fits the scan after writing it; that fit is not measured, so it gets a short budget.
+"$BIN/symscape-model" fit-bench --model "$MODEL" --dataset "$DATASET" --set shapes --only "$ONLY" \
+  --points "$POINTS" --time-limit 1 --write-scans "$WORK" >"$WORK/bench-0.txt" 2>&1 ||
   { cat "$WORK/bench-0.txt" >&2; die "fit-bench failed"; }
 SCAN="$WORK/shape_$ONLY.ply"
 [ -f "$SCAN" ] || die "fit-bench wrote no scan at $SCAN"
@@ -84,19 +85,20 @@ until "$BIN/symscape-client" --server "127.0.0.1:$port" health --timeout 1 >/dev
   sleep 0.1
 done
 
+# cpu_ms: the in-process tool's CPU time (model load included), or the server's CPU for the call.
 printf '%-4s %-10s %10s %10s %10s %8s %8s %8s %6s %12s %s\n' run path wall_ms fit_ms cpu_ms \
   decode queue encode iters s2m_med_mm termination
 inproc=() rpc=() fit_rpc=() over_cpu=()
 for run in $(seq 1 "$RUNS"); do
-  "${BENCH[@]}" --report "$WORK/inproc-$run.json" >"$WORK/bench-$run.txt" 2>&1 ||
-    { cat "$WORK/bench-$run.txt" >&2; die "fit-bench run $run failed"; }
+  /usr/bin/time -f '%U %S' -o "$WORK/time-$run.txt" "$BIN/symscape-model" fit --model "$MODEL" \
+    --scan "$SCAN" --threads "$THREADS" --time-limit "$TIME_LIMIT" --report "$WORK/inproc-$run.json" \
+    >"$WORK/fit-$run.txt" 2>&1 || { cat "$WORK/fit-$run.txt" >&2; die "symscape-model fit run $run failed"; }
   r="$WORK/inproc-$run.json"
-  ms="$(json "$r" '(1000 * r.scans[0].seconds).toFixed(1)')"
-  cpu="$(json "$r" '(1000 * r.scans[0].cpu_seconds).toFixed(1)')"
-  iters="$(grep -E '^    ' "$WORK/bench-$run.txt" | awk '{ s += $2 } END { print s }')"
-  s2m="$(sed -n 's/.*s2m median *\([0-9.]*\) mm.*/\1/p' "$WORK/bench-$run.txt" | head -1)"
+  ms="$(json "$r" '(1000 * r.seconds).toFixed(1)')"
+  cpu="$(awk '{ printf "%.0f", 1000 * ($1 + $2) }' "$WORK/time-$run.txt")"
   printf '%-4s %-10s %10s %10s %10s %8s %8s %8s %6s %12s %s\n' "$run" in-process "$ms" "$ms" \
-    "$cpu" - - - "$iters" "$s2m" "$(json "$r" 'r.scans[0].termination')"
+    "$cpu" - - - "$(json "$r" 'r.stages.reduce((a, s) => a + s.iterations, 0)')" \
+    "$(json "$r" 'r.scan_to_model_mm.median.toFixed(2)')" "$(json "$r" 'r.termination')"
   inproc+=("$ms")
 
   c0="$(cpu_ticks "$SERVER_PID")"
