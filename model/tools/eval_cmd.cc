@@ -19,14 +19,16 @@ namespace symscape::tools {
 void AddEvalCommand(CLI::App& app, int* exit_code) {
   auto* cmd = app.add_subcommand("eval", "Run the paper's experiments on the held-out sets");
   struct Args {
-    std::string model, data, json, plots;
+    std::string model, data, json, plots, redraw;
     std::vector<std::string> compare;
     EvalOptions options;
   };
   auto a = std::make_shared<Args>();
-  cmd->add_option("--model", a->model, "model file (.ssm)")->required();
-  cmd->add_option("--data", a->data, "dataset folder written by prepare")->required();
-  cmd->add_option("--json", a->json, "report to write")->required();
+  cmd->add_option("--model", a->model, "model file (.ssm)");
+  cmd->add_option("--data", a->data, "dataset folder written by prepare");
+  cmd->add_option("--json", a->json, "report to write");
+  cmd->add_option("--redraw", a->redraw,
+                  "no evaluation: read this saved report and draw --plots from it (with --compare)");
   cmd->add_option("--plots", a->plots, "folder for SVG plots (error curves, heat map)");
   cmd->add_option("--compare", a->compare, "other variants' eval reports to draw on the same chart");
   cmd->add_option("--max-test-bodies", a->options.max_test_bodies, "held-out bodies used (0 = all)")
@@ -47,6 +49,40 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
       std::fprintf(stderr, "eval: error: %s\n", std::string(s.message()).c_str());
       *exit_code = 1;
     };
+    auto read_text = [](const std::string& path) -> absl::StatusOr<std::string> {
+      std::ifstream in(path);
+      if (!in) return absl::NotFoundError(path + ": cannot open");
+      std::stringstream ss;
+      ss << in.rdbuf();
+      return ss.str();
+    };
+    auto write_curve = [&](const std::string& first) -> absl::Status {
+      std::error_code ec;
+      std::filesystem::create_directories(a->plots, ec);
+      std::vector<std::string> reports = {first};
+      for (const std::string& path : a->compare) {
+        auto text = read_text(path);
+        if (!text.ok()) return text.status();
+        if (nlohmann::json::parse(*text, nullptr, false).is_discarded())
+          return absl::InvalidArgumentError(path + ": not a JSON eval report");
+        reports.push_back(*text);
+      }
+      return WriteFileAtomically(a->plots + "/shape_curve.svg", ShapeCurveSvg(reports));
+    };
+    if (!a->redraw.empty()) {
+      if (a->plots.empty()) return fail(absl::InvalidArgumentError("--redraw needs --plots"));
+      auto text = read_text(a->redraw);
+      if (!text.ok()) return fail(text.status());
+      const nlohmann::json j = nlohmann::json::parse(*text, nullptr, false);
+      if (j.is_discarded() || !j.contains("shape_curve"))
+        return fail(absl::InvalidArgumentError(a->redraw + ": not a JSON eval report"));
+      absl::Status s = write_curve(*text);
+      if (!s.ok()) return fail(s);
+      std::printf("plots                %s/shape_curve.svg\n", a->plots.c_str());
+      return;
+    }
+    if (a->model.empty() || a->data.empty() || a->json.empty())
+      return fail(absl::InvalidArgumentError("--model, --data and --json are required (or --redraw)"));
     a->options.progress = [](const std::string& line) { std::fprintf(stderr, "eval %s\n", line.c_str()); };
     const auto t0 = std::chrono::steady_clock::now();
     auto model = LoadModel(a->model);
@@ -61,17 +97,7 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
     absl::Status s = WriteFileAtomically(a->json, *report + "\n");
     if (!s.ok()) return fail(s);
     if (!a->plots.empty()) {
-      std::error_code ec;
-      std::filesystem::create_directories(a->plots, ec);
-      std::vector<std::string> reports = {*report};
-      for (const std::string& path : a->compare) {
-        std::ifstream in(path);
-        if (!in) return fail(absl::NotFoundError(path + ": cannot open"));
-        std::stringstream ss;
-        ss << in.rdbuf();
-        reports.push_back(ss.str());
-      }
-      s = WriteFileAtomically(a->plots + "/shape_curve.svg", ShapeCurveSvg(reports));
+      s = write_curve(*report);
       if (!s.ok()) return fail(s);
       if (!vertex_error.empty()) {
         const Vertices body = data->shapes.test_sym.Mesh(0);
