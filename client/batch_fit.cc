@@ -114,9 +114,10 @@ class ScanCollector {
  private:
   absl::Status AddDirectory(const std::string& dir, const std::string& origin) {
     if (CanonicalKey(dir) == exclude_key_) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          origin, "'", dir, "' is the output directory: give the scans and the outputs separate "
-          "directories (the meshes are .ply files too)"));
+      return absl::InvalidArgumentError(
+          absl::StrCat(origin, "'", dir,
+                       "' is the output directory: give the scans and the outputs separate "
+                       "directories (the meshes are .ply files too)"));
     }
     // (output stem, path) pairs, sorted by stem so a batch runs in a stable, readable order.
     std::vector<std::pair<std::string, fs::path>> found;
@@ -156,9 +157,9 @@ class ScanCollector {
     if (!seen_.insert(CanonicalKey(path)).second) return absl::OkStatus();  // named twice
     const auto [it, inserted] = stems_.emplace(stem, path.string());
     if (!inserted) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "'", it->second, "' and '", path.string(), "' would both be written as '", stem,
-          ".ply/.json': rename one or fit them in separate batches"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("'", it->second, "' and '", path.string(), "' would both be written as '",
+                       stem, ".ply/.json': rename one or fit them in separate batches"));
     }
     scans_.push_back({path.string(), stem});
     return absl::OkStatus();
@@ -402,12 +403,23 @@ std::string CsvField(const std::string& s, char separator) {
 std::string Number(double v, bool known) { return known ? absl::StrFormat("%.6g", v) : ""; }
 
 std::string SummaryTable(const BatchFitReport& report, char separator) {
-  const std::vector<std::string> header = {
-      "scan",           "stem",           "status",           "code",
-      "message",        "points",         "attempts",         "termination",
-      "scan_to_model_mean_mm", "scan_to_model_median_mm", "scan_to_model_p95_mm",
-      "model_to_scan_mean_mm", "outlier_fraction", "solver_s", "round_trip_ms",
-      "mesh",           "report"};
+  const std::vector<std::string> header = {"scan",
+                                           "stem",
+                                           "status",
+                                           "code",
+                                           "message",
+                                           "points",
+                                           "attempts",
+                                           "termination",
+                                           "scan_to_model_mean_mm",
+                                           "scan_to_model_median_mm",
+                                           "scan_to_model_p95_mm",
+                                           "model_to_scan_mean_mm",
+                                           "outlier_fraction",
+                                           "solver_s",
+                                           "round_trip_ms",
+                                           "mesh",
+                                           "report"};
   std::string out;
   for (size_t i = 0; i < header.size(); ++i) {
     absl::StrAppend(&out, i > 0 ? std::string(1, separator) : "", header[i]);
@@ -453,28 +465,28 @@ void PrintTable(const BatchFitReport& report, std::ostream& out) {
   for (const ScanResult& r : report.scans) {
     std::string stem = r.input.stem;
     if (stem.size() > width) stem = "..." + stem.substr(stem.size() - width + 3);
-    const std::string note =
-        r.status.ok() ? r.termination
-                      : absl::StrCat(absl::StatusCodeToString(r.status.code()), ": ",
-                                     r.status.message());
+    const std::string note = r.status.ok() ? r.termination
+                                           : absl::StrCat(absl::StatusCodeToString(r.status.code()),
+                                                          ": ", r.status.message());
     if (r.has_metrics) {
       out << absl::StrFormat("%-*s  %-8s %8d %9.2f %9.2f %9.2f %8.2f  %s\n", w, stem,
                              ScanOutcomeName(r.outcome), r.points, r.scan_to_model_mean_mm,
                              r.scan_to_model_p95_mm, r.model_to_scan_mean_mm, r.solver_s, note);
     } else {
       out << absl::StrFormat("%-*s  %-8s %8s %9s %9s %9s %8s  %s\n", w, stem,
-                             ScanOutcomeName(r.outcome), r.points > 0 ? absl::StrCat(r.points) : "-",
-                             "-", "-", "-", "-", note);
+                             ScanOutcomeName(r.outcome),
+                             r.points > 0 ? absl::StrCat(r.points) : "-", "-", "-", "-", "-", note);
     }
   }
-  const int fitted = report.ok + report.failed;
+  const int attempted = report.ok + report.failed;
   out << absl::StrFormat(
-      "batch: %d scans: %d ok, %d skipped (already done), %d failed, %d not run; %d fitted in "
-      "%.1f s: %.2f scans/s with %d in flight\n",
+      "batch: %d scans: %d ok, %d skipped (already done), %d failed, %d not run; %d attempted "
+      "in %.1f s: %.2f scans/s with %d in flight\n",
       static_cast<int>(report.scans.size()), report.ok, report.skipped, report.failed,
-      report.not_run, fitted, report.seconds, report.seconds > 0 ? fitted / report.seconds : 0.0,
-      report.in_flight);
-  if (!report.stopped.ok()) out << "stopped after a write error: " << report.stopped.message() << "\n";
+      report.not_run, attempted, report.seconds,
+      report.seconds > 0 ? attempted / report.seconds : 0.0, report.in_flight);
+  if (!report.stopped.ok())
+    out << "stopped after a write error: " << report.stopped.message() << "\n";
   if (report.summary_status.ok()) {
     out << "summary: " << report.summary << "\n";
   } else {
@@ -610,9 +622,9 @@ absl::StatusOr<BatchFitReport> RunBatchFit(BodyModelClient& client, const BatchF
     }
     for (const std::string& o : outputs) {
       if (auto it = inputs.find(CanonicalKey(o)); it != inputs.end()) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "output '", o, "' would overwrite the scan '", it->second,
-            "': choose another --out-dir"));
+        return absl::InvalidArgumentError(absl::StrCat("output '", o,
+                                                       "' would overwrite the scan '", it->second,
+                                                       "': choose another --out-dir"));
       }
     }
   }
@@ -647,8 +659,8 @@ absl::StatusOr<BatchFitReport> RunBatchFit(BodyModelClient& client, const BatchF
     const int queued = info->limits().queue_capacity() > 0 ? 1 : 0;
     report.in_flight = CountServers(command.server) * (workers + queued);
   }
-  const int threads = static_cast<int>(std::min<size_t>(static_cast<size_t>(report.in_flight),
-                                                        todo.size()));
+  const int threads =
+      static_cast<int>(std::min<size_t>(static_cast<size_t>(report.in_flight), todo.size()));
 
   // Workers take the next scan until none is left or a write error stops the batch. The calling
   // thread draws the progress.
@@ -712,9 +724,8 @@ absl::StatusOr<BatchFitReport> RunBatchFit(BodyModelClient& client, const BatchF
   for (size_t i : todo) {
     if (started[i]) continue;
     report.scans[i].outcome = ScanOutcome::kNotRun;
-    report.scans[i].status = absl::AbortedError(
-        absl::StrCat("not started: the batch stopped after a write error (",
-                     report.stopped.message(), ")"));
+    report.scans[i].status = absl::AbortedError(absl::StrCat(
+        "not started: the batch stopped after a write error (", report.stopped.message(), ")"));
   }
   for (const ScanResult& r : report.scans) {
     if (r.outcome == ScanOutcome::kOk) ++report.ok;
@@ -741,9 +752,8 @@ absl::Status RunFitCommand(BodyModelClient& client, const BatchFitCommand& comma
   if (!report->stopped.ok()) {
     return absl::Status(report->stopped.code(),
                         absl::StrCat("batch stopped after a write error: ",
-                                     report->stopped.message(), " (", report->failed,
-                                     " failed, ", report->not_run, " not run; summary ",
-                                     report->summary, ")"));
+                                     report->stopped.message(), " (", report->failed, " failed, ",
+                                     report->not_run, " not run; summary ", report->summary, ")"));
   }
   if (report->failed > 0) {
     const ScanResult* first = nullptr;
@@ -756,8 +766,7 @@ absl::Status RunFitCommand(BodyModelClient& client, const BatchFitCommand& comma
     return absl::Status(first->status.code(),
                         absl::StrCat(report->failed, " of ", report->scans.size(),
                                      " scans failed; first: ", first->input.path, ": ",
-                                     first->status.message(), " (summary ", report->summary,
-                                     ")"));
+                                     first->status.message(), " (summary ", report->summary, ")"));
   }
   return report->summary_status;
 }

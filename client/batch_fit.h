@@ -97,9 +97,9 @@ struct BatchFitReport {
   std::vector<ScanResult> scans;  // in input order
   int ok = 0, skipped = 0, failed = 0, not_run = 0;
   int in_flight = 0;
-  double seconds = 0;       // wall time of the fitting phase
-  std::string summary;      // its path
-  absl::Status stopped;     // the write error that stopped the batch, else OK
+  double seconds = 0;           // wall time of the fitting phase
+  std::string summary;          // its path
+  absl::Status stopped;         // the write error that stopped the batch, else OK
   absl::Status summary_status;  // writing the summary table
 };
 

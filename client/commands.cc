@@ -199,7 +199,8 @@ absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ost
     out << "  mesh written to " << command.out_mesh << "\n";
   }
   if (!command.report_json.empty()) {
-    const nlohmann::json report = FitReportJson(command.scan, cloud->size(), *result, round_trip_ms);
+    const nlohmann::json report =
+        FitReportJson(command.scan, cloud->size(), *result, round_trip_ms);
     if (absl::Status st = WriteFileAtomically(command.report_json, report.dump(2) + "\n");
         !st.ok()) {
       return st;

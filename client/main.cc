@@ -1,7 +1,7 @@
 // symscape-client: health | info | fit | animate | bench against one or several symscape servers.
-#include <CLI/CLI.hpp>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <cstdio>
 #include <iostream>
 #include <string>
@@ -57,18 +57,21 @@ int main(int argc, char** argv) {
   fit_cmd->add_flag("--recursive", fit_batch.recursive, "Walk directories recursively");
   fit_cmd->add_option("--out-dir", fit_batch.out_dir,
                       "Batch outputs: <stem>.ply, <stem>.json, summary.csv");
-  fit_cmd->add_option("--in-flight", fit_batch.in_flight,
-                      "Batch calls in flight (0: per server, its workers + 1)")
+  fit_cmd
+      ->add_option("--in-flight", fit_batch.in_flight,
+                   "Batch calls in flight (0: per server, its workers + 1)")
       ->capture_default_str()
       ->check(CLI::Range(0, 1024));
   fit_cmd->add_flag("--force", fit_batch.force, "Refit scans whose outputs are complete");
   fit_cmd->add_option("--summary", fit_batch.summary, "Batch summary .csv or .tsv");
-  fit_cmd->add_option("--retries", fit_batch.retries,
-                      "More attempts per scan on RESOURCE_EXHAUSTED/UNAVAILABLE")
+  fit_cmd
+      ->add_option("--retries", fit_batch.retries,
+                   "More attempts per scan on RESOURCE_EXHAUSTED/UNAVAILABLE")
       ->capture_default_str()
       ->check(CLI::Range(0, 10));
-  fit_cmd->add_option("--progress-interval", fit_batch.progress_interval_s,
-                      "Batch progress line period when stderr is not a terminal, seconds")
+  fit_cmd
+      ->add_option("--progress-interval", fit_batch.progress_interval_s,
+                   "Batch progress line period when stderr is not a terminal, seconds")
       ->capture_default_str()
       ->check(CLI::Range(0.001, 86400.0));
   fit_cmd->add_option("--out", fit.out_mesh, "Fitted mesh (.ply or .obj), scan frame and units");

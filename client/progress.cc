@@ -63,7 +63,8 @@ void ProgressReporter::Update(const ProgressCounts& counts) {
     if (drawn_ && since < 0.1) return;
     const std::string line = FormatProgress(counts, Elapsed(), 30);
     // Pad over a longer previous line: '\r' only moves the cursor.
-    out_ << "\r" << line << std::string(last_width_ > line.size() ? last_width_ - line.size() : 0, ' ')
+    out_ << "\r" << line
+         << std::string(last_width_ > line.size() ? last_width_ - line.size() : 0, ' ')
          << std::flush;
     last_width_ = line.size();
   } else {
@@ -78,8 +79,8 @@ void ProgressReporter::Finish(const ProgressCounts& counts) {
   if (style_ == Style::kNone) return;
   if (style_ == Style::kBar) {
     const std::string line = FormatProgress(counts, Elapsed(), 30);
-    out_ << "\r" << line << std::string(last_width_ > line.size() ? last_width_ - line.size() : 0, ' ')
-         << "\n"
+    out_ << "\r" << line
+         << std::string(last_width_ > line.size() ? last_width_ - line.size() : 0, ' ') << "\n"
          << std::flush;
   } else {
     out_ << "progress: " << FormatProgress(counts, Elapsed(), 0) << "\n" << std::flush;
