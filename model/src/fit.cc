@@ -31,6 +31,7 @@
 #include "internal/correspondence.h"
 #include "internal/edge_energy_cost.h"
 #include "internal/fit_align.h"
+#include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
 #include "internal/fit_vertex_solve.h"
 #include "internal/joint_connection_cost.h"
@@ -202,6 +203,10 @@ class Fitter {
   absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
   // Truncated mean distance between mesh and scan (both directions unless partial).
   absl::StatusOr<double> Score();
+  // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
+  void SearchLimbs();
+  // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
+  Vertices CurrentPivots() const;
 
   const BodyModel& model_;
   const FitOptions& options_;
@@ -344,12 +349,7 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   const PartTree& tree = body_.parts;
   const int nb = tree.size();
   const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
-  const std::vector<Eigen::Isometry3d> part_motion = PartTransforms(tree, body_.joints, pose_);
-  Vertices fallback(nb, 3);
-  for (int b = 0; b < nb; ++b) {
-    fallback.row(b) = (part_motion[b] * body_.joints.row(b).transpose()).transpose();
-  }
-  const Vertices pivots = internal::PartPivots(layout_, mesh_, fallback);
+  const Vertices pivots = CurrentPivots();
 
   std::vector<Eigen::Vector3d> omega(nb), trans(nb, Eigen::Vector3d::Zero());
   for (int b = 0; b < nb; ++b) omega[b] = MatrixToAxisAngle(world[b]);
@@ -639,6 +639,45 @@ absl::Status Fitter::VertexStep(const Matches& matches, Vertices* V) {
   return absl::OkStatus();
 }
 
+Vertices Fitter::CurrentPivots() const {
+  const int nb = body_.parts.size();
+  const std::vector<Eigen::Isometry3d> part_motion = PartTransforms(body_.parts, body_.joints, pose_);
+  Vertices fallback(nb, 3);
+  for (int b = 0; b < nb; ++b) {
+    fallback.row(b) = (part_motion[b] * body_.joints.row(b).transpose()).transpose();
+  }
+  return internal::PartPivots(layout_, mesh_, fallback);
+}
+
+void Fitter::SearchLimbs() {
+  const PartTree& tree = body_.parts;
+  const int nb = tree.size();
+  const Vertices pivots = CurrentPivots();
+  internal::LimbSearchInputs in;
+  in.tree = &tree;
+  in.vertex_part = &layout_.vertex_part;
+  in.mesh = &mesh_;
+  in.pivots = &pivots;
+  in.scan = &scan_;
+  in.scan_order = &scan_order_;
+  in.partial = options_.partial;
+  const internal::LimbSearchResult found = internal::SearchLimbs(in);
+  if (found.parts_moved == 0) return;
+  std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
+  for (int b = 0; b < nb; ++b) world[b] = found.world_delta[b] * world[b];
+  Pose next = pose_;
+  for (int b = 0; b < nb; ++b) {
+    const int a = tree.parent[b];
+    next.rotations[b] =
+        MatrixToAxisAngle(a < 0 ? world[b] : Eigen::Matrix3d(world[a].transpose() * world[b]));
+    if (!next.rotations[b].allFinite()) return;
+  }
+  // The root does not move, so neither does the placement (the root centroid).
+  pose_ = next;
+  UpdatePose();
+  Synthesize();
+}
+
 void Fitter::PlaceOnto(const Vertices& target) {
   const Eigen::RowVector3d shift = (target - mesh_).colwise().mean();
   pose_.translation += shift.transpose();
@@ -653,6 +692,11 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
   const int art = std::max(0, k - kRigidIterations);
   const double gate = std::max(5 * scale, kInitialGateM * std::pow(0.6, art));
   loss_scale_m_ = std::max(scale, kInitialLossScaleM * std::pow(0.7, art));
+  // Articulated ICP only reaches poses near where it starts: with search_limbs the limbs jump to
+  // their best-scoring directions once the alignment has placed the body (so that the rigid
+  // iterations and the orientation trials see the limbs near their places), and again when the
+  // rigid iterations have settled the torso.
+  if (options_.search_limbs && (k == 0 || k == kRigidIterations)) SearchLimbs();
   Matches matches;
   SYMSCAPE_RETURN_IF_ERROR(
       Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints, gate, dead_zone_m, &matches));

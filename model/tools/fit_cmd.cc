@@ -32,6 +32,7 @@ struct FitArgs {
   double time_limit_s = FitOptions().time_limit_s;
   int threads = 1;
   double shape_prior = FitOptions().shape_prior_weight;
+  bool search_limbs = false;
 };
 
 nlohmann::json StatsJson(const DistanceStats& s) {
@@ -121,6 +122,7 @@ int RunFit(FitArgs args) {
   options.time_limit_s = args.time_limit_s;
   options.num_threads = args.threads;
   options.shape_prior_weight = args.shape_prior;
+  options.search_limbs = args.search_limbs;
   options.return_registration = !args.out_registration.empty();
   options.max_points = std::max(options.max_points, scan->size());
 
@@ -179,6 +181,10 @@ struct BenchArgs {
   uint32_t seed = 1;
   double shape_prior = FitOptions().shape_prior_weight;
   int only = -1;  // a single test mesh of the set
+  // Wall-clock budget per fit. On a loaded machine the default cuts fits short that take far less
+  // CPU time: raise it to measure the fitter rather than the neighbours.
+  double time_limit_s = FitOptions().time_limit_s;
+  bool search_limbs = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
 };
 
@@ -255,6 +261,8 @@ int RunBench(BenchArgs args) {
     o.partial = args.partial;
     o.num_threads = args.threads;
     o.shape_prior_weight = args.shape_prior;
+    o.time_limit_s = args.time_limit_s;
+    o.search_limbs = args.search_limbs;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     const double cpu0 = ThreadCpuSeconds();
     absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
@@ -336,6 +344,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   cmd->add_option("--shape-prior", args->shape_prior, "weight of the Gaussian shape prior, >= 0")
       ->capture_default_str();
+  cmd->add_flag("--search-limbs", args->search_limbs,
+                "search every limb's direction before the articulated fit");
   cmd->callback([args, exit_code] { *exit_code = RunFit(*args); });
 
   auto* bench = app.add_subcommand(
@@ -354,6 +364,10 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
   bench->add_option("--only", b->only, "fit only this test mesh of each set");
+  bench->add_option("--time-limit", b->time_limit_s, "wall-clock budget per fit in seconds")
+      ->capture_default_str();
+  bench->add_flag("--search-limbs", b->search_limbs,
+                  "search every limb's direction before the articulated fit (FitOptions)");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });

@@ -2,16 +2,22 @@
 // stopping, bad input. Plus the fit's internal pieces (closest points, KD-tree, V solve).
 #include "symscape/fit.h"
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <limits>
 #include <memory>
+#include <numeric>
 #include <random>
+#include <string>
+#include <vector>
 
 #include <Eigen/Geometry>
 
 #include "gtest/gtest.h"
 #include "internal/correspondence.h"
 #include "internal/fit_align.h"
+#include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
 #include "internal/fit_vertex_solve.h"
 #include "symscape/body_template.h"
@@ -107,6 +113,46 @@ TEST_F(FitTest, RecoversShapeAndPoseFromACleanScan) {
   EXPECT_GT(r->summary.seconds, 0);
   ASSERT_GE(r->summary.stages.size(), 3u);
   EXPECT_EQ(r->summary.stages[0].stage, "align");
+}
+
+// Limbs far from the rest pose (issue 4): one arm raised, the other lowered to the side, one leg
+// swung forward. Articulated ICP from the rest pose matches those limbs to the wrong points; the
+// limb search (FitOptions::search_limbs) is meant to find them. Disabled: the goal is not met yet
+// (the search places the limbs on its own, see LimbSearchTest, but inside the fit the legs end up
+// swapped and M_abs is 0.2-0.5 m). Enable it when it passes.
+TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
+  const ShapeParams shape = testutil::RandomShape(*data_, 4, 0, 21);
+  Pose pose = testutil::RandomPose(parts(), 0.1, 0.05, 21);
+  const PartTree& tree = model().body().parts;
+  const auto part = [&](const char* name) {
+    const auto it = std::find(tree.names.begin(), tree.names.end(), name);
+    EXPECT_NE(it, tree.names.end()) << name;
+    return static_cast<int>(it - tree.names.begin());
+  };
+  // Rest: T-pose, arms along ±x, legs along -y.
+  pose.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.3);   // +x swung 75° up
+  pose.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0.2, 1.4); // -x swung 80° down
+  pose.rotations[part("thigh.L")] = Eigen::Vector3d(-1.2, 0, 0);     // leg 70° forward
+  ScanSynthOptions synth = Synth(5000, 21);
+  synth.random_rotation = true;
+  absl::StatusOr<testutil::ScanFixture> s = testutil::MakeScan(model(), shape, pose, synth);
+  ASSERT_TRUE(s.ok()) << s.status();
+  FitOptions o = Options();
+  o.search_limbs = true;
+  absl::StatusOr<FitResult> r = Fit(model(), s->scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  const double m_abs = MeanVertexDistance(r->mesh, s->truth_scan);
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
+  EXPECT_LT(m_abs, 0.008) << r->summary.message;
+  // Each moved limb's world direction is recovered (compared in the model frame).
+  const std::vector<Eigen::Matrix3d> fit_world = WorldRotations(tree, r->pose);
+  const std::vector<Eigen::Matrix3d> true_world = WorldRotations(tree, pose);
+  const Eigen::Matrix3d scan_to_model = r->summary.rotation * s->scan.rotation;
+  for (const char* name : {"upperarm.L", "upperarm.R", "thigh.L"}) {
+    const int b = part(name);
+    const Eigen::Matrix3d d = fit_world[b].transpose() * scan_to_model * true_world[b];
+    EXPECT_LT(MatrixToAxisAngle(d).norm(), 0.2) << name;
+  }
 }
 
 TEST_F(FitTest, AlignsARotatedMillimetreScanAndReturnsTheMeshInItsFrame) {
@@ -356,6 +402,80 @@ TEST(FitOptionsTest, NamesAndParsersRoundTrip) {
 }
 
 // --- Internal pieces.
+
+TEST(LimbSearchTest, OrderFollowsEveryChainFromTheTorsoOutwards) {
+  const PartTree tree = DefaultPartTree();
+  std::vector<std::string> names;
+  for (int b : internal::LimbSearchOrder(tree)) names.push_back(tree.names[b]);
+  EXPECT_EQ(names, (std::vector<std::string>{"neck", "upperarm.L", "forearm.L", "upperarm.R",
+                                             "forearm.R", "thigh.L", "shin.L", "thigh.R",
+                                             "shin.R"}));
+}
+
+TEST(LimbSearchTest, SphereDirectionsAreUnitAndSpread) {
+  const std::vector<Eigen::Vector3d> dirs = internal::SphereDirections(48);
+  ASSERT_EQ(dirs.size(), 48u);
+  Eigen::Vector3d sum = Eigen::Vector3d::Zero();
+  for (const Eigen::Vector3d& d : dirs) {
+    EXPECT_NEAR(d.norm(), 1.0, 1e-12);
+    sum += d;
+  }
+  EXPECT_LT(sum.norm() / 48, 0.05);
+  // Every direction of the sphere is within ~20° of a candidate.
+  for (const Eigen::Vector3d& q : internal::SphereDirections(500)) {
+    double best = -1;
+    for (const Eigen::Vector3d& d : dirs) best = std::max(best, d.dot(q));
+    EXPECT_GT(best, std::cos(22 * M_PI / 180));
+  }
+}
+
+TEST(LimbSearchTest, SwingsARaisedArmAndABentLegIntoPlace) {
+  const ModelData data = testutil::MakeToyModelData(2, 5);
+  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
+  ASSERT_TRUE(model.ok()) << model.status();
+  const BodyTemplate& body = (*model)->body();
+  const int nb = body.num_parts();
+  const int arm = 5, thigh = 11;  // upperarm.L, thigh.L
+  ASSERT_EQ(body.parts.names[arm], "upperarm.L");
+  ASSERT_EQ(body.parts.names[thigh], "thigh.L");
+  Pose posed = Pose::Rest(nb);
+  posed.rotations[arm] = Eigen::Vector3d(0, 0.3, 1.4);
+  posed.rotations[thigh] = Eigen::Vector3d(-1.3, 0, 0.2);
+  absl::StatusOr<Vertices> rest = (*model)->Synthesize(ShapeParams{}, Pose::Rest(nb));
+  absl::StatusOr<Vertices> target = (*model)->Synthesize(ShapeParams{}, posed);
+  ASSERT_TRUE(rest.ok() && target.ok());
+  const Vertices scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
+  std::vector<int> order(scan.rows());
+  std::iota(order.begin(), order.end(), 0);
+  std::shuffle(order.begin(), order.end(), std::mt19937(4));
+  const internal::PartLayout layout = internal::MakePartLayout(body);
+  const Vertices pivots = internal::PartPivots(layout, *rest, body.joints);
+
+  internal::LimbSearchInputs in;
+  in.tree = &body.parts;
+  in.vertex_part = &layout.vertex_part;
+  in.mesh = &*rest;
+  in.pivots = &pivots;
+  in.scan = &scan;
+  in.scan_order = &order;
+  const internal::LimbSearchResult found = internal::SearchLimbs(in);
+  EXPECT_GE(found.parts_moved, 2);
+  EXPECT_GT(found.candidates, 9 * 48);
+  const std::vector<Eigen::Matrix3d> truth = WorldRotations(body.parts, posed);
+  for (const int b : {arm, arm + 1, thigh, thigh + 1}) {
+    // Directions from the joint to the child's joint agree within the search's resolution.
+    const int child = b + 1;
+    const Eigen::Vector3d u = (pivots.row(child) - pivots.row(b)).transpose().normalized();
+    const double cos_angle = (found.world_delta[b] * u).dot(truth[b] * u);
+    EXPECT_GT(cos_angle, std::cos(15 * M_PI / 180)) << body.parts.names[b];
+  }
+  // Parts that were in place stay there.
+  for (const char* name : {"upperarm.R", "thigh.R"}) {
+    const int b = static_cast<int>(
+        std::find(body.parts.names.begin(), body.parts.names.end(), name) - body.parts.names.begin());
+    EXPECT_LT(MatrixToAxisAngle(found.world_delta[b]).norm(), 0.15) << name;
+  }
+}
 
 TEST(FitMeshTest, ClosestPointOnTriangleRegions) {
   const Eigen::Vector3d a(0, 0, 0), b(1, 0, 0), c(0, 1, 0);

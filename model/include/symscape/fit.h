@@ -49,6 +49,10 @@ struct FitOptions {
   double shape_prior_weight = 1.0;
   int max_points = 200000;           // larger clouds are rejected (ResourceExhausted)
   int num_threads = 1;               // >= 1
+  // Before the articulated iterations, swing every limb to its best-scoring direction about its
+  // joint (internal/fit_limb_search.h), for scans far from the rest pose. Off by default: on the
+  // default model it does not yet improve the held-out posed scans and it disturbs near-rest fits.
+  bool search_limbs = false;
 
   // Polled between iterations; returning true stops the fit (termination kCancelled).
   std::function<bool()> should_stop;

@@ -1,0 +1,233 @@
+#include "internal/fit_limb_search.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include <Eigen/Geometry>
+
+namespace symscape::internal {
+namespace {
+
+constexpr int kSphereCandidates = 48;     // ~30° apart
+constexpr double kRefineAnglesRad[] = {14 * M_PI / 180, 7 * M_PI / 180};
+constexpr int kRefineDirections = 8;      // around the best direction, per refinement angle
+constexpr double kTruncationM = 0.08;     // a point this far off counts as unexplained
+constexpr int kScoreScanPoints = 4000;    // prefix of the scan order scored
+constexpr int kMaxLocalScanPoints = 1200; // of those, within reach of the joint
+constexpr int kMaxMovingVertices = 250;
+constexpr int kMaxFixedVertices = 4000;
+constexpr double kReachMarginM = 0.05;
+constexpr int kMinLocalScanPoints = 20;
+// A part leaves where it is only for a clearly better place. A limb near its place gains a
+// millimetre or two by snapping to the nearest candidate, which the articulated fit gives back
+// (and a twist it may lose); a limb in the wrong place gains centimetres.
+constexpr double kMinGainM = 0.003;
+
+std::vector<std::vector<int>> Children(const PartTree& tree) {
+  std::vector<std::vector<int>> children(tree.size());
+  for (int b = 0; b < tree.size(); ++b) {
+    if (tree.parent[b] >= 0) children[tree.parent[b]].push_back(b);
+  }
+  return children;
+}
+
+// Every k-th row of `rows`, at most `cap` of them.
+std::vector<int> Thin(const std::vector<int>& rows, int cap) {
+  if (static_cast<int>(rows.size()) <= cap) return rows;
+  const double step = static_cast<double>(rows.size()) / cap;
+  std::vector<int> out;
+  out.reserve(cap);
+  for (int k = 0; k < cap; ++k) out.push_back(rows[static_cast<size_t>(k * step)]);
+  return out;
+}
+
+// Scores candidate placements of one part's moving vertices against the scan points near its
+// joint. Mean over those points of the distance to the nearer of the fixed mesh and the moved
+// vertices, plus the mean distance of the moved vertices to those points, both truncated.
+class PlacementScorer {
+ public:
+  PlacementScorer(Eigen::MatrixXd local, std::vector<double> fixed_distance,
+                  Eigen::MatrixXd moving_rel, Eigen::Vector3d pivot, double m2s_weight)
+      : local_(std::move(local)),
+        fixed_(std::move(fixed_distance)),
+        moving_rel_(std::move(moving_rel)),
+        pivot_(pivot),
+        m2s_weight_(m2s_weight),
+        local_sq_(local_.rowwise().squaredNorm()) {}
+
+  double Score(const Eigen::Matrix3d& R) {
+    moved_ = (moving_rel_ * R.transpose()).rowwise() + pivot_.transpose();
+    const Eigen::VectorXd moved_sq = moved_.rowwise().squaredNorm();
+    cross_.noalias() = local_ * moved_.transpose();
+    const Eigen::Index nl = local_.rows(), nm = moved_.rows();
+    col_min_.setConstant(nm, kTruncationM * kTruncationM);
+    double s2m = 0;
+    for (Eigen::Index i = 0; i < nl; ++i) {
+      double row_min = fixed_[i] * fixed_[i];
+      for (Eigen::Index j = 0; j < nm; ++j) {
+        const double d2 = local_sq_[i] + moved_sq[j] - 2 * cross_(i, j);
+        row_min = std::min(row_min, d2);
+        col_min_[j] = std::min(col_min_[j], d2);
+      }
+      s2m += std::sqrt(std::max(0.0, row_min));
+    }
+    double m2s = 0;
+    for (Eigen::Index j = 0; j < nm; ++j) m2s += std::sqrt(std::max(0.0, col_min_[j]));
+    return s2m / static_cast<double>(nl) + m2s_weight_ * m2s / static_cast<double>(nm);
+  }
+
+ private:
+  Eigen::MatrixXd local_;
+  std::vector<double> fixed_;  // truncated
+  Eigen::MatrixXd moving_rel_;
+  Eigen::Vector3d pivot_;
+  double m2s_weight_;
+  Eigen::VectorXd local_sq_;
+  Eigen::MatrixXd moved_, cross_;
+  Eigen::VectorXd col_min_;
+};
+
+Eigen::Matrix3d Swing(const Eigen::Vector3d& from, const Eigen::Vector3d& to) {
+  return Eigen::Quaterniond::FromTwoVectors(from, to).toRotationMatrix();
+}
+
+}  // namespace
+
+std::vector<Eigen::Vector3d> SphereDirections(int n) {
+  std::vector<Eigen::Vector3d> dirs;
+  dirs.reserve(std::max(n, 0));
+  const double golden = M_PI * (3.0 - std::sqrt(5.0));
+  for (int i = 0; i < n; ++i) {
+    const double y = 1.0 - 2.0 * (i + 0.5) / n;
+    const double r = std::sqrt(std::max(0.0, 1.0 - y * y));
+    const double phi = golden * i;
+    dirs.emplace_back(r * std::cos(phi), y, r * std::sin(phi));
+  }
+  return dirs;
+}
+
+std::vector<int> LimbSearchOrder(const PartTree& tree) {
+  const int nb = tree.size();
+  const std::vector<std::vector<int>> children = Children(tree);
+  // A chain: every part of the subtree has at most one child. Parents precede children
+  // (PartTree::Validate), so one backward pass settles it.
+  std::vector<char> chain(nb, 0);
+  for (int b = nb - 1; b >= 0; --b) {
+    chain[b] = children[b].empty() || (children[b].size() == 1 && chain[children[b][0]]);
+  }
+  std::vector<int> order;
+  for (int b = 0; b < nb; ++b) {
+    const int parent = tree.parent[b];
+    if (parent < 0 || !chain[b] || chain[parent]) continue;
+    for (int c = b; children[c].size() == 1; c = children[c][0]) order.push_back(c);
+  }
+  return order;
+}
+
+LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
+  const PartTree& tree = *in.tree;
+  const Vertices& scan = *in.scan;
+  const std::vector<int>& vertex_part = *in.vertex_part;
+  const int nb = tree.size();
+  const int nv = static_cast<int>(in.mesh->rows());
+  LimbSearchResult result;
+  result.world_delta.assign(nb, Eigen::Matrix3d::Identity());
+  const std::vector<std::vector<int>> children = Children(tree);
+
+  Vertices work = *in.mesh;
+  Vertices pivots = *in.pivots;
+  const int ns = std::min<int>(kScoreScanPoints, static_cast<int>(in.scan_order->size()));
+  const std::vector<Eigen::Vector3d> sphere = SphereDirections(kSphereCandidates);
+  const double m2s_weight = in.partial ? 0.5 : 1.0;
+
+  for (const int b : LimbSearchOrder(tree)) {
+    // The part and everything below it move together.
+    std::vector<char> in_subtree(nb, 0);
+    in_subtree[b] = 1;
+    for (int c = b + 1; c < nb; ++c) in_subtree[c] = tree.parent[c] >= 0 && in_subtree[tree.parent[c]];
+    std::vector<int> moving, fixed;
+    for (int i = 0; i < nv; ++i) {
+      const int part = vertex_part[i];
+      (part >= 0 && part < nb && in_subtree[part] ? moving : fixed).push_back(i);
+    }
+    if (moving.empty() || fixed.empty()) continue;
+    const Eigen::Vector3d p = pivots.row(b).transpose();
+    Eigen::Vector3d u = pivots.row(children[b][0]).transpose() - p;
+    if (!(u.norm() > 1e-6)) continue;
+    u.normalize();
+    double reach = 0;
+    for (int i : moving) reach = std::max(reach, (work.row(i).transpose() - p).norm());
+
+    std::vector<int> near;
+    for (int k = 0; k < ns; ++k) {
+      const int row = (*in.scan_order)[k];
+      if ((scan.row(row).transpose() - p).norm() < reach + kReachMarginM) near.push_back(row);
+      if (static_cast<int>(near.size()) >= kMaxLocalScanPoints) break;
+    }
+    if (static_cast<int>(near.size()) < kMinLocalScanPoints) continue;
+    Eigen::MatrixXd local(near.size(), 3);
+    for (size_t k = 0; k < near.size(); ++k) local.row(k) = scan.row(near[k]);
+
+    // Distance of each scan point to the rest of the body, which the candidates leave in place.
+    const std::vector<int> fixed_rows = Thin(fixed, kMaxFixedVertices);
+    Vertices fixed_points(fixed_rows.size(), 3);
+    for (size_t k = 0; k < fixed_rows.size(); ++k) fixed_points.row(k) = work.row(fixed_rows[k]);
+    PointIndex fixed_index;
+    if (!fixed_index.Build(fixed_points).ok()) continue;
+    std::vector<int> nearest;
+    std::vector<double> d2;
+    fixed_index.Nearest(local, nullptr, 1, &nearest, &d2);
+    std::vector<double> fixed_distance(near.size(), kTruncationM);
+    for (size_t k = 0; k < near.size(); ++k) {
+      if (nearest[k] >= 0) fixed_distance[k] = std::min(kTruncationM, std::sqrt(d2[k]));
+    }
+
+    const std::vector<int> moving_rows = Thin(moving, kMaxMovingVertices);
+    Eigen::MatrixXd moving_rel(moving_rows.size(), 3);
+    for (size_t k = 0; k < moving_rows.size(); ++k) {
+      moving_rel.row(k) = work.row(moving_rows[k]) - p.transpose();
+    }
+    PlacementScorer scorer(std::move(local), std::move(fixed_distance), std::move(moving_rel), p,
+                           m2s_weight);
+
+    const double stay = scorer.Score(Eigen::Matrix3d::Identity());
+    ++result.candidates;
+    double best = stay;
+    Eigen::Vector3d best_dir = u;
+    Eigen::Matrix3d best_R = Eigen::Matrix3d::Identity();
+    const auto consider = [&](const Eigen::Vector3d& d) {
+      const Eigen::Matrix3d R = Swing(u, d);
+      const double s = scorer.Score(R);
+      ++result.candidates;
+      if (s < best) {
+        best = s;
+        best_dir = d;
+        best_R = R;
+      }
+    };
+    for (const Eigen::Vector3d& d : sphere) consider(d);
+    for (const double angle : kRefineAnglesRad) {
+      const Eigen::Vector3d centre = best_dir;
+      const Eigen::Vector3d e1 = centre.unitOrthogonal(), e2 = centre.cross(e1);
+      for (int k = 0; k < kRefineDirections; ++k) {
+        const double phi = 2 * M_PI * k / kRefineDirections;
+        consider(std::cos(angle) * centre +
+                 std::sin(angle) * (std::cos(phi) * e1 + std::sin(phi) * e2));
+      }
+    }
+    if (!(best < stay - kMinGainM)) continue;
+
+    ++result.parts_moved;
+    for (int c = 0; c < nb; ++c) {
+      if (!in_subtree[c]) continue;
+      result.world_delta[c] = best_R * result.world_delta[c];
+      if (c != b) pivots.row(c) = (p + best_R * (pivots.row(c).transpose() - p)).transpose();
+    }
+    for (int i : moving) work.row(i) = (p + best_R * (work.row(i).transpose() - p)).transpose();
+  }
+  return result;
+}
+
+}  // namespace symscape::internal
