@@ -30,7 +30,9 @@ struct EvalOptions {
 
 // Runs every experiment and returns the report as JSON text: variant, shape_curve
 // [{components, m_abs_mm, max_mm, min_mm}], symmetry_error_mm, asymmetry, pose_m_abs_mm,
-// pose_mirrored_m_abs_mm, pose_unmirrored_m_abs_mm, pose_heldout_m_abs_mm, synthesis_ms,
+// pose_mirrored_m_abs_mm, pose_unmirrored_m_abs_mm, pose_heldout_m_abs_mm, pose_diagnostics
+// (with pose_oracle: per pose set, the LM fit next to fits using the dataset's true rotations and
+// with the shape refitted on the mesh itself), synthesis_ms,
 // synthesis_all_ms, skinning_frame_ms, load_ms (filled by the caller when it loaded the file;
 // -1 otherwise). `per_vertex_error_mm` receives the per-vertex error of the first test body with
 // all components (for the heat map); may be null.
