@@ -22,8 +22,8 @@ CLIENT="$BIN/symscape-client"
 POINTS=8000
 FRAMES=60
 # The scan has 2 mm noise and 3 % outliers. The tiny model (4 shape components from 6 bodies)
-# does not reach the held-out body closely: measured median scan-to-model 12-16 mm. A fit that went
-# wrong (misoriented, wrong units, not moved from the start) is off by many centimetres.
+# does not reach the held-out body closely: measured median scan-to-model 12-16 mm. A fit that
+# went wrong (misoriented, wrong units, not moved from the start) is off by many centimetres.
 S2M_MEDIAN_BOUND_MM=30
 # The RPC fit runs the same fitter with the same options as the in-process one, on the same
 # points rounded to float32 (the PLY file and the wire format): measured 0.18 mm apart.
