@@ -186,18 +186,6 @@ absl::StatusOr<InputStamp> StampOf(const std::string& path) {
                     static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec};
 }
 
-// WriteMesh renames its file into place but does not fsync it; the report, written after this,
-// must not outlive a mesh that a crash could still lose.
-absl::Status SyncFile(const std::string& path) {
-  const int fd = open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) return absl::ErrnoToStatus(errno, absl::StrCat("cannot open ", path));
-  const int rc = fsync(fd);
-  const int error = errno;
-  close(fd);
-  if (rc != 0) return absl::ErrnoToStatus(error, absl::StrCat("cannot fsync ", path));
-  return absl::OkStatus();
-}
-
 // What a report must match to count as current: the options that change the fit. The call
 // timeout and the in-flight count do not.
 nlohmann::json RequestFingerprint(const FitCommand& fit) {
@@ -289,7 +277,6 @@ struct WrittenMesh {
 absl::StatusOr<WrittenMesh> WriteDurableMesh(const fs::path& path, const Vertices& vertices,
                                              const Faces& faces) {
   if (absl::Status s = WriteMesh(path.string(), vertices, faces); !s.ok()) return s;
-  if (absl::Status s = SyncFile(path.string()); !s.ok()) return s;
   std::error_code ec;
   const uintmax_t bytes = fs::file_size(path, ec);
   if (ec) return FsError(ec, absl::StrCat("cannot stat ", path.string()));

@@ -1,6 +1,7 @@
 // Scan and mesh files. PLY, PCD and OBJ are parsed by PCL into a PCLPointCloud2 whose fields we
 // read by name and datatype (PLY files may store doubles); XYZ text is parsed here so that its
-// errors can name a line. Writers are our own and go through a temporary file and a rename.
+// errors can name a line. Writers are our own and go through WriteFileAtomically (a temporary
+// file, fsync, rename).
 #include "symscape/scan_io.h"
 
 #include <unistd.h>
@@ -27,6 +28,7 @@
 #include <pcl/io/ply_io.h>
 
 #include "absl/strings/str_cat.h"
+#include "symscape/array_file.h"
 
 namespace symscape {
 namespace {
@@ -175,27 +177,6 @@ absl::StatusOr<PointCloud> ReadXyz(const std::string& path) {
 
 void QuietPcl() { pcl::console::setVerbosityLevel(pcl::console::L_ALWAYS); }
 
-absl::Status WriteAtomically(const std::string& path, const std::string& bytes) {
-  const std::string tmp = absl::StrCat(path, ".tmp.", getpid());
-  FILE* f = std::fopen(tmp.c_str(), "wb");
-  if (f == nullptr) {
-    return absl::PermissionDeniedError(absl::StrCat("cannot write ", path, ": ", strerror(errno)));
-  }
-  const bool wrote = std::fwrite(bytes.data(), 1, bytes.size(), f) == bytes.size();
-  const bool closed = std::fclose(f) == 0;
-  if (!wrote || !closed) {
-    const int err = errno;
-    std::remove(tmp.c_str());
-    return absl::InternalError(absl::StrCat("cannot write ", path, ": ", strerror(err)));
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    const int err = errno;
-    std::remove(tmp.c_str());
-    return absl::InternalError(absl::StrCat("cannot rename into ", path, ": ", strerror(err)));
-  }
-  return absl::OkStatus();
-}
-
 void AppendFloat(std::string* out, double v) {
   const float f = static_cast<float>(v);
   char b[4];
@@ -326,7 +307,7 @@ absl::Status WriteMesh(const std::string& path, const Vertices& vertices, const 
     }
     out = s.str();
   }
-  return WriteAtomically(path, out);
+  return WriteFileAtomically(path, out);
 }
 
 absl::Status WritePointCloud(const std::string& path, const PointCloud& cloud) {
@@ -368,7 +349,7 @@ absl::Status WritePointCloud(const std::string& path, const PointCloud& cloud) {
     return absl::InvalidArgumentError(
         absl::StrCat(path, ": point clouds are written as .ply, .pcd or .xyz, not '", ext, "'"));
   }
-  return WriteAtomically(path, out);
+  return WriteFileAtomically(path, out);
 }
 
 }  // namespace symscape
