@@ -618,6 +618,12 @@ class AnimateReactor final
     log_.response_bytes = response_bytes_.load();
     context_->AddTrailingMetadata(kRequestIdKey, std::to_string(log_.id));
     log_.Write(status);
+    // The slot is free before the client can see the status: a client that opens its next stream
+    // as soon as this one ends must not find the old one still counted (OnDone runs later).
+    if (counted_) {
+      counted_ = false;
+      service_->open_streams_.fetch_sub(1);
+    }
     Finish(ToGrpcStatus(status));
   }
 

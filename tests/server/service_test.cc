@@ -718,6 +718,40 @@ TEST(AnimateLifetimeTest, TooManyStreamsIsResourceExhausted) {
   EXPECT_TRUE(WaitFor([&] { return h.server->service().open_streams() == 0; }));
 }
 
+// A stream's slot is free by the time its client has the final status, so a client that opens
+// the next stream at once is admitted (the count used to drop only in OnDone, after the status).
+TEST(AnimateLifetimeTest, SlotIsFreeWhenTheClientSeesTheStatus) {
+  ServerOptions options = TestOptions();
+  options.max_streams = 1;
+  Harness h = StartServer(options);
+  ASSERT_NE(h.server, nullptr);
+  for (int i = 0; i < 40; ++i) {
+    {  // a stream that ends normally
+      grpc::ClientContext context;
+      auto stream = h.stub->Animate(&context);
+      v1::AnimateRequest start;
+      start.mutable_start();
+      ASSERT_TRUE(stream->Write(start)) << "round " << i;
+      v1::AnimateResponse ready;
+      ASSERT_TRUE(stream->Read(&ready)) << "round " << i;
+      stream->WritesDone();
+      ASSERT_TRUE(stream->Finish().ok()) << "round " << i;
+    }
+    {  // one refused by validation: its first message is a frame
+      grpc::ClientContext context;
+      auto stream = h.stub->Animate(&context);
+      v1::AnimateRequest frame;
+      frame.mutable_frame()->set_frame_id(1);
+      stream->Write(frame);
+      stream->WritesDone();
+      v1::AnimateResponse response;
+      EXPECT_FALSE(stream->Read(&response));
+      ExpectStatus(stream->Finish(), grpc::StatusCode::INVALID_ARGUMENT, "start");
+    }
+  }
+  EXPECT_TRUE(WaitFor([&] { return h.server->service().open_streams() == 0; }));
+}
+
 // ---------------------------------------------------------------------------------------------
 // Health and graceful shutdown.
 
