@@ -42,7 +42,7 @@ ARG DEBIAN_FRONTEND=noninteractive
 # (apt brings their own dependencies). deploy/check-deploy.sh compares this list with ldd.
 # runtime-packages:begin
 RUN apt-get update && apt-get install -y --no-install-recommends \
-      libc6 libgcc-s1 libstdc++6 zlib1g liblz4-1 \
+      libc6 libgcc-s1 libstdc++6 zlib1g liblz4-1 libssl3 \
       libabsl20220623 libprotobuf32 libgrpc29 libgrpc++1.51 \
       libspdlog1.10 libfmt9 libgoogle-glog0v6 \
       libcholmod3 libcxsparse3 libatlas3-base \
@@ -56,7 +56,8 @@ RUN groupadd --system --gid 10001 symscape \
 COPY --from=builder /src/build/bin/symscape-server /src/build/bin/symscape-client /usr/local/bin/
 USER 10001:10001
 EXPOSE 50051
-# The server drains on SIGTERM (NOT_SERVING, in-flight calls get --grace-s seconds, exit 0).
+# The server drains on SIGTERM (NOT_SERVING, --drain-s of serving, then in-flight calls get
+# --grace-s seconds, exit 0).
 STOPSIGNAL SIGTERM
 # Exit 0 only when the server and the symscape.v1.BodyModelService health status are SERVING.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \

@@ -7,7 +7,7 @@
 #   2. the Dockerfile's build packages are all in deploy/setup.sh's list;
 #   3. deploy/k8s/*.yaml parse, and agree with each other and with the server: probes and
 #      Services on the container's gRPC port, selectors matching the pod labels, the grace
-#      period above preStop + the server's --grace-s, an HTTP/2 upstream with gRPC health
+#      period above preStop + the server's --drain-s + --grace-s, an HTTP/2 upstream with gRPC health
 #      checks in envoy.yaml, every file listed in kustomization.yaml (needs python3 with PyYAML;
 #      reported as not checked without it), and kubectl kustomize builds them (when kubectl is
 #      installed; no cluster needed).
@@ -107,7 +107,9 @@ check_builder_packages() {
   source "$SYMSCAPE_ROOT/deploy/setup.sh"
   local p outside=0
   for p in $(dockerfile_packages builder-packages); do
-    if ! printf '%s\n' "${SYMSCAPE_APT_PACKAGES[@]}" | grep -qxF "$p"; then
+    # Not `printf | grep -q`: grep -q stops reading at the first match, and under pipefail the
+    # writer's SIGPIPE would turn a found package into a missing one.
+    if ! grep -xF "$p" >/dev/null <<<"$(printf '%s\n' "${SYMSCAPE_APT_PACKAGES[@]}")"; then
       problem "deploy/Dockerfile build package $p is not in deploy/setup.sh"
       outside=1
     fi
@@ -192,13 +194,15 @@ if dep:
         elif p["grpc"].get("service", "") not in ("", "symscape.v1.BodyModelService"):
             errors.append(f"{probe}: unknown health service {p['grpc']['service']}")
     grace = float(args[args.index("--grace-s") + 1]) if "--grace-s" in args else 10.0
+    drain = float(args[args.index("--drain-s") + 1]) if "--drain-s" in args else 1.0
     pre_stop = 0.0
     cmd = c.get("lifecycle", {}).get("preStop", {}).get("exec", {}).get("command", [])
     if cmd[:1] == ["sleep"]:
         pre_stop = float(cmd[1])
     tgps = spec["template"]["spec"].get("terminationGracePeriodSeconds", 30)
-    if not tgps > pre_stop + grace:
-        errors.append(f"terminationGracePeriodSeconds {tgps} <= preStop {pre_stop} + --grace-s {grace}")
+    if not tgps > pre_stop + drain + grace:
+        errors.append(f"terminationGracePeriodSeconds {tgps} <= preStop {pre_stop} + --drain-s {drain}"
+                      f" + --grace-s {grace}")
     res = c.get("resources", {})
     if "memory" not in res.get("requests", {}) or "memory" not in res.get("limits", {}):
         errors.append("the server container has no memory request and limit")

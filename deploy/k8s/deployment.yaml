@@ -32,8 +32,9 @@ spec:
         app.kubernetes.io/name: symscape
     spec:
       # SIGTERM drain: preStop sleep 5 s (endpoints and DNS drop the pod first), then the server
-      # answers NOT_SERVING, refuses new calls and gives in-flight ones --grace-s 10 s. 30 s
-      # leaves room above 5 + 10 before the kubelet's SIGKILL.
+      # answers NOT_SERVING, keeps serving for --drain-s 1 s while health-checking clients move
+      # away, refuses new calls and gives in-flight ones --grace-s 10 s. 30 s leaves room above
+      # 5 + 1 + 10 before the kubelet's SIGKILL.
       terminationGracePeriodSeconds: 30
       securityContext:
         runAsNonRoot: true
@@ -47,7 +48,7 @@ spec:
           imagePullPolicy: IfNotPresent
           # --workers matches the CPU request: without it the pool is sized from the node's CPUs.
           args: ["--model", "/models/default.ssm", "--listen", "0.0.0.0:50051",
-                 "--workers", "2", "--queue", "8", "--grace-s", "10"]
+                 "--workers", "2", "--queue", "8", "--drain-s", "1", "--grace-s", "10"]
           ports:
             - name: grpc
               containerPort: 50051
