@@ -19,6 +19,7 @@
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
+#include "symscape/small_file.h"
 
 namespace symscape::client {
 namespace {
@@ -82,33 +83,6 @@ absl::Status Resolve(const std::string& host, std::vector<std::string>* v4,
   return absl::OkStatus();
 }
 
-constexpr size_t kMaxTokenBytes = 4096;
-
-// The whole of `path`, at most `max_bytes`; `what` names the flag in errors.
-absl::StatusOr<std::string> ReadSmallFile(const char* what, const std::string& path,
-                                          size_t max_bytes) {
-  std::unique_ptr<FILE, int (*)(FILE*)> file(std::fopen(path.c_str(), "rb"), &std::fclose);
-  if (file == nullptr) {
-    const int error = errno;
-    const std::string message = absl::StrCat(what, " '", path, "': ", std::strerror(error));
-    if (error == EACCES) return absl::PermissionDeniedError(message);
-    return absl::NotFoundError(message);
-  }
-  std::string contents;
-  char buffer[8192];
-  size_t n;
-  while ((n = std::fread(buffer, 1, sizeof(buffer), file.get())) > 0) {
-    contents.append(buffer, n);
-    if (contents.size() > max_bytes) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(what, " '", path, "': larger than ", max_bytes, " bytes"));
-    }
-  }
-  if (std::ferror(file.get())) {
-    return absl::NotFoundError(absl::StrCat(what, " '", path, "': read error"));
-  }
-  return contents;
-}
 
 // Adds the authorization header to every call made on the channel: unary, streaming, and the
 // calls of every command, without each of them having to remember it. The header travels in
@@ -193,29 +167,6 @@ std::string ServiceConfigJson(bool lb_health_check, int max_attempts) {
   return json;
 }
 
-absl::StatusOr<std::string> ReadAuthToken(const std::string& path) {
-  absl::StatusOr<std::string> contents =
-      ReadSmallFile("auth-token-file", path, kMaxTokenBytes + 64);
-  if (!contents.ok()) return contents.status();
-  const absl::string_view token = absl::StripAsciiWhitespace(*contents);
-  if (token.empty()) {
-    return absl::InvalidArgumentError(absl::StrCat("auth-token-file '", path, "': is empty"));
-  }
-  if (token.size() > kMaxTokenBytes) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "auth-token-file '", path, "': the token is over ", kMaxTokenBytes, " characters"));
-  }
-  for (size_t i = 0; i < token.size(); ++i) {
-    const unsigned char c = static_cast<unsigned char>(token[i]);
-    if (c < 0x21 || c > 0x7e) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("auth-token-file '", path, "': character ", i + 1,
-                       " of the token is not visible ASCII (tokens are one line without spaces)"));
-    }
-  }
-  return std::string(token);
-}
-
 absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ChannelConfig& config) {
   absl::StatusOr<std::string> target = ResolveTarget(config.server);
   if (!target.ok()) return target.status();
@@ -258,7 +209,7 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ChannelConfig& 
 
   std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> interceptors;
   if (!config.auth_token_file.empty()) {
-    absl::StatusOr<std::string> token = ReadAuthToken(config.auth_token_file);
+    absl::StatusOr<std::string> token = ReadTokenFile(config.auth_token_file);
     if (!token.ok()) return token.status();
     interceptors.push_back(std::make_unique<BearerTokenInterceptorFactory>(
         std::make_shared<const std::string>(absl::StrCat("Bearer ", *token))));

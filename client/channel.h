@@ -49,10 +49,6 @@ absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ChannelConfig& 
 // retryPolicy on UNAVAILABLE for the idempotent methods when max_attempts > 1.
 std::string ServiceConfigJson(bool lb_health_check, int max_attempts = 1);
 
-// The token in `path` (surrounding whitespace dropped): 1..4096 visible ASCII characters. Errors
-// name the file, never its contents.
-absl::StatusOr<std::string> ReadAuthToken(const std::string& path);
-
 }  // namespace symscape::client
 
 #endif  // SYMSCAPE_CLIENT_CHANNEL_H_

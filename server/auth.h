@@ -30,10 +30,6 @@ struct TlsKeyPair {
 absl::StatusOr<TlsKeyPair> LoadTlsKeyPair(const std::string& cert_file,
                                           const std::string& key_file);
 
-// The token stored in `path`: the contents without surrounding whitespace (so a trailing newline
-// is fine). It must be 1..4096 visible ASCII characters, since it travels in an HTTP/2 header.
-// Errors name the file and never quote its contents.
-absl::StatusOr<std::string> ReadTokenFile(const std::string& path);
 
 // Checks "authorization: Bearer <token>" call metadata against one token. Only a SHA-256 digest
 // of the token is kept, and digests are compared in constant time, so neither the comparison's

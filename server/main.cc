@@ -15,6 +15,7 @@
 #include "server/call_log.h"
 #include "server/server.h"
 #include "symscape/model_io.h"
+#include "symscape/small_file.h"
 
 namespace {
 
@@ -108,7 +109,7 @@ int main(int argc, char** argv) {
     }
   }
   if (!options.auth_token_file.empty()) {
-    if (auto token = symscape::server::ReadTokenFile(options.auth_token_file); !token.ok()) {
+    if (auto token = symscape::ReadTokenFile(options.auth_token_file); !token.ok()) {
       std::fprintf(stderr, "symscape-server: %s\n", std::string(token.status().message()).c_str());
       return 1;
     }

@@ -7,6 +7,7 @@
 #include <thread>
 
 #include "absl/strings/str_cat.h"
+#include "symscape/small_file.h"
 #include "symscape/status_macros.h"
 
 namespace symscape::server {

@@ -18,6 +18,7 @@
 #include "client/channel.h"
 #include "server/auth.h"
 #include "server/server.h"
+#include "symscape/small_file.h"
 #include "test_server.h"
 
 namespace symscape::server {
@@ -192,17 +193,13 @@ TEST(TokenFileTest, ReadsOneLineAndRejectsWhatCannotBeAHeader) {
   absl::StatusOr<std::string> ok = ReadTokenFile((dir / "ok").string());
   ASSERT_TRUE(ok.ok()) << ok.status();
   EXPECT_EQ(*ok, "abc.DEF-123");
-  EXPECT_EQ(*client::ReadAuthToken((dir / "ok").string()), "abc.DEF-123");
   for (const char* bad : {"empty", "space", "long", "absent"}) {
     const std::string path = (dir / bad).string();
-    absl::StatusOr<std::string> server_side = ReadTokenFile(path);
-    absl::StatusOr<std::string> client_side = client::ReadAuthToken(path);
-    ASSERT_FALSE(server_side.ok()) << bad;
-    ASSERT_FALSE(client_side.ok()) << bad;
-    EXPECT_THAT(std::string(server_side.status().message()), HasSubstr(path));
-    EXPECT_EQ(server_side.status().code(), client_side.status().code()) << bad;
+    absl::StatusOr<std::string> token = ReadTokenFile(path);
+    ASSERT_FALSE(token.ok()) << bad;
+    EXPECT_THAT(std::string(token.status().message()), HasSubstr(path));
     // The contents are never quoted back.
-    EXPECT_THAT(std::string(server_side.status().message()), Not(HasSubstr("two words")));
+    EXPECT_THAT(std::string(token.status().message()), Not(HasSubstr("two words")));
   }
   fs::remove_all(dir);
 }
