@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The real binaries end to end (issue 5), on a reduced real model built from the MakeHuman
 # package in a temp dir:
-#   1. prepare a reduced dataset and train a tiny symmetric model (tests/e2e/real_model.sh);
+#   1. prepare a reduced dataset and train a tiny symmetric model (tests/testutil/real_model.sh);
 #   2. `symscape-model fit-bench` turns a held-out test shape into a synthetic scan (noise,
 #      outliers, random rotation), writes it as PLY and fits it in-process: the reference;
 #   3. start `symscape-server` on the model (port 0: the port is read from its log) and wait for
@@ -16,8 +16,8 @@
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
-# shellcheck source=tests/e2e/real_model.sh
-source "$ROOT/tests/e2e/real_model.sh"
+# shellcheck source=tests/testutil/real_model.sh
+source "$ROOT/tests/testutil/real_model.sh"
 CLIENT="$BIN/symscape-client"
 POINTS=8000
 FRAMES=60
