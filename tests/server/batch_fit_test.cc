@@ -25,6 +25,7 @@
 #include "client/channel.h"
 #include "client/progress.h"
 #include "server/server.h"
+#include "server_process.h"
 #include "symscape/scan_io.h"
 #include "test_server.h"
 #include "testutil/toy_body.h"
@@ -33,6 +34,7 @@ namespace symscape::client {
 namespace {
 
 namespace fs = std::filesystem;
+using server::BinDir;
 using server::Server;
 using server::TestOptions;
 using server::ToyModel;
@@ -369,11 +371,6 @@ TEST_F(BatchFitTest, RefusesOutputsOverInputsAndBadFlags) {
   EXPECT_TRUE(fs::exists(dir_ / "single.ply"));
   command.inputs.push_back(command.inputs[0]);
   EXPECT_TRUE(IsBatch(command));
-}
-
-std::string BinDir() {
-  if (const char* dir = std::getenv("SYMSCAPE_BIN_DIR"); dir != nullptr && *dir) return dir;
-  return fs::read_symlink("/proc/self/exe").parent_path().string();
 }
 
 // The real binary with a file size limit (RLIMIT_FSIZE) and SIGXFSZ ignored, so that writes past

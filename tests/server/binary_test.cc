@@ -1,18 +1,12 @@
 // The real binaries: symscape-server start-up failures, SERVING time, a client session, and
 // SIGTERM draining to exit 0.
-#include <fcntl.h>
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
-#include <netinet/in.h>
 #include <signal.h>
-#include <spawn.h>
-#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
-#include <array>
 #include <chrono>
-#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -23,49 +17,14 @@
 #include "client/channel.h"
 #include "symscape/body_model.h"
 #include "symscape/model_io.h"
+#include "server_process.h"
 #include "testutil/toy_body.h"
 
-extern char** environ;
 
 namespace symscape::server {
 namespace {
 
 using ::testing::HasSubstr;
-
-std::string BinDir() {
-  if (const char* dir = std::getenv("SYMSCAPE_BIN_DIR"); dir != nullptr && *dir) return dir;
-  return std::filesystem::read_symlink("/proc/self/exe").parent_path().string();
-}
-
-struct RunResult {
-  int exit_code = -1;
-  std::string output;  // stdout and stderr
-};
-
-RunResult RunCommand(const std::string& command) {
-  RunResult result;
-  FILE* pipe = popen((command + " 2>&1").c_str(), "r");
-  if (pipe == nullptr) return result;
-  std::array<char, 4096> buf;
-  size_t n;
-  while ((n = fread(buf.data(), 1, buf.size(), pipe)) > 0) result.output.append(buf.data(), n);
-  const int status = pclose(pipe);
-  result.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-  return result;
-}
-
-int FreePort() {
-  const int fd = socket(AF_INET, SOCK_STREAM, 0);
-  sockaddr_in addr{};
-  addr.sin_family = AF_INET;
-  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-  addr.sin_port = 0;
-  bind(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr));
-  socklen_t len = sizeof(addr);
-  getsockname(fd, reinterpret_cast<sockaddr*>(&addr), &len);
-  close(fd);
-  return ntohs(addr.sin_port);
-}
 
 class BinaryTest : public ::testing::Test {
  protected:
@@ -86,40 +45,32 @@ class BinaryTest : public ::testing::Test {
 
 TEST_F(BinaryTest, MissingOrCorruptModelExitsNonZeroWithTheLoadersMessage) {
   const std::string missing = (dir_ / "missing.ssm").string();
-  RunResult r = RunCommand(server_ + " --model " + missing + " --listen 127.0.0.1:0");
+  CommandResult r = RunShellCommand(server_ + " --model " + missing + " --listen 127.0.0.1:0");
   EXPECT_NE(r.exit_code, 0);
   EXPECT_THAT(r.output, HasSubstr("cannot load model"));
   EXPECT_THAT(r.output, HasSubstr(missing));
 
   const std::string corrupt = (dir_ / "corrupt.ssm").string();
   std::ofstream(corrupt) << "SYMSCAPE but not really a model";
-  r = RunCommand(server_ + " --model " + corrupt + " --listen 127.0.0.1:0");
+  r = RunShellCommand(server_ + " --model " + corrupt + " --listen 127.0.0.1:0");
   EXPECT_NE(r.exit_code, 0);
   EXPECT_THAT(r.output, HasSubstr("cannot load model"));
 
-  r = RunCommand(server_ + " --model " + corrupt + " --workers 0");
+  r = RunShellCommand(server_ + " --model " + corrupt + " --workers 0");
   EXPECT_NE(r.exit_code, 0);  // flag validation
 }
 
 TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   const std::string model = (dir_ / "toy.ssm").string();
   ASSERT_TRUE(SaveModel(testutil::MakeToyModelData(4, 3), model).ok());
-  const std::string address = "127.0.0.1:" + std::to_string(FreePort());
+  const std::string address = "127.0.0.1:" + std::to_string(FreeLoopbackPort());
   const std::string log = (dir_ / "server.log").string();
 
-  std::vector<std::string> args = {server_,     "--model", model,       "--listen", address,
-                                   "--workers", "1",       "--grace-s", "5"};
-  std::vector<char*> argv;
-  for (std::string& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&actions, 1, 2);
-  pid_t pid = 0;
+  const std::vector<std::string> args = {server_,     "--model", model,       "--listen", address,
+                                         "--workers", "1",       "--grace-s", "5"};
   const auto t0 = std::chrono::steady_clock::now();
-  ASSERT_EQ(posix_spawn(&pid, server_.c_str(), &actions, nullptr, argv.data(), environ), 0);
-  posix_spawn_file_actions_destroy(&actions);
+  const pid_t pid = SpawnProcess(args, log);
+  ASSERT_GT(pid, 0) << "cannot start " << server_;
 
   // A fresh channel per probe: a refused connection would otherwise put one channel into
   // reconnect backoff and measure the client's backoff instead of the server's start-up.
@@ -138,20 +89,20 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   ASSERT_TRUE(serving);
   std::printf("[ measure  ] symscape-server start to SERVING (toy model): %.0f ms\n", serving_ms);
 
-  RunResult r = RunCommand(client_ + " --server " + address + " health");
+  CommandResult r = RunShellCommand(client_ + " --server " + address + " health");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("SERVING"));
-  r = RunCommand(client_ + " --server " + address + " info");
+  r = RunShellCommand(client_ + " --server " + address + " info");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("pelvis"));
   const std::string json = (dir_ / "animate.json").string();
-  r = RunCommand(client_ + " --server " + address + " animate --frames 300 --encoding i16 --json " +
+  r = RunShellCommand(client_ + " --server " + address + " animate --frames 300 --encoding i16 --json " +
                  json);
   EXPECT_EQ(r.exit_code, 0) << r.output;
   std::ifstream json_file(json);
   ASSERT_TRUE(json_file.good());
   EXPECT_EQ(nlohmann::json::parse(json_file)["frames"], 300);
-  r = RunCommand(client_ + " --server " + address +
+  r = RunShellCommand(client_ + " --server " + address +
                  " bench --duration 0.5 --mix synth=1 --concurrency 2");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("errors: none"));
