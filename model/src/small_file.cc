@@ -40,22 +40,23 @@ absl::StatusOr<std::string> ReadSmallFile(const char* what, const std::string& p
 
 absl::StatusOr<std::string> ReadTokenFile(const std::string& path) {
   // Read a little more than the limit so that an oversized file is reported as such.
-  absl::StatusOr<std::string> contents = ReadSmallFile("auth-token-file", path, kMaxTokenBytes + 64);
+  absl::StatusOr<std::string> contents =
+      ReadSmallFile("auth-token-file", path, kMaxTokenBytes + 64);
   if (!contents.ok()) return contents.status();
   const absl::string_view token = absl::StripAsciiWhitespace(*contents);
   if (token.empty()) {
     return absl::InvalidArgumentError(absl::StrCat("auth-token-file '", path, "': is empty"));
   }
   if (token.size() > kMaxTokenBytes) {
-    return absl::InvalidArgumentError(absl::StrCat("auth-token-file '", path, "': the token is over ",
-                                                   kMaxTokenBytes, " characters"));
+    return absl::InvalidArgumentError(absl::StrCat(
+        "auth-token-file '", path, "': the token is over ", kMaxTokenBytes, " characters"));
   }
   for (size_t i = 0; i < token.size(); ++i) {
     const unsigned char c = static_cast<unsigned char>(token[i]);
     if (c < 0x21 || c > 0x7e) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "auth-token-file '", path, "': character ", i + 1,
-          " of the token is not visible ASCII (tokens are one line without spaces)"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("auth-token-file '", path, "': character ", i + 1,
+                       " of the token is not visible ASCII (tokens are one line without spaces)"));
     }
   }
   return std::string(token);

@@ -35,25 +35,14 @@ namespace {
 
 namespace fs = std::filesystem;
 using server::BinDir;
+using server::ConnectClient;
 using server::Server;
+using server::StartLoopbackServer;
 using server::TestOptions;
 using server::ToyModel;
 using ::testing::HasSubstr;
 using ::testing::Not;
 
-std::unique_ptr<Server> StartLoopback() {
-  absl::StatusOr<std::unique_ptr<Server>> s = Server::Start(ToyModel(), TestOptions("127.0.0.1:0"));
-  EXPECT_TRUE(s.ok()) << s.status();
-  return s.ok() ? std::move(*s) : nullptr;
-}
-
-BodyModelClient Connect(const std::string& servers) {
-  ChannelConfig config;
-  config.server = servers;
-  absl::StatusOr<std::shared_ptr<grpc::Channel>> channel = MakeChannel(config);
-  EXPECT_TRUE(channel.ok()) << channel.status();
-  return BodyModelClient(*channel);
-}
 
 std::string ReadText(const fs::path& path) {
   std::ifstream in(path, std::ios::binary);
@@ -221,12 +210,12 @@ TEST_F(BatchFitTest, ProgressShowsCountsRateAndEta) {
 }
 
 TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
-  std::unique_ptr<Server> a = StartLoopback();
-  std::unique_ptr<Server> b = StartLoopback();
+  std::unique_ptr<Server> a = StartLoopbackServer();
+  std::unique_ptr<Server> b = StartLoopbackServer();
   ASSERT_TRUE(a && b);
   const std::string servers =
       "127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" + std::to_string(b->port());
-  BodyModelClient client = Connect(servers);
+  BodyModelClient client = ConnectClient(servers);
   for (int i = 0; i < 5; ++i) WriteScan(i, "scan_" + std::to_string(i) + ".ply");
   BatchFitCommand command = Command();
   command.server = servers;  // in flight: 2 servers x (2 workers + 1)
@@ -307,10 +296,10 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
 }
 
 TEST_F(BatchFitTest, ACorruptScanIsRecordedAsFailedAndTheOthersAreFitted) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   const std::string address = "127.0.0.1:" + std::to_string(s->port());
-  BodyModelClient client = Connect(address);
+  BodyModelClient client = ConnectClient(address);
   WriteScan(0, "a.ply");
   WriteScan(1, "c.ply");
   WriteText(dir_ / "scans" / "b.ply", "ply\nformat binary_little_endian 1.0\nelement vertex 9\n");
@@ -337,9 +326,9 @@ TEST_F(BatchFitTest, ACorruptScanIsRecordedAsFailedAndTheOthersAreFitted) {
 }
 
 TEST_F(BatchFitTest, RefusesOutputsOverInputsAndBadFlags) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   WriteScan(0, "a.ply");
   std::ostringstream out, progress;
   BatchFitCommand command = Command();
@@ -412,7 +401,7 @@ ChildResult RunWithFileSizeLimit(std::vector<std::string> args, rlim_t limit_byt
 TEST_F(BatchFitTest, AWriteErrorStopsTheBatchAndLeavesNoFinalNamedPartialFile) {
   const std::string client_binary = BinDir() + "/symscape-client";
   ASSERT_TRUE(fs::exists(client_binary)) << client_binary;
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   for (int i = 0; i < 3; ++i) WriteScan(i, "scan_" + std::to_string(i) + ".ply");
   const fs::path out_dir = dir_ / "out";

@@ -21,24 +21,13 @@
 namespace symscape::client {
 namespace {
 
+using server::ConnectClient;
 using server::Server;
+using server::StartLoopbackServer;
 using server::TestOptions;
 using server::ToyModel;
 using ::testing::HasSubstr;
 
-std::unique_ptr<Server> StartLoopback(server::ServerOptions options = TestOptions("127.0.0.1:0")) {
-  absl::StatusOr<std::unique_ptr<Server>> s = Server::Start(ToyModel(), options);
-  EXPECT_TRUE(s.ok()) << s.status();
-  return s.ok() ? std::move(*s) : nullptr;
-}
-
-BodyModelClient Connect(const std::string& servers) {
-  ChannelConfig config;
-  config.server = servers;
-  absl::StatusOr<std::shared_ptr<grpc::Channel>> channel = MakeChannel(config);
-  EXPECT_TRUE(channel.ok()) << channel.status();
-  return BodyModelClient(*channel);
-}
 
 std::filesystem::path TempDir(const std::string& name) {
   const std::filesystem::path dir =
@@ -68,11 +57,11 @@ TEST(ChannelTest, AddressListsBecomeRoundRobinTargets) {
 }
 
 TEST(ChannelTest, RoundRobinSpreadsCallsOverEveryServer) {
-  std::unique_ptr<Server> a = StartLoopback();
-  std::unique_ptr<Server> b = StartLoopback();
+  std::unique_ptr<Server> a = StartLoopbackServer();
+  std::unique_ptr<Server> b = StartLoopbackServer();
   ASSERT_TRUE(a && b);
-  BodyModelClient client =
-      Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" + std::to_string(b->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(a->port()) +
+                                         ",127.0.0.1:" + std::to_string(b->port()));
   for (int i = 0; i < 20; ++i) {
     absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
     ASSERT_TRUE(info.ok()) << info.status();
@@ -83,11 +72,11 @@ TEST(ChannelTest, RoundRobinSpreadsCallsOverEveryServer) {
 }
 
 TEST(ChannelTest, HealthCheckedBalancingSkipsADrainingServer) {
-  std::unique_ptr<Server> a = StartLoopback();
-  std::unique_ptr<Server> b = StartLoopback();
+  std::unique_ptr<Server> a = StartLoopbackServer();
+  std::unique_ptr<Server> b = StartLoopbackServer();
   ASSERT_TRUE(a && b);
-  BodyModelClient client =
-      Connect("127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" + std::to_string(b->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(a->port()) +
+                                         ",127.0.0.1:" + std::to_string(b->port()));
   ASSERT_TRUE(client.GetModelInfo(10).ok());
   std::thread stopper([&] { a->Shutdown(std::chrono::seconds(5)); });
   ASSERT_TRUE(server::WaitFor([&] { return a->service().draining(); }));
@@ -99,9 +88,9 @@ TEST(ChannelTest, HealthCheckedBalancingSkipsADrainingServer) {
 }
 
 TEST(HealthCommandTest, ReportsServing) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   std::ostringstream out;
   EXPECT_TRUE(RunHealth(client, 5, out).ok());
   EXPECT_THAT(out.str(), HasSubstr("SERVING"));
@@ -111,9 +100,9 @@ TEST(HealthCommandTest, ReportsServing) {
 }
 
 TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
   ASSERT_TRUE(info.ok());
   const PoseSource poses = BuiltInPoses(*info, 60);
@@ -157,9 +146,9 @@ TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
 }
 
 TEST(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   const int parts = ToyModel()->num_parts();
   const std::filesystem::path dir = TempDir("poses");
   {
@@ -197,9 +186,9 @@ TEST(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
 }
 
 TEST(AnimateCommandTest, WritesFramesAndJson) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   const std::filesystem::path dir = TempDir("animate");
   AnimateCommand command;
   command.frames = 5;
@@ -223,9 +212,9 @@ TEST(AnimateCommandTest, WritesFramesAndJson) {
 }
 
 TEST(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
-  std::unique_ptr<Server> s = StartLoopback();
+  std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   const std::filesystem::path dir = TempDir("fit");
   const std::shared_ptr<const BodyModel> model = ToyModel();
   PointCloud cloud;
@@ -265,9 +254,9 @@ TEST(BenchTest, MixedLoadReportsThroughputAndErrorsByCode) {
   server::ServerOptions options = TestOptions("127.0.0.1:0");
   options.workers = 1;
   options.queue_capacity = 0;  // concurrency above the workers: some RESOURCE_EXHAUSTED
-  std::unique_ptr<Server> s = StartLoopback(options);
+  std::unique_ptr<Server> s = StartLoopbackServer(options);
   ASSERT_TRUE(s);
-  BodyModelClient client = Connect("127.0.0.1:" + std::to_string(s->port()));
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   BenchConfig config;
   ASSERT_TRUE(ParseMix("fit=1,animate=1,synth=2", &config).ok());
   EXPECT_EQ(ParseMix("fit=1,walk=2", &config).code(), absl::StatusCode::kInvalidArgument);

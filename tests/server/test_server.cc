@@ -7,6 +7,7 @@
 #include <thread>
 
 #include "client/body_model_client.h"
+#include "client/channel.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::server {
@@ -93,6 +94,20 @@ ServerOptions TestOptions(const std::string& listen_address) {
   options.max_streams = 8;
   options.shutdown_grace_s = 5;
   return options;
+}
+
+std::unique_ptr<Server> StartLoopbackServer(ServerOptions options) {
+  absl::StatusOr<std::unique_ptr<Server>> s = Server::Start(ToyModel(), std::move(options));
+  EXPECT_TRUE(s.ok()) << s.status();
+  return s.ok() ? std::move(*s) : nullptr;
+}
+
+client::BodyModelClient ConnectClient(const std::string& servers) {
+  client::ChannelConfig config;
+  config.server = servers;
+  absl::StatusOr<std::shared_ptr<grpc::Channel>> channel = client::MakeChannel(config);
+  EXPECT_TRUE(channel.ok()) << channel.status();
+  return client::BodyModelClient(*channel);
 }
 
 }  // namespace symscape::server

@@ -9,6 +9,7 @@
 #include <memory>
 #include <string>
 
+#include "client/body_model_client.h"
 #include "server/server.h"
 #include "symscape/body_model.h"
 #include "symscape/fit.h"
@@ -43,6 +44,14 @@ bool WaitFor(const std::function<bool()>& condition,
              std::chrono::milliseconds timeout = std::chrono::milliseconds(5000));
 
 ServerOptions TestOptions(const std::string& listen_address = "");
+
+// A server on the toy model on a free loopback port; null (with a test failure) if it cannot
+// start.
+std::unique_ptr<Server> StartLoopbackServer(ServerOptions options = TestOptions("127.0.0.1:0"));
+
+// A client over `servers` (one address or a comma-separated list) with the default channel
+// settings.
+client::BodyModelClient ConnectClient(const std::string& servers);
 
 }  // namespace symscape::server
 
