@@ -62,19 +62,7 @@ cleanup() {
     fi
   done
   wait 2>/dev/null
-  if [ "$rc" -ne 0 ] && [ "$rc" -ne 77 ]; then
-    local f
-    for f in "$WORK"/cluster.err "$WORK"/logs/replica-*.log "$WORK"/bench-*.txt; do
-      [ -f "$f" ] || continue
-      say "---- last lines of $f"
-      tail -n 15 "$f" >&2
-    done
-  fi
-  if [ "${SYMSCAPE_KEEP_TEST_DIR:-0}" = 1 ]; then
-    say "work directory kept: $WORK"
-  else
-    rm -rf "$WORK"
-  fi
+  end_work_dir "$rc" "$WORK"/cluster.err "$WORK"/logs/replica-*.log "$WORK"/bench-*.txt
   exit "$rc"
 }
 trap cleanup EXIT

@@ -45,19 +45,7 @@ cleanup() {
     kill -KILL "$SERVER_PID" 2>/dev/null
     wait "$SERVER_PID" 2>/dev/null
   fi
-  if [ "$rc" -ne 0 ] && [ "$rc" -ne 77 ]; then
-    local f
-    for f in "$WORK"/server.log "$WORK"/*.txt; do
-      [ -f "$f" ] || continue
-      say "---- last lines of $f"
-      tail -n 15 "$f" >&2
-    done
-  fi
-  if [ "${SYMSCAPE_KEEP_TEST_DIR:-0}" = 1 ]; then
-    say "work directory kept: $WORK"
-  else
-    rm -rf "$WORK"
-  fi
+  end_work_dir "$rc" "$WORK"/server.log "$WORK"/*.txt
   exit "$rc"
 }
 trap cleanup EXIT

@@ -45,3 +45,23 @@ tiny_model() {
     { tail -n 20 "$dir/train.txt" >&2; fail "train failed"; }
   [ -f "$dir/model.ssm" ] || fail "train wrote no model"
 }
+
+# end_work_dir RC FILE...: the end of a test's EXIT trap. On a failure (RC neither 0 nor 77) it
+# shows the last lines of each FILE that exists; then it removes $WORK, or keeps it when
+# SYMSCAPE_KEEP_TEST_DIR=1. Uses the caller's `say`.
+end_work_dir() {
+  local rc="$1" f
+  shift
+  if [ "$rc" -ne 0 ] && [ "$rc" -ne 77 ]; then
+    for f in "$@"; do
+      [ -f "$f" ] || continue
+      say "---- last lines of $f"
+      tail -n 15 "$f" >&2
+    done
+  fi
+  if [ "${SYMSCAPE_KEEP_TEST_DIR:-0}" = 1 ]; then
+    say "work directory kept: $WORK"
+  else
+    rm -rf "$WORK"
+  fi
+}
