@@ -77,6 +77,12 @@ struct ModelData {
   };
   std::vector<RegressorEntry> joint_regressor;
 
+  // --- Pose library for the fit (may be empty): distinct training poses (per-part Procrustes
+  // rotations of training registrations, root included) and their mirror images, one per row as
+  // 3|B| axis-angle numbers (Pose::ToVector() without the translation). Fitting a scan far from
+  // the rest pose starts from the best-matching of these; test poses never go in.
+  Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> pose_library;
+
   // --- Provenance.
   std::string manifest_digest;  // digest of the training data manifest
   std::string training_info;    // JSON: options, timings, data sizes
