@@ -32,6 +32,17 @@ if(SYMSCAPE_SANITIZERS)
   string(REPLACE ";" "," _san "${SYMSCAPE_SANITIZERS}")
   add_compile_options(-fsanitize=${_san} -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=${_san})
+  if("address" IN_LIST SYMSCAPE_SANITIZERS)
+    # Eigen 3.4 (Memory.h) stops trusting glibc's 16-byte malloc alignment when
+    # __SANITIZE_ADDRESS__ is defined and switches to its handmade allocator, which keeps an
+    # offset byte in front of every block. Debian's Ceres and PCL are not sanitized and allocate
+    # with plain malloc, so an Eigen object made in one and freed in our code (seen with Ceres'
+    # GradientChecker::ProbeResults; PCL's point vectors use the same Eigen allocator) had its
+    # free read before the block: ASan's heap-buffer-overflow in handmade_aligned_free. Both
+    # sides must agree, and ASan's malloc is 16-byte aligned on x86-64 like glibc's, so Eigen
+    # stays on malloc (ASan still checks those blocks: malloc is what it intercepts).
+    add_compile_definitions(EIGEN_MALLOC_ALREADY_ALIGNED=1)
+  endif()
 endif()
 
 # Warnings only on our own targets: Eigen, PCL and generated code are noisy.

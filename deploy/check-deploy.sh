@@ -46,12 +46,22 @@ candidate_paths() {
 
 # ---- 1. runtime packages from ldd ------------------------------------------------------------
 check_runtime_packages() {
-  local exe needed resolved lib path libs=() paths=()
+  local exe needed resolved lib path libs=() paths=() sanitizer
   for exe in symscape-server symscape-client; do
     [ -x "$BIN_DIR/$exe" ] || {
       problem "$BIN_DIR/$exe is not built"
       return
     }
+    # A SYMSCAPE_SANITIZERS build links the compiler's sanitizer runtimes (libasan, libubsan,
+    # libtsan), which no runtime image should carry: the image is built from a plain Release
+    # build, so comparing its package list with these binaries would only report the runtimes.
+    sanitizer="$(objdump -p "$BIN_DIR/$exe" |
+      awk '$1 == "NEEDED" && $2 ~ /^lib(asan|ubsan|tsan|lsan|msan)\.so/ { print $2 }' | tr '\n' ' ')"
+    if [ -n "$sanitizer" ]; then
+      log "runtime packages NOT checked: $BIN_DIR/$exe is a sanitizer build (links ${sanitizer% });" \
+        "run this check against a Release build"
+      return 0
+    fi
     resolved="$(ldd "$BIN_DIR/$exe")"
     if grep 'not found' >/dev/null <<<"$resolved"; then
       problem "$exe: ldd reports missing libraries: $(grep 'not found' <<<"$resolved" | tr -s ' \t' ' ')"
