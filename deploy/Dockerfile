@@ -11,9 +11,16 @@
 #   docker build -f deploy/Dockerfile --target with-model -t symscape:with-model .
 #
 # MODEL is a trained .ssm file, e.g. the default model: MODEL="$(./deploy/model-path.sh)".
+#
+# BUILD_IMAGE and RUNTIME_IMAGE name the two Debian 12 bases, for registries other than Docker
+# Hub or a local base image (deploy/build-image.sh makes one with debootstrap and builds with
+# podman where no Docker daemon or registry is reachable):
+#   --build-arg BUILD_IMAGE=localhost/debian:12 --build-arg RUNTIME_IMAGE=localhost/debian:12
+ARG BUILD_IMAGE=debian:12
+ARG RUNTIME_IMAGE=debian:12-slim
 
 # ---- build -----------------------------------------------------------------------------------
-FROM debian:12 AS builder
+FROM ${BUILD_IMAGE} AS builder
 ARG DEBIAN_FRONTEND=noninteractive
 # What the build needs from deploy/setup.sh's packages (not GoogleTest, git, npm, PyYAML).
 # builder-packages:begin
@@ -36,7 +43,7 @@ RUN cmake -S . -B build -DCMAKE_BUILD_TYPE=Release -DSYMSCAPE_BUILD_TESTS=OFF \
     && strip build/bin/symscape-server build/bin/symscape-client
 
 # ---- runtime ---------------------------------------------------------------------------------
-FROM debian:12-slim AS runtime-base
+FROM ${RUNTIME_IMAGE} AS runtime-base
 ARG DEBIAN_FRONTEND=noninteractive
 # The Debian packages that own the libraries symscape-server and symscape-client link directly
 # (apt brings their own dependencies). deploy/check-deploy.sh compares this list with ldd.

@@ -2,11 +2,11 @@
 # - symscape_request_fuzz_replay (every compiler): replays tests/fuzz/corpus/, a ctest, so CI runs
 #   every saved input under the normal build.
 # - symscape_request_fuzzer (clang only): the libFuzzer binary. For coverage of the server and
-#   model code (not only of this directory) configure the whole build instrumented:
-#     CC=clang CXX=clang++ cmake -S . -B build-fuzz -DCMAKE_BUILD_TYPE=Release \
-#       -DSYMSCAPE_SANITIZERS="address;undefined" -DCMAKE_CXX_FLAGS=-fsanitize=fuzzer-no-link
-#     cmake --build build-fuzz -j2 --target symscape_request_fuzzer
-#     build-fuzz/bin/symscape_request_fuzzer -max_total_time=1200 -jobs=1 NEW_DIR tests/fuzz/corpus
+#   model code (not only of this directory) the whole build is instrumented by the `fuzz` preset
+#   (clang, ASan + UBSan, -fsanitize=fuzzer-no-link, in build-clangfuzz/):
+#     cmake --preset fuzz && cmake --build --preset fuzz -j2
+#     build-clangfuzz/bin/symscape_request_fuzzer -max_total_time=1200 -max_len=8192 NEW_DIR \
+#       tests/fuzz/corpus
 add_library(symscape_request_fuzz STATIC request_fuzz.cc)
 target_link_libraries(symscape_request_fuzz PUBLIC symscape_server_lib symscape_testutil)
 symscape_set_warnings(symscape_request_fuzz)
@@ -25,6 +25,10 @@ if(CMAKE_CXX_COMPILER_ID MATCHES Clang)
   target_compile_options(symscape_request_fuzzer PRIVATE -fsanitize=fuzzer,address,undefined)
   target_link_options(symscape_request_fuzzer PRIVATE -fsanitize=fuzzer,address,undefined)
   target_link_libraries(symscape_request_fuzzer PRIVATE symscape_server_lib symscape_testutil)
+  # ASan makes Eigen use its own allocator unless told that malloc is aligned (see the top-level
+  # CMakeLists.txt); without the `fuzz` preset the libraries linked here are not sanitized and use
+  # malloc, so this target must too.
+  target_compile_definitions(symscape_request_fuzzer PRIVATE EIGEN_MALLOC_ALREADY_ALIGNED=1)
   symscape_set_warnings(symscape_request_fuzzer)
   if(NOT CMAKE_CXX_FLAGS MATCHES "fuzzer-no-link")
     message(STATUS "symscape_request_fuzzer: only tests/fuzz is coverage-instrumented; add "
