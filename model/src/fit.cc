@@ -33,6 +33,7 @@
 #include "internal/fit_align.h"
 #include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
+#include "internal/fit_pose_library.h"
 #include "internal/fit_vertex_solve.h"
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
@@ -79,7 +80,9 @@ constexpr double kInitialLossScaleM = 0.1;
 constexpr double kInitialGateM = 0.5;
 constexpr int kTrialIterations = 10;       // at most, articulated fit per close orientation
 constexpr double kTrialPruneRatio = 1.25;   // a trial this much worse than the best is dropped
-constexpr size_t kMaxOrientationTrials = 3;
+constexpr size_t kMaxOrientationTrials = 4;
+constexpr int kPosedReferences = 10;       // library poses given an orientation search
+constexpr int kPosedFinalists = 6;         // their best orientations given the longer ICP
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
@@ -199,8 +202,13 @@ class Fitter {
   void PlaceOnto(const Vertices& target);
   // One coarse iteration (number k from 0): correspondences on the mesh, pose, shape.
   absl::Status CoarseIteration(int k, double dead_zone_m, double* mean_distance_m, double* moved_m);
-  // Places the scan in the model frame by `a` and resets the body to the mean shape at rest.
+  // Places the scan in the model frame by `a` and resets the body to the mean shape, at rest or
+  // (a.reference >= 0) in that library pose, placed where its posed reference was.
   absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
+  // The mean body (mesh_, at rest) skinned into every library pose and the rest pose, sampled.
+  void BuildPosedReferences();
+  // The fixed surface samples on `mesh`.
+  Vertices SurfaceSamples(const Vertices& mesh) const;
   // Truncated mean distance between mesh and scan (both directions unless partial).
   absl::StatusOr<double> Score();
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
@@ -215,6 +223,13 @@ class Fitter {
   internal::PartLayout layout_;
   double start_;
   Stopper stopper_;
+
+  // Library poses, and the mean body in each of them (and at rest) at fixed surface samples.
+  std::vector<Pose> library_;
+  Pose prior_pose_;  // the start pose: the joint prior's reference
+  std::vector<Vertices> posed_refs_;  // library poses, then the rest pose
+  std::vector<int> sample_faces_;     // fixed surface samples (face, barycentric) by area
+  std::vector<Eigen::Vector3d> sample_bary_;
 
   // Scan in the model frame (metres), its index and fixed random sample orders.
   Vertices scan_;
@@ -405,8 +420,11 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   }
   for (int b = 1; b < active_parts; ++b) {
     const int a = tree.parent[b];
+    // Towards the pose the fit started from (the rest pose, or the library pose it was started
+    // in): a library start is the better guess for the parts the scan does not pin down.
     problem.AddResidualBlock(
-        internal::JointRotationPriorCost::Create(Eigen::Matrix3d::Identity(), kJointPriorWeight),
+        internal::JointRotationPriorCost::Create(AxisAngleToMatrix(prior_pose_.rotations[b]),
+                                                 kJointPriorWeight),
         nullptr, omega[a].data(), omega[b].data());
   }
   if (target != nullptr) {
@@ -718,13 +736,90 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
 absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alignment& a) {
   scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
   SYMSCAPE_RETURN_IF_ERROR(scan_index_.Build(scan_));
-  pose_ = Pose::Rest(model_.num_parts());
+  const bool posed = a.reference >= 0 && a.reference < static_cast<int>(library_.size());
+  pose_ = posed ? library_[a.reference] : Pose::Rest(model_.num_parts());
+  prior_pose_ = pose_;
   shape_.coefficients.setZero();
   shape_.asym_coefficients.setZero();
   SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
   UpdatePose();
   Synthesize();
+  if (posed) {
+    // The alignment placed the scan on the skinned reference; the model's own placement of the
+    // posed body (root centroid) differs from it by a shift.
+    const Eigen::RowVector3d shift =
+        posed_refs_[a.reference].colwise().mean() - SurfaceSamples(mesh_).colwise().mean();
+    pose_.translation += shift.transpose();
+    mesh_.rowwise() += shift;
+  }
   return absl::OkStatus();
+}
+
+void Fitter::BuildPosedReferences() {
+  posed_refs_.clear();
+  sample_faces_.clear();
+  sample_bary_.clear();
+  if (library_.empty()) return;
+  // Fixed points spread over the surface by area, like a scan's: the references' radial
+  // distributions and ICP scores then compare with the scan's (the template's vertices crowd in
+  // the face and hands).
+  const int nf = model_.num_faces();
+  std::vector<double> cumulative(nf);
+  double total_area = 0;
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::Vector3d a = mesh_.row(body_.faces(f, 0)), b = mesh_.row(body_.faces(f, 1)),
+                          c = mesh_.row(body_.faces(f, 2));
+    total_area += 0.5 * (b - a).cross(c - a).norm();
+    cumulative[f] = total_area;
+  }
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> uni(0.0, 1.0);
+  constexpr int kReferenceSamples = 2000;
+  for (int k = 0; k < kReferenceSamples && total_area > 0; ++k) {
+    const double u = uni(rng) * total_area;
+    const int f = std::min<int>(
+        nf - 1, static_cast<int>(std::lower_bound(cumulative.begin(), cumulative.end(), u) -
+                                 cumulative.begin()));
+    double r1 = uni(rng), r2 = uni(rng);
+    if (r1 + r2 > 1) r1 = 1 - r1, r2 = 1 - r2;
+    sample_faces_.push_back(f);
+    sample_bary_.push_back(Eigen::Vector3d(1 - r1 - r2, r1, r2));
+  }
+  // Parts turn about their pivots (the rings where they meet their parents), as in the pose
+  // steps; mesh_ is the mean body at rest here. Linear blend skinning is a centimetre or two off
+  // the model's own posing but far cheaper.
+  const Vertices joints = CurrentPivots();
+  const auto& skin = body_.skin_weights;
+  const int nv = model_.num_vertices();
+  Vertices skinned(nv, 3);
+  std::vector<Pose> poses = library_;
+  poses.push_back(Pose::Rest(model_.num_parts()));  // the rest pose competes on the same terms
+  for (const Pose& p : poses) {
+    const std::vector<Eigen::Isometry3d> motion = PartTransforms(body_.parts, joints, p);
+    for (int v = 0; v < nv; ++v) {
+      const Eigen::Vector3d x = mesh_.row(v).transpose();
+      Eigen::Vector3d y = Eigen::Vector3d::Zero();
+      double weight = 0;
+      for (const SkinInfluence& inf : skin[v]) {
+        y += inf.weight * (motion[inf.part] * x);
+        weight += inf.weight;
+      }
+      skinned.row(v) = weight > 0 ? Eigen::RowVector3d((y / weight).transpose()) : mesh_.row(v);
+    }
+    posed_refs_.push_back(SurfaceSamples(skinned));
+  }
+}
+
+Vertices Fitter::SurfaceSamples(const Vertices& mesh) const {
+  Vertices out(sample_faces_.size(), 3);
+  for (size_t k = 0; k < sample_faces_.size(); ++k) {
+    const int f = sample_faces_[k];
+    const Eigen::Vector3d& w = sample_bary_[k];
+    out.row(static_cast<Eigen::Index>(k)) = w[0] * mesh.row(body_.faces(f, 0)) +
+                                            w[1] * mesh.row(body_.faces(f, 1)) +
+                                            w[2] * mesh.row(body_.faces(f, 2));
+  }
+  return out;
 }
 
 absl::StatusOr<double> Fitter::Score() {
@@ -755,6 +850,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   SYMSCAPE_RETURN_IF_ERROR(metric_index.Build(scan_metric));
   const int nb = model_.num_parts();
   pose_ = Pose::Rest(nb);
+  prior_pose_ = pose_;
   shape_ = ShapeParams{};
   shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
   shape_.asym_coefficients = Eigen::VectorXd::Zero(
@@ -777,7 +873,21 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   align_in.partial = options_.partial;
   align_in.num_threads = options_.num_threads;
   align_in.should_stop = [this] { return stopper_.Check(); };
-  SYMSCAPE_ASSIGN_OR_RETURN(const internal::AlignmentSearch search, internal::FindAlignment(align_in));
+  SYMSCAPE_ASSIGN_OR_RETURN(internal::AlignmentSearch search, internal::FindAlignment(align_in));
+  if (options_.pose_hypotheses) {
+    library_ = internal::LibraryPoses(model_.data());
+    BuildPosedReferences();
+    SYMSCAPE_ASSIGN_OR_RETURN(
+        const internal::AlignmentSearch posed,
+        internal::FindPosedAlignment(align_in, posed_refs_, kPosedReferences, kPosedFinalists));
+    search.candidates += posed.candidates;
+    search.iterations += posed.iterations;
+    search.finalists.insert(search.finalists.end(), posed.finalists.begin(), posed.finalists.end());
+    std::stable_sort(search.finalists.begin(), search.finalists.end(),
+                     [](const internal::Alignment& a, const internal::Alignment& b) {
+                       return a.score_m < b.score_m;
+                     });
+  }
 
   std::mt19937 rng(7);
   scan_order_.resize(scan_metric.rows());
@@ -874,6 +984,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   summary.units_used = units_used;
   summary.up_axis_used =
       internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
+  summary.start_pose =
+      alignment.reference < static_cast<int>(library_.size()) ? alignment.reference : -1;
+  summary.start_hypotheses = static_cast<int>(trials.size());
   summary.stages.push_back({"align", align_iterations, Now() - t0});
 
   // --- coarse
@@ -903,6 +1016,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // --- fine
   t0 = Now();
   loss_scale_m_ = scale;
+  // From here on the joint prior keeps what the scan does not pin down where the coarse stage
+  // left it, not at the start pose (a library pose is only near the scan's).
+  prior_pose_ = pose_;
   Vertices V = mesh_;
   bool fine_converged = false;
   int fine_iterations = 0;

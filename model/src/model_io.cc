@@ -10,6 +10,8 @@
 // u64 cols, then its elements in the storage order of its C++ type (template vertices and joints
 // column-major float64, everything else row-major; float32 where ModelData holds float), so a
 // round trip is bit-exact. A std::vector is u64 size + elements; a string u64 size + bytes.
+// Version 2 adds, after the training info, the pose library: u64 poses, u64 numbers per pose
+// (3 x parts, or 0 when empty), then float64 row-major. Version 1 files end before it.
 // Skinning weights are CSR (i32 count per vertex, i32 parts, f64 weights); the joint regressor
 // is three parallel arrays (i32 part, i32 vertex, f32 weight).
 //
@@ -124,9 +126,9 @@ absl::StatusOr<Header> ReadHeader(internal::FileReader* file) {
   Header h;
   const uint8_t* p = bytes.data() + sizeof(kModelMagic);
   h.version = GetPod<uint32_t>(&p);
-  if (h.version != kModelFormatVersion) {
-    return DataLoss(path, absl::StrCat("unsupported format version ", h.version,
-                                       " (this build reads ", kModelFormatVersion, ")"));
+  if (h.version < kOldestModelFormatVersion || h.version > kModelFormatVersion) {
+    return DataLoss(path, absl::StrCat("unsupported format version ", h.version, " (this build reads ",
+                                       kOldestModelFormatVersion, " to ", kModelFormatVersion, ")"));
   }
   h.variant = GetPod<uint32_t>(&p);
   if (h.variant > static_cast<uint32_t>(Variant::kVertex)) {
@@ -492,7 +494,7 @@ class PayloadReader {
 // The payload, field by field. `Data` is `const ModelData` for writing and `ModelData` for
 // reading; both sides call this one function, so their orders cannot drift apart.
 template <typename Io, typename Data>
-void VisitPayload(Io* io, Data* d) {
+void VisitPayload(Io* io, Data* d, uint32_t version) {
   auto& body = d->body;
   io->Matrix(&body.vertices, "template vertices");
   io->Matrix(&body.faces, "template faces");
@@ -519,6 +521,7 @@ void VisitPayload(Io* io, Data* d) {
   io->Regressor(&d->joint_regressor);
   io->String(&d->manifest_digest, "manifest digest");
   io->String(&d->training_info, "training info");
+  if (version >= 2) io->Matrix(&d->pose_library, "pose library");
 }
 
 int64_t NumSkinInfluences(const BodyTemplate& body) {
@@ -597,6 +600,10 @@ std::string CountMismatch(const Header& h, const ModelData& d) {
               "3 x vertices", 3 * nv);
   expect("joint regressor", static_cast<int64_t>(d.joint_regressor.size()), "regressor entries",
          h.num_regressor_entries);
+  expect_cols("pose library", d.pose_library.rows(), d.pose_library.cols(), "3 x parts", 3 * np);
+  if (first.empty() && !d.pose_library.allFinite()) {
+    first = "pose library has a non-finite rotation";
+  }
   return first;
 }
 
@@ -618,7 +625,7 @@ absl::Status SaveModel(const ModelData& data, const std::string& path) {
   // The header goes first with a zero size and checksum, and is rewritten once both are known.
   if (absl::Status s = file.Write(EncodeHeader(header).data(), kHeaderBytes); !s.ok()) return s;
   PayloadWriter writer(&file);
-  VisitPayload(&writer, &data);
+  VisitPayload(&writer, &data, header.version);
   if (absl::Status s = writer.Finish(); !s.ok()) return s;
   header.payload_bytes = writer.bytes();
   header.payload_crc32 = writer.crc();
@@ -636,7 +643,7 @@ absl::StatusOr<ModelData> ReadModelData(const std::string& path) {
   ModelData data;
   data.variant = static_cast<Variant>(header->variant);
   PayloadReader reader(&file, header->payload_bytes);
-  VisitPayload(&reader, &data);
+  VisitPayload(&reader, &data, header->version);
   if (absl::Status s = reader.Finish(header->payload_crc32); !s.ok()) return s;
   if (const std::string mismatch = CountMismatch(*header, data); !mismatch.empty()) {
     return DataLoss(path, absl::StrCat("inconsistent counts: ", mismatch));

@@ -9,6 +9,8 @@
 
 #include <time.h>
 
+#include <Eigen/Geometry>
+#include <Eigen/SVD>
 #include <nlohmann/json.hpp>
 
 #include "commands.h"
@@ -19,6 +21,7 @@
 #include "symscape/model_io.h"
 #include "symscape/scan_io.h"
 #include "symscape/scan_synth.h"
+#include "internal/fit_pose_library.h"
 
 namespace symscape::tools {
 namespace {
@@ -185,6 +188,7 @@ struct BenchArgs {
   // CPU time: raise it to measure the fitter rather than the neighbours.
   double time_limit_s = FitOptions().time_limit_s;
   bool search_limbs = false;
+  bool no_pose_hypotheses = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
 };
 
@@ -223,7 +227,10 @@ int RunBench(BenchArgs args) {
       if (args.only < set.num_meshes) truths.emplace_back(std::string(name) + "#" + std::to_string(args.only), set.Mesh(args.only));
       return;
     }
-    const int step = std::max(1, set.num_meshes / std::max(1, args.count));
+    // The posed test records come in one block per subject, each in the same order of poses
+    // (poses.json): a stride that is a multiple of the block would pick one pose every time, so
+    // the posed set steps one record further each time.
+    const int step = std::max(1, set.num_meshes / std::max(1, args.count)) + (&set == &data->poses.test);
     for (int i = 0, n = 0; i < set.num_meshes && n < args.count; i += step, ++n) {
       truths.emplace_back(std::string(name) + "#" + std::to_string(i), set.Mesh(i));
     }
@@ -263,6 +270,7 @@ int RunBench(BenchArgs args) {
     o.shape_prior_weight = args.shape_prior;
     o.time_limit_s = args.time_limit_s;
     o.search_limbs = args.search_limbs;
+    o.pose_hypotheses = !args.no_pose_hypotheses;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     const double cpu0 = ThreadCpuSeconds();
     absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
@@ -282,12 +290,49 @@ int RunBench(BenchArgs args) {
     seconds.push_back(r->summary.seconds);
     cpu.push_back(cpu_s);
     sym.push_back(sym_mm);
-    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm  %s  %6.3f s (cpu %.3f s)  %s\n",
+    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm  %s  %6.3f s (cpu %.3f s)  %s"
+                "  start %s (%d tried)\n",
                 truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
                 err_mm, r->summary.scan_to_model.median_mm, ok ? "oriented" : "MISORIENTED",
-                r->summary.seconds, cpu_s, r->summary.message.c_str());
+                r->summary.seconds, cpu_s, r->summary.message.c_str(),
+                r->summary.start_pose < 0 ? "rest" : ("library #" + std::to_string(r->summary.start_pose)).c_str(),
+                r->summary.start_hypotheses);
     for (const StageTiming& st : r->summary.stages) {
       std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
+    }
+    {
+      // Where the error is: the three parts with the largest mean vertex error (each vertex
+      // counted in its most-weighted part), and the rotation between fit and truth (Kabsch).
+      const BodyTemplate& body = (*model)->body();
+      std::vector<double> part_sum(body.num_parts(), 0.0);
+      std::vector<int> part_count(body.num_parts(), 0);
+      const Eigen::VectorXd d = (r->mesh - truth_scan).rowwise().norm() / so.units_per_metre;
+      for (int v = 0; v < body.num_vertices(); ++v) {
+        int part = 0;
+        double best = -1;
+        for (const SkinInfluence& inf : body.skin_weights[v]) {
+          if (inf.weight > best) best = inf.weight, part = inf.part;
+        }
+        part_sum[part] += d[v];
+        ++part_count[part];
+      }
+      std::vector<std::pair<double, int>> parts;
+      for (int b = 0; b < body.num_parts(); ++b) {
+        if (part_count[b] > 0) parts.push_back({1000.0 * part_sum[b] / part_count[b], b});
+      }
+      std::sort(parts.rbegin(), parts.rend());
+      const Eigen::RowVector3d cf = r->mesh.colwise().mean(), ct = truth_scan.colwise().mean();
+      const Eigen::Matrix3d H = (r->mesh.rowwise() - cf).transpose() * (truth_scan.rowwise() - ct);
+      Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
+      Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
+      if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
+      const Eigen::Matrix3d rot = svd.matrixV() * D * svd.matrixU().transpose();
+      std::printf("    worst parts");
+      for (size_t k = 0; k < std::min<size_t>(3, parts.size()); ++k) {
+        std::printf("  %s %.1f mm", body.parts.names[parts[k].second].c_str(), parts[k].first);
+      }
+      std::printf("  | body rotation to truth %.1f deg\n",
+                  Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI);
     }
     std::fflush(stdout);
     rows.push_back({{"scan", truths[i].first},
@@ -296,6 +341,7 @@ int RunBench(BenchArgs args) {
                     {"seconds", r->summary.seconds},
                     {"cpu_seconds", cpu_s},
                     {"oriented", ok},
+                    {"start_pose", r->summary.start_pose},
                     {"termination", TerminationName(r->summary.termination)},
                     {"neutral_symmetry_mm", sym_mm}});
   }
@@ -315,6 +361,38 @@ int RunBench(BenchArgs args) {
       return fail("--report", s);
     }
   }
+  return 0;
+}
+
+struct LibraryArgs {
+  std::string model, dataset, out;
+};
+
+// Adds (or replaces) the pose library of a trained model from the dataset it was trained on, so
+// that a model trained before the library existed need not be trained again.
+int RunPoseLibrary(const LibraryArgs& args) {
+  const auto fail = [](const std::string& what, const absl::Status& status) {
+    std::fprintf(stderr, "pose-library: error: %s: %s\n", what.c_str(),
+                 std::string(status.message()).c_str());
+    return 1;
+  };
+  absl::StatusOr<ModelData> data = ReadModelData(args.model);
+  if (!data.ok()) return fail("--model", data.status());
+  absl::StatusOr<Dataset> dataset = LoadDataset(args.dataset);
+  if (!dataset.ok()) return fail("--dataset", dataset.status());
+  if (dataset->body.num_vertices() != data->body.num_vertices() ||
+      dataset->body.num_parts() != data->body.num_parts()) {
+    return fail("--dataset", absl::InvalidArgumentError(
+                                 "dataset and model templates differ (vertices or parts)"));
+  }
+  if (!data->manifest_digest.empty() && data->manifest_digest != dataset->manifest_digest) {
+    return fail("--dataset", absl::InvalidArgumentError(
+                                 "the model was trained on another dataset (manifest digests differ)"));
+  }
+  data->pose_library = internal::BuildPoseLibrary(dataset->body, dataset->poses);
+  if (absl::Status s = SaveModel(*data, args.out); !s.ok()) return fail("--out", s);
+  std::printf("pose library: %d poses (training poses of one subject and their mirror images)\n",
+              static_cast<int>(data->pose_library.rows()));
   return 0;
 }
 
@@ -368,9 +446,19 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   bench->add_flag("--search-limbs", b->search_limbs,
                   "search every limb's direction before the articulated fit (FitOptions)");
+  bench->add_flag("--no-pose-hypotheses", b->no_pose_hypotheses,
+                  "start from the rest pose only, not from the model's pose library");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
+
+  auto* library = app.add_subcommand(
+      "pose-library", "Add the pose library (training poses for the fit) to a trained model");
+  auto l = std::make_shared<LibraryArgs>();
+  library->add_option("--model", l->model, "model file (.ssm)")->required();
+  library->add_option("--dataset", l->dataset, "the dataset the model was trained on")->required();
+  library->add_option("--out", l->out, "model file to write (may be --model)")->required();
+  library->callback([l, exit_code] { *exit_code = RunPoseLibrary(*l); });
 }
 
 }  // namespace symscape::tools

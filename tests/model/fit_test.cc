@@ -19,8 +19,10 @@
 #include "internal/fit_align.h"
 #include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
+#include "internal/fit_pose_library.h"
 #include "internal/fit_vertex_solve.h"
 #include "symscape/body_template.h"
+#include "symscape/dataset.h"
 #include "symscape/scan_synth.h"
 #include "testutil/synthetic_scan.h"
 #include "testutil/toy_body.h"
@@ -117,42 +119,159 @@ TEST_F(FitTest, RecoversShapeAndPoseFromACleanScan) {
 
 // Limbs far from the rest pose (issue 4): one arm raised, the other lowered to the side, one leg
 // swung forward. Articulated ICP from the rest pose matches those limbs to the wrong points; the
-// limb search (FitOptions::search_limbs) is meant to find them. Disabled: the goal is not met yet
-// (the search places the limbs on its own, see LimbSearchTest, but inside the fit the legs end up
-// swapped and M_abs is 0.2-0.5 m). Enable it when it passes.
-TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
-  const ShapeParams shape = testutil::RandomShape(*data_, 4, 0, 21);
-  Pose pose = testutil::RandomPose(parts(), 0.1, 0.05, 21);
-  const PartTree& tree = model().body().parts;
+// fit reaches them by starting from the model's pose library. The library holds "training" poses
+// that are each 15-20° away from the scan's in every moved limb, among others that are not
+// close at all, so the fit has to pick the right start and then go the rest of the way.
+struct PosedCase {
+  std::shared_ptr<const BodyModel> model;  // the toy model with a pose library
+  testutil::ScanFixture scan;
+  Pose pose;
+  std::vector<int> moved;  // the parts swung far from rest
+};
+
+PosedCase MakePosedCase(const ModelData& data, const BodyModel& toy) {
+  PosedCase c;
+  const ShapeParams shape = testutil::RandomShape(data, 4, 0, 21);
+  c.pose = testutil::RandomPose(toy.num_parts(), 0.1, 0.05, 21);
+  const PartTree& tree = toy.body().parts;
   const auto part = [&](const char* name) {
     const auto it = std::find(tree.names.begin(), tree.names.end(), name);
     EXPECT_NE(it, tree.names.end()) << name;
     return static_cast<int>(it - tree.names.begin());
   };
   // Rest: T-pose, arms along ±x, legs along -y.
-  pose.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.3);   // +x swung 75° up
-  pose.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0.2, 1.4); // -x swung 80° down
-  pose.rotations[part("thigh.L")] = Eigen::Vector3d(-1.2, 0, 0);     // leg 70° forward
-  ScanSynthOptions synth = Synth(5000, 21);
+  c.pose.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.3);   // +x swung 75° up
+  c.pose.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0.2, 1.4); // -x swung 80° down
+  c.pose.rotations[part("thigh.L")] = Eigen::Vector3d(-1.2, 0, 0);     // leg 70° forward
+  c.moved = {part("upperarm.L"), part("upperarm.R"), part("thigh.L")};
+  ScanSynthOptions synth;
+  synth.num_points = 5000;
+  synth.noise_sigma_m = 0.001;
+  synth.seed = 21;
   synth.random_rotation = true;
-  absl::StatusOr<testutil::ScanFixture> s = testutil::MakeScan(model(), shape, pose, synth);
-  ASSERT_TRUE(s.ok()) << s.status();
-  FitOptions o = Options();
-  o.search_limbs = true;
-  absl::StatusOr<FitResult> r = Fit(model(), s->scan.cloud, o);
-  ASSERT_TRUE(r.ok()) << r.status();
-  const double m_abs = MeanVertexDistance(r->mesh, s->truth_scan);
-  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
-  EXPECT_LT(m_abs, 0.008) << r->summary.message;
-  // Each moved limb's world direction is recovered (compared in the model frame).
-  const std::vector<Eigen::Matrix3d> fit_world = WorldRotations(tree, r->pose);
-  const std::vector<Eigen::Matrix3d> true_world = WorldRotations(tree, pose);
-  const Eigen::Matrix3d scan_to_model = r->summary.rotation * s->scan.rotation;
-  for (const char* name : {"upperarm.L", "upperarm.R", "thigh.L"}) {
-    const int b = part(name);
-    const Eigen::Matrix3d d = fit_world[b].transpose() * scan_to_model * true_world[b];
-    EXPECT_LT(MatrixToAxisAngle(d).norm(), 0.2) << name;
+  absl::StatusOr<testutil::ScanFixture> s = testutil::MakeScan(toy, shape, c.pose, synth);
+  EXPECT_TRUE(s.ok()) << s.status();
+  if (s.ok()) c.scan = *s;
+
+  ModelData with_library = data;
+  const auto library_pose = [&](double arm_l, double arm_r, double thigh_l, double thigh_r) {
+    Pose p = Pose::Rest(toy.num_parts());
+    p.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, arm_l);
+    p.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0, arm_r);
+    p.rotations[part("thigh.L")] = Eigen::Vector3d(thigh_l, 0, 0);
+    p.rotations[part("thigh.R")] = Eigen::Vector3d(thigh_r, 0, 0);
+    return p;
+  };
+  const std::vector<Pose> library = {
+      library_pose(1.0, 1.1, -0.9, 0),     // near the scan's pose: each limb 15-20° off
+      library_pose(-1.0, -1.0, 0, 0),      // arms down
+      library_pose(0, 0, 0, -1.2),         // the other leg forward
+      library_pose(-1.2, 1.2, 0.8, -0.8)}; // arms and legs the other way
+  with_library.pose_library.resize(static_cast<Eigen::Index>(library.size()), 3 * toy.num_parts());
+  for (size_t k = 0; k < library.size(); ++k) {
+    with_library.pose_library.row(static_cast<Eigen::Index>(k)) =
+        library[k].ToVector().head(3 * toy.num_parts()).transpose();
   }
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(with_library);
+  EXPECT_TRUE(m.ok()) << m.status();
+  if (m.ok()) c.model = *m;
+  return c;
+}
+
+// The fit starts from the nearest library pose, and every far limb ends up pointing the right
+// way; from the rest pose alone it does not (about 0.43 m M_abs).
+TEST_F(FitTest, StartsAPosedScanFromTheNearestLibraryPose) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, Options());
+  ASSERT_TRUE(r.ok()) << r.status();
+  const double m_abs = MeanVertexDistance(r->mesh, c.scan.truth_scan);
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
+  EXPECT_EQ(r->summary.start_pose, 0);
+  EXPECT_LT(m_abs, 0.015) << r->summary.message;  // 9.5 mm at the time of writing
+  // Each moved limb's world direction is recovered (compared in the model frame).
+  const PartTree& tree = model().body().parts;
+  const std::vector<Eigen::Matrix3d> fit_world = WorldRotations(tree, r->pose);
+  const std::vector<Eigen::Matrix3d> true_world = WorldRotations(tree, c.pose);
+  const Eigen::Matrix3d scan_to_model = r->summary.rotation * c.scan.scan.rotation;
+  for (const int b : c.moved) {
+    const Eigen::Matrix3d d = fit_world[b].transpose() * scan_to_model * true_world[b];
+    EXPECT_LT(MatrixToAxisAngle(d).norm(), 0.2) << tree.names[b];
+  }
+
+  FitOptions rest_only = Options();
+  rest_only.pose_hypotheses = false;
+  absl::StatusOr<FitResult> from_rest = Fit(*c.model, c.scan.scan.cloud, rest_only);
+  ASSERT_TRUE(from_rest.ok()) << from_rest.status();
+  EXPECT_EQ(from_rest->summary.start_pose, -1);
+  EXPECT_GT(MeanVertexDistance(from_rest->mesh, c.scan.truth_scan), 5 * m_abs);
+}
+
+// Acceptance test of issue 4 on the toy body: the same posed scan to 8 mm. Disabled: the fit
+// above converges at 9.5 mm (limbs within 0.2 rad, the rest of the error not yet located).
+TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, Options());
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_LT(MeanVertexDistance(r->mesh, c.scan.truth_scan), 0.008) << r->summary.message;
+}
+
+// The library holds one subject's distinct training poses and their mirror images, nothing near
+// the rest pose, nothing twice, and never a test pose.
+TEST_F(FitTest, PoseLibraryKeepsDistinctTrainingPosesAndTheirMirrors) {
+  const PartTree& tree = model().body().parts;
+  const auto part = [&](const char* name) {
+    return static_cast<int>(std::find(tree.names.begin(), tree.names.end(), name) -
+                            tree.names.begin());
+  };
+  const auto posed = [&](const char* name, const Eigen::Vector3d& w) {
+    Pose p = Pose::Rest(parts());
+    p.rotations[part(name)] = w;
+    return p;
+  };
+  const ShapeParams mean;
+  DatasetPoses poses;
+  const auto add = [&](bool train, int subject, const Pose& p) {
+    absl::StatusOr<Vertices> mesh = model().Synthesize(mean, p);
+    ASSERT_TRUE(mesh.ok()) << mesh.status();
+    PoseRecord r;
+    r.subject = subject;
+    r.kind = train ? "train" : "heldout_pose";
+    r.truth = p;
+    (train ? poses.train : poses.test).Append(*mesh);
+    (train ? poses.train_records : poses.test_records).push_back(r);
+  };
+  const Pose arm_up = posed("upperarm.L", Eigen::Vector3d(0, 0, 1.2));
+  const Pose arm_up_again = posed("upperarm.L", Eigen::Vector3d(0, 0, 1.1));  // 6° from arm_up
+  const Pose leg_forward = posed("thigh.L", Eigen::Vector3d(-1.0, 0, 0));
+  const Pose near_rest = posed("thigh.R", Eigen::Vector3d(-0.1, 0, 0));
+  const Pose test_pose = posed("upperarm.R", Eigen::Vector3d(0, 1.3, 0));  // swung forward
+  add(true, 1, Pose::Rest(parts()));
+  add(true, 1, arm_up);
+  add(true, 1, arm_up_again);
+  add(true, 1, leg_forward);
+  add(true, 1, near_rest);
+  add(true, 2, test_pose);  // another subject's poses are not read
+  add(false, 1, test_pose);
+  const internal::PoseLibrary library = internal::BuildPoseLibrary(model().body(), poses);
+  ModelData d = *data_;
+  d.pose_library = library;
+  const std::vector<Pose> kept = internal::LibraryPoses(d);
+  // arm_up, its mirror (the right arm up), leg_forward and its mirror; each estimated per part by
+  // Procrustes from its mesh, which the toy's blended deformation makes a few degrees off.
+  ASSERT_EQ(kept.size(), 4u);
+  const auto nearest = [&](const Pose& p) {
+    double best = std::numeric_limits<double>::infinity();
+    for (const Pose& k : kept) best = std::min(best, internal::PoseDifference(tree, p, k));
+    return best;
+  };
+  EXPECT_LT(nearest(arm_up), 0.2);
+  EXPECT_LT(nearest(MirrorPose(tree, arm_up)), 0.2);
+  EXPECT_LT(nearest(leg_forward), 0.2);
+  EXPECT_LT(nearest(MirrorPose(tree, leg_forward)), 0.2);
+  EXPECT_GT(nearest(test_pose), 0.8);
+  EXPECT_GT(nearest(Pose::Rest(parts())), internal::kLibraryMinDifferenceRad);
 }
 
 TEST_F(FitTest, AlignsARotatedMillimetreScanAndReturnsTheMeshInItsFrame) {

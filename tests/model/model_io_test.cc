@@ -116,6 +116,8 @@ ModelData MakeSampleData(uint32_t seed) {
   d.joint_regressor = {{0, 1, 0.5f}, {0, 2, 0.5f}, {1, 3, 1.0f}, {2, 4, 0.25f}, {2, 5, 0.75f}};
   d.manifest_digest = "sha256:0123456789abcdef";
   d.training_info = R"({"iterations": 3, "note": "caf\u00e9"})";
+  d.pose_library.resize(2, 3 * np);
+  FillRandom(&d.pose_library, &rng);
   return d;
 }
 
@@ -169,6 +171,7 @@ void ExpectBitExact(const ModelData& a, const ModelData& b) {
   }
   EXPECT_EQ(a.manifest_digest, b.manifest_digest);
   EXPECT_EQ(a.training_info, b.training_info);
+  ExpectSameBits(a.pose_library, b.pose_library, "pose_library");
 }
 
 std::string Message(const absl::Status& s) { return std::string(s.message()); }
@@ -257,8 +260,87 @@ TEST_F(ModelIoTest, OtherVersionIsRejected) {
   for (const absl::Status& s :
        {ReadModelData(Path("m.ssm")).status(), ReadModelFileInfo(Path("m.ssm")).status()}) {
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1)"));
+    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 2)"));
   }
+}
+
+// The pose library is the last field: a version 1 file is a version 2 file without it.
+std::string AsVersion1(const ModelData& d, const std::string& v2_bytes) {
+  const size_t library_bytes = 16 + sizeof(double) * static_cast<size_t>(d.pose_library.size());
+  std::string bytes = v2_bytes.substr(0, v2_bytes.size() - library_bytes);
+  Poke<uint32_t>(&bytes, kVersionOffset, 1);
+  ResealPayload(&bytes);
+  return bytes;
+}
+
+TEST_F(ModelIoTest, Version1FilesLoadWithAnEmptyPoseLibrary) {
+  const ModelData data = MakeSampleData(3);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  WriteFileBytes(Path("v1.ssm"), AsVersion1(data, ReadFileBytes(Path("m.ssm"))));
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("v1.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  EXPECT_EQ(read->pose_library.rows(), 0);
+  ModelData expected = data;
+  expected.pose_library.resize(0, 0);
+  ExpectBitExact(expected, *read);
+  absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("v1.ssm"));
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_EQ(info->version, 1u);
+}
+
+TEST_F(ModelIoTest, CorruptPoseLibraryIsDataLoss) {
+  const ModelData data = MakeSampleData(4);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const std::string full = ReadFileBytes(Path("m.ssm"));
+  const size_t library = full.size() - 16 - sizeof(double) * data.pose_library.size();
+  const auto read = [&](const std::string& bytes) {
+    WriteFileBytes(Path("bad.ssm"), bytes);
+    return ReadModelData(Path("bad.ssm")).status();
+  };
+  {  // Cut inside the section, resealed: the rows announced are not there.
+    std::string bytes = full.substr(0, full.size() - 8);
+    ResealPayload(&bytes);
+    const absl::Status s = read(bytes);
+    EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+    EXPECT_THAT(Message(s), AllOf(HasSubstr("pose library"), HasSubstr("payload bytes remain")));
+  }
+  {  // The section missing altogether from a version 2 file.
+    std::string bytes = full.substr(0, library);
+    ResealPayload(&bytes);
+    const absl::Status s = read(bytes);
+    EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+    EXPECT_THAT(Message(s), HasSubstr("pose library"));
+  }
+  {  // The same numbers as 6 poses of 3 (not 3 per part), with a valid checksum.
+    std::string bytes = full;
+    Poke<uint64_t>(&bytes, library, 6);
+    Poke<uint64_t>(&bytes, library + 8, 3);
+    ResealPayload(&bytes);
+    const absl::Status s = read(bytes);
+    EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+    EXPECT_THAT(Message(s), AllOf(HasSubstr("pose library has 3 columns, expected 9"),
+                                  HasSubstr("3 x parts")));
+  }
+  {  // A non-finite rotation, with a valid checksum.
+    std::string bytes = full;
+    Poke<double>(&bytes, library + 16 + 8, std::numeric_limits<double>::quiet_NaN());
+    ResealPayload(&bytes);
+    const absl::Status s = read(bytes);
+    EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+    EXPECT_THAT(Message(s), HasSubstr("pose library has a non-finite rotation"));
+  }
+  {  // A flipped byte in the section without resealing: the checksum says so.
+    std::string bytes = full;
+    bytes[library + 20] ^= 0x10;
+    EXPECT_THAT(Message(read(bytes)), HasSubstr("checksum mismatch"));
+  }
+  // Saving refuses a library of the wrong width and writes nothing.
+  ModelData wrong = data;
+  wrong.pose_library.resize(1, 4);
+  wrong.pose_library.setZero();
+  const absl::Status s = SaveModel(wrong, Path("wrong.ssm"));
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_FALSE(std::filesystem::exists(Path("wrong.ssm")));
 }
 
 TEST_F(ModelIoTest, UnknownVariantIsRejected) {

@@ -53,6 +53,10 @@ struct FitOptions {
   // joint (internal/fit_limb_search.h), for scans far from the rest pose. Off by default: on the
   // default model it does not yet improve the held-out posed scans and it disturbs near-rest fits.
   bool search_limbs = false;
+  // Also start from the model's pose library (ModelData::pose_library): each training pose is
+  // tried as a start, with its own orientation search, and the short articulated fits of the best
+  // starts decide. Without a library (older model files) the fit starts from the rest pose only.
+  bool pose_hypotheses = true;
 
   // Polled between iterations; returning true stops the fit (termination kCancelled).
   std::function<bool()> should_stop;
@@ -88,6 +92,9 @@ struct FitSummary {
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();
   Units units_used = Units::kMetres;
   UpAxis up_axis_used = UpAxis::kY;
+  // Row of the model's pose library the fit started from; -1 for the rest pose.
+  int start_pose = -1;
+  int start_hypotheses = 0;  // starts (orientation and pose) given a short articulated fit
 };
 const char* TerminationName(FitSummary::Termination t);
 

@@ -13,7 +13,10 @@
 namespace symscape {
 
 inline constexpr char kModelMagic[8] = {'S', 'Y', 'M', 'S', 'C', 'A', 'P', 'E'};
-inline constexpr uint32_t kModelFormatVersion = 1;
+// Version 2 appends the pose library (ModelData::pose_library); version 1 files still load, with
+// an empty library.
+inline constexpr uint32_t kModelFormatVersion = 2;
+inline constexpr uint32_t kOldestModelFormatVersion = 1;
 
 // Writes `data` to `path` atomically (temporary file in the same directory, then rename).
 // Internal/Unavailable-style errors carry the path and the OS error.

@@ -1,6 +1,7 @@
 #include "internal/fit_align.h"
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <numeric>
 #include <random>
@@ -189,6 +190,86 @@ Eigen::Vector3d AxisVector(UpAxis a) {
   return Eigen::Vector3d::UnitY();
 }
 
+
+// Candidate up directions (scan frame): the hint, or ± every principal axis that is long enough
+// to be a body's height (a T-pose's arm span rivals its height; its depth never does).
+std::vector<Eigen::Vector3d> UpCandidates(const Principal& pa, UpAxis hint) {
+  std::vector<Eigen::Vector3d> ups;
+  if (hint != UpAxis::kAuto) {
+    ups.push_back(AxisVector(hint));
+    return ups;
+  }
+  for (int k = 0; k < 3; ++k) {
+    if (k > 0 && std::sqrt(pa.variances[k] / std::max(pa.variances[0], 1e-30)) < 0.45) continue;
+    ups.push_back(pa.axes.col(k));
+    ups.push_back(-pa.axes.col(k));
+  }
+  return ups;
+}
+
+struct Candidate {
+  Similarity sim;
+  double score = 0;
+  int reference = -1;
+};
+
+// For every up direction, 8 facings about it. `frame` takes the model axes onto the reference's:
+// the scan's up goes to frame's y, its main horizontal direction (and its 8 turns) to frame's x.
+void AddCandidates(const Vertices& scan, const Principal& pa, const std::vector<Eigen::Vector3d>& ups,
+                   const Eigen::Matrix3d& frame, const Eigen::Vector3d& ref_centre, int reference,
+                   std::vector<Candidate>* candidates) {
+  constexpr int kYaws = 8;
+  for (const Eigen::Vector3d& up : ups) {
+    // Main horizontal direction: principal axis of the points projected onto the plane ⟂ up.
+    const Eigen::Matrix3d P = Eigen::Matrix3d::Identity() - up * up.transpose();
+    Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+    const int step = std::max<int>(1, static_cast<int>(scan.rows() / 5000));
+    for (int i = 0; i < scan.rows(); i += step) {
+      const Eigen::Vector3d d = P * (scan.row(i).transpose() - pa.centre);
+      cov += d * d.transpose();
+    }
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
+    Eigen::Vector3d h = P * eig.eigenvectors().col(2);
+    if (h.norm() < 1e-9) h = up.unitOrthogonal();
+    h.normalize();
+    for (int k = 0; k < kYaws; ++k) {
+      const Eigen::Vector3d hk = Eigen::AngleAxisd(2 * M_PI * k / kYaws, up) * h;
+      Eigen::Matrix3d R;
+      R.row(0) = hk.transpose();            // -> model x (left)
+      R.row(1) = up.transpose();            // -> model y (up)
+      R.row(2) = hk.cross(up).transpose();  // -> model z (forward)
+      Candidate c;
+      c.sim.R = frame * R;
+      c.sim.t = ref_centre - c.sim.R * pa.centre;
+      c.reference = reference;
+      candidates->push_back(c);
+    }
+  }
+}
+
+// Rotation-invariant summary of a body's pose: the distribution of the points' distances from
+// their centroid, in units of the median distance (so that body size does not matter).
+constexpr int kRadialBins = 24;
+constexpr double kRadialMax = 3.0;
+std::array<double, kRadialBins> RadialHistogram(const Vertices& p, int max_points) {
+  std::array<double, kRadialBins> h{};
+  const int step = std::max<int>(1, static_cast<int>(p.rows() / std::max(1, max_points)));
+  std::vector<int> rows;
+  for (int i = 0; i < p.rows(); i += step) rows.push_back(i);
+  Eigen::Vector3d c = Eigen::Vector3d::Zero();
+  for (const int i : rows) c += p.row(i).transpose();
+  c /= std::max<size_t>(1, rows.size());
+  std::vector<double> r;
+  r.reserve(rows.size());
+  for (const int i : rows) r.push_back((p.row(i).transpose() - c).norm());
+  const double median = std::max(1e-9, Percentile(r, 0.5));
+  for (const double d : r) {
+    const int bin = std::min(kRadialBins - 1, static_cast<int>(d / median / kRadialMax * kRadialBins));
+    h[bin] += 1.0 / r.size();
+  }
+  return h;
+}
+
 }  // namespace
 
 absl::Status ValidateScan(const PointCloud& scan, int max_points) {
@@ -310,49 +391,9 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
   const Principal pa = PrincipalAxes(scan);
   const Eigen::Vector3d ref_centre = ref.colwise().mean().transpose();
 
-  // Candidate up directions (scan frame): the hint, or ± every principal axis that is long enough
-  // to be a body's height (a T-pose's arm span rivals its height; its depth never does).
-  std::vector<Eigen::Vector3d> ups;
-  if (in.up_hint != UpAxis::kAuto) {
-    ups.push_back(AxisVector(in.up_hint));
-  } else {
-    for (int k = 0; k < 3; ++k) {
-      if (k > 0 && std::sqrt(pa.variances[k] / std::max(pa.variances[0], 1e-30)) < 0.45) continue;
-      ups.push_back(pa.axes.col(k));
-      ups.push_back(-pa.axes.col(k));
-    }
-  }
-  struct Candidate {
-    Similarity sim;
-    double score = 0;
-  };
+  const std::vector<Eigen::Vector3d> ups = UpCandidates(pa, in.up_hint);
   std::vector<Candidate> candidates;
-  constexpr int kYaws = 8;
-  for (const Eigen::Vector3d& up : ups) {
-    // Main horizontal direction: principal axis of the points projected onto the plane ⟂ up.
-    const Eigen::Matrix3d P = Eigen::Matrix3d::Identity() - up * up.transpose();
-    Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
-    const int step = std::max<int>(1, static_cast<int>(scan.rows() / 5000));
-    for (int i = 0; i < scan.rows(); i += step) {
-      const Eigen::Vector3d d = P * (scan.row(i).transpose() - pa.centre);
-      cov += d * d.transpose();
-    }
-    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
-    Eigen::Vector3d h = P * eig.eigenvectors().col(2);
-    if (h.norm() < 1e-9) h = up.unitOrthogonal();
-    h.normalize();
-    for (int k = 0; k < kYaws; ++k) {
-      const Eigen::Vector3d hk = Eigen::AngleAxisd(2 * M_PI * k / kYaws, up) * h;
-      Eigen::Matrix3d R;
-      R.row(0) = hk.transpose();            // -> model x (left)
-      R.row(1) = up.transpose();            // -> model y (up)
-      R.row(2) = hk.cross(up).transpose();  // -> model z (forward)
-      Candidate c;
-      c.sim.R = R;
-      c.sim.t = ref_centre - R * pa.centre;
-      candidates.push_back(c);
-    }
-  }
+  AddCandidates(scan, pa, ups, Eigen::Matrix3d::Identity(), ref_centre, -1, &candidates);
 
   AlignmentSearch out;
   out.candidates = static_cast<int>(candidates.size());
@@ -389,6 +430,119 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
     a.rotation = best.R;
     a.translation = best.t;
     out.finalists.push_back(a);
+  }
+  std::sort(out.finalists.begin(), out.finalists.end(),
+            [](const Alignment& a, const Alignment& b) { return a.score_m < b.score_m; });
+  return out;
+}
+
+absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
+                                                   const std::vector<Vertices>& references,
+                                                   int keep_references, int finalists) {
+  AlignmentSearch out;
+  if (references.empty()) return out;
+  const Vertices& scan = *in.scan;
+  const Principal pa = PrincipalAxes(scan);
+  const std::vector<Eigen::Vector3d> ups = UpCandidates(pa, in.up_hint);
+
+  // Rank the references by how far their radial distribution is from the scan's (L1). A single
+  // view sees about half of the body, from a centroid pulled towards the camera: its
+  // distribution is only a rough guide, so more references are kept.
+  const std::array<double, kRadialBins> scan_hist = RadialHistogram(scan, 3000);
+  std::vector<std::pair<double, int>> ranked;
+  for (size_t r = 0; r < references.size(); ++r) {
+    const std::array<double, kRadialBins> h = RadialHistogram(references[r], 3000);
+    double d = 0;
+    for (int k = 0; k < kRadialBins; ++k) d += std::abs(h[k] - scan_hist[k]);
+    ranked.push_back({d, static_cast<int>(r)});
+  }
+  std::sort(ranked.begin(), ranked.end());
+  const int keep = std::min<int>(ranked.size(), std::max(1, in.partial ? 2 * keep_references
+                                                                        : keep_references));
+
+  std::mt19937 rng(12345);
+  std::vector<int> scan_sample(scan.rows());
+  std::iota(scan_sample.begin(), scan_sample.end(), 0);
+  std::shuffle(scan_sample.begin(), scan_sample.end(), rng);
+
+  struct Searched {
+    const Vertices* points = nullptr;
+    PointIndex index;
+    IcpSetup setup;
+  };
+  std::vector<Searched> searched(keep);
+  std::vector<Candidate> candidates;
+  for (int k = 0; k < keep; ++k) {
+    const int r = ranked[k].second;
+    Searched& s = searched[k];
+    s.points = &references[r];
+    if (absl::Status st = s.index.Build(*s.points); !st.ok()) return st;
+    s.setup.in = &in;
+    s.setup.ref_sub = s.points;
+    s.setup.ref_index = &s.index;
+    s.setup.scan_sample = scan_sample;
+    s.setup.ref_sample.resize(s.points->rows());
+    std::iota(s.setup.ref_sample.begin(), s.setup.ref_sample.end(), 0);
+    std::shuffle(s.setup.ref_sample.begin(), s.setup.ref_sample.end(), rng);
+    // The reference's own frames: each of its principal axes long enough to be the one the
+    // scan's up candidates stand for (the same test as UpCandidates) plays the rest body's y; the
+    // facings about it are all tried, so which perpendicular plays x does not matter.
+    const Principal rp = PrincipalAxes(*s.points);
+    const size_t first = candidates.size();
+    for (int axis = 0; axis < 3; ++axis) {
+      if (axis > 0 && std::sqrt(rp.variances[axis] / std::max(rp.variances[0], 1e-30)) < 0.45) continue;
+      Eigen::Matrix3d frame;
+      frame.col(0) = rp.axes.col((axis + 1) % 3);
+      frame.col(1) = rp.axes.col(axis);
+      frame.col(2) = frame.col(0).cross(frame.col(1));
+      AddCandidates(scan, pa, ups, frame, rp.centre, k, &candidates);
+    }
+    for (size_t c = first; c < candidates.size(); ++c) {
+      if (in.should_stop && in.should_stop()) break;
+      candidates[c].score = RunIcp(s.setup, 3, 150, /*with_scale=*/true, &candidates[c].sim);
+      out.iterations += 3;
+    }
+  }
+  out.candidates = static_cast<int>(candidates.size());
+  // Two short ICP iterations rank a reference's own orientations well enough, but not one
+  // reference's against another's: every searched reference has its best two refined.
+  std::stable_sort(candidates.begin(), candidates.end(), [](const Candidate& a, const Candidate& b) {
+    return a.reference != b.reference ? a.reference < b.reference : a.score < b.score;
+  });
+  std::vector<Candidate> refined;
+  for (size_t c = 0; c < candidates.size(); ++c) {
+    if (c >= 2 && candidates[c - 2].reference == candidates[c].reference) continue;
+    if (in.should_stop && in.should_stop()) break;
+    Candidate r = candidates[c];
+    r.score = RunIcp(searched[r.reference].setup, 6, 400, /*with_scale=*/true, &r.sim);
+    out.iterations += 6;
+    refined.push_back(r);
+  }
+  std::sort(refined.begin(), refined.end(),
+            [](const Candidate& a, const Candidate& b) { return a.score < b.score; });
+  const int n = std::min<int>(finalists, refined.size());
+  for (int k = 0; k < n; ++k) {
+    if (in.should_stop && in.should_stop()) break;
+    Candidate& c = refined[k];
+    const IcpSetup& setup = searched[c.reference].setup;
+    RunIcp(setup, 4, 600, /*with_scale=*/true, &c.sim);
+    out.iterations += 4;
+    // As in FindAlignment: no scale, re-centred, rigid ICP; its score is FindAlignment's.
+    Similarity best = c.sim;
+    best.t = best.Apply(pa.centre) - best.R * pa.centre;
+    best.s = 1;
+    Alignment a;
+    a.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &best);
+    out.iterations += 3;
+    a.rotation = best.R;
+    a.translation = best.t;
+    a.reference = ranked[c.reference].second;
+    bool distinct = true;
+    for (const Alignment& f : out.finalists) {
+      distinct = distinct && (f.reference != a.reference ||
+                              Eigen::AngleAxisd(f.rotation.transpose() * a.rotation).angle() > M_PI / 6);
+    }
+    if (distinct) out.finalists.push_back(a);
   }
   std::sort(out.finalists.begin(), out.finalists.end(),
             [](const Alignment& a, const Alignment& b) { return a.score_m < b.score_m; });

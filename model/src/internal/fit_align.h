@@ -36,6 +36,7 @@ struct Alignment {
   Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();
   double score_m = 0;       // truncated mean distance after the rigid ICP
+  int reference = -1;       // FindPosedAlignment: index of the posed reference; -1 the rest pose
 };
 struct AlignmentSearch {
   // Distinct orientations (more than 30° apart), best score first; never empty.
@@ -54,6 +55,17 @@ struct AlignInputs {
   std::function<bool()> should_stop;      // may be empty
 };
 absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in);
+
+// The same search against bodies in other poses (the mean body posed by the pose library,
+// model frame, subsampled like `in.reference`). A posed body's principal axes are not a standing
+// one's: the candidate orientations map the scan's long axes onto each reference's own principal
+// axes. References are first ranked by a rotation-invariant descriptor (the distribution of
+// distances from the centroid) and only the `keep_references` closest are searched; the best
+// `finalists` orientations over all of them get the longer ICP. `in.reference` is not used.
+// Scores are comparable with FindAlignment's. Empty when `references` is.
+absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
+                                                   const std::vector<Vertices>& references,
+                                                   int keep_references, int finalists);
 
 // The scan axis (with sign) closest to `direction` (scan frame).
 UpAxis NearestAxis(const Eigen::Vector3d& direction);

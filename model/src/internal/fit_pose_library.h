@@ -1,0 +1,40 @@
+// The pose library (ModelData::pose_library): training poses the fit starts from when a scan is
+// far from the rest pose (issue 4). Articulated ICP only reaches poses near where it starts; a
+// seated or crouching body is reached by starting from a similar training pose instead.
+#ifndef SYMSCAPE_INTERNAL_FIT_POSE_LIBRARY_H_
+#define SYMSCAPE_INTERNAL_FIT_POSE_LIBRARY_H_
+
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "symscape/body_model.h"
+#include "symscape/body_template.h"
+#include "symscape/dataset.h"
+#include "symscape/pose.h"
+
+namespace symscape::internal {
+
+using PoseLibrary = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+// Poses closer than this to one already kept (largest angle between a part's world rotations)
+// add nothing the articulated fit would not reach from the kept one.
+inline constexpr double kLibraryMinDifferenceRad = 20.0 * M_PI / 180.0;
+
+// The distinct training poses of one subject (the lowest-numbered one with training records:
+// every subject was posed with the same poses) and their mirror images, estimated per part by
+// Procrustes from the training registrations (root rotation included), each kept only if it
+// differs by kLibraryMinDifferenceRad from the rest pose and from every pose kept before it.
+// Only `poses.train` is read: test poses never reach the library. Rows: 3|B| axis-angle numbers.
+PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses);
+
+// Largest angle (radians) between the world rotations of any part in `a` and `b`.
+double PoseDifference(const PartTree& tree, const Pose& a, const Pose& b);
+
+// The library of `data` as poses (translation zero); rows that are not 3|B| finite numbers are
+// skipped (the model file's reader already refuses them).
+std::vector<Pose> LibraryPoses(const ModelData& data);
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_FIT_POSE_LIBRARY_H_
