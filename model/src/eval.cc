@@ -140,6 +140,17 @@ class PoseFitter {
       shape_ = shape;  // kVertex (or a shape the model rejects): full synthesis per evaluation
       return;
     }
+    Init();
+  }
+  // With the per-face shape matrices given directly (|F| x 9), e.g. a training subject's own.
+  PoseFitter(const BodyModel& model, FaceMat face_shapes, const Vertices& target)
+      : model_(model), tree_(model.body().parts), target_(Flat(target)), np_(model.num_parts()),
+        nf_(model.num_faces()), S_(std::move(face_shapes)) {
+    Init();
+  }
+
+  void Init() {
+    const BodyModel& model = model_;
     const BodyTemplate& body = model.body();
     tmpl_.resize(nf_, 6);
     for (int f = 0; f < nf_; ++f)
@@ -360,6 +371,15 @@ double Mean(const std::vector<double>& v) {
 
 }  // namespace
 
+Pose FitPoseWithFaceShapes(const BodyModel& model,
+                           const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
+                           const Vertices& target, const Pose& start, int iterations) {
+  if (model.variant() == Variant::kVertex || face_shapes.rows() != model.num_faces() ||
+      target.rows() != model.num_vertices())
+    return start;
+  return PoseFitter(model, face_shapes, target).Fit(start, iterations, nullptr);
+}
+
 absl::Status EvalOptions::Validate() const {
   for (int k : components)
     if (k < 0) return absl::InvalidArgumentError("components: must be >= 0");
@@ -547,11 +567,27 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   // shape-transfer error left).
   struct PoseErrors {
     std::vector<double> lm, oracle_pose, oracle_start, oracle_refit, lm_refit;
+    // The LM fit's error by part (each vertex in its dominant part), by subject and by mesh:
+    // where the error lives.
+    std::vector<double> part_sum;
+    std::vector<int64_t> part_count;
+    std::map<int, std::vector<double>> by_subject;
+    nlohmann::json by_mesh = nlohmann::json::array();
   };
+  std::vector<int> part_of(model.num_vertices(), 0);
+  for (int v = 0; v < model.num_vertices(); ++v) {
+    double best = -1;
+    for (const SkinInfluence& inf : model.body().skin_weights[v])
+      if (inf.weight > best) {
+        best = inf.weight;
+        part_of[v] = inf.part;
+      }
+  }
   auto pose_error = [&](const MeshSet& set, const std::vector<PoseRecord>& recs,
                         const std::vector<int>& idx) {
     const size_t n = idx.size();
     std::vector<std::array<double, 5>> errs(n, {-1, -1, -1, -1, -1});
+    std::vector<std::vector<double>> lm_vertex(n);
     ParallelFor(static_cast<int>(n), threads, [&](int i) {
       const Vertices x = set.Mesh(idx[i]);
       auto it = subject_shape.find(recs[idx[i]].subject);
@@ -563,7 +599,7 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       };
       const Pose p = FitPoseToRegistration(model, sh, x, EstimatePose(model.body(), x), o.pose_iterations,
                                            nullptr);
-      errs[i][0] = error_at(sh, p);
+      if (auto v = model.Synthesize(sh, p); v.ok()) errs[i][0] = VertexErrors(*v, x, &lm_vertex[i]).mean_mm;
       if (!o.pose_oracle) return;
       auto refit_at = [&](const Pose& at) {
         Eigen::VectorXd fbase;
@@ -578,6 +614,18 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       errs[i][3] = refit_at(truth);
     });
     PoseErrors out;
+    out.part_sum.assign(np, 0.0);
+    out.part_count.assign(np, 0);
+    for (size_t i = 0; i < n; ++i) {
+      if (errs[i][0] < 0) continue;
+      for (size_t v = 0; v < lm_vertex[i].size(); ++v) {
+        out.part_sum[part_of[v]] += lm_vertex[i][v];
+        ++out.part_count[part_of[v]];
+      }
+      out.by_subject[recs[idx[i]].subject].push_back(errs[i][0]);
+      out.by_mesh.push_back(
+          {{"subject", recs[idx[i]].subject}, {"pose", recs[idx[i]].pose_name}, {"m_abs_mm", errs[i][0]}});
+    }
     for (const auto& e : errs) {
       if (e[0] >= 0) out.lm.push_back(e[0]);
       if (e[1] >= 0) out.oracle_pose.push_back(e[1]);
@@ -587,8 +635,13 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     }
     return out;
   };
-  nlohmann::json diagnostics;
+  nlohmann::json diagnostics, breakdown;
   auto diagnose = [&](const std::string& name, const PoseErrors& e) {
+    nlohmann::json parts = nlohmann::json::object(), subjects = nlohmann::json::object();
+    for (int b = 0; b < np; ++b)
+      if (e.part_count[b] > 0) parts[model.body().parts.names[b]] = e.part_sum[b] / e.part_count[b];
+    for (const auto& [s, v] : e.by_subject) subjects[std::to_string(s)] = Mean(v);
+    breakdown[name] = {{"by_part_mm", parts}, {"by_subject_mm", subjects}, {"by_mesh", e.by_mesh}};
     diagnostics[name] = {{"lm_from_procrustes_m_abs_mm", Mean(e.lm)},
                          {"truth_pose_m_abs_mm", Mean(e.oracle_pose)},
                          {"lm_from_truth_m_abs_mm", Mean(e.oracle_start)},
@@ -612,6 +665,7 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   report["pose_heldout_m_abs_mm"] = Mean(e_hpose.lm);
   diagnose("heldout_pose", e_hpose);
   if (o.pose_oracle) report["pose_diagnostics"] = diagnostics;
+  report["pose_error_breakdown"] = breakdown;
   report["pose_shape_components"] = kp;
   say("pose experiments done");
 

@@ -9,6 +9,7 @@
 #include <cmath>
 #include <map>
 #include <mutex>
+#include <numeric>
 #include <set>
 
 #include <Eigen/Dense>
@@ -18,6 +19,8 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "internal/parallel.h"
+#include "internal/stitching.h"
+#include "symscape/eval.h"
 #include "symscape/status_macros.h"
 
 namespace symscape {
@@ -75,6 +78,22 @@ std::vector<std::vector<int>> DominantPartVertices(const BodyTemplate& body) {
         best = s.part;
       }
     if (best >= 0) out[best].push_back(v);
+  }
+  return out;
+}
+
+// The vertices each part's Procrustes rotation is estimated from: those whose dominant part it is
+// and whose weight on it is at least `min_weight` (the part's rigid core, away from the blended
+// zones around the joints), or all its dominant vertices when fewer than 32 pass.
+std::vector<std::vector<int>> PartCoreVertices(const BodyTemplate& body, double min_weight) {
+  std::vector<std::vector<int>> out = DominantPartVertices(body);
+  if (!(min_weight > 0)) return out;
+  for (int p = 0; p < body.num_parts(); ++p) {
+    std::vector<int> core;
+    for (int v : out[p])
+      for (const SkinInfluence& s : body.skin_weights[v])
+        if (s.part == p && s.weight >= min_weight) core.push_back(v);
+    if (core.size() >= 32) out[p] = std::move(core);
   }
   return out;
 }
@@ -308,6 +327,7 @@ struct PoseSample {
   std::vector<Eigen::Matrix3d> world;
   std::vector<std::array<double, 9>> features;
   int subject = 0;
+  std::string pose_name;
 };
 
 // Simplex-constrained least squares min w'Hw − 2c'w, Σw = 1, w ≥ 0, by enumerating the supports
@@ -475,6 +495,48 @@ class PoseTrainer {
     if (Symmetric()) MirrorBlendWeights();
   }
 
+  // The model's own mesh for a training sample: the subject's per-face shape, the sample's
+  // Procrustes pose and the current W (and Q, unless `with_q` is false), stitched and moved onto
+  // the registration by the means; returns the per-vertex distances in mm. This is the training
+  // residual: what the pose model cannot express even with the pose and the shape known, free of
+  // any fitter or shape-transfer error.
+  // `edge_error` (if given) receives per face ‖e_model − e‖² and ‖e‖² (summed over both edges):
+  // the residual before stitching, which locates where the per-face model fails rather than where
+  // the stitched mesh drifts to.
+  std::vector<double> VertexResidual(const internal::Stitcher& stitcher, const PoseSample& s,
+                                     bool with_q,
+                                     std::vector<std::pair<double, double>>* edge_error = nullptr) const {
+    const int nf = body_.num_faces(), nv = body_.num_vertices();
+    std::vector<double> edges(6 * static_cast<size_t>(nf)), xyz(3 * static_cast<size_t>(nv)), rhs;
+    if (edge_error) edge_error->resize(nf);
+    for (int f = 0; f < nf; ++f) {
+      const Eigen::Matrix3d M = BlendRotation(f, s) * Row9(subject_[s.subject], f) *
+                                (with_q ? Q(f, s) : Eigen::Matrix3d::Identity());
+      const Edges32 e = M * FaceEdges(body_.vertices, body_.faces, f);
+      if (edge_error) {
+        const Edges32 target = FaceEdges(MeshView{s.mesh}, body_.faces, f);
+        (*edge_error)[f] = {(e - target).squaredNorm(), target.squaredNorm()};
+      }
+      for (int k = 0; k < 2; ++k)
+        for (int d = 0; d < 3; ++d) edges[6 * f + 3 * k + d] = e(d, k);
+    }
+    stitcher.Solve(edges.data(), xyz.data(), &rhs);
+    Eigen::Vector3d shift = Eigen::Vector3d::Zero();
+    for (int i = 0; i < nv; ++i)
+      for (int d = 0; d < 3; ++d) shift[d] += s.mesh[3 * i + d] - xyz[3 * i + d];
+    shift /= nv;
+    std::vector<double> err(nv);
+    for (int i = 0; i < nv; ++i) {
+      double d2 = 0;
+      for (int d = 0; d < 3; ++d) {
+        const double r = xyz[3 * i + d] + shift[d] - s.mesh[3 * i + d];
+        d2 += r * r;
+      }
+      err[i] = 1000.0 * std::sqrt(d2);
+    }
+    return err;
+  }
+
   // w_{σf, σb} = w_{f,b} (Eq. 2).
   void MirrorBlendWeights() {
     for (int f = 0; f < body_.num_faces(); ++f) {
@@ -522,9 +584,90 @@ class PoseTrainer {
   ModelData* m_;
 };
 
+// The training residual (PoseTrainer::VertexResidual) over at most `max_samples` registrations
+// spread evenly over the first `n_candidates` samples (the unmirrored ones): M_abs overall, by part
+// (each vertex in its dominant part), by subject, and with Q = I for comparison (what the pose
+// correctives explain). A large residual means the pose model lacks capacity for the data; a small
+// one with a large test error would mean it generalises badly.
+nlohmann::json PoseTrainingResidual(const BodyTemplate& body, const PoseTrainer& trainer,
+                                    const std::vector<PoseSample>& samples, int n_candidates,
+                                    int max_samples, const internal::Stitcher& stitcher,
+                                    int threads) {
+  const int n = std::min(n_candidates, max_samples);
+  std::vector<int> pick(n);
+  for (int k = 0; k < n; ++k) pick[k] = static_cast<int>(static_cast<int64_t>(k) * n_candidates / n);
+  std::vector<int> part_of(body.num_vertices(), 0);
+  const auto pv = DominantPartVertices(body);
+  for (int p = 0; p < body.num_parts(); ++p)
+    for (int v : pv[p]) part_of[v] = p;
+  std::vector<std::vector<double>> with_q(n), without_q(n);
+  std::vector<std::vector<std::pair<double, double>>> edge_error(n);
+  ParallelFor(n, threads, [&](int k) {
+    with_q[k] = trainer.VertexResidual(stitcher, samples[pick[k]], true, &edge_error[k]);
+    without_q[k] = trainer.VertexResidual(stitcher, samples[pick[k]], false);
+  });
+  const int np = body.num_parts();
+  std::vector<double> part_sum(np, 0.0), part_sum_noq(np, 0.0);
+  std::vector<int64_t> part_count(np, 0);
+  std::map<int, std::pair<double, int64_t>> by_subject;
+  double total = 0, total_noq = 0;
+  int64_t count = 0;
+  for (int k = 0; k < n; ++k) {
+    double mesh_sum = 0;
+    for (size_t i = 0; i < with_q[k].size(); ++i) {
+      part_sum[part_of[i]] += with_q[k][i];
+      part_sum_noq[part_of[i]] += without_q[k][i];
+      ++part_count[part_of[i]];
+      mesh_sum += with_q[k][i];
+      total_noq += without_q[k][i];
+    }
+    total += mesh_sum;
+    count += static_cast<int64_t>(with_q[k].size());
+    auto& subj = by_subject[samples[pick[k]].subject];
+    subj.first += mesh_sum;
+    subj.second += static_cast<int64_t>(with_q[k].size());
+  }
+  // Relative edge residual by the face's part: sqrt(Σ‖e_model − e‖² / Σ‖e‖²).
+  std::vector<double> edge_res(np, 0.0), edge_norm(np, 0.0);
+  for (int k = 0; k < n; ++k)
+    for (int f = 0; f < body.num_faces(); ++f) {
+      edge_res[body.face_part[f]] += edge_error[k][f].first;
+      edge_norm[body.face_part[f]] += edge_error[k][f].second;
+    }
+  nlohmann::json parts = nlohmann::json::object(), parts_noq = nlohmann::json::object();
+  nlohmann::json parts_edge = nlohmann::json::object();
+  double all_res = 0, all_norm = 0;
+  for (int p = 0; p < np; ++p) {
+    all_res += edge_res[p];
+    all_norm += edge_norm[p];
+    if (edge_norm[p] > 0) parts_edge[body.parts.names[p]] = std::sqrt(edge_res[p] / edge_norm[p]);
+    if (part_count[p] == 0) continue;
+    parts[body.parts.names[p]] = part_sum[p] / part_count[p];
+    parts_noq[body.parts.names[p]] = part_sum_noq[p] / part_count[p];
+  }
+  nlohmann::json meshes = nlohmann::json::array();
+  for (int k = 0; k < n; ++k) {
+    const PoseSample& s = samples[pick[k]];
+    meshes.push_back({{"subject", s.subject}, {"pose", s.pose_name},
+                      {"m_abs_mm", std::accumulate(with_q[k].begin(), with_q[k].end(), 0.0) /
+                                       std::max<size_t>(1, with_q[k].size())}});
+  }
+  nlohmann::json subjects = nlohmann::json::object();
+  for (const auto& [s, v] : by_subject) subjects[std::to_string(s)] = v.first / std::max<int64_t>(1, v.second);
+  return {{"meshes", n},
+          {"m_abs_mm", count > 0 ? total / count : -1.0},
+          {"m_abs_mm_without_q", count > 0 ? total_noq / count : -1.0},
+          {"by_part_mm", parts},
+          {"by_part_mm_without_q", parts_noq},
+          {"relative_edge_residual", all_norm > 0 ? std::sqrt(all_res / all_norm) : -1.0},
+          {"relative_edge_residual_by_part", parts_edge},
+          {"by_subject_mm", subjects},
+          {"by_mesh", meshes}};
+}
+
 // Initial W from the vertices' skin weights (top kMaxBlendParts parts, the face's own part always
 // included); face joints: the two adjacent joints nearest the face.
-void InitBlendAndJoints(const BodyTemplate& body, Variant variant, ModelData* m) {
+void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbour_support, ModelData* m) {
   const int nf = body.num_faces(), np = body.num_parts();
   m->blend_parts.setConstant(nf, kMaxBlendParts, -1);
   m->blend_weights.setZero(nf, kMaxBlendParts);
@@ -541,6 +684,24 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, ModelData* m)
     std::vector<int> chosen = {own};
     for (int p : order)
       if (p != own && w[p] > 1e-6 && static_cast<int>(chosen.size()) < kMaxBlendParts) chosen.push_back(p);
+    if (neighbour_support) {
+      // Free slots go to the parts adjacent to the face's own (its parent and children), nearest
+      // joint first, with the minimum weight below: the W step can then blend a face with the
+      // next part even where the skin weights are all on its own part, as LBS blends MakeHuman's
+      // twist bones along a limb (upperarm01/02 twist up to 65° within our one upper-arm part).
+      std::vector<std::pair<double, int>> adjacent;
+      Eigen::Vector3d centre = Eigen::Vector3d::Zero();
+      for (int k = 0; k < 3; ++k) centre += body.vertices.row(body.faces(f, k)).transpose() / 3.0;
+      if (body.parts.parent[own] >= 0)
+        adjacent.emplace_back((body.joints.row(own).transpose() - centre).squaredNorm(), body.parts.parent[own]);
+      for (int c : body.parts.Children(own))
+        adjacent.emplace_back((body.joints.row(c).transpose() - centre).squaredNorm(), c);
+      std::stable_sort(adjacent.begin(), adjacent.end());
+      for (const auto& [d2, p] : adjacent)
+        if (static_cast<int>(chosen.size()) < kMaxBlendParts &&
+            std::find(chosen.begin(), chosen.end(), p) == chosen.end())
+          chosen.push_back(p);
+    }
     if (variant == Variant::kScape) chosen = {own};
     double total = 0;
     for (int p : chosen) total += variant == Variant::kScape ? 1.0 : std::max(w[p], 1e-3);
@@ -712,6 +873,11 @@ absl::Status TrainOptions::Validate() const {
   if (!(lambda_sym >= 0)) return absl::InvalidArgumentError("lambda_sym: must be >= 0");
   if (!(pose_ridge > 0)) return absl::InvalidArgumentError("pose_ridge: must be > 0");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
+  if (pose_refits < 0 || pose_refits > 5) return absl::InvalidArgumentError("pose_refits: must be in [0, 5]");
+  if (pose_refit_iterations < 1 || pose_refit_iterations > 100)
+    return absl::InvalidArgumentError("pose_refit_iterations: must be in [1, 100]");
+  if (!(pose_core_weight >= 0 && pose_core_weight <= 1))
+    return absl::InvalidArgumentError("pose_core_weight: must be in [0, 1]");
   return absl::OkStatus();
 }
 
@@ -741,7 +907,12 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"lambda_smooth", o.lambda_smooth},
                            {"lambda_sym", symmetric ? o.lambda_sym : 0.0},
                            {"pose_ridge", o.pose_ridge},
-                           {"fix_rest_q", o.fix_rest_q}}}};
+                           {"fix_rest_q", o.fix_rest_q},
+                           {"subject_relative_poses", o.subject_relative_poses},
+                           {"pose_core_weight", o.pose_core_weight},
+                           {"blend_neighbour_parts", o.blend_neighbour_parts},
+                           {"pose_refits", o.pose_refits},
+                           {"pose_refit_iterations", o.pose_refit_iterations}}}};
 
   const int n_shape = o.max_shape_bodies > 0 ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)
                                              : data.shapes.train_sym.num_meshes;
@@ -752,14 +923,14 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   m.variant = o.variant;
   m.body = body;
   m.manifest_digest = data.manifest_digest;
-  InitBlendAndJoints(body, o.variant, &m);
+  InitBlendAndJoints(body, o.variant, o.blend_neighbour_parts, &m);
 
   m.joint_regressor = TrainJointRegressor(body, data.shapes.train_sym, data.shapes.train_joints, 400);
   say(absl::StrFormat("joint regressor: %zu entries", m.joint_regressor.size()));
 
   // --- Pose samples: Procrustes per part on every training registration (and, for kSymmetric,
   // on its mirror image: tying f and σf equals training f on both, model.md "Symmetry").
-  const auto part_vertices = DominantPartVertices(body);
+  const auto part_vertices = PartCoreVertices(body, o.pose_core_weight);
   const MeshSet& pt = data.poses.train;
   std::vector<std::vector<float>> mirrored;  // owned mirrored meshes
   const int n_subjects = data.poses.subject_rest.num_meshes;
@@ -789,7 +960,26 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     s.world = WorldRotationsByProcrustes(body, part_vertices, MeshView{s.mesh});
     s.features = JointFeatures(body.parts, s.world);
     s.subject = data.poses.train_records[src].subject + (mir ? n_subjects : 0);
+    s.pose_name = (mir ? "mirror:" : "") + data.poses.train_records[src].pose_name;
   });
+  if (o.subject_relative_poses) {
+    // A subject's own rest registration is not at the template's part rotations: Procrustes
+    // against the template finds its arms and legs a few degrees off (its proportions differ),
+    // while its shape S_subj below is solved with R = I, as the shape space is (T(β, 0) is the
+    // body as it stands). Measuring every pose from the subject's rest rotations,
+    // R_b = R_b(pose) R_b(rest)ᵀ, makes the two agree: the rest sample gets θ = 0 and the
+    // registration's edges ≈ R_f S_subj Q ē with no rotation left over for Q to absorb.
+    std::vector<std::vector<Eigen::Matrix3d>> rest_world(2 * n_subjects);
+    for (const PoseSample& s : samples)
+      if (s.pose_name == "rest" || s.pose_name == "mirror:rest") rest_world[s.subject] = s.world;
+    ParallelFor(n_samples, threads, [&](int i) {
+      PoseSample& s = samples[i];
+      const std::vector<Eigen::Matrix3d>& r = rest_world[s.subject];
+      if (r.empty()) return;  // no rest registration: the subject shape is I as well
+      for (int p = 0; p < body.num_parts(); ++p) s.world[p] = s.world[p] * r[p].transpose();
+      s.features = JointFeatures(body.parts, s.world);
+    });
+  }
   say(absl::StrFormat("pose samples: %d (%d registrations%s)", n_samples, pt.num_meshes,
                       symmetric ? " + mirror images" : ""));
 
@@ -829,7 +1019,78 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     }
   }
   if (o.variant != Variant::kVertex) trainer.QStep(threads);
+  for (int refit = 0; refit < o.pose_refits && o.variant != Variant::kVertex; ++refit) {
+    // Procrustes rotations are not the poses the trained model fits best: the fitter turns parts
+    // to spread the per-face errors of the stitched mesh, so at test time Q and W are read at
+    // other poses than they were trained at. Refit every training pose with the model itself
+    // (its W and Q, the subject's own shape), then train W and Q again at those poses.
+    ModelData pose_only;
+    pose_only.variant = m.variant;
+    pose_only.body = body;
+    pose_only.blend_parts = m.blend_parts;
+    pose_only.blend_weights = m.blend_weights;
+    pose_only.face_joints = m.face_joints;
+    pose_only.pose_coeffs = m.pose_coeffs;
+    pose_only.shape_mean.resize(nf, 9);
+    for (int f = 0; f < nf; ++f) pose_only.shape_mean.row(f) = identity_q.row(f).cast<float>();
+    pose_only.joint_regressor = m.joint_regressor;
+    auto current = BodyModel::Create(std::move(pose_only));
+    if (!current.ok()) return current.status();
+    const int n_fit = pt.num_meshes;  // mirror images take the mirrored pose of their original
+    std::atomic<int> fitted{0};
+    ParallelFor(n_fit, threads, [&](int i) {
+      PoseSample& s = samples[i];
+      Vertices target(nv, 3);
+      for (int k = 0; k < nv; ++k)
+        for (int c = 0; c < 3; ++c) target(k, c) = s.mesh[3 * k + c];
+      const Pose pose = FitPoseWithFaceShapes(**current, subject_shapes[s.subject], target,
+                                              PoseFromWorld(body.parts, s.world), o.pose_refit_iterations);
+      s.world = WorldRotations(body.parts, pose);
+      s.features = JointFeatures(body.parts, s.world);
+      if (symmetric) {
+        PoseSample& ms = samples[i + pt.num_meshes];
+        ms.world = WorldRotations(body.parts, MirrorPose(body.parts, pose));
+        ms.features = JointFeatures(body.parts, ms.world);
+      }
+      const int d = ++fitted;
+      if (d % 100 == 0) say(absl::StrFormat("pose refit %d: %d/%d poses", refit + 1, d, n_fit));
+    });
+    for (int it = 0; it < o.alternations; ++it) {
+      trainer.QStep(threads);
+      if (o.variant != Variant::kScape) trainer.WStep(threads);
+    }
+    trainer.QStep(threads);
+    say(absl::StrFormat("pose refit %d/%d: %d poses refitted, W and Q retrained", refit + 1, o.pose_refits, n_fit));
+  }
   say("pose training done");
+  if (o.variant != Variant::kVertex) {
+    auto stitcher = internal::Stitcher::Create(body.faces, nv);
+    if (!stitcher.ok()) return stitcher.status();
+    const nlohmann::json residual =
+        PoseTrainingResidual(body, trainer, samples, pt.num_meshes, 24, *stitcher, threads);
+    say(absl::StrFormat("pose training residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
+                        residual["m_abs_mm"].get<double>(), residual["m_abs_mm_without_q"].get<double>(),
+                        residual["meshes"].get<int>()));
+    std::string line;
+    for (const auto& [name, v] : residual["by_part_mm"].items())
+      line += absl::StrFormat(" %s %.1f", name, v.get<double>());
+    say("  by part (mm):" + line);
+    line.clear();
+    for (const auto& [name, v] : residual["by_subject_mm"].items())
+      line += absl::StrFormat(" %s: %.1f", name, v.get<double>());
+    say("  by subject (mm):" + line);
+    line.clear();
+    for (const auto& [name, v] : residual["relative_edge_residual_by_part"].items())
+      line += absl::StrFormat(" %s %.3f", name, v.get<double>());
+    say(absl::StrFormat("  relative edge residual %.3f, by part:",
+                        residual["relative_edge_residual"].get<double>()) + line);
+    line.clear();
+    for (const auto& entry : residual["by_mesh"])
+      line += absl::StrFormat(" %s/%d %.1f", entry["pose"].get<std::string>(), entry["subject"].get<int>(),
+                              entry["m_abs_mm"].get<double>());
+    say("  by mesh (mm):" + line);
+    info["pose_training_residual"] = residual;
+  }
   mirrored.clear();
 
   // --- Shape space.

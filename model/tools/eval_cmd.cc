@@ -16,6 +16,14 @@
 
 namespace symscape::tools {
 
+namespace {
+std::string FormatMm(const nlohmann::json& v) {
+  char buf[32];
+  std::snprintf(buf, sizeof(buf), "%.1f", v.get<double>());
+  return buf;
+}
+}  // namespace
+
 void AddEvalCommand(CLI::App& app, int* exit_code) {
   auto* cmd = app.add_subcommand("eval", "Run the paper's experiments on the held-out sets");
   struct Args {
@@ -123,6 +131,15 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
                     d["truth_pose_m_abs_mm"].get<double>(), d["lm_from_truth_m_abs_mm"].get<double>(),
                     d["truth_pose_refit_shape_m_abs_mm"].get<double>(),
                     d["lm_pose_refit_shape_m_abs_mm"].get<double>(), d["meshes"].get<int>());
+    if (r.contains("pose_error_breakdown"))
+      for (const auto& [name, d] : r["pose_error_breakdown"].items()) {
+        std::string parts, subjects;
+        for (const auto& [part, v] : d["by_part_mm"].items()) parts += " " + part + " " + FormatMm(v);
+        for (const auto& [subject, v] : d["by_subject_mm"].items())
+          subjects += " " + subject + ": " + FormatMm(v);
+        std::printf("  %-16s   by part (mm):%s\n  %-16s   by subject (mm):%s\n", name.c_str(), parts.c_str(),
+                    "", subjects.c_str());
+      }
     std::printf("timings              synthesis %.2f ms (10), %.2f ms (all), skinning %.4f ms, load %.0f ms\n",
                 r["synthesis_ms"].get<double>(), r["synthesis_all_ms"].get<double>(),
                 r["skinning_frame_ms"].get<double>(), r["load_ms"].get<double>());

@@ -29,8 +29,30 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
                   "use at most this many training bodies (0 = all)")
       ->capture_default_str();
   cmd->add_option("--alternations", a->options.alternations, "W/Q alternations")->capture_default_str();
+  cmd->add_option("--lambda-smooth", a->options.lambda_smooth,
+                  "smoothness between adjacent faces' shape matrices (λ1, relative to the mean squared edge)")
+      ->capture_default_str();
+  cmd->add_option("--lambda-sym", a->options.lambda_sym, "symmetry between mirror faces (λ2, same units)")
+      ->capture_default_str();
+  cmd->add_option("--pose-ridge", a->options.pose_ridge, "ridge of the pose coefficients towards 0 (relative)")
+      ->capture_default_str();
   cmd->add_flag("--fix-rest-q,!--free-rest-q", a->options.fix_rest_q,
                "Q at the rest pose fixed to I (else regressed with a ridge towards I)")
+      ->capture_default_str();
+  cmd->add_flag("--subject-relative-poses,!--template-relative-poses", a->options.subject_relative_poses,
+               "training poses measured from each subject's rest registration (else from the template)")
+      ->capture_default_str();
+  cmd->add_option("--pose-core-weight", a->options.pose_core_weight,
+                  "Procrustes poses from vertices with at least this weight on the part (0 = dominant part)")
+      ->capture_default_str();
+  cmd->add_flag("--blend-neighbour-parts,!--blend-skin-parts", a->options.blend_neighbour_parts,
+               "blend weights may also use the parts adjacent to a face's own (else only skin-weight parts)")
+      ->capture_default_str();
+  cmd->add_option("--pose-refits", a->options.pose_refits,
+                  "rounds of refitting the training poses with the trained model, then W and Q again")
+      ->capture_default_str();
+  cmd->add_option("--pose-refit-iterations", a->options.pose_refit_iterations,
+                  "Levenberg-Marquardt iterations per refitted training pose")
       ->capture_default_str();
   cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
   cmd->callback([a, exit_code] {

@@ -6,6 +6,7 @@
 // max, min and the symmetry error are short formulas of |d|, n and the translation.
 #include <cmath>
 #include <string>
+#include <vector>
 
 #include <gtest/gtest.h>
 
@@ -14,6 +15,7 @@
 #include "symscape/body_model.h"
 #include "symscape/dataset.h"
 #include "symscape/eval.h"
+#include "symscape/train.h"
 #include "testutil/toy_body.h"
 
 namespace symscape {
@@ -169,7 +171,33 @@ TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
   // LM from the truth minimises the squared error, so its mean error stays within a hair of it.
   EXPECT_LT(h["lm_from_truth_m_abs_mm"].get<double>(), expected + 0.05);
   EXPECT_NEAR(r["pose_m_abs_mm"].get<double>(), h["lm_from_procrustes_m_abs_mm"].get<double>(), 1e-12);
+  // The breakdown of the same fit: one mesh, one subject, and the part means weighted by each
+  // part's vertex count (its dominant-weight vertices) give back the mesh's mean.
+  const auto& b = r["pose_error_breakdown"]["heldout_subject"];
+  ASSERT_EQ(b["by_mesh"].size(), 1u);
+  EXPECT_EQ(b["by_mesh"][0]["pose"], "p1");
+  EXPECT_NEAR(b["by_mesh"][0]["m_abs_mm"].get<double>(), r["pose_m_abs_mm"].get<double>(), 1e-12);
+  EXPECT_NEAR(b["by_subject_mm"]["0"].get<double>(), r["pose_m_abs_mm"].get<double>(), 1e-12);
+  std::vector<int> count(np, 0);
+  for (int v = 0; v < n; ++v) {
+    int best = 0;
+    double w = -1;
+    for (const SkinInfluence& s : model->body().skin_weights[v])
+      if (s.weight > w) {
+        w = s.weight;
+        best = s.part;
+      }
+    ++count[best];
+  }
+  double weighted = 0;
+  for (int p = 0; p < np; ++p) {
+    const std::string& name = model->body().parts.names[p];
+    ASSERT_EQ(b["by_part_mm"].contains(name), count[p] > 0) << name;
+    if (count[p] > 0) weighted += b["by_part_mm"][name].get<double>() * count[p];
+  }
+  EXPECT_NEAR(weighted / n, r["pose_m_abs_mm"].get<double>(), 1e-9);
   // Other sets are empty.
+  EXPECT_EQ(r["pose_error_breakdown"]["mirrored"]["by_mesh"].size(), 0u);
   EXPECT_EQ(r["pose_diagnostics"]["mirrored"]["meshes"].get<int>(), 0);
   EXPECT_EQ(r["pose_diagnostics"]["mirrored"]["truth_pose_m_abs_mm"].get<double>(), -1.0);
 }
@@ -214,6 +242,34 @@ TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
   EXPECT_LT(r["pose_m_abs_mm"].get<double>(), 0.2) << h.dump();
   EXPECT_LT(h["lm_from_truth_m_abs_mm"].get<double>(), 0.2);
   EXPECT_LT(h["truth_pose_refit_shape_m_abs_mm"].get<double>(), 1e-3);
+}
+
+// The pose fit with per-face shape matrices given directly (what training's pose refits use):
+// on the generating model with its own S_f(β) it recovers the pose that made the mesh.
+TEST(EvalTest, FitPoseWithFaceShapesRecoversTheGeneratingPose) {
+  testutil::ToyModelOptions to;
+  to.num_shape_components = 4;
+  to.pose_coeff_scale = 0.01;
+  to.seed = 3;
+  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
+  ASSERT_TRUE(model_or.ok()) << model_or.status();
+  const BodyModel& model = **model_or;
+  const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 22);
+  const auto S = model.FaceShapes(shape);
+  ASSERT_TRUE(S.ok()) << S.status();
+  const Pose truth = testutil::RandomPose(model.num_parts(), 0.4, 0.0, 50);
+  const Vertices target = *model.Synthesize(shape, truth);
+  const Pose start = EstimatePose(model.body(), target);
+  const Vertices at_start = *model.Synthesize(shape, start);
+  const Pose fitted = FitPoseWithFaceShapes(model, *S, target, start, 30);
+  const Vertices at_fit = *model.Synthesize(shape, fitted);
+  const double start_mm = 1000.0 * (at_start - target).rowwise().norm().mean();
+  const double fit_mm = 1000.0 * (at_fit - target).rowwise().norm().mean();
+  EXPECT_GT(start_mm, 1.0);  // the Procrustes start is not the answer already
+  EXPECT_LT(fit_mm, 0.1) << "from " << start_mm << " mm";
+  // Shape matrices of the wrong size: the start comes back unchanged.
+  const Pose same = FitPoseWithFaceShapes(model, S->topRows(3), target, start, 30);
+  EXPECT_EQ(same.ToVector(), start.ToVector());
 }
 
 TEST(EvalTest, RejectsBadOptions) {

@@ -140,6 +140,10 @@ TEST(TrainTest, SymmetricTrainingEqualsMirrorAugmentedTraining) {
   TrainOptions o;
   o.variant = Variant::kSymmetric;
   o.asym_components = 0;
+  // Without pose refits: the symmetric trainer gives each mirror image the mirror of its
+  // original's refitted pose, while the augmented data would be refitted one mesh at a time, equal
+  // only to the fitter's tolerance. The identity is about the W/Q training.
+  o.pose_refits = 0;
   auto sym = Train(d, o);
   ASSERT_TRUE(sym.ok()) << sym.status();
   o.variant = Variant::kBlend;
@@ -183,11 +187,55 @@ TEST(TrainTest, FreeRestQIsRegressed) {
   EXPECT_NE(m->training_info.find("\"fix_rest_q\":false"), std::string::npos);
 }
 
+// The training residual (the model's own mesh for a training registration, with its pose and the
+// subject's shape known) is reported in training_info. On data from the generating model, refitting
+// the training poses with the trained model brings it down: the Procrustes poses are not the
+// generating poses (the toy's blended faces make the parts non-rigid), the refitted ones are
+// closer.
+TEST(TrainTest, PoseRefitsLowerTheTrainingResidual) {
+  const auto truth = ToyTruth();
+  const Dataset d = MakeToyDataset(*truth, 8, 3, 4, 7);
+  TrainOptions o;
+  o.asym_components = 0;
+  o.pose_refits = 0;
+  auto plain = Train(d, o);
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  o.pose_refits = 1;
+  auto refit = Train(d, o);
+  ASSERT_TRUE(refit.ok()) << refit.status();
+  const nlohmann::json a = nlohmann::json::parse(plain->training_info)["pose_training_residual"];
+  const nlohmann::json b = nlohmann::json::parse(refit->training_info)["pose_training_residual"];
+  ASSERT_TRUE(a.contains("m_abs_mm") && b.contains("m_abs_mm")) << a.dump() << b.dump();
+  EXPECT_EQ(a["meshes"].get<int>(), static_cast<int>(std::min(24, d.poses.train.num_meshes)));
+  EXPECT_EQ(a["by_part_mm"].size(), static_cast<size_t>(d.body.num_parts()));
+  EXPECT_EQ(a["by_subject_mm"].size(), 2u);  // the training subjects (the last one is held out)
+  const double before = a["m_abs_mm"].get<double>(), after = b["m_abs_mm"].get<double>();
+  EXPECT_GT(before, 0.0);
+  // Measured: 4.77 mm at the Procrustes poses, 2.10 mm after one refit.
+  EXPECT_LT(after, 0.6 * before) << "before " << before << " mm, after " << after << " mm";
+  // The rest registrations have the rest pose and the subject's own shape: only float rounding.
+  for (const auto& mesh : b["by_mesh"]) {
+    if (mesh["pose"] == "rest") {
+      EXPECT_LT(mesh["m_abs_mm"].get<double>(), 0.05) << mesh.dump();
+    }
+  }
+  EXPECT_NE(refit->training_info.find("\"pose_refits\":1"), std::string::npos);
+}
+
 TEST(TrainTest, RejectsBadOptionsAndTinyData) {
   TrainOptions o;
   o.alternations = 0;
   EXPECT_EQ(o.Validate().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_NE(std::string(o.Validate().message()).find("alternations"), std::string::npos);
+  o = TrainOptions{};
+  o.pose_refits = 6;
+  EXPECT_NE(std::string(o.Validate().message()).find("pose_refits"), std::string::npos);
+  o = TrainOptions{};
+  o.pose_refit_iterations = 0;
+  EXPECT_NE(std::string(o.Validate().message()).find("pose_refit_iterations"), std::string::npos);
+  o = TrainOptions{};
+  o.pose_core_weight = 1.5;
+  EXPECT_NE(std::string(o.Validate().message()).find("pose_core_weight"), std::string::npos);
   const auto truth = ToyTruth();
   Dataset d = MakeToyDataset(*truth, 4, 2, 1, 1);
   d.shapes.train_sym = MeshSet{};

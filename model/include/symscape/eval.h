@@ -32,13 +32,21 @@ struct EvalOptions {
 // [{components, m_abs_mm, max_mm, min_mm}], symmetry_error_mm, asymmetry, pose_m_abs_mm,
 // pose_mirrored_m_abs_mm, pose_unmirrored_m_abs_mm, pose_heldout_m_abs_mm, pose_diagnostics
 // (with pose_oracle: per pose set, the LM fit next to fits using the dataset's true rotations and
-// with the shape refitted on the mesh itself), synthesis_ms,
+// with the shape refitted on the mesh itself), pose_error_breakdown (per pose set, the LM fit's
+// error by part, each vertex in its dominant part, by subject and by mesh), synthesis_ms,
 // synthesis_all_ms, skinning_frame_ms, load_ms (filled by the caller when it loaded the file;
 // -1 otherwise). `per_vertex_error_mm` receives the per-vertex error of the first test body with
 // all components (for the heat map); may be null.
 absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data,
                                      const EvalOptions& options, double load_ms,
                                      std::vector<double>* per_vertex_error_mm);
+
+// Levenberg-Marquardt fit of the part rotations and translation of `target` (a registration)
+// by the model's pose path with the per-face shape matrices held fixed (|F| x 9, row-major),
+// started from `start`. Returns `start` unchanged for a kVertex model or mismatched sizes.
+Pose FitPoseWithFaceShapes(const BodyModel& model,
+                           const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
+                           const Vertices& target, const Pose& start, int iterations);
 
 // SVG charts: M_abs against components for one or more eval reports (JSON texts), and a
 // per-vertex error heat map of a mesh (front view, colour scale 0..max_mm).

@@ -24,6 +24,21 @@ struct TrainOptions {
   // Q⁰ = I (Q(0) = I: the rest-pose geometry belongs to S, as the subject shapes the pose training
   // uses were solved with Q = I). False regresses Q⁰ too (ridge towards I); kept for comparison.
   bool fix_rest_q = true;
+  // Training poses measured from each subject's own rest registration (its Procrustes rotations
+  // taken as θ = 0), so that they agree with the subject shapes, which are solved with R = I.
+  // It cuts the Procrustes-pose training residual but not the fitted error (the fitter absorbs
+  // the offset, and the pose refits below start from either), so it is off by default.
+  bool subject_relative_poses = false;
+  // Each part's training rotation is estimated (Procrustes) from the vertices with at least this
+  // skinning weight on it (its rigid core); 0 = every vertex whose dominant part it is.
+  double pose_core_weight = 0.0;
+  // The blend W of each face may also use the parts adjacent to its own (parent, children) in
+  // its free slots, not only the parts its vertices' skin weights name.
+  bool blend_neighbour_parts = false;
+  // After the W/Q alternations, refit every training pose with the trained model (LM, the
+  // subject's own shape) and train W and Q again at those poses; this many rounds, in [0, 5].
+  int pose_refits = 1;
+  int pose_refit_iterations = 8;  // LM iterations per refitted pose, in [1, 100]
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
 
