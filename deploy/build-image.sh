@@ -75,15 +75,23 @@ build_image() {
   need podman podman
   have_image "$BASE" || make_base
   log "building $IMAGE (target $target) from deploy/Dockerfile on $BASE"
-  local t0=$SECONDS
+  local t0=$SECONDS iidfile
+  iidfile="$(mktemp /tmp/symscape-image-id.XXXXXX)"
   # --network host: the RUN steps reach the Debian mirror without a CNI setup. chroot isolation
   # runs the RUN steps without the namespaces an unprivileged or nested container may lack.
-  "${PODMAN[@]}" build --isolation chroot --network host \
+  "${PODMAN[@]}" build --isolation chroot --network host --iidfile "$iidfile" \
     --build-arg BUILD_IMAGE="$BASE" --build-arg RUNTIME_IMAGE="$BASE" \
     --ignorefile "$SYMSCAPE_ROOT/deploy/Dockerfile.dockerignore" \
     -f "$SYMSCAPE_ROOT/deploy/Dockerfile" --target "$target" -t "$IMAGE" "$SYMSCAPE_ROOT" >&2 ||
-    die "podman build failed"
-  log "built $IMAGE in $((SECONDS - t0)) s: $("${PODMAN[@]}" image inspect --format '{{.Size}}' "$IMAGE") bytes"
+    { rm -f "$iidfile"; die "podman build failed"; }
+  # podman can exit 0 when it is interrupted; the image id file is written only at the end of a
+  # finished build.
+  local id size
+  id="$(cat "$iidfile")"
+  rm -f "$iidfile"
+  [ -n "$id" ] || die "podman build ended without an image (interrupted?)"
+  size="$("${PODMAN[@]}" image inspect --format '{{.Size}}' "$id")" || die "cannot inspect image $id"
+  log "built $IMAGE ($id) in $((SECONDS - t0)) s: $((size / 1000000)) MB"
 }
 
 # A free loopback TCP port, from the kernel.

@@ -29,6 +29,14 @@ target_link_libraries(symscape_model_test PRIVATE ${PCL_LIBRARIES})
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/server/CMakeLists.txt)
   add_subdirectory(server)
 endif()
+# The shell tests run the real binaries on a real (tiny) model: prepare, train, fit. Binaries
+# built with SYMSCAPE_SANITIZERS run several times slower (ASan + UBSan), so those tests multiply
+# their ctest timeouts and the time limits of the fits they run by this factor.
+if(SYMSCAPE_SANITIZERS)
+  set(SYMSCAPE_SLOW_FACTOR 6)
+else()
+  set(SYMSCAPE_SLOW_FACTOR 1)
+endif()
 foreach(area cluster fuzz e2e)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${area}/CMakeLists.txt)
     add_subdirectory(${area})

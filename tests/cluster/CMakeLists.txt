@@ -3,8 +3,10 @@
 # package (skipped without it) and builds its own tiny model.
 add_test(NAME cluster.local_cluster
          COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/cluster_test.sh)
+# SYMSCAPE_SLOW_FACTOR (tests/CMakeLists.txt): sanitizer builds get a longer limit.
+math(EXPR _cluster_timeout "600 * ${SYMSCAPE_SLOW_FACTOR}")
 set_tests_properties(cluster.local_cluster PROPERTIES
-  TIMEOUT 600
+  TIMEOUT ${_cluster_timeout}
   SKIP_RETURN_CODE 77
   RUN_SERIAL TRUE
   LABELS "cluster;deploy"

@@ -28,6 +28,10 @@ S2M_MEDIAN_BOUND_MM=30
 # The RPC fit runs the same fitter with the same options as the in-process one, on the same
 # points rounded to float32 (the PLY file and the wire format): measured 0.18 mm apart.
 S2M_MATCH_MM=0.5
+# Sanitizer builds run several times slower (SYMSCAPE_SLOW_FACTOR from tests/CMakeLists.txt):
+# the fits get proportionally longer time limits so that they still end converged.
+SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
+FIT_TIME_LIMIT_S=$((120 * SLOW))
 
 say() { printf '[e2e_test] %s\n' "$*" >&2; }
 fail() {
@@ -66,7 +70,7 @@ say "reduced dataset prepared and model trained in $((SECONDS - t0)) s"
 # ---- 2. a scan of a held-out body, and its in-process fit ----------------------------------
 mkdir -p "$WORK/scans"
 "$BIN/symscape-model" fit-bench --model "$WORK/model.ssm" --dataset "$WORK/data" --set shapes \
-  --only 0 --points "$POINTS" --time-limit 120 --write-scans "$WORK/scans" \
+  --only 0 --points "$POINTS" --time-limit "$FIT_TIME_LIMIT_S" --write-scans "$WORK/scans" \
   --report "$WORK/inproc.json" >"$WORK/fit-bench.txt" 2>&1 || fail "fit-bench failed"
 SCAN="$WORK/scans/shape_0.ply"
 [ -f "$SCAN" ] || fail "fit-bench wrote no scan at $SCAN"
@@ -95,7 +99,7 @@ num_vertices="$(sed -n 's/.*(\([0-9]*\) vertices.*/\1/p' "$WORK/server.log" | he
 say "server SERVING on $ADDR ($num_vertices vertices) $((SECONDS - t0)) s after start"
 
 # ---- 4. fit over RPC ------------------------------------------------------------------------
-"$CLIENT" --server "$ADDR" fit "$SCAN" --time-limit 120 --timeout 180 --out "$WORK/fitted.ply" \
+"$CLIENT" --server "$ADDR" fit "$SCAN" --time-limit "$FIT_TIME_LIMIT_S" --timeout $((FIT_TIME_LIMIT_S + 60)) --out "$WORK/fitted.ply" \
   --report "$WORK/rpc.json" >"$WORK/fit.txt" 2>&1 || fail "symscape-client fit failed"
 r="$WORK/rpc.json"
 termination="$(json "$r" 'r.summary.termination')"
@@ -124,7 +128,7 @@ ply_vertices="$(grep -a -m1 '^element vertex ' "$WORK/fitted.ply" | cut -d' ' -f
 grep -q 'method=Fit .*status=OK' "$WORK/server.log" || fail "the server logged no successful Fit"
 
 # ---- 5. animate -----------------------------------------------------------------------------
-"$CLIENT" --server "$ADDR" animate --frames "$FRAMES" --json "$WORK/animate.json" --timeout 60 \
+"$CLIENT" --server "$ADDR" animate --frames "$FRAMES" --json "$WORK/animate.json" --timeout $((60 * SLOW)) \
   >"$WORK/animate.txt" 2>&1 || fail "symscape-client animate failed"
 a="$WORK/animate.json"
 frames="$(json "$a" 'r.frames')"
