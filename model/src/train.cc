@@ -18,6 +18,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "internal/fit_pose_library.h"
 #include "internal/parallel.h"
 #include "internal/stitching.h"
 #include "symscape/eval.h"
@@ -1182,6 +1183,9 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   info["asym_components"] = m.asym_basis.rows();
   info["seconds"] = elapsed();
   info["threads"] = threads;
+  // Training poses the fit may start a posed scan from (internal/fit_pose_library.h).
+  m.pose_library = internal::BuildPoseLibrary(body, data.poses);
+  info["pose_library"] = m.pose_library.rows();
   m.training_info = info.dump();
   say("training done");
   return m;
