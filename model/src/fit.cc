@@ -79,7 +79,10 @@ constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
 constexpr double kInitialGateM = 0.5;
 constexpr int kTrialIterations = 10;       // at most, articulated fit per close orientation
-constexpr double kTrialPruneRatio = 1.25;   // a trial this much worse than the best is dropped
+// A trial this much worse than the best is dropped. Loose on purpose: after a few iterations a
+// library start that matches the scan can still score worse than the rest start (its limbs are
+// still moving into place), and is only better by the end of the trial.
+constexpr double kTrialPruneRatio = 1.6;
 constexpr size_t kMaxOrientationTrials = 4;
 constexpr int kPosedReferences = 10;       // library poses given an orientation search
 constexpr int kPosedFinalists = 6;         // their best orientations given the longer ICP
