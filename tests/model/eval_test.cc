@@ -46,6 +46,18 @@ Dataset EmptyDataset(const BodyModel& model) {
 
 // A vertex off the midline (its mirror is another vertex), so moving it breaks the symmetry at
 // exactly two vertices.
+// The toy model the pose-fit tests generate their target meshes with (4 shape components, small
+// pose correctives); null, with a test failure, if it cannot be built.
+std::shared_ptr<const BodyModel> GeneratingToyModel() {
+  testutil::ToyModelOptions to;
+  to.num_shape_components = 4;
+  to.pose_coeff_scale = 0.01;
+  to.seed = 3;
+  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
+  EXPECT_TRUE(model_or.ok()) << model_or.status();
+  return model_or.ok() ? *model_or : nullptr;
+}
+
 int OffMidlineVertex(const BodyTemplate& body) {
   for (int v = 0; v < body.num_vertices(); ++v)
     if (body.vertex_mirror[v] != v && body.vertices(v, 0) > 0.05) return v;
@@ -206,13 +218,9 @@ TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
 // generated itself: a held-out subject with shape from its rest mesh, then two random poses. The
 // model can represent the targets exactly, so what remains is the fitter's error.
 TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
-  testutil::ToyModelOptions to;
-  to.num_shape_components = 4;
-  to.pose_coeff_scale = 0.01;
-  to.seed = 3;
-  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
-  ASSERT_TRUE(model_or.ok()) << model_or.status();
-  const BodyModel& model = **model_or;
+  const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
+  ASSERT_NE(model_ptr, nullptr);
+  const BodyModel& model = *model_ptr;
   Dataset d = EmptyDataset(model);
   const int np = model.num_parts();
   const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 21);
@@ -247,13 +255,9 @@ TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
 // The pose fit with per-face shape matrices given directly (what training's pose refits use):
 // on the generating model with its own S_f(β) it recovers the pose that made the mesh.
 TEST(EvalTest, FitPoseWithFaceShapesRecoversTheGeneratingPose) {
-  testutil::ToyModelOptions to;
-  to.num_shape_components = 4;
-  to.pose_coeff_scale = 0.01;
-  to.seed = 3;
-  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
-  ASSERT_TRUE(model_or.ok()) << model_or.status();
-  const BodyModel& model = **model_or;
+  const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
+  ASSERT_NE(model_ptr, nullptr);
+  const BodyModel& model = *model_ptr;
   const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 22);
   const auto S = model.FaceShapes(shape);
   ASSERT_TRUE(S.ok()) << S.status();

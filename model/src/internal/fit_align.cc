@@ -177,6 +177,20 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
   return score;
 }
 
+// The body's size is the shape's business: drops the scale of `sim`, re-centres it on the scan's
+// centre and refines it by a rigid ICP; the result's score is the rigid ICP's.
+Alignment RigidFinalist(const IcpSetup& setup, const Eigen::Vector3d& centre, Similarity sim,
+                        int* iterations) {
+  sim.t = sim.Apply(centre) - sim.R * centre;
+  sim.s = 1;
+  Alignment a;
+  a.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &sim);
+  *iterations += 3;
+  a.rotation = sim.R;
+  a.translation = sim.t;
+  return a;
+}
+
 Eigen::Vector3d AxisVector(UpAxis a) {
   switch (a) {
     case UpAxis::kX: return Eigen::Vector3d::UnitX();
@@ -421,15 +435,7 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
       distinct = distinct && angle > M_PI / 6;
     }
     if (!distinct) continue;
-    // The body's size is the shape's business: drop the scale, re-centre with a rigid ICP.
-    best.t = best.Apply(pa.centre) - best.R * pa.centre;
-    best.s = 1;
-    Alignment a;
-    a.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &best);
-    out.iterations += 3;
-    a.rotation = best.R;
-    a.translation = best.t;
-    out.finalists.push_back(a);
+    out.finalists.push_back(RigidFinalist(setup, pa.centre, best, &out.iterations));
   }
   std::sort(out.finalists.begin(), out.finalists.end(),
             [](const Alignment& a, const Alignment& b) { return a.score_m < b.score_m; });
@@ -527,15 +533,8 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
     const IcpSetup& setup = searched[c.reference].setup;
     RunIcp(setup, 4, 600, /*with_scale=*/true, &c.sim);
     out.iterations += 4;
-    // As in FindAlignment: no scale, re-centred, rigid ICP; its score is FindAlignment's.
-    Similarity best = c.sim;
-    best.t = best.Apply(pa.centre) - best.R * pa.centre;
-    best.s = 1;
-    Alignment a;
-    a.score_m = RunIcp(setup, 3, 600, /*with_scale=*/false, &best);
-    out.iterations += 3;
-    a.rotation = best.R;
-    a.translation = best.t;
+    // As in FindAlignment, so that its score compares with FindAlignment's.
+    Alignment a = RigidFinalist(setup, pa.centre, c.sim, &out.iterations);
     a.reference = ranked[c.reference].second;
     bool distinct = true;
     for (const Alignment& f : out.finalists) {
