@@ -38,6 +38,7 @@
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
 #include "internal/point_to_surface_cost.h"
+#include "internal/surface_sampler.h"
 #include "symscape/status_macros.h"
 
 namespace symscape {
@@ -766,27 +767,14 @@ void Fitter::BuildPosedReferences() {
   // Fixed points spread over the surface by area, like a scan's: the references' radial
   // distributions and ICP scores then compare with the scan's (the template's vertices crowd in
   // the face and hands).
-  const int nf = model_.num_faces();
-  std::vector<double> cumulative(nf);
-  double total_area = 0;
-  for (int f = 0; f < nf; ++f) {
-    const Eigen::Vector3d a = mesh_.row(body_.faces(f, 0)), b = mesh_.row(body_.faces(f, 1)),
-                          c = mesh_.row(body_.faces(f, 2));
-    total_area += 0.5 * (b - a).cross(c - a).norm();
-    cumulative[f] = total_area;
-  }
+  const internal::SurfaceSampler sampler(mesh_, body_.faces);
   std::mt19937 rng(5);
   std::uniform_real_distribution<double> uni(0.0, 1.0);
   constexpr int kReferenceSamples = 2000;
-  for (int k = 0; k < kReferenceSamples && total_area > 0; ++k) {
-    const double u = uni(rng) * total_area;
-    const int f = std::min<int>(
-        nf - 1, static_cast<int>(std::lower_bound(cumulative.begin(), cumulative.end(), u) -
-                                 cumulative.begin()));
-    double r1 = uni(rng), r2 = uni(rng);
-    if (r1 + r2 > 1) r1 = 1 - r1, r2 = 1 - r2;
-    sample_faces_.push_back(f);
-    sample_bary_.push_back(Eigen::Vector3d(1 - r1 - r2, r1, r2));
+  for (int k = 0; k < kReferenceSamples && sampler.total_area() > 0; ++k) {
+    const internal::SurfaceSampler::Sample s = sampler.Draw(rng, uni);
+    sample_faces_.push_back(s.face);
+    sample_bary_.push_back(Eigen::Vector3d(1 - s.u - s.v, s.u, s.v));
   }
   // Parts turn about their pivots (the rings where they meet their parents), as in the pose
   // steps; mesh_ is the mean body at rest here. Linear blend skinning is a centimetre or two off

@@ -13,6 +13,7 @@
 #include <Eigen/Geometry>
 
 #include "absl/strings/str_cat.h"
+#include "internal/surface_sampler.h"
 
 namespace symscape {
 namespace {
@@ -126,20 +127,15 @@ absl::StatusOr<SyntheticScan> SynthesizeScan(const Vertices& vertices, const Fac
     return absl::InvalidArgumentError("mesh face indices out of range");
   }
 
-  // Cumulative triangle areas for area-weighted sampling.
-  std::vector<double> cdf(faces.rows());
+  const internal::SurfaceSampler sampler(vertices, faces);
+  if (!(sampler.total_area() > 0)) return absl::InvalidArgumentError("mesh has zero surface area");
   std::vector<Eigen::Vector3d> normals(faces.rows());
-  double total = 0;
   for (int f = 0; f < faces.rows(); ++f) {
     const Eigen::Vector3d a = vertices.row(faces(f, 0)), b = vertices.row(faces(f, 1)),
                           c = vertices.row(faces(f, 2));
     const Eigen::Vector3d n = (b - a).cross(c - a);
-    const double area = 0.5 * n.norm();
-    normals[f] = area > 0 ? Eigen::Vector3d(n.normalized()) : Eigen::Vector3d::Zero();
-    total += area;
-    cdf[f] = total;
+    normals[f] = n.norm() > 0 ? Eigen::Vector3d(n.normalized()) : Eigen::Vector3d::Zero();
   }
-  if (!(total > 0)) return absl::InvalidArgumentError("mesh has zero surface area");
 
   std::mt19937 rng(options.seed);
   std::uniform_real_distribution<double> uniform(0.0, 1.0);
@@ -159,15 +155,9 @@ absl::StatusOr<SyntheticScan> SynthesizeScan(const Vertices& vertices, const Fac
   int64_t draws = 0;
   while (static_cast<int>(points.size()) < options.num_points && draws < max_draws) {
     ++draws;
-    const double r = uniform(rng) * total;
-    const int f = static_cast<int>(
-        std::min<ptrdiff_t>(std::upper_bound(cdf.begin(), cdf.end(), r) - cdf.begin(),
-                            static_cast<ptrdiff_t>(cdf.size()) - 1));
-    double u = uniform(rng), v = uniform(rng);
-    if (u + v > 1) {
-      u = 1 - u;
-      v = 1 - v;
-    }
+    const internal::SurfaceSampler::Sample sample = sampler.Draw(rng, uniform);
+    const int f = sample.face;
+    const double u = sample.u, v = sample.v;
     const Eigen::Vector3d a = vertices.row(faces(f, 0)), b = vertices.row(faces(f, 1)),
                           c = vertices.row(faces(f, 2));
     const Eigen::Vector3d x = a + u * (b - a) + v * (c - a);
