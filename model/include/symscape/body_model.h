@@ -5,7 +5,9 @@
 
 #include <array>
 #include <cstdint>
+#include <functional>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
@@ -31,9 +33,13 @@ absl::StatusOr<Variant> ParseVariant(const std::string& name);
 // Pose features of a joint c (the joint between part c and its parent): the 9 entries of
 // (R(θ_c) − I), row-major, so that every feature is zero in the rest pose.
 inline constexpr int kFeaturesPerJoint = 9;
-// Each face's pose-dependent deformation depends on (up to) this many adjacent joints.
-inline constexpr int kJointsPerFace = 2;
-inline constexpr int kQCoeffsPerFace = 9 * (1 + kJointsPerFace * kFeaturesPerJoint);  // 171
+// Each face's pose-dependent deformation depends on (up to) this many joints near it (unused
+// slots are -1 with zero coefficients; the training chooses how many it fills,
+// TrainOptions::joints_per_face). Four slots hold every joint of the chest (its own, the neck's and
+// both shoulders') and of the pelvis (abdomen and hips). Model files before format 3 have two
+// slots and load with the others empty.
+inline constexpr int kJointsPerFace = 4;
+inline constexpr int kQCoeffsPerFace = 9 * (1 + kJointsPerFace * kFeaturesPerJoint);  // 333
 // Blend weights: at most this many parts influence one face.
 inline constexpr int kMaxBlendParts = 4;
 
@@ -51,7 +57,7 @@ struct ModelData {
   // --- Pose-dependent deformation Q_f(θ) = Q⁰_f + Σ_q θ̂_q Q^q_f.
   // face_joints(f, j): the part whose parent joint drives feature block j (-1 = none).
   Eigen::Matrix<int, Eigen::Dynamic, kJointsPerFace, Eigen::RowMajor> face_joints;
-  // |F| x 171: Q⁰ (9), then for joint slot j and feature i the 3x3 matrix Q^{j,i} (9 each).
+  // |F| x 333: Q⁰ (9), then for joint slot j and feature i the 3x3 matrix Q^{j,i} (9 each).
   Eigen::Matrix<float, Eigen::Dynamic, kQCoeffsPerFace, Eigen::RowMajor> pose_coeffs;
 
   // --- Shape S_f(β) = S⁰_f + Σ_s β_s S^s_f (+ Σ_a γ_a A^a_f for the antisymmetric space).
@@ -152,6 +158,17 @@ class BodyModel {
   // Joint positions regressed from a mesh with the template's topology.
   Vertices RegressJoints(const Vertices& mesh) const;
 
+  // Data derived from this model alone that another module builds once and keeps for the model's
+  // lifetime (the fit's model-constant precomputation, src/internal/fit_model_cache.h). The first
+  // call runs `build`; concurrent calls wait for it; later calls return the same object. If
+  // `build` throws, nothing is kept and the next call builds again. One slot, one such module.
+  std::shared_ptr<const void> DerivedData(
+      const std::function<std::shared_ptr<const void>()>& build) const {
+    std::lock_guard<std::mutex> lock(derived_->mutex);
+    if (derived_->value == nullptr) derived_->value = build();
+    return derived_->value;
+  }
+
  private:
   explicit BodyModel(ModelData data);
   absl::Status Prepare();
@@ -159,6 +176,13 @@ class BodyModel {
   ModelData data_;
   struct Impl;
   std::shared_ptr<const Impl> impl_;
+  struct DerivedSlot {
+    std::mutex mutex;
+    std::shared_ptr<const void> value;
+  };
+  // Behind a pointer so that BodyModel stays copyable (a copy has the same data, so sharing the
+  // slot is right).
+  std::shared_ptr<DerivedSlot> derived_ = std::make_shared<DerivedSlot>();
 };
 
 }  // namespace symscape
