@@ -33,12 +33,12 @@
 #include "internal/fit_align.h"
 #include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
+#include "internal/fit_model_cache.h"
 #include "internal/fit_pose_library.h"
 #include "internal/fit_vertex_solve.h"
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
 #include "internal/point_to_surface_cost.h"
-#include "internal/surface_sampler.h"
 #include "symscape/status_macros.h"
 
 namespace symscape {
@@ -167,13 +167,18 @@ DistanceStats Stats(std::vector<double> d_m) {
 
 class Fitter {
  public:
-  Fitter(const BodyModel& model, const FitOptions& options)
+  // `start`: when the fit was asked for (the time limit counts from there).
+  Fitter(const BodyModel& model, const FitOptions& options,
+         std::shared_ptr<const internal::FitModelCache> cache, double start)
       : model_(model),
         options_(options),
         body_(model.body()),
-        topology_(model.body().faces, model.num_vertices()),
-        layout_(internal::MakePartLayout(model.body())),
-        start_(Now()),
+        cache_(std::move(cache)),
+        topology_(cache_->topology),
+        layout_(cache_->layout),
+        library_(cache_->library),
+        template_edges_(cache_->template_edges),
+        start_(start),
         stopper_(options, start_) {}
 
   absl::StatusOr<FitResult> Run(const PointCloud& scan);
@@ -209,10 +214,6 @@ class Fitter {
   // Places the scan in the model frame by `a` and resets the body to the mean shape, at rest or
   // (a.reference >= 0) in that library pose, placed where its posed reference was.
   absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
-  // The mean body (mesh_, at rest) skinned into every library pose and the rest pose, sampled.
-  void BuildPosedReferences();
-  // The fixed surface samples on `mesh`.
-  Vertices SurfaceSamples(const Vertices& mesh) const;
   // Truncated mean distance between mesh and scan (both directions unless partial).
   absl::StatusOr<double> Score();
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
@@ -223,17 +224,16 @@ class Fitter {
   const BodyModel& model_;
   const FitOptions& options_;
   const BodyTemplate& body_;
-  internal::MeshTopology topology_;
-  internal::PartLayout layout_;
+  // Everything that depends on the model alone, shared with every other fit against it.
+  const std::shared_ptr<const internal::FitModelCache> cache_;
+  const internal::MeshTopology& topology_;
+  const internal::PartLayout& layout_;
+  const std::vector<Pose>& library_;  // the pose library
+  const EdgeMatrix& template_edges_;
   double start_;
   Stopper stopper_;
 
-  // Library poses, and the mean body in each of them (and at rest) at fixed surface samples.
-  std::vector<Pose> library_;
   Pose prior_pose_;  // the start pose: the joint prior's reference
-  std::vector<Vertices> posed_refs_;  // library poses, then the rest pose
-  std::vector<int> sample_faces_;     // fixed surface samples (face, barycentric) by area
-  std::vector<Eigen::Vector3d> sample_bary_;
 
   // Scan in the model frame (metres), its index and fixed random sample orders.
   Vertices scan_;
@@ -244,7 +244,7 @@ class Fitter {
   ShapeParams shape_;
   Pose pose_;
   FaceMatrix S_, Q_, R_;
-  EdgeMatrix template_edges_, qe_, edges_;
+  EdgeMatrix qe_, edges_;
   Vertices mesh_;
   std::unique_ptr<internal::VertexSolver> vertex_solver_;
   // Robust loss scale of the point terms: annealed from large to the option's during the coarse
@@ -745,72 +745,21 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   prior_pose_ = pose_;
   shape_.coefficients.setZero();
   shape_.asym_coefficients.setZero();
-  SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
+  // S first, then the pose terms and the edges from both (UpdateShape would combine the new S
+  // with whatever pose came before).
+  SYMSCAPE_ASSIGN_OR_RETURN(S_, model_.FaceShapes(shape_));
   UpdatePose();
   Synthesize();
   if (posed) {
     // The alignment placed the scan on the skinned reference; the model's own placement of the
     // posed body (root centroid) differs from it by a shift.
     const Eigen::RowVector3d shift =
-        posed_refs_[a.reference].colwise().mean() - SurfaceSamples(mesh_).colwise().mean();
+        cache_->posed_refs[a.reference].colwise().mean() -
+        internal::SurfaceSamples(*cache_, body_.faces, mesh_).colwise().mean();
     pose_.translation += shift.transpose();
     mesh_.rowwise() += shift;
   }
   return absl::OkStatus();
-}
-
-void Fitter::BuildPosedReferences() {
-  posed_refs_.clear();
-  sample_faces_.clear();
-  sample_bary_.clear();
-  if (library_.empty()) return;
-  // Fixed points spread over the surface by area, like a scan's: the references' radial
-  // distributions and ICP scores then compare with the scan's (the template's vertices crowd in
-  // the face and hands).
-  const internal::SurfaceSampler sampler(mesh_, body_.faces);
-  std::mt19937 rng(5);
-  std::uniform_real_distribution<double> uni(0.0, 1.0);
-  constexpr int kReferenceSamples = 2000;
-  for (int k = 0; k < kReferenceSamples && sampler.total_area() > 0; ++k) {
-    const internal::SurfaceSampler::Sample s = sampler.Draw(rng, uni);
-    sample_faces_.push_back(s.face);
-    sample_bary_.push_back(Eigen::Vector3d(1 - s.u - s.v, s.u, s.v));
-  }
-  // Parts turn about their pivots (the rings where they meet their parents), as in the pose
-  // steps; mesh_ is the mean body at rest here. Linear blend skinning is a centimetre or two off
-  // the model's own posing but far cheaper.
-  const Vertices joints = CurrentPivots();
-  const auto& skin = body_.skin_weights;
-  const int nv = model_.num_vertices();
-  Vertices skinned(nv, 3);
-  std::vector<Pose> poses = library_;
-  poses.push_back(Pose::Rest(model_.num_parts()));  // the rest pose competes on the same terms
-  for (const Pose& p : poses) {
-    const std::vector<Eigen::Isometry3d> motion = PartTransforms(body_.parts, joints, p);
-    for (int v = 0; v < nv; ++v) {
-      const Eigen::Vector3d x = mesh_.row(v).transpose();
-      Eigen::Vector3d y = Eigen::Vector3d::Zero();
-      double weight = 0;
-      for (const SkinInfluence& inf : skin[v]) {
-        y += inf.weight * (motion[inf.part] * x);
-        weight += inf.weight;
-      }
-      skinned.row(v) = weight > 0 ? Eigen::RowVector3d((y / weight).transpose()) : mesh_.row(v);
-    }
-    posed_refs_.push_back(SurfaceSamples(skinned));
-  }
-}
-
-Vertices Fitter::SurfaceSamples(const Vertices& mesh) const {
-  Vertices out(sample_faces_.size(), 3);
-  for (size_t k = 0; k < sample_faces_.size(); ++k) {
-    const int f = sample_faces_[k];
-    const Eigen::Vector3d& w = sample_bary_[k];
-    out.row(static_cast<Eigen::Index>(k)) = w[0] * mesh.row(body_.faces(f, 0)) +
-                                            w[1] * mesh.row(body_.faces(f, 1)) +
-                                            w[2] * mesh.row(body_.faces(f, 2));
-  }
-  return out;
 }
 
 absl::StatusOr<double> Fitter::Score() {
@@ -826,8 +775,6 @@ absl::StatusOr<double> Fitter::Score() {
 }
 
 absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
-  SYMSCAPE_RETURN_IF_ERROR(options_.Validate(model_));
-  SYMSCAPE_RETURN_IF_ERROR(internal::ValidateScan(input, options_.max_points));
   FitResult result;
   FitSummary& summary = result.summary;
 
@@ -846,31 +793,20 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
   shape_.asym_coefficients = Eigen::VectorXd::Zero(
       options_.symmetry == SymmetryMode::kSymmetric ? 0 : model_.num_asym_components());
-  template_edges_.resize(model_.num_faces(), 6);
-  for (int f = 0; f < model_.num_faces(); ++f) {
-    const Eigen::RowVector3d v1 = body_.vertices.row(body_.faces(f, 0));
-    template_edges_.block<1, 3>(f, 0) = body_.vertices.row(body_.faces(f, 1)) - v1;
-    template_edges_.block<1, 3>(f, 3) = body_.vertices.row(body_.faces(f, 2)) - v1;
-  }
-  SYMSCAPE_ASSIGN_OR_RETURN(S_, model_.FaceShapes(shape_));
-  UpdatePose();
-  Synthesize();
-
+  // The body state is set by StartFrom; the searches use the cache's mean body.
   internal::AlignInputs align_in;
   align_in.scan = &scan_metric;
   align_in.scan_index = &metric_index;
-  align_in.reference = &mesh_;
+  align_in.references = &cache_->align;
   align_in.up_hint = options_.up_axis;
   align_in.partial = options_.partial;
   align_in.num_threads = options_.num_threads;
   align_in.should_stop = [this] { return stopper_.Check(); };
   SYMSCAPE_ASSIGN_OR_RETURN(internal::AlignmentSearch search, internal::FindAlignment(align_in));
   if (options_.pose_hypotheses) {
-    library_ = internal::LibraryPoses(model_.data());
-    BuildPosedReferences();
     SYMSCAPE_ASSIGN_OR_RETURN(
         const internal::AlignmentSearch posed,
-        internal::FindPosedAlignment(align_in, posed_refs_, kPosedReferences, kPosedFinalists));
+        internal::FindPosedAlignment(align_in, kPosedReferences, kPosedFinalists));
     search.candidates += posed.candidates;
     search.iterations += posed.iterations;
     search.finalists.insert(search.finalists.end(), posed.finalists.begin(), posed.finalists.end());
@@ -888,14 +824,10 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   std::iota(vertex_order_.begin(), vertex_order_.end(), 0);
   std::shuffle(vertex_order_.begin(), vertex_order_.end(), rng);
 
-  // Dead zone of model-to-scan pairs: a sample spacing, from the body's area and the point count.
-  double area = 0;
-  for (int f = 0; f < model_.num_faces(); ++f) {
-    const Eigen::Vector3d a = mesh_.row(body_.faces(f, 0)), b = mesh_.row(body_.faces(f, 1)),
-                          c = mesh_.row(body_.faces(f, 2));
-    area += 0.5 * (b - a).cross(c - a).norm();
-  }
-  const double dead_zone_m = kDeadZoneSpacings * std::sqrt(area / scan_metric.rows());
+  // Dead zone of model-to-scan pairs: a sample spacing, from the mean body's area and the point
+  // count.
+  const double dead_zone_m =
+      kDeadZoneSpacings * std::sqrt(cache_->mean_area_m2 / scan_metric.rows());
 
   // Orientations whose rigid scores are close are told apart by a short articulated fit each
   // (facing forwards or backwards can differ by little more than the feet); the winner's fit
@@ -1091,10 +1023,26 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
 
 }  // namespace
 
+absl::Status WarmFitCache(const BodyModel& model) {
+  try {
+    return internal::GetFitModelCache(model).status();
+  } catch (const std::bad_alloc&) {
+    return absl::ResourceExhaustedError("out of memory while preparing the model for fitting");
+  } catch (const std::exception& e) {
+    return absl::InternalError(
+        absl::StrCat("unexpected exception while preparing the model for fitting: ", e.what()));
+  }
+}
+
 absl::StatusOr<FitResult> Fit(const BodyModel& model, const PointCloud& scan,
                               const FitOptions& options) {
   try {
-    Fitter fitter(model, options);
+    const double start = Now();
+    SYMSCAPE_RETURN_IF_ERROR(options.Validate(model));
+    SYMSCAPE_RETURN_IF_ERROR(internal::ValidateScan(scan, options.max_points));
+    SYMSCAPE_ASSIGN_OR_RETURN(std::shared_ptr<const internal::FitModelCache> cache,
+                              internal::GetFitModelCache(model));
+    Fitter fitter(model, options, std::move(cache), start);
     return fitter.Run(scan);
   } catch (const std::bad_alloc&) {
     return absl::ResourceExhaustedError("out of memory while fitting the scan");

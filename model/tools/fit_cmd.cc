@@ -1,5 +1,6 @@
 // `symscape-model fit`: one scan file in, the fitted meshes and a JSON report out.
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <random>
@@ -238,6 +239,16 @@ int RunBench(BenchArgs args) {
   if (args.set == "shapes" || args.set == "both") take(data->shapes.test_raw, "shape");
   if (args.set == "poses" || args.set == "both") take(data->poses.test, "pose");
   if (args.components < 0) args.components = std::min(20, (*model)->num_shape_components());
+  {
+    // What the fit derives from the model alone is built once per model (a server does it when
+    // it loads the model): build it here, so that the first scan's time is like the others'.
+    const double cpu0 = ThreadCpuSeconds();
+    const auto wall0 = std::chrono::steady_clock::now();
+    if (absl::Status s = WarmFitCache(**model); !s.ok()) return fail("--model", s);
+    std::printf("fit cache    %.3f s (cpu %.3f s), once per model\n",
+                std::chrono::duration<double>(std::chrono::steady_clock::now() - wall0).count(),
+                ThreadCpuSeconds() - cpu0);
+  }
 
   std::mt19937 rng(args.seed);
   std::uniform_real_distribution<double> uni(0, 2 * M_PI);

@@ -10,6 +10,7 @@
 #include <numeric>
 #include <random>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <Eigen/Geometry>
@@ -19,6 +20,7 @@
 #include "internal/fit_align.h"
 #include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
+#include "internal/fit_model_cache.h"
 #include "internal/fit_pose_library.h"
 #include "internal/fit_vertex_solve.h"
 #include "symscape/body_template.h"
@@ -215,6 +217,97 @@ TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
   absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, Options());
   ASSERT_TRUE(r.ok()) << r.status();
   EXPECT_LT(MeanVertexDistance(r->mesh, c.scan.truth_scan), 0.008) << r->summary.message;
+}
+
+// Two fit results are the same to the last bit: the mesh, the parameters and the alignment.
+void ExpectIdentical(const FitResult& a, const FitResult& b) {
+  EXPECT_TRUE(a.mesh == b.mesh);
+  EXPECT_TRUE(a.neutral == b.neutral);
+  EXPECT_TRUE(a.shape.coefficients == b.shape.coefficients);
+  ASSERT_EQ(a.pose.rotations.size(), b.pose.rotations.size());
+  for (size_t k = 0; k < a.pose.rotations.size(); ++k) {
+    EXPECT_TRUE(a.pose.rotations[k] == b.pose.rotations[k]) << k;
+  }
+  EXPECT_TRUE(a.pose.translation == b.pose.translation);
+  EXPECT_TRUE(a.summary.rotation == b.summary.rotation);
+  EXPECT_EQ(a.summary.start_pose, b.summary.start_pose);
+  EXPECT_EQ(a.summary.message, b.summary.message);
+  EXPECT_EQ(a.summary.scan_to_model.mean_mm, b.summary.scan_to_model.mean_mm);
+}
+
+// What a fit builds from the model alone is built once and kept with the model: a second fit
+// reuses it and gives the very same result as the first, which built it, and as a fit against an
+// identical model whose cache is cold.
+TEST_F(FitTest, ModelCacheIsBuiltOnceAndLeavesResultsUnchanged) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> first =
+      internal::GetFitModelCache(*c.model);
+  ASSERT_TRUE(first.ok()) << first.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> again =
+      internal::GetFitModelCache(*c.model);
+  ASSERT_TRUE(again.ok()) << again.status();
+  EXPECT_EQ(first->get(), again->get());
+  // Four library poses and rest, each at the same surface samples; the rest reference is the
+  // mean body, which is T(0, rest).
+  const internal::FitModelCache& cache = **first;
+  ASSERT_EQ(cache.library.size(), 4u);
+  ASSERT_EQ(cache.posed_refs.size(), 5u);
+  ASSERT_EQ(cache.align.posed.size(), 5u);
+  for (const Vertices& r : cache.posed_refs) EXPECT_EQ(r.rows(), 2000);
+  absl::StatusOr<Vertices> mean = c.model->Synthesize(ShapeParams{}, Pose::Rest(parts()));
+  ASSERT_TRUE(mean.ok()) << mean.status();
+  EXPECT_LT(MeanVertexDistance(cache.mean_rest, *mean), 1e-9);
+  EXPECT_GT(cache.mean_area_m2, 0);
+  EXPECT_TRUE(WarmFitCache(*c.model).ok());
+  EXPECT_EQ(internal::GetFitModelCache(*c.model)->get(), first->get());
+
+  // Short fits: the alignment searches and the start trials, which use the cache most, run
+  // whole; equality does not need converged fits.
+  FitOptions o = Options();
+  o.max_iterations = 3;
+  const testutil::ScanFixture s = Scan(30, 0.3, Synth(2000, 30));
+  absl::StatusOr<FitResult> a = Fit(*c.model, s.scan.cloud, o);
+  ASSERT_TRUE(a.ok()) << a.status();
+  absl::StatusOr<FitResult> b = Fit(*c.model, s.scan.cloud, o);
+  ASSERT_TRUE(b.ok()) << b.status();
+  ExpectIdentical(*a, *b);
+  // A model made from the same data starts with no cache: its first fit builds its own.
+  ModelData copy = c.model->data();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> cold = BodyModel::Create(std::move(copy));
+  ASSERT_TRUE(cold.ok()) << cold.status();
+  absl::StatusOr<FitResult> d = Fit(**cold, s.scan.cloud, o);
+  ASSERT_TRUE(d.ok()) << d.status();
+  ExpectIdentical(*a, *d);
+  EXPECT_NE(internal::GetFitModelCache(**cold)->get(), first->get());
+}
+
+// Fits on several threads against one model whose cache is still cold: one thread builds it, the
+// others wait, and every result equals the result of the same fit run alone.
+TEST_F(FitTest, ConcurrentFitsOnOneModelMatchSequentialFits) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  ModelData copy = c.model->data();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> shared = BodyModel::Create(std::move(copy));
+  ASSERT_TRUE(shared.ok()) << shared.status();
+  const std::vector<testutil::ScanFixture> scans = {Scan(31, 0.3, Synth(2000, 31)),
+                                                    Scan(32, 0.3, Synth(2000, 32))};
+  FitOptions o = Options();
+  o.max_iterations = 3;
+  std::vector<absl::StatusOr<FitResult>> concurrent(scans.size(), absl::UnknownError("not run"));
+  {
+    std::vector<std::thread> threads;
+    for (size_t k = 0; k < scans.size(); ++k) {
+      threads.emplace_back([&, k] { concurrent[k] = Fit(**shared, scans[k].scan.cloud, o); });
+    }
+    for (std::thread& t : threads) t.join();
+  }
+  for (size_t k = 0; k < scans.size(); ++k) {
+    ASSERT_TRUE(concurrent[k].ok()) << k << ": " << concurrent[k].status();
+    absl::StatusOr<FitResult> alone = Fit(*c.model, scans[k].scan.cloud, o);
+    ASSERT_TRUE(alone.ok()) << alone.status();
+    ExpectIdentical(*concurrent[k], *alone);
+  }
 }
 
 // The library holds one subject's distinct training poses and their mirror images, nothing near

@@ -107,6 +107,13 @@ struct FitResult {
   FitSummary summary;
 };
 
+// Builds what every fit against `model` shares (the mean body, its posed references from the pose
+// library, the alignment search's KD-trees) and keeps it with the model; the first Fit() does it
+// otherwise, and pays for it. Thread-safe; later calls return at once. A server calls it when it
+// loads its model, so that the first request is not slower than the others. FailedPrecondition
+// for a model the fit cannot use (no per-face shape space).
+absl::Status WarmFitCache(const BodyModel& model);
+
 // Fits `model` to `scan`. Errors: InvalidArgument (empty/tiny cloud, non-finite values, degenerate
 // or absurdly sized cloud, bad options), ResourceExhausted (too many points).
 absl::StatusOr<FitResult> Fit(const BodyModel& model, const PointCloud& scan,

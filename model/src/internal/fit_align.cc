@@ -1,7 +1,6 @@
 #include "internal/fit_align.h"
 
 #include <algorithm>
-#include <array>
 #include <cmath>
 #include <numeric>
 #include <random>
@@ -265,8 +264,8 @@ void AddCandidates(const Vertices& scan, const Principal& pa, const std::vector<
 // their centroid, in units of the median distance (so that body size does not matter).
 constexpr int kRadialBins = 24;
 constexpr double kRadialMax = 3.0;
-std::array<double, kRadialBins> RadialHistogram(const Vertices& p, int max_points) {
-  std::array<double, kRadialBins> h{};
+std::vector<double> RadialHistogram(const Vertices& p, int max_points) {
+  std::vector<double> h(kRadialBins, 0.0);
   const int step = std::max<int>(1, static_cast<int>(p.rows() / std::max(1, max_points)));
   std::vector<int> rows;
   for (int i = 0; i < p.rows(); i += step) rows.push_back(i);
@@ -380,30 +379,53 @@ UpAxis NearestAxis(const Eigen::Vector3d& d) {
   }
 }
 
+absl::Status PrepareAlignReferences(const Vertices& rest_mesh, const std::vector<Vertices>& posed,
+                                    AlignReferences* out) {
+  if (rest_mesh.rows() == 0) return absl::InvalidArgumentError("the reference body has no vertices");
+  // A rest subsample of at most ~2000 vertices keeps every ICP query cheap.
+  const int stride = std::max<int>(1, static_cast<int>(rest_mesh.rows() / 2000));
+  AlignReference& rest = out->rest;
+  rest.points.resize((rest_mesh.rows() + stride - 1) / stride, 3);
+  for (int i = 0, r = 0; i < rest_mesh.rows(); i += stride, ++r) rest.points.row(r) = rest_mesh.row(i);
+  if (absl::Status s = rest.index.Build(rest.points); !s.ok()) return s;
+  rest.centre = rest_mesh.colwise().mean().transpose();
+
+  out->posed = std::vector<AlignReference>(posed.size());
+  for (size_t k = 0; k < posed.size(); ++k) {
+    AlignReference& ref = out->posed[k];
+    if (posed[k].rows() == 0) {
+      return absl::InvalidArgumentError(absl::StrCat("posed reference ", k, " has no points"));
+    }
+    ref.points = posed[k];
+    if (absl::Status s = ref.index.Build(ref.points); !s.ok()) return s;
+    const Principal p = PrincipalAxes(ref.points);
+    ref.centre = p.centre;
+    ref.variances = p.variances;
+    ref.axes = p.axes;
+    ref.histogram = RadialHistogram(ref.points, 3000);
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
+  if (in.references == nullptr) return absl::InternalError("FindAlignment: no references");
   const Vertices& scan = *in.scan;
-  const Vertices& ref = *in.reference;
-  // A reference subsample of at most ~2000 vertices keeps every ICP query cheap.
-  const int stride = std::max<int>(1, static_cast<int>(ref.rows() / 2000));
-  Vertices ref_sub((ref.rows() + stride - 1) / stride, 3);
-  for (int i = 0, r = 0; i < ref.rows(); i += stride, ++r) ref_sub.row(r) = ref.row(i);
-  PointIndex ref_index;
-  if (absl::Status s = ref_index.Build(ref_sub); !s.ok()) return s;
+  const AlignReference& ref = in.references->rest;
 
   IcpSetup setup;
   setup.in = &in;
-  setup.ref_sub = &ref_sub;
-  setup.ref_index = &ref_index;
+  setup.ref_sub = &ref.points;
+  setup.ref_index = &ref.index;
   std::mt19937 rng(12345);
   setup.scan_sample.resize(scan.rows());
   std::iota(setup.scan_sample.begin(), setup.scan_sample.end(), 0);
   std::shuffle(setup.scan_sample.begin(), setup.scan_sample.end(), rng);
-  setup.ref_sample.resize(ref_sub.rows());
+  setup.ref_sample.resize(ref.points.rows());
   std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
   std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
 
   const Principal pa = PrincipalAxes(scan);
-  const Eigen::Vector3d ref_centre = ref.colwise().mean().transpose();
+  const Eigen::Vector3d& ref_centre = ref.centre;
 
   const std::vector<Eigen::Vector3d> ups = UpCandidates(pa, in.up_hint);
   std::vector<Candidate> candidates;
@@ -442,10 +464,11 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
   return out;
 }
 
-absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
-                                                   const std::vector<Vertices>& references,
-                                                   int keep_references, int finalists) {
+absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int keep_references,
+                                                   int finalists) {
   AlignmentSearch out;
+  if (in.references == nullptr) return absl::InternalError("FindPosedAlignment: no references");
+  const std::vector<AlignReference>& references = in.references->posed;
   if (references.empty()) return out;
   const Vertices& scan = *in.scan;
   const Principal pa = PrincipalAxes(scan);
@@ -454,10 +477,10 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
   // Rank the references by how far their radial distribution is from the scan's (L1). A single
   // view sees about half of the body, from a centroid pulled towards the camera: its
   // distribution is only a rough guide, so more references are kept.
-  const std::array<double, kRadialBins> scan_hist = RadialHistogram(scan, 3000);
+  const std::vector<double> scan_hist = RadialHistogram(scan, 3000);
   std::vector<std::pair<double, int>> ranked;
   for (size_t r = 0; r < references.size(); ++r) {
-    const std::array<double, kRadialBins> h = RadialHistogram(references[r], 3000);
+    const std::vector<double>& h = references[r].histogram;
     double d = 0;
     for (int k = 0; k < kRadialBins; ++k) d += std::abs(h[k] - scan_hist[k]);
     ranked.push_back({d, static_cast<int>(r)});
@@ -471,41 +494,33 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
   std::iota(scan_sample.begin(), scan_sample.end(), 0);
   std::shuffle(scan_sample.begin(), scan_sample.end(), rng);
 
-  struct Searched {
-    const Vertices* points = nullptr;
-    PointIndex index;
-    IcpSetup setup;
-  };
-  std::vector<Searched> searched(keep);
+  std::vector<IcpSetup> setups(keep);
   std::vector<Candidate> candidates;
   for (int k = 0; k < keep; ++k) {
-    const int r = ranked[k].second;
-    Searched& s = searched[k];
-    s.points = &references[r];
-    if (absl::Status st = s.index.Build(*s.points); !st.ok()) return st;
-    s.setup.in = &in;
-    s.setup.ref_sub = s.points;
-    s.setup.ref_index = &s.index;
-    s.setup.scan_sample = scan_sample;
-    s.setup.ref_sample.resize(s.points->rows());
-    std::iota(s.setup.ref_sample.begin(), s.setup.ref_sample.end(), 0);
-    std::shuffle(s.setup.ref_sample.begin(), s.setup.ref_sample.end(), rng);
+    const AlignReference& ref = references[ranked[k].second];
+    IcpSetup& setup = setups[k];
+    setup.in = &in;
+    setup.ref_sub = &ref.points;
+    setup.ref_index = &ref.index;
+    setup.scan_sample = scan_sample;
+    setup.ref_sample.resize(ref.points.rows());
+    std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
+    std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
     // The reference's own frames: each of its principal axes long enough to be the one the
     // scan's up candidates stand for (the same test as UpCandidates) plays the rest body's y; the
     // facings about it are all tried, so which perpendicular plays x does not matter.
-    const Principal rp = PrincipalAxes(*s.points);
     const size_t first = candidates.size();
     for (int axis = 0; axis < 3; ++axis) {
-      if (axis > 0 && std::sqrt(rp.variances[axis] / std::max(rp.variances[0], 1e-30)) < 0.45) continue;
+      if (axis > 0 && std::sqrt(ref.variances[axis] / std::max(ref.variances[0], 1e-30)) < 0.45) continue;
       Eigen::Matrix3d frame;
-      frame.col(0) = rp.axes.col((axis + 1) % 3);
-      frame.col(1) = rp.axes.col(axis);
+      frame.col(0) = ref.axes.col((axis + 1) % 3);
+      frame.col(1) = ref.axes.col(axis);
       frame.col(2) = frame.col(0).cross(frame.col(1));
-      AddCandidates(scan, pa, ups, frame, rp.centre, k, &candidates);
+      AddCandidates(scan, pa, ups, frame, ref.centre, k, &candidates);
     }
     for (size_t c = first; c < candidates.size(); ++c) {
       if (in.should_stop && in.should_stop()) break;
-      candidates[c].score = RunIcp(s.setup, 3, 150, /*with_scale=*/true, &candidates[c].sim);
+      candidates[c].score = RunIcp(setup, 3, 150, /*with_scale=*/true, &candidates[c].sim);
       out.iterations += 3;
     }
   }
@@ -520,7 +535,7 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
     if (c >= 2 && candidates[c - 2].reference == candidates[c].reference) continue;
     if (in.should_stop && in.should_stop()) break;
     Candidate r = candidates[c];
-    r.score = RunIcp(searched[r.reference].setup, 6, 400, /*with_scale=*/true, &r.sim);
+    r.score = RunIcp(setups[r.reference], 6, 400, /*with_scale=*/true, &r.sim);
     out.iterations += 6;
     refined.push_back(r);
   }
@@ -530,7 +545,7 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
   for (int k = 0; k < n; ++k) {
     if (in.should_stop && in.should_stop()) break;
     Candidate& c = refined[k];
-    const IcpSetup& setup = searched[c.reference].setup;
+    const IcpSetup& setup = setups[c.reference];
     RunIcp(setup, 4, 600, /*with_scale=*/true, &c.sim);
     out.iterations += 4;
     // As in FindAlignment, so that its score compares with FindAlignment's.

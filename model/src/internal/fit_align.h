@@ -45,27 +45,50 @@ struct AlignmentSearch {
   int iterations = 0;       // ICP iterations over all candidates
 };
 
+// A reference body of the orientation search, prepared once per model (fit_model_cache.h): its
+// points in the model frame, their KD-tree, where a candidate puts the scan's centre, and (posed
+// references) the principal axes and the rotation-invariant descriptor.
+struct AlignReference {
+  Vertices points;
+  PointIndex index;  // over points
+  Eigen::Vector3d centre = Eigen::Vector3d::Zero();
+  Eigen::Vector3d variances = Eigen::Vector3d::Zero();  // principal variances, descending
+  Eigen::Matrix3d axes = Eigen::Matrix3d::Identity();   // principal axes (columns)
+  std::vector<double> histogram;                        // radial distribution of the points
+};
+struct AlignReferences {
+  // The mean body in the rest pose, subsampled to about 2000 vertices; centre: the centroid of
+  // all its vertices (axes and histogram are not used).
+  AlignReference rest;
+  // The mean body posed (the pose library, then rest) at fixed area-weighted surface samples.
+  std::vector<AlignReference> posed;
+};
+// Prepares the references from the mean body at rest (all vertices) and the posed bodies.
+// InvalidArgument for an empty body.
+absl::Status PrepareAlignReferences(const Vertices& rest_mesh, const std::vector<Vertices>& posed,
+                                    AlignReferences* out);
+
 struct AlignInputs {
   const Vertices* scan = nullptr;         // metres, scan axes
   const PointIndex* scan_index = nullptr; // over *scan
-  const Vertices* reference = nullptr;    // mean body in the rest pose, model frame
+  const AlignReferences* references = nullptr;
   UpAxis up_hint = UpAxis::kAuto;
   bool partial = false;
   int num_threads = 1;
   std::function<bool()> should_stop;      // may be empty
 };
+// The search against the rest-pose reference.
 absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in);
 
-// The same search against bodies in other poses (the mean body posed by the pose library,
-// model frame, subsampled like `in.reference`). A posed body's principal axes are not a standing
-// one's: the candidate orientations map the scan's long axes onto each reference's own principal
-// axes. References are first ranked by a rotation-invariant descriptor (the distribution of
-// distances from the centroid) and only the `keep_references` closest are searched; the best
-// `finalists` orientations over all of them get the longer ICP. `in.reference` is not used.
-// Scores are comparable with FindAlignment's. Empty when `references` is.
-absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in,
-                                                   const std::vector<Vertices>& references,
-                                                   int keep_references, int finalists);
+// The same search against the posed references (`in.references->posed`). A posed body's principal
+// axes are not a standing one's: the candidate orientations map the scan's long axes onto each
+// reference's own principal axes. References are first ranked by a rotation-invariant descriptor
+// (the distribution of distances from the centroid) and only the `keep_references` closest are
+// searched; the best `finalists` orientations over all of them get the longer ICP. Scores are
+// comparable with FindAlignment's; Alignment::reference is the posed reference's index. Empty
+// when there are no posed references.
+absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int keep_references,
+                                                   int finalists);
 
 // The scan axis (with sign) closest to `direction` (scan frame).
 UpAxis NearestAxis(const Eigen::Vector3d& direction);

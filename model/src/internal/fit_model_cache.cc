@@ -1,0 +1,151 @@
+#include "internal/fit_model_cache.h"
+
+#include <random>
+#include <utility>
+
+#include "internal/fit_pose_library.h"
+#include "internal/surface_sampler.h"
+#include "symscape/status_macros.h"
+
+namespace symscape::internal {
+namespace {
+
+using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+
+// Surface samples per posed reference: enough for the radial descriptor and the rigid ICP, few
+// enough that 75 references stay cheap to search.
+constexpr int kReferenceSamples = 2000;
+
+// What the slot of BodyModel::DerivedData holds: the cache, or why the model cannot have one.
+struct Slot {
+  absl::Status status;
+  std::shared_ptr<const FitModelCache> cache;
+};
+
+// The mean body T(0, rest) with the same arithmetic as the fit's own synthesis (fit.cc
+// UpdatePose/UpdateEdges/Synthesize), so that a fit starts from the very same mesh.
+absl::StatusOr<Vertices> MeanRestBody(const BodyModel& model,
+                                      const Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>&
+                                          template_edges) {
+  const Pose rest = Pose::Rest(model.num_parts());
+  SYMSCAPE_ASSIGN_OR_RETURN(const FaceMatrix S, model.FaceShapes(ShapeParams{}));
+  FaceMatrix Q, R;
+  model.FacePoseDeformations(rest, &Q, &R);
+  const int nf = model.num_faces();
+  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> edges(nf, 6);
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::Map<const RowMatrix3d> Qf(Q.row(f).data()), Sf(S.row(f).data()),
+        Rf(R.row(f).data());
+    const Eigen::Vector3d q2 = Qf * template_edges.block<1, 3>(f, 0).transpose();
+    const Eigen::Vector3d q3 = Qf * template_edges.block<1, 3>(f, 3).transpose();
+    const RowMatrix3d RS = Rf * Sf;
+    edges.block<1, 3>(f, 0) = (RS * q2).transpose();
+    edges.block<1, 3>(f, 3) = (RS * q3).transpose();
+  }
+  return model.Stitch(edges, model.RootCentroid(rest));
+}
+
+absl::Status Fill(const BodyModel& model, FitModelCache* c) {
+  const BodyTemplate& body = model.body();
+  const int nf = model.num_faces();
+  const int nv = model.num_vertices();
+  c->template_edges.resize(nf, 6);
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::RowVector3d v1 = body.vertices.row(body.faces(f, 0));
+    c->template_edges.block<1, 3>(f, 0) = body.vertices.row(body.faces(f, 1)) - v1;
+    c->template_edges.block<1, 3>(f, 3) = body.vertices.row(body.faces(f, 2)) - v1;
+  }
+  SYMSCAPE_ASSIGN_OR_RETURN(c->mean_rest, MeanRestBody(model, c->template_edges));
+  const Vertices& mesh = c->mean_rest;
+  c->mean_area_m2 = 0;
+  for (int f = 0; f < nf; ++f) {
+    const Eigen::Vector3d a = mesh.row(body.faces(f, 0)), b = mesh.row(body.faces(f, 1)),
+                          cc = mesh.row(body.faces(f, 2));
+    c->mean_area_m2 += 0.5 * (b - a).cross(cc - a).norm();
+  }
+
+  c->library = LibraryPoses(model.data());
+  if (!c->library.empty()) {
+    // Fixed points spread over the surface by area, like a scan's: the references' radial
+    // distributions and ICP scores then compare with the scan's (the template's vertices crowd
+    // in the face and hands).
+    const SurfaceSampler sampler(mesh, body.faces);
+    std::mt19937 rng(5);
+    std::uniform_real_distribution<double> uni(0.0, 1.0);
+    for (int k = 0; k < kReferenceSamples && sampler.total_area() > 0; ++k) {
+      const SurfaceSampler::Sample s = sampler.Draw(rng, uni);
+      c->sample_faces.push_back(s.face);
+      c->sample_bary.push_back(Eigen::Vector3d(1 - s.u - s.v, s.u, s.v));
+    }
+    // Parts turn about their pivots (the rings where they meet their parents), as in the fit's
+    // pose steps. Linear blend skinning is a centimetre or two off the model's own posing but
+    // far cheaper.
+    const Pose rest = Pose::Rest(model.num_parts());
+    const std::vector<Eigen::Isometry3d> rest_motion = PartTransforms(body.parts, body.joints, rest);
+    Vertices fallback(model.num_parts(), 3);
+    for (int b = 0; b < model.num_parts(); ++b) {
+      fallback.row(b) = (rest_motion[b] * body.joints.row(b).transpose()).transpose();
+    }
+    const Vertices joints = PartPivots(c->layout, mesh, fallback);
+    std::vector<Pose> poses = c->library;
+    poses.push_back(rest);  // the rest pose competes on the same terms
+    Vertices skinned(nv, 3);
+    for (const Pose& p : poses) {
+      const std::vector<Eigen::Isometry3d> motion = PartTransforms(body.parts, joints, p);
+      for (int v = 0; v < nv; ++v) {
+        const Eigen::Vector3d x = mesh.row(v).transpose();
+        Eigen::Vector3d y = Eigen::Vector3d::Zero();
+        double weight = 0;
+        for (const SkinInfluence& inf : body.skin_weights[v]) {
+          y += inf.weight * (motion[inf.part] * x);
+          weight += inf.weight;
+        }
+        skinned.row(v) = weight > 0 ? Eigen::RowVector3d((y / weight).transpose()) : mesh.row(v);
+      }
+      c->posed_refs.push_back(SurfaceSamples(*c, body.faces, skinned));
+    }
+  }
+  return PrepareAlignReferences(mesh, c->posed_refs, &c->align);
+}
+
+}  // namespace
+
+FitModelCache::FitModelCache(const BodyModel& model)
+    : topology(model.body().faces, model.num_vertices()), layout(MakePartLayout(model.body())) {}
+
+absl::StatusOr<std::shared_ptr<const FitModelCache>> BuildFitModelCache(const BodyModel& model) {
+  auto cache = std::make_shared<FitModelCache>(model);
+  SYMSCAPE_RETURN_IF_ERROR(Fill(model, cache.get()));
+  return std::shared_ptr<const FitModelCache>(std::move(cache));
+}
+
+absl::StatusOr<std::shared_ptr<const FitModelCache>> GetFitModelCache(const BodyModel& model) {
+  const std::shared_ptr<const void> held = model.DerivedData([&model] {
+    auto slot = std::make_shared<Slot>();
+    absl::StatusOr<std::shared_ptr<const FitModelCache>> built = BuildFitModelCache(model);
+    if (built.ok()) {
+      slot->cache = *std::move(built);
+    } else {
+      slot->status = built.status();
+    }
+    return std::shared_ptr<const void>(std::move(slot));
+  });
+  const Slot& slot = *static_cast<const Slot*>(held.get());
+  if (!slot.status.ok()) return slot.status;
+  // Shares ownership with the slot: the cache lives as long as the model or the last fit using it.
+  return std::shared_ptr<const FitModelCache>(held, slot.cache.get());
+}
+
+Vertices SurfaceSamples(const FitModelCache& cache, const Faces& faces, const Vertices& mesh) {
+  Vertices out(cache.sample_faces.size(), 3);
+  for (size_t k = 0; k < cache.sample_faces.size(); ++k) {
+    const int f = cache.sample_faces[k];
+    const Eigen::Vector3d& w = cache.sample_bary[k];
+    out.row(static_cast<Eigen::Index>(k)) =
+        w[0] * mesh.row(faces(f, 0)) + w[1] * mesh.row(faces(f, 1)) + w[2] * mesh.row(faces(f, 2));
+  }
+  return out;
+}
+
+}  // namespace symscape::internal

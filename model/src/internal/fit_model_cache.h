@@ -1,0 +1,57 @@
+// What the fit needs that depends on the model alone (issue 4): the template's mesh topology and
+// part layout, the template edges, the mean body at rest, the pose library skinned onto the mean
+// body at fixed surface samples, and the orientation search's prepared references (points,
+// KD-trees, principal axes, descriptors). Built once per model, on the first fit or by
+// WarmFitCache(), and kept with the model (BodyModel::DerivedData): every fit against the model
+// shares it read-only, from any number of threads.
+#ifndef SYMSCAPE_INTERNAL_FIT_MODEL_CACHE_H_
+#define SYMSCAPE_INTERNAL_FIT_MODEL_CACHE_H_
+
+#include <memory>
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "internal/fit_align.h"
+#include "internal/fit_mesh.h"
+#include "symscape/body_model.h"
+#include "symscape/pose.h"
+#include "symscape/types.h"
+
+namespace symscape::internal {
+
+struct FitModelCache {
+  explicit FitModelCache(const BodyModel& model);  // topology and layout only
+
+  MeshTopology topology;
+  PartLayout layout;
+  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> template_edges;  // ē: per face v2 − v1, v3 − v1 of the template (|F| x 6)
+  Vertices mean_rest;         // T(0, rest): the mean body in the rest pose
+  double mean_area_m2 = 0;    // its surface area
+
+  // The pose library (ModelData::pose_library) as poses; empty without one.
+  std::vector<Pose> library;
+  // Fixed surface samples (face, barycentric weights) drawn by area on the mean body, and the
+  // mean body skinned into every library pose and then the rest pose at those samples.
+  std::vector<int> sample_faces;
+  std::vector<Eigen::Vector3d> sample_bary;
+  std::vector<Vertices> posed_refs;
+  // The orientation search's references: the mean body at rest, and posed_refs.
+  AlignReferences align;
+};
+
+// The cache of `model`: built by the first call (concurrent callers wait for it), then shared.
+// A model the fit cannot use (no per-face shape space) gives the error every time.
+absl::StatusOr<std::shared_ptr<const FitModelCache>> GetFitModelCache(const BodyModel& model);
+
+// Builds a cache without keeping it (tests compare it with the kept one).
+absl::StatusOr<std::shared_ptr<const FitModelCache>> BuildFitModelCache(const BodyModel& model);
+
+// The samples (sample_faces, sample_bary) on `mesh`.
+Vertices SurfaceSamples(const FitModelCache& cache, const Faces& faces, const Vertices& mesh);
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_FIT_MODEL_CACHE_H_
