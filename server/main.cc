@@ -14,6 +14,7 @@
 #include "server/auth.h"
 #include "server/call_log.h"
 #include "server/server.h"
+#include "symscape/fit.h"
 #include "symscape/model_io.h"
 #include "symscape/small_file.h"
 
@@ -124,6 +125,16 @@ int main(int argc, char** argv) {
     return 1;
   }
   const double load_ms = symscape::server::MillisecondsSince(load_start);
+  {
+    // The fit's model-constant part (posed references, search trees) now rather than inside the
+    // first Fit request. A model the fit cannot use still serves everything else.
+    const Clock::time_point warm_start = Clock::now();
+    if (absl::Status warm = symscape::WarmFitCache(**model); !warm.ok()) {
+      spdlog::warn("fitting will fail with this model: {}", std::string(warm.message()));
+    } else {
+      spdlog::info("fit cache built in {:.1f} ms", symscape::server::MillisecondsSince(warm_start));
+    }
+  }
   if (absl::StatusOr<symscape::ModelFileInfo> info = symscape::ReadModelFileInfo(model_path);
       info.ok()) {
     options.model_digest =
