@@ -185,6 +185,8 @@ class PoseFitter {
     below_ = std::move(below);
   }
 
+  static constexpr double kRelativeTolerance = 1e-5;
+
   // Fits from `pose`; `*cost_out` (if given) receives the final squared residual.
   Pose Fit(Pose pose, int iterations, double* cost_out) {
     State st;
@@ -199,7 +201,9 @@ class PoseFitter {
       Jacobian(pose, st, &J);
       J.rightCols(3).setZero();
       for (int c = 0; c < 3; ++c) J.col(nr + c).segment(c * nv, nv).setOnes();
-      const Eigen::MatrixXd H = J.transpose() * J;
+      // JᵀJ from its lower triangle (half the product; LDLT reads only the lower part).
+      Eigen::MatrixXd H = Eigen::MatrixXd::Zero(nr + 3, nr + 3);
+      H.selfadjointView<Eigen::Lower>().rankUpdate(J.transpose());
       const Eigen::VectorXd g = J.transpose() * st.r;
       bool improved = false;
       double previous = cost;
@@ -221,8 +225,11 @@ class PoseFitter {
           mu *= 10;
         }
       }
-      // Converged: no decrease, or one too small to move the error (1e-9 relative).
-      if (!improved || previous - cost < 1e-9 * previous) break;
+      // Converged: no decrease, or one too small to matter. The cost is the squared vertex
+      // error, so a relative decrease of 1e-5 moves the RMS error by 5e-6 of itself (0.00004 mm
+      // at 8 mm); from a Procrustes start most fits get there within 5 or 6 iterations, and the
+      // tighter 1e-9 of before only spent more Jacobians (51 stitches each) on nothing visible.
+      if (!improved || previous - cost < kRelativeTolerance * previous) break;
     }
     if (cost_out) *cost_out = cost;
     return pose;
@@ -271,7 +278,9 @@ class PoseFitter {
       return;
     }
     const ModelData& d = model_.data();
-    EdgeMat edges;
+    // The current edges, changed in place for each column and restored after its stitch.
+    EdgeMat edges = st.edges;
+    const int nv = static_cast<int>(target_.size() / 3);
     for (int col = 0; col < nr; ++col) {
       const int k = col / 3;
       Pose q = pose;
@@ -281,7 +290,18 @@ class PoseFitter {
       const Eigen::Matrix3d parent =
           tree_.parent[k] < 0 ? Eigen::Matrix3d::Identity() : st.world[tree_.parent[k]];
       const Eigen::Matrix3d delta = parent * rel_new * rel_old.transpose() * parent.transpose();
-      edges = st.edges;
+      if (static_cast<int>(rigid_[k].size()) == nf_) {
+        // Every face turns by Δ (the root's columns): the stitched mesh X turns by Δ as a whole
+        // and is placed at the new root centroid, Δ (X − C(θ)) + C(θ + h), with no solve.
+        const Eigen::Vector3d c_old = model_.RootCentroid(pose), c_new = model_.RootCentroid(q);
+        for (int i = 0; i < nv; ++i) {
+          const Eigen::Vector3d x(st.r[i] + target_[i], st.r[nv + i] + target_[nv + i],
+                                  st.r[2 * nv + i] + target_[2 * nv + i]);
+          const Eigen::Vector3d moved = delta * (x - c_old) + c_new;
+          for (int c = 0; c < 3; ++c) (*J)(c * nv + i, col) = (moved[c] - x[c]) / h;
+        }
+        continue;
+      }
       for (int f : rigid_[k])
         for (int e = 0; e < 2; ++e)
           edges.block<1, 3>(f, 3 * e) = (delta * st.edges.block<1, 3>(f, 3 * e).transpose()).transpose();
@@ -308,8 +328,10 @@ class PoseFitter {
         for (int e = 0; e < 2; ++e)
           edges.block<1, 3>(f, 3 * e) = (D * tmpl_.block<1, 3>(f, 3 * e).transpose()).transpose();
       }
-      const Eigen::VectorXd rk = Flat(model_.Stitch(edges, model_.RootCentroid(q))) - target_;
-      J->col(col) = (rk - st.r) / h;
+      const Vertices moved = model_.Stitch(edges, model_.RootCentroid(q));
+      J->col(col) = (Flat(moved) - target_ - st.r) / h;
+      for (int f : rigid_[k]) edges.row(f) = st.edges.row(f);
+      for (int f : mixed_[k]) edges.row(f) = st.edges.row(f);
     }
   }
 

@@ -12,6 +12,9 @@
 // round trip is bit-exact. A std::vector is u64 size + elements; a string u64 size + bytes.
 // Version 2 adds, after the training info, the pose library: u64 poses, u64 numbers per pose
 // (3 x parts, or 0 when empty), then float64 row-major. Version 1 files end before it.
+// Version 3 widens the face joints from 2 to kJointsPerFace (4) columns and the pose coefficients
+// from 171 to kQCoeffsPerFace (333); versions 1 and 2 are read at their old widths and widened
+// with empty slots (joint -1, coefficients 0), which is the same model.
 // Skinning weights are CSR (i32 count per vertex, i32 parts, f64 weights); the joint regressor
 // is three parallel arrays (i32 part, i32 vertex, f32 weight).
 //
@@ -491,6 +494,26 @@ class PayloadReader {
   std::string problem_;
 };
 
+// Face joints and pose coefficients of a version 1 or 2 file: two joint slots (2 and 171
+// columns), widened to kJointsPerFace slots with the new slots empty (no joint, zero
+// coefficients), so the model is unchanged: Q_f(θ) reads no feature from an empty slot.
+constexpr int kLegacyJointsPerFace = 2;
+constexpr int kLegacyQCoeffsPerFace = 9 * (1 + kLegacyJointsPerFace * kFeaturesPerJoint);
+static_assert(kJointsPerFace >= kLegacyJointsPerFace);
+
+template <typename Io>
+void ReadLegacyPoseModel(Io* io, ModelData* d) {
+  Eigen::Matrix<int, Eigen::Dynamic, kLegacyJointsPerFace, Eigen::RowMajor> joints;
+  Eigen::Matrix<float, Eigen::Dynamic, kLegacyQCoeffsPerFace, Eigen::RowMajor> coeffs;
+  io->Matrix(&joints, "face joints");
+  io->Matrix(&coeffs, "pose coefficients");
+  d->face_joints.setConstant(joints.rows(), kJointsPerFace, -1);
+  d->face_joints.leftCols(kLegacyJointsPerFace) = joints;
+  // Q⁰ and the blocks of slots 0 and 1 keep their offsets; the new slots' blocks follow them.
+  d->pose_coeffs.setZero(coeffs.rows(), kQCoeffsPerFace);
+  d->pose_coeffs.leftCols(kLegacyQCoeffsPerFace) = coeffs;
+}
+
 // The payload, field by field. `Data` is `const ModelData` for writing and `ModelData` for
 // reading; both sides call this one function, so their orders cannot drift apart.
 template <typename Io, typename Data>
@@ -508,8 +531,17 @@ void VisitPayload(Io* io, Data* d, uint32_t version) {
   io->SkinWeights(&body.skin_weights, static_cast<int64_t>(body.vertices.rows()));
   io->Matrix(&d->blend_parts, "blend parts");
   io->Matrix(&d->blend_weights, "blend weights");
-  io->Matrix(&d->face_joints, "face joints");
-  io->Matrix(&d->pose_coeffs, "pose coefficients");
+  if constexpr (!std::is_const_v<Data>) {
+    if (version < 3) {
+      ReadLegacyPoseModel(io, d);
+    } else {
+      io->Matrix(&d->face_joints, "face joints");
+      io->Matrix(&d->pose_coeffs, "pose coefficients");
+    }
+  } else {
+    io->Matrix(&d->face_joints, "face joints");
+    io->Matrix(&d->pose_coeffs, "pose coefficients");
+  }
   io->Matrix(&d->shape_mean, "shape mean");
   io->Matrix(&d->shape_basis, "shape basis");
   io->Matrix(&d->shape_variances, "shape variances");

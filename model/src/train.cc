@@ -388,81 +388,131 @@ class PoseTrainer {
     return R;
   }
 
-  std::array<double, 1 + kJointsPerFace * kFeaturesPerJoint> Phi(int f, const PoseSample& s) const {
-    std::array<double, 1 + kJointsPerFace * kFeaturesPerJoint> phi{};
-    phi[0] = 1;
+  // Q_f at a sample: Q⁰ + Σ_j Σ_i θ̂_{c_j, i} Q^{j,i} over the face's used joint slots.
+  Eigen::Matrix3d Q(int f, const PoseSample& s) const {
+    const float* coeffs = m_->pose_coeffs.row(f).data();
+    Eigen::Matrix3d q;
+    for (int i = 0; i < 9; ++i) q(i / 3, i % 3) = coeffs[i];
     for (int j = 0; j < kJointsPerFace; ++j) {
       const int c = m_->face_joints(f, j);
       if (c < 0) continue;
-      for (int i = 0; i < kFeaturesPerJoint; ++i) phi[1 + j * kFeaturesPerJoint + i] = s.features[c][i];
-    }
-    return phi;
-  }
-
-  Eigen::Matrix3d Q(int f, const PoseSample& s) const {
-    const auto phi = Phi(f, s);
-    Eigen::Matrix3d q = Eigen::Matrix3d::Zero();
-    for (size_t k = 0; k < phi.size(); ++k) {
-      if (phi[k] == 0) continue;
-      for (int i = 0; i < 9; ++i) q(i / 3, i % 3) += phi[k] * m_->pose_coeffs(f, 9 * k + i);
+      for (int k = 0; k < kFeaturesPerJoint; ++k) {
+        const double phi = s.features[c][k];
+        if (phi == 0) continue;
+        const float* block = coeffs + 9 * (1 + j * kFeaturesPerJoint + k);
+        for (int i = 0; i < 9; ++i) q(i / 3, i % 3) += phi * block[i];
+      }
     }
     return q;
   }
 
-  // Eq. 6 as a ridge regression per face: Q_f(θ_j) ē_k ≈ (R_f S_f)⁻¹ e_k over all samples.
-  // With fix_rest_q, Q⁰ = I and only the pose coefficients are regressed (on the residual
-  // u − ē): the subject shapes S_f were solved from the rest registrations with Q = I, and the
-  // shape space is solved with ẽ = Q⁰ ē, so a free Q⁰ would make training's R S_subj Q(θ) and
-  // the runtime's R S(β) Q(θ) disagree by Q⁰ away from the rest pose (S(β) ≈ S_subj Q⁰⁻¹).
+  // Eq. 6 as a ridge regression per face: Q_f(θ_j) ē_k ≈ (R_f S_f)⁻¹ e_k over all samples, in the
+  // features φ = (1, θ̂ of the face's used joint slots). With fix_rest_q, Q⁰ = I and only the pose
+  // coefficients are regressed (on the residual u − ē): the subject shapes S_f were solved from
+  // the rest registrations with Q = I, and the shape space is solved with ẽ = Q⁰ ē, so a free Q⁰
+  // would make training's R S_subj Q(θ) and the runtime's R S(β) Q(θ) disagree by Q⁰ away from the
+  // rest pose (S(β) ≈ S_subj Q⁰⁻¹).
+  // The normal matrix is G ⊗ E (G = Σ φφᵀ over the samples, E = Σ_k ē_k ē_kᵀ) plus the ridge. G
+  // depends on the face only through its joints, so it is summed once per distinct joint list
+  // (less the rare samples a face skips), and the right-hand side Σ φ ⊗ U is one product per
+  // joint of the samples' features (shared by all faces) with the face's U: the cost per face is
+  // linear in the number of joints, not quadratic.
   void QStep(int threads) {
-    constexpr int kPhi = 1 + kJointsPerFace * kFeaturesPerJoint;
-    constexpr int kY = 3 * kPhi;
-    constexpr int kS = kY - 3;  // pose coefficients only
+    const int nf = body_.num_faces(), ns = static_cast<int>(samples_.size());
     const bool fixed_rest = o_.fix_rest_q;
-    ParallelFor(body_.num_faces(), threads, [&](int f) {
+    // Each joint's features over the samples (ns x 9), for every part (the root's are unused).
+    const int np = body_.num_parts();
+    std::vector<Eigen::Matrix<double, Eigen::Dynamic, kFeaturesPerJoint>> features(np);
+    for (int c = 0; c < np; ++c) {
+      features[c].resize(ns, kFeaturesPerJoint);
+      for (int j = 0; j < ns; ++j)
+        for (int i = 0; i < kFeaturesPerJoint; ++i) features[c](j, i) = samples_[j].features[c][i];
+    }
+    // G over all samples for every distinct list of used joints.
+    using JointList = std::vector<int>;
+    auto joints_of = [&](int f) {
+      JointList l;
+      for (int j = 0; j < kJointsPerFace; ++j)
+        if (m_->face_joints(f, j) >= 0) l.push_back(m_->face_joints(f, j));
+      return l;
+    };
+    std::map<JointList, int> list_index;
+    std::vector<JointList> lists;
+    for (int f = 0; f < nf; ++f)
+      if (Trains(f) && list_index.emplace(joints_of(f), static_cast<int>(lists.size())).second)
+        lists.push_back(joints_of(f));
+    std::vector<Eigen::MatrixXd> gram(lists.size());
+    ParallelFor(static_cast<int>(lists.size()), threads, [&](int l) {
+      const int m = static_cast<int>(lists[l].size());
+      Eigen::MatrixXd phi(ns, 1 + kFeaturesPerJoint * m);
+      phi.col(0).setOnes();
+      for (int a = 0; a < m; ++a) phi.middleCols(1 + kFeaturesPerJoint * a, kFeaturesPerJoint) = features[lists[l][a]];
+      Eigen::MatrixXd lower = Eigen::MatrixXd::Zero(phi.cols(), phi.cols());
+      lower.selfadjointView<Eigen::Lower>().rankUpdate(phi.transpose());
+      gram[l] = lower.selfadjointView<Eigen::Lower>();
+    });
+    ParallelFor(nf, threads, [&](int f) {
       if (!Trains(f)) return;
+      const JointList joints = joints_of(f);
+      const int m = static_cast<int>(joints.size());
+      const int nphi = 1 + kFeaturesPerJoint * m, ny = 3 * nphi;
       const Edges32 eb = FaceEdges(body_.vertices, body_.faces, f);
       const Eigen::Matrix3d E = eb * eb.transpose();
-      Eigen::Matrix<double, kPhi, kPhi> G = Eigen::Matrix<double, kPhi, kPhi>::Zero();
-      Eigen::Matrix<double, 3, kY> B = Eigen::Matrix<double, 3, kY>::Zero();
+      Eigen::MatrixXd G = gram[list_index.at(joints)];
+      // U_s = u ēᵀ per sample, row-major, one row per sample (zero for skipped samples).
+      Eigen::Matrix<double, Eigen::Dynamic, 9> U = Eigen::Matrix<double, Eigen::Dynamic, 9>::Zero(ns, 9);
       int used = 0;
-      for (const PoseSample& s : samples_) {
+      for (int j = 0; j < ns; ++j) {
+        const PoseSample& s = samples_[j];
         const Eigen::Matrix3d M = BlendRotation(f, s) * Row9(subject_[s.subject], f);
         const double det = M.determinant();
-        if (!(std::abs(det) > 1e-6)) continue;
+        if (!(std::abs(det) > 1e-6)) {
+          Eigen::VectorXd phi(nphi);
+          phi[0] = 1;
+          for (int a = 0; a < m; ++a) phi.segment(1 + kFeaturesPerJoint * a, kFeaturesPerJoint) = features[joints[a]].row(j).transpose();
+          G.noalias() -= phi * phi.transpose();
+          continue;
+        }
         const Edges32 e = FaceEdges(MeshView{s.mesh}, body_.faces, f);
         const Edges32 u = M.inverse() * e - (fixed_rest ? eb : Edges32::Zero());
-        const Eigen::Matrix3d U = u * eb.transpose();
-        const auto phi = Phi(f, s);
-        Eigen::Map<const Eigen::Matrix<double, kPhi, 1>> ph(phi.data());
-        G.noalias() += ph * ph.transpose();
-        for (int q = 0; q < kPhi; ++q)
-          if (phi[q] != 0) B.block<3, 3>(0, 3 * q) += phi[q] * U;
+        const Eigen::Matrix3d Uj = u * eb.transpose();
+        for (int i = 0; i < 9; ++i) U(j, i) = Uj(i / 3, i % 3);
         ++used;
       }
-      Eigen::Matrix<double, kY, kY> Nm;
-      for (int a = 0; a < kPhi; ++a)
-        for (int b = 0; b < kPhi; ++b) Nm.block<3, 3>(3 * a, 3 * b) = G(a, b) * E;
+      // Bt(q, 3a + b) = Σ_s φ_q U_s(a, b).
+      Eigen::MatrixXd Bt(nphi, 9);
+      Bt.row(0) = U.colwise().sum();
+      for (int a = 0; a < m; ++a)
+        Bt.middleRows(1 + kFeaturesPerJoint * a, kFeaturesPerJoint).noalias() = features[joints[a]].transpose() * U;
+      // Unknowns y = (3q + b): column b of Q^q's row a, for the three rows a at once.
+      Eigen::MatrixXd Nm(ny, ny), rhs(ny, 3);
+      for (int a = 0; a < nphi; ++a) {
+        for (int b = 0; b < nphi; ++b) Nm.block<3, 3>(3 * a, 3 * b) = G(a, b) * E;
+        for (int r = 0; r < 3; ++r)
+          for (int c = 0; c < 3; ++c) rhs(3 * a + c, r) = Bt(a, 3 * r + c);
+      }
       const double base = std::max(1, used) * E.trace();
-      Eigen::Matrix<double, 3, kY> prior = Eigen::Matrix<double, 3, kY>::Zero();
-      if (!fixed_rest) prior.block<3, 3>(0, 0).setIdentity();
-      for (int i = 0; i < kY; ++i) {
+      for (int i = 0; i < ny; ++i) {
         const double lambda = base * (i < 3 ? 1e-4 : o_.pose_ridge);
         Nm(i, i) += lambda;
-        B.col(i) += lambda * prior.col(i);
+        if (!fixed_rest && i < 3) rhs(i, i) += lambda;  // Q⁰'s ridge pulls towards I
       }
-      Eigen::Matrix<double, kY, 3> Yt = Eigen::Matrix<double, kY, 3>::Zero();
+      Eigen::MatrixXd Yt = Eigen::MatrixXd::Zero(ny, 3);
       if (fixed_rest) {
-        const Eigen::Matrix<double, kS, kS> Ns = Nm.template bottomRightCorner<kS, kS>();
-        const Eigen::Matrix<double, 3, kS> Bs = B.template rightCols<kS>();
-        Yt.template bottomRows<kS>() = Ns.ldlt().solve(Bs.transpose());
-        Yt.template topRows<3>().setIdentity();
+        Yt.topRows(3).setIdentity();
+        if (ny > 3) Yt.bottomRows(ny - 3) = Nm.bottomRightCorner(ny - 3, ny - 3).ldlt().solve(rhs.bottomRows(ny - 3));
       } else {
-        Yt = Nm.ldlt().solve(B.transpose());
+        Yt = Nm.ldlt().solve(rhs);
       }
-      for (int q = 0; q < kPhi; ++q)
-        for (int i = 0; i < 9; ++i)
-          m_->pose_coeffs(f, 9 * q + i) = static_cast<float>(Yt(3 * q + i % 3, i / 3));
+      float* out = m_->pose_coeffs.row(f).data();
+      std::fill(out, out + kQCoeffsPerFace, 0.0f);
+      for (int i = 0; i < 9; ++i) out[i] = static_cast<float>(Yt(i % 3, i / 3));
+      for (int j = 0, a = 0; j < kJointsPerFace; ++j) {
+        if (m_->face_joints(f, j) < 0) continue;
+        for (int k = 0; k < kFeaturesPerJoint; ++k, ++a)
+          for (int i = 0; i < 9; ++i)
+            out[9 * (1 + j * kFeaturesPerJoint + k) + i] = static_cast<float>(Yt(3 * (1 + a) + i % 3, i / 3));
+      }
     });
     if (Symmetric()) MirrorPoseCoeffs();
   }
@@ -666,9 +716,41 @@ nlohmann::json PoseTrainingResidual(const BodyTemplate& body, const PoseTrainer&
           {"by_mesh", meshes}};
 }
 
+// The joints whose features may drive face f's Q, in the order the slots take them: the joints of
+// the face's part (its own, to its parent, and its children's), nearest the face first; then, with
+// `neighbour_joints`, those of the adjacent parts (the parent's own joint and the siblings'),
+// nearest first. The root has no joint of its own (its rotation is the global orientation).
+std::vector<int> FaceJointCandidates(const BodyTemplate& body, int f, bool neighbour_joints) {
+  const PartTree& tree = body.parts;
+  const int own = body.face_part[f];
+  Eigen::Vector3d centre = Eigen::Vector3d::Zero();
+  for (int k = 0; k < 3; ++k) centre += body.vertices.row(body.faces(f, k)).transpose() / 3.0;
+  auto by_distance = [&](std::vector<int> v) {
+    std::stable_sort(v.begin(), v.end(), [&](int a, int b) {
+      return (body.joints.row(a).transpose() - centre).squaredNorm() <
+             (body.joints.row(b).transpose() - centre).squaredNorm();
+    });
+    return v;
+  };
+  std::vector<int> own_joints;
+  if (tree.parent[own] >= 0) own_joints.push_back(own);
+  for (int c : tree.Children(own)) own_joints.push_back(c);
+  std::vector<int> out = by_distance(own_joints);
+  if (neighbour_joints && tree.parent[own] >= 0) {
+    const int parent = tree.parent[own];
+    std::vector<int> near;
+    if (tree.parent[parent] >= 0) near.push_back(parent);
+    for (int c : tree.Children(parent))
+      if (c != own) near.push_back(c);
+    for (int c : by_distance(near)) out.push_back(c);
+  }
+  return out;
+}
+
 // Initial W from the vertices' skin weights (top kMaxBlendParts parts, the face's own part always
-// included); face joints: the two adjacent joints nearest the face.
-void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbour_support, ModelData* m) {
+// included); face joints: the first `joints_per_face` of FaceJointCandidates.
+void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbour_support,
+                        int joints_per_face, bool neighbour_joints, ModelData* m) {
   const int nf = body.num_faces(), np = body.num_parts();
   m->blend_parts.setConstant(nf, kMaxBlendParts, -1);
   m->blend_weights.setZero(nf, kMaxBlendParts);
@@ -711,17 +793,8 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbou
       m->blend_weights(f, k) = static_cast<float>(
           (variant == Variant::kScape ? 1.0 : std::max(w[chosen[k]], 1e-3)) / total);
     }
-    // Joints adjacent to the face's part: its own (to the parent) and its children's.
-    std::vector<int> cand;
-    if (body.parts.parent[own] >= 0) cand.push_back(own);
-    for (int c : body.parts.Children(own)) cand.push_back(c);
-    Eigen::Vector3d centre = Eigen::Vector3d::Zero();
-    for (int k = 0; k < 3; ++k) centre += body.vertices.row(body.faces(f, k)).transpose() / 3.0;
-    std::stable_sort(cand.begin(), cand.end(), [&](int a, int b) {
-      return (body.joints.row(a).transpose() - centre).squaredNorm() <
-             (body.joints.row(b).transpose() - centre).squaredNorm();
-    });
-    for (int j = 0; j < kJointsPerFace && j < static_cast<int>(cand.size()); ++j) m->face_joints(f, j) = cand[j];
+    const std::vector<int> joints = FaceJointCandidates(body, f, neighbour_joints);
+    for (int j = 0; j < joints_per_face && j < static_cast<int>(joints.size()); ++j) m->face_joints(f, j) = joints[j];
   }
   // Mirror faces: parts and joints mirrored, weights equal.
   for (int f = 0; f < nf; ++f) {
@@ -874,6 +947,8 @@ absl::Status TrainOptions::Validate() const {
   if (!(lambda_sym >= 0)) return absl::InvalidArgumentError("lambda_sym: must be >= 0");
   if (!(pose_ridge > 0)) return absl::InvalidArgumentError("pose_ridge: must be > 0");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
+  if (joints_per_face < 1 || joints_per_face > kJointsPerFace)
+    return absl::InvalidArgumentError(absl::StrCat("joints_per_face: must be in [1, ", kJointsPerFace, "]"));
   if (pose_refits < 0 || pose_refits > 5) return absl::InvalidArgumentError("pose_refits: must be in [0, 5]");
   if (pose_refit_iterations < 1 || pose_refit_iterations > 100)
     return absl::InvalidArgumentError("pose_refit_iterations: must be in [1, 100]");
@@ -912,6 +987,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"subject_relative_poses", o.subject_relative_poses},
                            {"pose_core_weight", o.pose_core_weight},
                            {"blend_neighbour_parts", o.blend_neighbour_parts},
+                           {"joints_per_face", o.joints_per_face},
+                           {"neighbour_joints", o.neighbour_joints},
                            {"pose_refits", o.pose_refits},
                            {"pose_refit_iterations", o.pose_refit_iterations}}}};
 
@@ -924,7 +1001,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   m.variant = o.variant;
   m.body = body;
   m.manifest_digest = data.manifest_digest;
-  InitBlendAndJoints(body, o.variant, o.blend_neighbour_parts, &m);
+  InitBlendAndJoints(body, o.variant, o.blend_neighbour_parts, o.joints_per_face, o.neighbour_joints, &m);
 
   m.joint_regressor = TrainJointRegressor(body, data.shapes.train_sym, data.shapes.train_joints, 400);
   say(absl::StrFormat("joint regressor: %zu entries", m.joint_regressor.size()));

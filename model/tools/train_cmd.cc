@@ -48,6 +48,12 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
   cmd->add_flag("--blend-neighbour-parts,!--blend-skin-parts", a->options.blend_neighbour_parts,
                "blend weights may also use the parts adjacent to a face's own (else only skin-weight parts)")
       ->capture_default_str();
+  cmd->add_option("--joints-per-face", a->options.joints_per_face,
+                  "joint slots of the pose-dependent deformation Q per face (1 to 4)")
+      ->capture_default_str();
+  cmd->add_flag("--neighbour-joints,!--own-part-joints", a->options.neighbour_joints,
+               "free joint slots also take the adjacent parts' joints (else only the face part's own)")
+      ->capture_default_str();
   cmd->add_option("--pose-refits", a->options.pose_refits,
                   "rounds of refitting the training poses with the trained model, then W and Q again")
       ->capture_default_str();

@@ -92,7 +92,7 @@ ModelData MakeSampleData(uint32_t seed) {
   d.blend_weights.resize(nf, kMaxBlendParts);
   FillRandom(&d.blend_weights, &rng);
   d.face_joints.resize(nf, kJointsPerFace);
-  d.face_joints << 1, -1, 2, -1, 1, 2, -1, -1;
+  d.face_joints << 1, -1, 2, -1, 1, 2, -1, -1, 2, 1, -1, 2, -1, -1, 1, 2;
   d.pose_coeffs.resize(nf, kQCoeffsPerFace);
   FillRandom(&d.pose_coeffs, &rng);
   uint32_t nan_bits = 0x7fc01234u;  // a NaN with a payload: must survive bit for bit
@@ -260,8 +260,45 @@ TEST_F(ModelIoTest, OtherVersionIsRejected) {
   for (const absl::Status& s :
        {ReadModelData(Path("m.ssm")).status(), ReadModelFileInfo(Path("m.ssm")).status()}) {
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 2)"));
+    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 3)"));
   }
+}
+
+// A matrix as the payload stores it: u64 rows, u64 cols, then the elements in storage order.
+template <typename M>
+std::string MatrixBytes(const M& m) {
+  std::string out(16 + sizeof(typename M::Scalar) * static_cast<size_t>(m.size()), '\0');
+  Poke<uint64_t>(&out, 0, static_cast<uint64_t>(m.rows()));
+  Poke<uint64_t>(&out, 8, static_cast<uint64_t>(m.cols()));
+  if (m.size() > 0) std::memcpy(&out[16], m.data(), out.size() - 16);
+  return out;
+}
+
+// Sample data whose pose model fits in the two joint slots of format versions 1 and 2.
+ModelData MakeTwoSlotSampleData(uint32_t seed) {
+  ModelData d = MakeSampleData(seed);
+  d.face_joints.rightCols(kJointsPerFace - 2).setConstant(-1);
+  d.pose_coeffs.rightCols(kQCoeffsPerFace - 171).setZero();
+  return d;
+}
+
+// A version 2 file of `d` (two joint slots) from the current file's bytes: the face joints and
+// pose coefficients at their old widths (2 and 171 columns), the rest unchanged.
+std::string AsVersion2(const ModelData& d, const std::string& current_bytes) {
+  std::string bytes = current_bytes;
+  const auto replace = [&](const std::string& from, const std::string& to) {
+    const size_t at = bytes.find(from, kHeaderBytes);
+    ASSERT_NE(at, std::string::npos);
+    ASSERT_EQ(bytes.find(from, at + 1), std::string::npos);  // unique
+    bytes.replace(at, from.size(), to);
+  };
+  const Eigen::Matrix<int, Eigen::Dynamic, 2, Eigen::RowMajor> joints = d.face_joints.leftCols(2);
+  const Eigen::Matrix<float, Eigen::Dynamic, 171, Eigen::RowMajor> coeffs = d.pose_coeffs.leftCols(171);
+  replace(MatrixBytes(d.face_joints), MatrixBytes(joints));
+  replace(MatrixBytes(d.pose_coeffs), MatrixBytes(coeffs));
+  Poke<uint32_t>(&bytes, kVersionOffset, 2);
+  ResealPayload(&bytes);
+  return bytes;
 }
 
 // The pose library is the last field: a version 1 file is a version 2 file without it.
@@ -273,10 +310,37 @@ std::string AsVersion1(const ModelData& d, const std::string& v2_bytes) {
   return bytes;
 }
 
-TEST_F(ModelIoTest, Version1FilesLoadWithAnEmptyPoseLibrary) {
-  const ModelData data = MakeSampleData(3);
+// Versions 1 and 2 have two face-joint slots: they load with the other slots empty, which is the
+// same model (an empty slot reads no feature).
+TEST_F(ModelIoTest, Version2FilesLoadWithTheExtraJointSlotsEmpty) {
+  const ModelData data = MakeTwoSlotSampleData(3);
   ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
-  WriteFileBytes(Path("v1.ssm"), AsVersion1(data, ReadFileBytes(Path("m.ssm"))));
+  const std::string v2 = AsVersion2(data, ReadFileBytes(Path("m.ssm")));
+  ASSERT_LT(v2.size(), ReadFileBytes(Path("m.ssm")).size());
+  WriteFileBytes(Path("v2.ssm"), v2);
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("v2.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  ExpectBitExact(data, *read);
+  absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("v2.ssm"));
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_EQ(info->version, 2u);
+  // Saving it again writes the current version, which reads back the same.
+  ASSERT_TRUE(SaveModel(*read, Path("again.ssm")).ok());
+  EXPECT_EQ(ReadFileBytes(Path("again.ssm")), ReadFileBytes(Path("m.ssm")));
+  // A current-width face-joint matrix in a file that says version 2 is refused by name.
+  std::string wide = ReadFileBytes(Path("m.ssm"));
+  Poke<uint32_t>(&wide, kVersionOffset, 2);
+  ResealPayload(&wide);
+  WriteFileBytes(Path("wide.ssm"), wide);
+  const absl::Status s = ReadModelData(Path("wide.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("face joints is 4 x 4, expected any x 2"));
+}
+
+TEST_F(ModelIoTest, Version1FilesLoadWithAnEmptyPoseLibrary) {
+  const ModelData data = MakeTwoSlotSampleData(3);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  WriteFileBytes(Path("v1.ssm"), AsVersion1(data, AsVersion2(data, ReadFileBytes(Path("m.ssm")))));
   const absl::StatusOr<ModelData> read = ReadModelData(Path("v1.ssm"));
   ASSERT_TRUE(read.ok()) << read.status();
   EXPECT_EQ(read->pose_library.rows(), 0);
@@ -304,7 +368,7 @@ TEST_F(ModelIoTest, CorruptPoseLibraryIsDataLoss) {
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
     EXPECT_THAT(Message(s), AllOf(HasSubstr("pose library"), HasSubstr("payload bytes remain")));
   }
-  {  // The section missing altogether from a version 2 file.
+  {  // The section missing altogether from a current-version file.
     std::string bytes = full.substr(0, library);
     ResealPayload(&bytes);
     const absl::Status s = read(bytes);

@@ -35,6 +35,12 @@ struct TrainOptions {
   // The blend W of each face may also use the parts adjacent to its own (parent, children) in
   // its free slots, not only the parts its vertices' skin weights name.
   bool blend_neighbour_parts = false;
+  // Joint slots of Q each face fills (model.md: Q is linear in the (R − I) features of the joints
+  // adjacent to the face's part), in [1, kJointsPerFace]: the face part's own joints (its own and
+  // its children's) nearest first, then, with neighbour_joints, the adjacent parts' (the parent's
+  // own joint and the siblings'), nearest first.
+  int joints_per_face = 2;
+  bool neighbour_joints = false;
   // After the W/Q alternations, refit every training pose with the trained model (LM, the
   // subject's own shape) and train W and Q again at those poses; this many rounds, in [0, 5].
   int pose_refits = 1;
