@@ -211,8 +211,34 @@ class Fitter {
   void PlaceOnto(const Vertices& target);
   // One coarse iteration (number k from 0): correspondences on the mesh, pose, shape.
   absl::Status CoarseIteration(int k, double dead_zone_m, double* mean_distance_m, double* moved_m);
+  // The scan as placed by one alignment and the body state fitted to it: what a start trial keeps
+  // between its rounds. Swapped in and out whole, so that a trial resumes exactly where it
+  // stopped without placing the scan, indexing it or synthesising the body again.
+  struct BodyState {
+    Vertices scan;
+    std::unique_ptr<PointIndex> scan_index;
+    ShapeParams shape;
+    Pose pose, prior_pose;
+    FaceMatrix S, Q, R;
+    EdgeMatrix qe, edges;
+    Vertices mesh;
+  };
+  void SwapState(BodyState* s) {
+    std::swap(scan_, s->scan);
+    std::swap(scan_index_, s->scan_index);
+    std::swap(shape_, s->shape);
+    std::swap(pose_, s->pose);
+    std::swap(prior_pose_, s->prior_pose);
+    std::swap(S_, s->S);
+    std::swap(Q_, s->Q);
+    std::swap(R_, s->R);
+    std::swap(qe_, s->qe);
+    std::swap(edges_, s->edges);
+    std::swap(mesh_, s->mesh);
+  }
   // Places the scan in the model frame by `a` and resets the body to the mean shape, at rest or
-  // (a.reference >= 0) in that library pose, placed where its posed reference was.
+  // (a.reference >= 0) in that library pose, placed where its posed reference was. Sets every
+  // member of BodyState.
   absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
   // Truncated mean distance between mesh and scan (both directions unless partial).
   absl::StatusOr<double> Score();
@@ -237,7 +263,7 @@ class Fitter {
 
   // Scan in the model frame (metres), its index and fixed random sample orders.
   Vertices scan_;
-  PointIndex scan_index_;
+  std::unique_ptr<PointIndex> scan_index_;
   std::vector<int> scan_order_, vertex_order_;
 
   // State.
@@ -342,7 +368,7 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
   if (!options_.partial && num_model > 0) {
     const std::vector<int> verts(
         vertex_order_.begin(), vertex_order_.begin() + std::min<int>(num_model, vertex_order_.size()));
-    scan_index_.Nearest(surface, &verts, options_.num_threads, &nearest, &d2);
+    scan_index_->Nearest(surface, &verts, options_.num_threads, &nearest, &d2);
     for (size_t q = 0; q < verts.size(); ++q) {
       const double d = std::sqrt(d2[q]);
       if (nearest[q] < 0 || d > gate) continue;
@@ -739,12 +765,14 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
 
 absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alignment& a) {
   scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
-  SYMSCAPE_RETURN_IF_ERROR(scan_index_.Build(scan_));
+  if (scan_index_ == nullptr) scan_index_ = std::make_unique<PointIndex>();
+  SYMSCAPE_RETURN_IF_ERROR(scan_index_->Build(scan_));
   const bool posed = a.reference >= 0 && a.reference < static_cast<int>(library_.size());
   pose_ = posed ? library_[a.reference] : Pose::Rest(model_.num_parts());
   prior_pose_ = pose_;
-  shape_.coefficients.setZero();
-  shape_.asym_coefficients.setZero();
+  shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
+  shape_.asym_coefficients = Eigen::VectorXd::Zero(
+      options_.symmetry == SymmetryMode::kSymmetric ? 0 : model_.num_asym_components());
   // S first, then the pose terms and the edges from both (UpdateShape would combine the new S
   // with whatever pose came before).
   SYMSCAPE_ASSIGN_OR_RETURN(S_, model_.FaceShapes(shape_));
@@ -846,25 +874,23 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     // Trials advance in rounds of two iterations; one that falls clearly behind is dropped.
     struct Trial {
       internal::Alignment alignment;
-      ShapeParams shape;
-      Pose pose;
+      BodyState state;  // while the trial is not running
+      bool started = false;
       double score = std::numeric_limits<double>::infinity();
       bool alive = true;
     };
-    std::vector<Trial> states;
-    for (const internal::Alignment& a : trials) states.push_back({a, shape_, pose_});
+    std::vector<Trial> states(trials.size());
+    for (size_t k = 0; k < trials.size(); ++k) states[k].alignment = trials[k];
     int done = 0;
     for (int alive = static_cast<int>(states.size()); alive > 1 && done < kTrialIterations;
          done += 2) {
       for (Trial& t : states) {
         if (!t.alive || stopper_.Check()) continue;
-        SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, t.alignment));
-        if (done > 0) {
-          shape_ = t.shape;
-          pose_ = t.pose;
-          SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
-          UpdatePose();
-          Synthesize();
+        if (t.started) {
+          SwapState(&t.state);
+        } else {
+          SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, t.alignment));
+          t.started = true;
         }
         double mean = 0, moved = 0;
         for (int k = done; k < done + 2; ++k) {
@@ -872,8 +898,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
           ++align_iterations;
         }
         SYMSCAPE_ASSIGN_OR_RETURN(t.score, Score());
-        t.shape = shape_;
-        t.pose = pose_;
+        SwapState(&t.state);
       }
       if (stopper_.stopped()) break;
       double best = std::numeric_limits<double>::infinity();
@@ -884,19 +909,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
         alive += t.alive;
       }
     }
-    const Trial* winner = &states.front();
-    for (const Trial& t : states) {
+    Trial* winner = &states.front();
+    for (Trial& t : states) {
       if (t.alive && t.score < winner->score) winner = &t;
     }
     alignment = winner->alignment;
-    SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
-    if (winner->pose.rotations.size() == static_cast<size_t>(nb) && done > 0) {
-      shape_ = winner->shape;
-      pose_ = winner->pose;
-      SYMSCAPE_RETURN_IF_ERROR(UpdateShape());
-      UpdatePose();
-      Synthesize();
+    if (winner->started && done > 0) {
+      SwapState(&winner->state);
       coarse_iterations = done;  // the schedule goes on after the trial's iterations
+    } else {
+      SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
     }
   } else {
     SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
