@@ -148,9 +148,14 @@ std::string ServiceConfigJson(bool lb_health_check, int max_attempts) {
   if (lb_health_check) absl::StrAppend(&json, R"(,"healthCheckConfig":{"serviceName":""})");
   if (max_attempts > 1) {
     // gRFC A6 retries. Every method listed is a pure function of its request (a fit, a synthesis,
-    // the model's description, a benchmark), so running it twice is harmless. UNAVAILABLE is the
-    // one code meaning "this replica could not take the call" (gone, draining, unreachable);
-    // RESOURCE_EXHAUSTED (queue full) is left to the caller, retrying it would only add load.
+    // the model's description, a benchmark), so running it twice is harmless. UNAVAILABLE means
+    // "this replica could not take the call" (gone, draining, unreachable). CANCELLED from the
+    // server means the same thing here: gRPC's core ends a call that reaches a server after its
+    // Shutdown() began (before the client has read the GOAWAY) with CANCELLED, never handing it
+    // to the service (grpc/grpc#41785), and a replica whose shutdown grace ran out cancels what
+    // it still runs; symscape's service sends CANCELLED for nothing else. The client's own
+    // cancellations and deadlines are never retried. RESOURCE_EXHAUSTED (queue full) is left to
+    // the caller, retrying it would only add load.
     // A streaming call is committed at its first response, so FitStream is retried only before
     // any progress arrived; Animate carries its own resume logic (client/animate.cc).
     absl::StrAppend(&json, R"(,"methodConfig":[{"name":[)");
@@ -161,7 +166,7 @@ std::string ServiceConfigJson(bool lb_health_check, int max_attempts) {
     }
     absl::StrAppend(&json, R"(],"retryPolicy":{"maxAttempts":)", max_attempts,
                     R"(,"initialBackoff":"0.1s","maxBackoff":"1s","backoffMultiplier":2,)",
-                    R"("retryableStatusCodes":["UNAVAILABLE"]}}])");
+                    R"("retryableStatusCodes":["UNAVAILABLE","CANCELLED"]}}])");
   }
   absl::StrAppend(&json, "}");
   return json;

@@ -23,7 +23,8 @@ struct ChannelConfig {
   bool lb_health_check = true;
   // Attempts per idempotent call (GetModelInfo, Fit, FitStream before its first message,
   // Synthesize, Benchmark) when it fails with UNAVAILABLE (replica gone, draining, or not
-  // reachable), 1 .. 5 (gRPC's cap); 1 = no retries. Retries pick a backend anew.
+  // reachable) or with CANCELLED from the server (a replica shutting down), 1 .. 5 (gRPC's cap);
+  // 1 = no retries. Retries pick a backend anew.
   int max_attempts = 4;
 
   // TLS with the system's root certificates, or with `tls_ca_file` (which implies TLS).
@@ -46,7 +47,7 @@ absl::StatusOr<std::string> ResolveTarget(const std::string& server);
 absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const ChannelConfig& config);
 
 // The service config JSON used by MakeChannel: round_robin, optional health checking, and a
-// retryPolicy on UNAVAILABLE for the idempotent methods when max_attempts > 1.
+// retryPolicy on UNAVAILABLE and CANCELLED for the idempotent methods when max_attempts > 1.
 std::string ServiceConfigJson(bool lb_health_check, int max_attempts = 1);
 
 }  // namespace symscape::client

@@ -45,8 +45,10 @@ class Server {
   // Graceful stop: health NOT_SERVING; for `drain` new calls are still served (so that calls
   // racing the health change, before clients and balancers have seen it, are not lost); then new
   // calls are refused (UNAVAILABLE, which clients retry elsewhere) and in-flight calls get
-  // `grace` to finish and are cancelled after it; then the workers stop. Thread-safe and
-  // idempotent; blocks until done. Never call it from a signal handler.
+  // `grace` to finish and are cancelled after it; then the workers stop. A call that arrives
+  // after gRPC's own shutdown has begun (right after the refusals start) never reaches the
+  // service: gRPC's core ends it CANCELLED, which symscape-client retries as well. Thread-safe
+  // and idempotent; blocks until done. Never call it from a signal handler.
   void Shutdown(std::chrono::duration<double> grace,
                 std::chrono::duration<double> drain = std::chrono::duration<double>(0));
   // Blocks until Shutdown() has completed (on any thread).

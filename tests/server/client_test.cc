@@ -26,6 +26,7 @@ using server::Server;
 using server::StartLoopbackServer;
 using server::TestOptions;
 using server::ToyModel;
+using server::WaitFor;
 using ::testing::HasSubstr;
 
 
@@ -71,19 +72,46 @@ TEST(ChannelTest, RoundRobinSpreadsCallsOverEveryServer) {
   EXPECT_EQ(a->service().calls() + b->service().calls(), 20u);
 }
 
+// Health-checked round_robin takes a replica that reports NOT_SERVING out of rotation. `a` gets
+// a long drain window, in which it reports NOT_SERVING but still serves, so that every call
+// succeeds wherever it lands and nothing but the client's health watch can keep calls off `a`.
+// The watch sees NOT_SERVING one round trip after it is sent: the test waits for the channel to
+// stop routing to `a` (two calls in a row that `a` did not receive, which strict alternation
+// over two ready replicas never produces), then checks that no further call reaches it while
+// it is still in its drain window. (Calls that race the health change and land on a replica that
+// is already refusing them are the retry policy's business: DrainTest and RetryTest.)
 TEST(ChannelTest, HealthCheckedBalancingSkipsADrainingServer) {
   std::unique_ptr<Server> a = StartLoopbackServer();
   std::unique_ptr<Server> b = StartLoopbackServer();
   ASSERT_TRUE(a && b);
   BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(a->port()) +
                                          ",127.0.0.1:" + std::to_string(b->port()));
-  ASSERT_TRUE(client.GetModelInfo(10).ok());
-  std::thread stopper([&] { a->Shutdown(std::chrono::seconds(5)); });
-  ASSERT_TRUE(server::WaitFor([&] { return a->service().draining(); }));
-  for (int i = 0; i < 10; ++i) {
+  // Both replicas in rotation first: round_robin starts with whichever one is ready first.
+  ASSERT_TRUE(WaitFor([&] {
+    return client.GetModelInfo(10).ok() && a->service().calls() > 0 && b->service().calls() > 0;
+  }));
+  constexpr auto kDrain = std::chrono::seconds(2);
+  std::thread stopper([&] { a->Shutdown(std::chrono::seconds(5), kDrain); });
+
+  int skipped_in_a_row = 0;
+  const auto give_up = std::chrono::steady_clock::now() + kDrain / 2;
+  while (skipped_in_a_row < 2 && std::chrono::steady_clock::now() < give_up) {
+    const uint64_t before = a->service().calls();
+    absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
+    ASSERT_TRUE(info.ok()) << info.status();  // served by either: `a` is still in its window
+    skipped_in_a_row = a->service().calls() == before ? skipped_in_a_row + 1 : 0;
+  }
+  ASSERT_EQ(skipped_in_a_row, 2) << "the channel kept routing to the NOT_SERVING replica";
+  const uint64_t a_calls = a->service().calls();
+  const uint64_t b_calls = b->service().calls();
+  for (int i = 0; i < 20; ++i) {
     absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
     EXPECT_TRUE(info.ok()) << info.status();
   }
+  // Still in the window: the skips came from the health watch, not from refusals.
+  EXPECT_FALSE(a->service().draining()) << "the drain window ended before the check finished";
+  EXPECT_EQ(a->service().calls(), a_calls);
+  EXPECT_EQ(b->service().calls(), b_calls + 20);
   stopper.join();
 }
 

@@ -1,6 +1,8 @@
-// Client retries on UNAVAILABLE and the server's drain window, over real loopback ports with two
-// replicas of the toy model.
+// Client retries on UNAVAILABLE and CANCELLED and the server's drain window, over real loopback
+// ports with two replicas of the toy model.
 #include <gmock/gmock.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
 #include <gtest/gtest.h>
 
 #include <atomic>
@@ -44,7 +46,7 @@ TEST(RetryTest, ServiceConfigHasARetryPolicyOnlyWhenAsked) {
   EXPECT_THAT(client::ServiceConfigJson(true, 1), Not(HasSubstr("retryPolicy")));
   const std::string json = client::ServiceConfigJson(true, 4);
   EXPECT_THAT(json, HasSubstr(R"("maxAttempts":4)"));
-  EXPECT_THAT(json, HasSubstr(R"("retryableStatusCodes":["UNAVAILABLE"])"));
+  EXPECT_THAT(json, HasSubstr(R"("retryableStatusCodes":["UNAVAILABLE","CANCELLED"])"));
   EXPECT_THAT(json, HasSubstr(R"("method":"Fit")"));
   EXPECT_THAT(json, Not(HasSubstr("Animate")));
   client::ChannelConfig config;
@@ -92,6 +94,63 @@ TEST(RetryTest, UnavailableReplicaIsRetriedOntoAnother) {
   EXPECT_GT(failed, 0);
 }
 
+// What gRPC's core answers for a call that reaches a server after grpc::Server::Shutdown() began
+// (the client had not read the GOAWAY yet): the call is never handed to the service, and the
+// core ends it CANCELLED ("CANCELLED", grpc/grpc#41785), although the right answer would be
+// UNAVAILABLE. A replica that answers every call that way, on its health still SERVING, stands
+// for it: with retries every call lands on the other replica; with one attempt, some fail.
+class CancellingReplica final : public v1::BodyModelService::CallbackService {
+ public:
+  grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext* context,
+                                         const v1::GetModelInfoRequest*,
+                                         v1::GetModelInfoResponse*) override {
+    calls_.fetch_add(1);
+    grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+    reactor->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "CANCELLED"));
+    return reactor;
+  }
+  int calls() const { return calls_.load(); }
+
+ private:
+  std::atomic<int> calls_{0};
+};
+
+TEST(RetryTest, CallsCancelledByAShuttingDownReplicaAreRetriedOntoAnother) {
+  CancellingReplica cancelling;
+  grpc::EnableDefaultHealthCheckService(true);  // SERVING: the balancer keeps picking it
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+  builder.RegisterService(&cancelling);
+  std::unique_ptr<grpc::Server> bad = builder.BuildAndStart();
+  ASSERT_TRUE(bad != nullptr && port > 0);
+  std::unique_ptr<Server> good = StartLoopback();
+  ASSERT_NE(good, nullptr);
+  const std::string servers = absl::StrCat("127.0.0.1:", port, ",127.0.0.1:", good->port());
+
+  client::ChannelConfig config;
+  config.server = servers;
+  client::BodyModelClient retrying(*client::MakeChannel(config));
+  for (int i = 0; i < 12; ++i) {
+    absl::StatusOr<v1::GetModelInfoResponse> info = retrying.GetModelInfo(10);
+    EXPECT_TRUE(info.ok()) << i << ": " << info.status();
+  }
+  EXPECT_GT(cancelling.calls(), 0) << "the cancelling replica was never tried";
+
+  config.max_attempts = 1;
+  client::BodyModelClient single_attempt(*client::MakeChannel(config));
+  int failed = 0;
+  for (int i = 0; i < 12; ++i) {
+    absl::StatusOr<v1::GetModelInfoResponse> info = single_attempt.GetModelInfo(10);
+    if (!info.ok()) {
+      EXPECT_EQ(info.status().code(), absl::StatusCode::kCancelled) << info.status();
+      ++failed;
+    }
+  }
+  EXPECT_GT(failed, 0);
+  bad->Shutdown(std::chrono::system_clock::now());
+}
+
 // Between NOT_SERVING and refusing calls, a draining server still serves what reaches it.
 TEST(DrainTest, NewCallsAreServedDuringTheDrainWindowThenRefused) {
   std::unique_ptr<Server> server = StartLoopback();
@@ -118,12 +177,13 @@ TEST(DrainTest, NewCallsAreServedDuringTheDrainWindowThenRefused) {
   stopper.join();
 }
 
-// Closed-loop load over two replicas while one shuts down: with the drain window and retries on
-// UNAVAILABLE, not one call is lost, whichever moment a call races the shutdown. (Without the
-// window a call that reaches the server as gRPC shuts down can end CANCELLED, which is not
-// retried; the window moves the clients away before that.)
+// Closed-loop load over two replicas while one shuts down: not one call is lost, whichever moment
+// a call races the shutdown. With a drain window the clients' health watches move them away
+// before the replica refuses anything; without one (0 s), calls race both the drain flag
+// (UNAVAILABLE) and gRPC's own shutdown (CANCELLED from the core, for calls it never started),
+// and the retry policy takes both onto the other replica.
 TEST(DrainTest, AReplicaShuttingDownUnderLoadLosesNothing) {
-  for (const double drain_s : {0.5}) {
+  for (const double drain_s : {0.0, 0.5}) {
     std::unique_ptr<Server> leaving = StartLoopback();
     std::unique_ptr<Server> staying = StartLoopback();
     ASSERT_TRUE(leaving && staying);
