@@ -66,8 +66,11 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   const std::string address = "127.0.0.1:" + std::to_string(FreeLoopbackPort());
   const std::string log = (dir_ / "server.log").string();
 
-  const std::vector<std::string> args = {server_,     "--model", model,       "--listen", address,
-                                         "--workers", "1",       "--grace-s", "5"};
+  // The grace window must outlast the in-flight fit below, which a sanitizer slows down.
+  const int grace_s = static_cast<int>(5 * SanitizerSlowdown());
+  const std::vector<std::string> args = {server_,    "--model",   model,
+                                         "--listen", address,     "--workers",
+                                         "1",        "--grace-s", std::to_string(grace_s)};
   const auto t0 = std::chrono::steady_clock::now();
   const pid_t pid = SpawnProcess(args, log);
   ASSERT_GT(pid, 0) << "cannot start " << server_;
@@ -116,9 +119,10 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
       testutil::SampleSurface(toy->body().vertices, toy->body().faces, 3000, 0.001, 2),
       request.mutable_scan()->mutable_xyz());
   bool signalled = false;
-  absl::StatusOr<v1::FitResponse> fit = client.FitStream(request, 60, [&](const v1::FitProgress&) {
-    if (!signalled) signalled = kill(pid, SIGTERM) == 0;
-  });
+  absl::StatusOr<v1::FitResponse> fit =
+      client.FitStream(request, 60 * SanitizerSlowdown(), [&](const v1::FitProgress&) {
+        if (!signalled) signalled = kill(pid, SIGTERM) == 0;
+      });
   EXPECT_TRUE(signalled);
   ASSERT_TRUE(fit.ok()) << fit.status();
   EXPECT_EQ(fit->mesh().num_vertices(), static_cast<uint32_t>(toy->num_vertices()));
@@ -126,7 +130,8 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   const auto t1 = std::chrono::steady_clock::now();
   pid_t done = 0;
   while ((done = waitpid(pid, &status, WNOHANG)) == 0 &&
-         std::chrono::steady_clock::now() - t1 < std::chrono::seconds(15)) {
+         std::chrono::steady_clock::now() - t1 <
+             std::chrono::duration<double>(15 * SanitizerSlowdown())) {
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }
   if (done == 0) kill(pid, SIGKILL);

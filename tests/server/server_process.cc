@@ -62,6 +62,8 @@ bool UnderSanitizer() {
 #endif
 }
 
+double SanitizerSlowdown() { return UnderSanitizer() ? 10.0 : 1.0; }
+
 std::shared_ptr<grpc::Channel> DirectChannel(const std::string& address) {
   grpc::ChannelArguments args;
   args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);

@@ -26,6 +26,11 @@ int FreeLoopbackPort();
 // change memory use and speed.
 bool UnderSanitizer();
 
+// What the wall-clock bounds and grace windows of tests that run real fits are multiplied by: 1,
+// or 10 under a sanitizer (ASan + UBSan ran the soak test's 1,500-point fits in 22 s against
+// about 1.5 s on the same loaded machine). Only the time allowed changes, never what is checked.
+double SanitizerSlowdown();
+
 // A channel of its own (no subchannel sharing with other channels of the process), no retries.
 std::shared_ptr<grpc::Channel> DirectChannel(const std::string& address);
 

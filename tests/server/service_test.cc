@@ -16,6 +16,7 @@
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/body_model_service.h"
 #include "server/server.h"
+#include "server_process.h"
 #include "test_server.h"
 
 namespace symscape::server {
@@ -851,8 +852,11 @@ TEST(ShutdownTest, InFlightFitFinishesAndNewCallsAreRefused) {
   StartAsyncFit(h.stub.get(), request, &in_flight);
   ASSERT_TRUE(WaitFor([&] { return fit.started() == 1; }));
 
+  // The grace window is far longer than the fit; the bound at the end shows Shutdown returned
+  // when the fit was done, not at the window's end. A sanitizer slows the fit, so both scale.
+  const double slowdown = SanitizerSlowdown();
   const auto t0 = std::chrono::steady_clock::now();
-  std::thread stopper([&] { h.server->Shutdown(std::chrono::seconds(20)); });
+  std::thread stopper([&] { h.server->Shutdown(std::chrono::duration<double>(20 * slowdown)); });
   ASSERT_TRUE(WaitFor([&] { return h.server->service().draining(); }));
   // A call arriving now is refused (by the drain flag or by the closed listener).
   grpc::ClientContext late_context;
@@ -872,7 +876,7 @@ TEST(ShutdownTest, InFlightFitFinishesAndNewCallsAreRefused) {
   EXPECT_EQ(in_flight.response.mesh().num_vertices(),
             static_cast<uint32_t>(ToyModel()->num_vertices()));
   stopper.join();
-  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(15));
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::duration<double>(15 * slowdown));
   EXPECT_EQ(fit.stopped(), 0);
 }
 

@@ -4,7 +4,8 @@
 // or RESOURCE_EXHAUSTED for a full queue), every answer's shape, resident memory after warm-up
 // against the end of the run, and reports latency percentiles per method.
 //
-// Bounded for CI: 15 s or 20000 calls, whichever comes first. Longer runs:
+// Bounded for CI: 15 s or 20000 calls, whichever comes first (under a sanitizer, lighter fits and
+// up to 8x the time until every method has succeeded once). Longer runs:
 //   SYMSCAPE_SOAK_SECONDS=600 SYMSCAPE_SOAK_THREADS=8 SYMSCAPE_SOAK_MAX_OPS=1000000
 //     build/bin/symscape_server_test --gtest_filter='SoakTest.*'
 #include <gtest/gtest.h>
@@ -101,6 +102,13 @@ struct Tally {
     }
     Wrong(op, std::to_string(status.error_code()) + " " + status.error_message());
   }
+  bool EveryMethodSucceeded() {
+    std::lock_guard<std::mutex> lock(mu);
+    for (const Op op : {Op::kFit, Op::kFitStream, Op::kSynthesize, Op::kAnimate, Op::kModelInfo}) {
+      if (ok_ms[op].empty()) return false;
+    }
+    return true;
+  }
   void Wrong(Op op, const std::string& what) {
     ++unexpected_count;
     if (unexpected.size() < 20) unexpected.push_back(std::string(OpName(op)) + ": " + what);
@@ -114,6 +122,8 @@ struct Traffic {
   int num_parts = 0;
   std::vector<v1::FitRequest> scans;  // a few prepared fit requests
   Clock::time_point stop_at;
+  // Past stop_at, the run goes on until this while some method has not succeeded yet.
+  Clock::time_point extend_to;
   int max_ops = 0;
   std::atomic<int64_t> ops{0};
 };
@@ -253,9 +263,15 @@ Op PickOp(std::mt19937* rng) {
   return Op::kModelInfo;
 }
 
+bool KeepGoing(Traffic* t, Tally* tally) {
+  const Clock::time_point now = Clock::now();
+  if (now >= t->stop_at && (now >= t->extend_to || tally->EveryMethodSucceeded())) return false;
+  return t->ops.fetch_add(1) < t->max_ops;
+}
+
 void ClientLoop(Traffic* t, uint32_t seed, Tally* tally) {
   std::mt19937 rng(seed);
-  while (Clock::now() < t->stop_at && t->ops.fetch_add(1) < t->max_ops) {
+  while (KeepGoing(t, tally)) {
     const int refused_before = tally->QueueFullTotal();
     RunOne(PickOp(&rng), t, &rng, tally);
     // A full queue asks for backoff; a client that retries at once only measures the refusals.
@@ -291,9 +307,16 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
   traffic.data = &data;
   traffic.num_vertices = data.body.num_vertices();
   traffic.num_parts = data.body.num_parts();
+  // Under a sanitizer every call is about 10x slower: a 1,500-point fit took 22 s under ASan,
+  // so that in the 12 s of load no FitStream ever got through the two workers. There the fits
+  // are lighter, and the run goes on past its time (up to 8x) until every method has succeeded
+  // once, so that "never succeeded" keeps meaning starvation rather than slowness. The normal
+  // build keeps the fixed time and the full fits.
+  const bool slow = UnderSanitizer();
   for (uint32_t s = 0; s < 4; ++s) {
-    v1::FitRequest request = ToyFitRequest(1500, 100 + s);
-    request.mutable_options()->set_max_iterations(4);  // a bounded fit: ~0.1-1 s on the toy
+    v1::FitRequest request = ToyFitRequest(slow ? 500 : 1500, 100 + s);
+    // A bounded fit: ~0.1-1 s on the toy.
+    request.mutable_options()->set_max_iterations(slow ? 2 : 4);
     traffic.scans.push_back(request);
   }
   traffic.max_ops = static_cast<int>(EnvNumber("SYMSCAPE_SOAK_MAX_OPS", 20000));
@@ -303,6 +326,7 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
   Tally warmup_tally;
   traffic.stop_at = Clock::now() + std::chrono::duration_cast<Clock::duration>(
                                        std::chrono::duration<double>(warmup_s));
+  traffic.extend_to = traffic.stop_at;
   {
     std::vector<std::thread> pool;
     for (int i = 0; i < threads; ++i) pool.emplace_back(ClientLoop, &traffic, 1000 + i, &warmup_tally);
@@ -336,8 +360,10 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
   Tally tally;
   traffic.ops = 0;
   const auto t0 = Clock::now();
-  traffic.stop_at = t0 + std::chrono::duration_cast<Clock::duration>(
-                             std::chrono::duration<double>(seconds - warmup_s));
+  const auto load_time = std::chrono::duration_cast<Clock::duration>(
+      std::chrono::duration<double>(seconds - warmup_s));
+  traffic.stop_at = t0 + load_time;
+  traffic.extend_to = traffic.stop_at + (slow ? 7 * load_time : Clock::duration::zero());
   std::vector<int64_t> rss_samples;
   std::atomic<bool> done{false};
   std::thread sampler([&] {
