@@ -260,6 +260,16 @@ void AddCandidates(const Vertices& scan, const Principal& pa, const std::vector<
   }
 }
 
+// The posed search's first pass (every facing of every up candidate against every kept reference,
+// some 500 ICPs for a standing full scan) only ranks one reference's orientations, 45° or more
+// apart: on a full scan, two iterations on 100 points per direction tell them apart, and the best
+// two of each reference are refined at length. A single view's ICP has only the scan-to-model
+// half, a weaker signal (at half the cost already): it keeps three iterations on 150 points.
+constexpr int kPosedCoarseIterations = 2;
+constexpr int kPosedCoarsePoints = 100;
+constexpr int kPartialPosedCoarseIterations = 3;
+constexpr int kPartialPosedCoarsePoints = 150;
+
 // Rotation-invariant summary of a body's pose: the distribution of the points' distances from
 // their centroid, in units of the median distance (so that body size does not matter).
 constexpr int kRadialBins = 24;
@@ -494,6 +504,8 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
   std::iota(scan_sample.begin(), scan_sample.end(), 0);
   std::shuffle(scan_sample.begin(), scan_sample.end(), rng);
 
+  const int coarse_iterations = in.partial ? kPartialPosedCoarseIterations : kPosedCoarseIterations;
+  const int coarse_points = in.partial ? kPartialPosedCoarsePoints : kPosedCoarsePoints;
   std::vector<IcpSetup> setups(keep);
   std::vector<Candidate> candidates;
   for (int k = 0; k < keep; ++k) {
@@ -520,8 +532,9 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     }
     for (size_t c = first; c < candidates.size(); ++c) {
       if (in.should_stop && in.should_stop()) break;
-      candidates[c].score = RunIcp(setup, 3, 150, /*with_scale=*/true, &candidates[c].sim);
-      out.iterations += 3;
+      candidates[c].score = RunIcp(setup, coarse_iterations, coarse_points, /*with_scale=*/true,
+                                   &candidates[c].sim);
+      out.iterations += coarse_iterations;
     }
   }
   out.candidates = static_cast<int>(candidates.size());
