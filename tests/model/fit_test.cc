@@ -221,6 +221,7 @@ TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
 
 // Two fit results are the same to the last bit: the mesh, the parameters and the alignment.
 void ExpectIdentical(const FitResult& a, const FitResult& b) {
+  EXPECT_NE(a.summary.termination, FitSummary::Termination::kTimeLimit) << a.summary.message;
   EXPECT_TRUE(a.mesh == b.mesh);
   EXPECT_TRUE(a.neutral == b.neutral);
   EXPECT_TRUE(a.shape.coefficients == b.shape.coefficients);
@@ -266,6 +267,7 @@ TEST_F(FitTest, ModelCacheIsBuiltOnceAndLeavesResultsUnchanged) {
   // whole; equality does not need converged fits.
   FitOptions o = Options();
   o.max_iterations = 3;
+  o.time_limit_s = 3600;  // equal results need fits the clock never cuts (sanitizer builds)
   const testutil::ScanFixture s = Scan(30, 0.3, Synth(2000, 30));
   absl::StatusOr<FitResult> a = Fit(*c.model, s.scan.cloud, o);
   ASSERT_TRUE(a.ok()) << a.status();
@@ -294,6 +296,7 @@ TEST_F(FitTest, ConcurrentFitsOnOneModelMatchSequentialFits) {
                                                     Scan(32, 0.3, Synth(2000, 32))};
   FitOptions o = Options();
   o.max_iterations = 3;
+  o.time_limit_s = 3600;  // equal results need fits the clock never cuts (sanitizer builds)
   std::vector<absl::StatusOr<FitResult>> concurrent(scans.size(), absl::UnknownError("not run"));
   {
     std::vector<std::thread> threads;
