@@ -5,7 +5,8 @@
 #
 #   deploy/build-image.sh base              # debootstrap bookworm, import as $SYMSCAPE_BASE_IMAGE
 #   deploy/build-image.sh build [TARGET]    # deploy/Dockerfile on that base (runtime|with-model)
-#   deploy/build-image.sh smoke MODEL       # run the image on MODEL: SERVING, health, clean stop
+#   deploy/build-image.sh smoke MODEL       # run the image on MODEL: SERVING, health, a synthesis
+#                                           # and a fit, clean stop
 #
 # `build` makes the base first when it is missing. Environment:
 #   SYMSCAPE_IMAGE       the image tag (default localhost/symscape:latest)
@@ -129,6 +130,16 @@ smoke() {
   done
   log "SERVING after $((SECONDS - t0)) s; user $("${PODMAN[@]}" exec "$name" id -u)"
   "${PODMAN[@]}" exec "$name" /usr/local/bin/symscape-client --server "127.0.0.1:$port" health >&2
+  # Real work through the image's own client: syntheses and fits of a scan sampled from the
+  # model (bench synthesizes the body, samples it and fits it), every answer checked.
+  local out
+  out="$("${PODMAN[@]}" exec "$name" /usr/local/bin/symscape-client --server "127.0.0.1:$port" \
+    bench --duration 2 --concurrency 1 --mix synth=1,fit=1 --fit-points 5000 --timeout 300 2>&1)" ||
+    die "bench inside the container failed: $out"
+  printf '%s\n' "$out" >&2
+  grep -q "errors: none" <<<"$out" || die "bench inside the container had errors"
+  grep -Eq "fit +[1-9][0-9]* requests" <<<"$out" || die "no fit completed inside the container"
+  grep -Eq "synth +[1-9][0-9]* requests" <<<"$out" || die "no synthesis completed inside the container"
   # And from outside the container, with the host's client when one is built.
   if [ -x "$SYMSCAPE_BIN/symscape-client" ]; then
     "$SYMSCAPE_BIN/symscape-client" --server "127.0.0.1:$port" info >&2 ||
