@@ -80,7 +80,9 @@ build_image() {
   iidfile="$(mktemp /tmp/symscape-image-id.XXXXXX)"
   # --network host: the RUN steps reach the Debian mirror without a CNI setup. chroot isolation
   # runs the RUN steps without the namespaces an unprivileged or nested container may lack.
-  "${PODMAN[@]}" build --isolation chroot --network host --iidfile "$iidfile" \
+  # --format docker: the OCI image format has no HEALTHCHECK, and podman drops it with only a
+  # warning, so an OCI image would lose the gRPC health check.
+  "${PODMAN[@]}" build --format docker --isolation chroot --network host --iidfile "$iidfile" \
     --build-arg BUILD_IMAGE="$BASE" --build-arg RUNTIME_IMAGE="$BASE" \
     --ignorefile "$SYMSCAPE_ROOT/deploy/Dockerfile.dockerignore" \
     -f "$SYMSCAPE_ROOT/deploy/Dockerfile" --target "$target" -t "$IMAGE" "$SYMSCAPE_ROOT" >&2 ||
