@@ -48,7 +48,7 @@ using internal::EdgeMatrix;
 using internal::Normals;
 using internal::PointIndex;
 using internal::SurfacePoint;
-using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+using internal::FaceMatrix;
 using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
 using Termination = FitSummary::Termination;
 
@@ -278,26 +278,11 @@ class Fitter {
   double loss_scale_m_ = 0.02;
 };
 
-void Fitter::UpdateEdges() {
-  const int nf = model_.num_faces();
-  edges_.resize(nf, 6);
-  for (int f = 0; f < nf; ++f) {
-    const Eigen::Map<const RowMatrix3d> S(S_.row(f).data()), R(R_.row(f).data());
-    const RowMatrix3d RS = R * S;
-    edges_.block<1, 3>(f, 0) = (RS * qe_.block<1, 3>(f, 0).transpose()).transpose();
-    edges_.block<1, 3>(f, 3) = (RS * qe_.block<1, 3>(f, 3).transpose()).transpose();
-  }
-}
+void Fitter::UpdateEdges() { internal::ShapeAndRotateEdges(R_, S_, qe_, &edges_); }
 
 void Fitter::UpdatePose() {
   model_.FacePoseDeformations(pose_, &Q_, &R_);
-  const int nf = model_.num_faces();
-  qe_.resize(nf, 6);
-  for (int f = 0; f < nf; ++f) {
-    const Eigen::Map<const RowMatrix3d> Q(Q_.row(f).data());
-    qe_.block<1, 3>(f, 0) = (Q * template_edges_.block<1, 3>(f, 0).transpose()).transpose();
-    qe_.block<1, 3>(f, 3) = (Q * template_edges_.block<1, 3>(f, 3).transpose()).transpose();
-  }
+  internal::PoseDeformEdges(Q_, template_edges_, &qe_);
   UpdateEdges();
 }
 

@@ -172,4 +172,28 @@ Vertices PartPivots(const PartLayout& layout, const Vertices& mesh, const Vertic
   return pivots;
 }
 
+void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges, EdgeMatrix* qe) {
+  using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+  const Eigen::Index nf = Q.rows();
+  qe->resize(nf, 6);
+  for (Eigen::Index f = 0; f < nf; ++f) {
+    const Eigen::Map<const RowMatrix3d> Qf(Q.row(f).data());
+    qe->block<1, 3>(f, 0) = (Qf * template_edges.block<1, 3>(f, 0).transpose()).transpose();
+    qe->block<1, 3>(f, 3) = (Qf * template_edges.block<1, 3>(f, 3).transpose()).transpose();
+  }
+}
+
+void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
+                         EdgeMatrix* edges) {
+  using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+  const Eigen::Index nf = R.rows();
+  edges->resize(nf, 6);
+  for (Eigen::Index f = 0; f < nf; ++f) {
+    const Eigen::Map<const RowMatrix3d> Sf(S.row(f).data()), Rf(R.row(f).data());
+    const RowMatrix3d RS = Rf * Sf;
+    edges->block<1, 3>(f, 0) = (RS * qe.block<1, 3>(f, 0).transpose()).transpose();
+    edges->block<1, 3>(f, 3) = (RS * qe.block<1, 3>(f, 3).transpose()).transpose();
+  }
+}
+
 }  // namespace symscape::internal

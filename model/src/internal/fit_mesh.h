@@ -13,6 +13,18 @@
 namespace symscape::internal {
 
 using Normals = Eigen::Matrix<double, Eigen::Dynamic, 3>;
+// Per face, the two edges ē_2, ē_3 (or their deformed images) side by side (|F| x 6).
+using EdgeMatrix = Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>;
+// Per face, one 3x3 matrix row-major (|F| x 9): S_f, Q_f or R_f.
+using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
+
+// The model's per-face edge products (model.md Eq. 1), in the order the fit evaluates them, so
+// that every mesh the fit builds from (S, Q, R) comes out of the same arithmetic:
+// `qe` = Q_f ē_fk (the pose-dependent part, kept so that a new shape only redoes the second
+// product) and `edges` = R_f S_f (Q_f ē_fk).
+void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges, EdgeMatrix* qe);
+void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
+                         EdgeMatrix* edges);
 
 // Closest point to p on triangle (a, b, c); `bary` receives its barycentric weights.
 Eigen::Vector3d ClosestPointOnTriangle(const Eigen::Vector3d& p, const Eigen::Vector3d& a,

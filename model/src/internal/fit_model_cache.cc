@@ -10,9 +10,6 @@
 namespace symscape::internal {
 namespace {
 
-using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
-using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
-
 // Surface samples per posed reference: enough for the radial descriptor and the rigid ICP, few
 // enough that 75 references stay cheap to search.
 constexpr int kReferenceSamples = 2000;
@@ -23,26 +20,16 @@ struct Slot {
   std::shared_ptr<const FitModelCache> cache;
 };
 
-// The mean body T(0, rest) with the same arithmetic as the fit's own synthesis (fit.cc
-// UpdatePose/UpdateEdges/Synthesize), so that a fit starts from the very same mesh.
-absl::StatusOr<Vertices> MeanRestBody(const BodyModel& model,
-                                      const Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>&
-                                          template_edges) {
+// The mean body T(0, rest) with the fit's own edge products (fit_mesh.h), so that a fit starts
+// from the very same mesh.
+absl::StatusOr<Vertices> MeanRestBody(const BodyModel& model, const EdgeMatrix& template_edges) {
   const Pose rest = Pose::Rest(model.num_parts());
   SYMSCAPE_ASSIGN_OR_RETURN(const FaceMatrix S, model.FaceShapes(ShapeParams{}));
   FaceMatrix Q, R;
   model.FacePoseDeformations(rest, &Q, &R);
-  const int nf = model.num_faces();
-  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> edges(nf, 6);
-  for (int f = 0; f < nf; ++f) {
-    const Eigen::Map<const RowMatrix3d> Qf(Q.row(f).data()), Sf(S.row(f).data()),
-        Rf(R.row(f).data());
-    const Eigen::Vector3d q2 = Qf * template_edges.block<1, 3>(f, 0).transpose();
-    const Eigen::Vector3d q3 = Qf * template_edges.block<1, 3>(f, 3).transpose();
-    const RowMatrix3d RS = Rf * Sf;
-    edges.block<1, 3>(f, 0) = (RS * q2).transpose();
-    edges.block<1, 3>(f, 3) = (RS * q3).transpose();
-  }
+  EdgeMatrix qe, edges;
+  PoseDeformEdges(Q, template_edges, &qe);
+  ShapeAndRotateEdges(R, S, qe, &edges);
   return model.Stitch(edges, model.RootCentroid(rest));
 }
 

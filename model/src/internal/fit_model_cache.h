@@ -27,7 +27,7 @@ struct FitModelCache {
 
   MeshTopology topology;
   PartLayout layout;
-  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> template_edges;  // ē: per face v2 − v1, v3 − v1 of the template (|F| x 6)
+  EdgeMatrix template_edges;  // ē: per face v2 − v1, v3 − v1 of the template
   Vertices mean_rest;         // T(0, rest): the mean body in the rest pose
   double mean_area_m2 = 0;    // its surface area
 

@@ -13,11 +13,10 @@
 #include <Eigen/SparseCore>
 
 #include "absl/status/status.h"
+#include "internal/fit_mesh.h"
 #include "symscape/types.h"
 
 namespace symscape::internal {
-
-using EdgeMatrix = Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>;
 
 // A point pulling a barycentric combination of one face's vertices (face >= 0), or one vertex
 // (face < 0), towards `target` with `weight`.
