@@ -767,7 +767,7 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
     // The alignment placed the scan on the skinned reference; the model's own placement of the
     // posed body (root centroid) differs from it by a shift.
     const Eigen::RowVector3d shift =
-        cache_->posed_refs[a.reference].colwise().mean() -
+        cache_->align.posed[a.reference].points.colwise().mean() -
         internal::SurfaceSamples(*cache_, body_.faces, mesh_).colwise().mean();
     pose_.translation += shift.transpose();
     mesh_.rowwise() += shift;

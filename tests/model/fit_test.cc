@@ -253,9 +253,8 @@ TEST_F(FitTest, ModelCacheIsBuiltOnceAndLeavesResultsUnchanged) {
   // mean body, which is T(0, rest).
   const internal::FitModelCache& cache = **first;
   ASSERT_EQ(cache.library.size(), 4u);
-  ASSERT_EQ(cache.posed_refs.size(), 5u);
   ASSERT_EQ(cache.align.posed.size(), 5u);
-  for (const Vertices& r : cache.posed_refs) EXPECT_EQ(r.rows(), 2000);
+  for (const internal::AlignReference& r : cache.align.posed) EXPECT_EQ(r.points.rows(), 2000);
   absl::StatusOr<Vertices> mean = c.model->Synthesize(ShapeParams{}, Pose::Rest(parts()));
   ASSERT_TRUE(mean.ok()) << mean.status();
   EXPECT_LT(MeanVertexDistance(cache.mean_rest, *mean), 1e-9);

@@ -4,6 +4,7 @@
 #include <cmath>
 #include <numeric>
 #include <random>
+#include <utility>
 #include <vector>
 
 #include <Eigen/Eigenvalues>
@@ -389,7 +390,7 @@ UpAxis NearestAxis(const Eigen::Vector3d& d) {
   }
 }
 
-absl::Status PrepareAlignReferences(const Vertices& rest_mesh, const std::vector<Vertices>& posed,
+absl::Status PrepareAlignReferences(const Vertices& rest_mesh, std::vector<Vertices> posed,
                                     AlignReferences* out) {
   if (rest_mesh.rows() == 0) return absl::InvalidArgumentError("the reference body has no vertices");
   // A rest subsample of at most ~2000 vertices keeps every ICP query cheap.
@@ -406,7 +407,7 @@ absl::Status PrepareAlignReferences(const Vertices& rest_mesh, const std::vector
     if (posed[k].rows() == 0) {
       return absl::InvalidArgumentError(absl::StrCat("posed reference ", k, " has no points"));
     }
-    ref.points = posed[k];
+    ref.points = std::move(posed[k]);
     if (absl::Status s = ref.index.Build(ref.points); !s.ok()) return s;
     const Principal p = PrincipalAxes(ref.points);
     ref.centre = p.centre;

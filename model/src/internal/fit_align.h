@@ -63,9 +63,9 @@ struct AlignReferences {
   // The mean body posed (the pose library, then rest) at fixed area-weighted surface samples.
   std::vector<AlignReference> posed;
 };
-// Prepares the references from the mean body at rest (all vertices) and the posed bodies.
-// InvalidArgument for an empty body.
-absl::Status PrepareAlignReferences(const Vertices& rest_mesh, const std::vector<Vertices>& posed,
+// Prepares the references from the mean body at rest (all vertices) and the posed bodies (moved
+// into the references' points). InvalidArgument for an empty body.
+absl::Status PrepareAlignReferences(const Vertices& rest_mesh, std::vector<Vertices> posed,
                                     AlignReferences* out);
 
 struct AlignInputs {

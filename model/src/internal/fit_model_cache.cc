@@ -53,6 +53,7 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
   }
 
   c->library = LibraryPoses(model.data());
+  std::vector<Vertices> posed_refs;
   if (!c->library.empty()) {
     // Fixed points spread over the surface by area, like a scan's: the references' radial
     // distributions and ICP scores then compare with the scan's (the template's vertices crowd
@@ -76,6 +77,7 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
     }
     const Vertices joints = PartPivots(c->layout, mesh, fallback);
     std::vector<Pose> poses = c->library;
+    posed_refs.reserve(poses.size() + 1);
     poses.push_back(rest);  // the rest pose competes on the same terms
     Vertices skinned(nv, 3);
     for (const Pose& p : poses) {
@@ -90,10 +92,10 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
         }
         skinned.row(v) = weight > 0 ? Eigen::RowVector3d((y / weight).transpose()) : mesh.row(v);
       }
-      c->posed_refs.push_back(SurfaceSamples(*c, body.faces, skinned));
+      posed_refs.push_back(SurfaceSamples(*c, body.faces, skinned));
     }
   }
-  return PrepareAlignReferences(mesh, c->posed_refs, &c->align);
+  return PrepareAlignReferences(mesh, std::move(posed_refs), &c->align);
 }
 
 }  // namespace

@@ -33,12 +33,11 @@ struct FitModelCache {
 
   // The pose library (ModelData::pose_library) as poses; empty without one.
   std::vector<Pose> library;
-  // Fixed surface samples (face, barycentric weights) drawn by area on the mean body, and the
-  // mean body skinned into every library pose and then the rest pose at those samples.
+  // Fixed surface samples (face, barycentric weights) drawn by area on the mean body.
   std::vector<int> sample_faces;
   std::vector<Eigen::Vector3d> sample_bary;
-  std::vector<Vertices> posed_refs;
-  // The orientation search's references: the mean body at rest, and posed_refs.
+  // The orientation search's references: the mean body at rest, and (align.posed[k].points) the
+  // mean body skinned into every library pose and then the rest pose at those samples.
   AlignReferences align;
 };
 
