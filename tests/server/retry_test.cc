@@ -42,6 +42,19 @@ client::BodyModelClient Connect(const std::vector<const Server*>& servers, int m
   return client::BodyModelClient(*channel);
 }
 
+// Of `n` GetModelInfo calls through `client`, how many failed; each failure must be `expected`.
+int FailedInfoCalls(client::BodyModelClient& client, int n, absl::StatusCode expected) {
+  int failed = 0;
+  for (int i = 0; i < n; ++i) {
+    absl::StatusOr<v1::GetModelInfoResponse> info = client.GetModelInfo(10);
+    if (!info.ok()) {
+      EXPECT_EQ(info.status().code(), expected) << info.status();
+      ++failed;
+    }
+  }
+  return failed;
+}
+
 TEST(RetryTest, ServiceConfigHasARetryPolicyOnlyWhenAsked) {
   EXPECT_THAT(client::ServiceConfigJson(true, 1), Not(HasSubstr("retryPolicy")));
   const std::string json = client::ServiceConfigJson(true, 4);
@@ -83,15 +96,7 @@ TEST(RetryTest, UnavailableReplicaIsRetriedOntoAnother) {
   EXPECT_GT(bad->service().calls(), 0u) << "the failing replica was never tried";
 
   client::BodyModelClient single_attempt = Connect({bad.get(), good.get()}, 1);
-  int failed = 0;
-  for (int i = 0; i < 12; ++i) {
-    absl::StatusOr<v1::GetModelInfoResponse> info = single_attempt.GetModelInfo(10);
-    if (!info.ok()) {
-      EXPECT_EQ(info.status().code(), absl::StatusCode::kUnavailable) << info.status();
-      ++failed;
-    }
-  }
-  EXPECT_GT(failed, 0);
+  EXPECT_GT(FailedInfoCalls(single_attempt, 12, absl::StatusCode::kUnavailable), 0);
 }
 
 // What gRPC's core answers for a call that reaches a server after grpc::Server::Shutdown() began
@@ -139,15 +144,7 @@ TEST(RetryTest, CallsCancelledByAShuttingDownReplicaAreRetriedOntoAnother) {
 
   config.max_attempts = 1;
   client::BodyModelClient single_attempt(*client::MakeChannel(config));
-  int failed = 0;
-  for (int i = 0; i < 12; ++i) {
-    absl::StatusOr<v1::GetModelInfoResponse> info = single_attempt.GetModelInfo(10);
-    if (!info.ok()) {
-      EXPECT_EQ(info.status().code(), absl::StatusCode::kCancelled) << info.status();
-      ++failed;
-    }
-  }
-  EXPECT_GT(failed, 0);
+  EXPECT_GT(FailedInfoCalls(single_attempt, 12, absl::StatusCode::kCancelled), 0);
   bad->Shutdown(std::chrono::system_clock::now());
 }
 
