@@ -11,7 +11,9 @@
 #      checks in envoy.yaml, every file listed in kustomization.yaml (needs python3 with PyYAML;
 #      reported as not checked without it), and kubectl kustomize builds them (when kubectl is
 #      installed; no cluster needed).
-# Exit 0 when everything checked holds, 1 otherwise. SYMSCAPE_BIN_DIR: the built executables.
+# Exit 0 when everything checked holds, 1 otherwise. SYMSCAPE_BIN_DIR: the built executables;
+# SYMSCAPE_K8S_DIR: the manifest folder (default deploy/k8s); SYMSCAPE_DEPLOY_CHECKS=manifests
+# runs only the checks of 3.
 set -euo pipefail
 
 # shellcheck source=deploy/common.sh
@@ -19,7 +21,8 @@ source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 
 BIN_DIR="${SYMSCAPE_BIN_DIR:-$SYMSCAPE_BIN}"
 DOCKERFILE="$SYMSCAPE_ROOT/deploy/Dockerfile"
-K8S="$SYMSCAPE_ROOT/deploy/k8s"
+# SYMSCAPE_K8S_DIR: the manifests to check (default deploy/k8s; tests check damaged copies).
+K8S="${SYMSCAPE_K8S_DIR:-$SYMSCAPE_ROOT/deploy/k8s}"
 failures=0
 problem() {
   log "FAIL: $*"
@@ -254,14 +257,68 @@ else:
                 if svc and sa["address"] == svc["metadata"]["name"] and \
                         sa["port_value"] != svc["spec"]["ports"][0]["port"]:
                     errors.append("envoy upstream port is not the headless Service's port")
+        hc = cl.get("health_checks", [])
+        if any(not h.get("timeout") or not h.get("interval") for h in hc):
+            errors.append(f"envoy cluster {cl['name']}: a health check without timeout or interval")
+        if "connect_timeout" not in cl:
+            errors.append(f"envoy cluster {cl['name']}: no connect_timeout")
     names = {cl["name"] for cl in clusters}
+    listener_ports = set()
     for l in envoy["static_resources"]["listeners"]:
+        listener_ports.add(l["address"]["socket_address"]["port_value"])
         for fc in l["filter_chains"]:
             for f in fc["filters"]:
-                for vh in f["typed_config"]["route_config"]["virtual_hosts"]:
+                tc = f["typed_config"]
+                for vh in tc["route_config"]["virtual_hosts"]:
                     for r in vh["routes"]:
                         if r["route"]["cluster"] not in names:
                             errors.append(f"envoy route to unknown cluster {r['route']['cluster']}")
+                # Envoy rejects a filter chain whose last HTTP filter is not a terminal one.
+                hf = tc.get("http_filters", [])
+                if not hf or hf[-1].get("name") != "envoy.filters.http.router":
+                    errors.append(f"envoy listener {l['name']}: the last HTTP filter is not the router")
+    # Every typed_config names its proto type; Envoy refuses one without "@type".
+    def typed_configs(node, where):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k == "typed_config" or (k == "typed_extension_protocol_options" and isinstance(v, dict)):
+                    for item in ([v] if k == "typed_config" else v.values()):
+                        t = item.get("@type", "") if isinstance(item, dict) else ""
+                        if not t.startswith("type.googleapis.com/envoy."):
+                            errors.append(f"envoy {where}: a {k} without an envoy '@type' ({t or 'none'})")
+                typed_configs(v, where)
+        elif isinstance(node, list):
+            for v in node:
+                typed_configs(v, where)
+    typed_configs(envoy, "config")
+    # The Envoy Deployment: reads this file from the generated ConfigMap, on the listener's port,
+    # behind the "symscape" Service.
+    edep = get("Deployment", "symscape-envoy")
+    esvc = get("Service", "symscape")
+    if edep:
+        espec = edep["spec"]["template"]["spec"]
+        ec = espec["containers"][0]
+        eargs = ec.get("args", [])
+        cfg = eargs[eargs.index("-c") + 1] if "-c" in eargs else ""
+        mounts = {m["mountPath"].rstrip("/"): m["name"] for m in ec.get("volumeMounts", [])}
+        vols = {v["name"]: v for v in espec.get("volumes", [])}
+        gens = {g["name"]: g.get("files", []) for g in kust.get("configMapGenerator", [])}
+        vol = vols.get(mounts.get(os.path.dirname(cfg), ""), {})
+        cm = vol.get("configMap", {}).get("name")
+        if os.path.basename(cfg) != "envoy.yaml" or cm is None:
+            errors.append(f"symscape-envoy: -c {cfg or '(none)'} is not envoy.yaml in a mounted ConfigMap")
+        elif "envoy.yaml" not in gens.get(cm, []):
+            errors.append(f"symscape-envoy mounts ConfigMap {cm}, which kustomization.yaml does not generate from envoy.yaml")
+        eports = {p["name"]: p["containerPort"] for p in ec.get("ports", [])}
+        if set(eports.values()) != listener_ports:
+            errors.append(f"symscape-envoy container ports {sorted(eports.values())} are not the envoy listener ports {sorted(listener_ports)}")
+        elabels = edep["spec"]["template"]["metadata"]["labels"]
+        if esvc:
+            if esvc["spec"]["selector"].items() - elabels.items():
+                errors.append("the symscape Service selects other pods than symscape-envoy's")
+            for p in esvc["spec"]["ports"]:
+                if p.get("targetPort") not in eports and p.get("targetPort") not in eports.values():
+                    errors.append(f"the symscape Service targets port {p.get('targetPort')}, which Envoy does not expose")
 print("\n".join(errors) if errors else f"{len(docs)} files, {len(objects)} objects consistent")
 sys.exit(1 if errors else 0)
 PY
@@ -287,8 +344,16 @@ check_kustomize() {
   fi
 }
 
-check_runtime_packages
-check_builder_packages
+# SYMSCAPE_DEPLOY_CHECKS: which checks to run (default all; "manifests" runs only 3, the part
+# that reads SYMSCAPE_K8S_DIR).
+case "${SYMSCAPE_DEPLOY_CHECKS:-all}" in
+  all)
+    check_runtime_packages
+    check_builder_packages
+    ;;
+  manifests) ;;
+  *) die "SYMSCAPE_DEPLOY_CHECKS=${SYMSCAPE_DEPLOY_CHECKS}: expected all or manifests" ;;
+esac
 check_manifests
 check_kustomize
 if [ "$failures" -gt 0 ]; then
