@@ -18,6 +18,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "internal/fit_pose_library.h"
 #include "internal/parallel.h"
 #include "internal/stitching.h"
@@ -492,8 +493,12 @@ class PoseTrainer {
           for (int c = 0; c < 3; ++c) rhs(3 * a + c, r) = Bt(a, 3 * r + c);
       }
       const double base = std::max(1, used) * E.trace();
+      // More joint slots give each face more coefficients to fit the training poses with, so the
+      // ridge on them grows with the slots the face uses (pose_ridge_per_joint per slot past the
+      // first).
+      const double pose_ridge = o_.pose_ridge + o_.pose_ridge_per_joint * std::max(0, m - 1);
       for (int i = 0; i < ny; ++i) {
-        const double lambda = base * (i < 3 ? 1e-4 : o_.pose_ridge);
+        const double lambda = base * (i < 3 ? 1e-4 : pose_ridge);
         Nm(i, i) += lambda;
         if (!fixed_rest && i < 3) rhs(i, i) += lambda;  // Q⁰'s ridge pulls towards I
       }
@@ -933,6 +938,55 @@ absl::Status TrainVertexPoseCorrectives(const Dataset& data, const std::vector<P
   return absl::OkStatus();
 }
 
+// The MakeHuman poses a registration's pose name is made of: itself, or both ends of an
+// interpolation "a+b@t".
+std::vector<std::string> BasePoseNames(const std::string& name) {
+  const size_t plus = name.find('+'), at = name.rfind('@');
+  if (plus == std::string::npos || at == std::string::npos || at < plus) return {name};
+  return {name.substr(0, plus), name.substr(plus + 1, at - plus - 1)};
+}
+
+// `n` of the training set's MakeHuman poses (never "rest", which the subject shapes are solved
+// from, nor an interpolation), evenly spread over their sorted names so that the choice is fixed
+// by the dataset and n alone.
+absl::StatusOr<std::vector<std::string>> PickValidationPoses(const std::vector<PoseRecord>& records, int n) {
+  if (n == 0) return std::vector<std::string>();
+  std::set<std::string> names;
+  for (const PoseRecord& r : records)
+    if (r.pose_name != "rest" && BasePoseNames(r.pose_name).size() == 1) names.insert(r.pose_name);
+  const std::vector<std::string> sorted(names.begin(), names.end());
+  const int total = static_cast<int>(sorted.size());
+  if (n >= total)
+    return absl::FailedPreconditionError(absl::StrFormat(
+        "validation_poses: %d requested but the training set has only %d poses besides rest (at least "
+        "one must stay for training)",
+        n, total));
+  std::vector<std::string> out;
+  for (int k = 0; k < n; ++k) out.push_back(sorted[static_cast<size_t>((2 * k + 1) * total / (2 * n))]);
+  return out;
+}
+
+// Validation meshes fitted and measured at most (spread evenly over the validation registrations).
+constexpr int kMaxValidationMeshes = 48;
+
+// The model's pose path alone (W, Q, joints; shape mean I): what the pose refits and the
+// validation fit the training subjects' poses with, their own per-face shapes given.
+absl::StatusOr<std::shared_ptr<const BodyModel>> PoseOnlyModel(const ModelData& m) {
+  ModelData pose_only;
+  pose_only.variant = m.variant;
+  pose_only.body = m.body;
+  pose_only.blend_parts = m.blend_parts;
+  pose_only.blend_weights = m.blend_weights;
+  pose_only.face_joints = m.face_joints;
+  pose_only.pose_coeffs = m.pose_coeffs;
+  const int nf = m.body.num_faces();
+  pose_only.shape_mean.setZero(nf, 9);
+  for (int f = 0; f < nf; ++f)
+    for (int i = 0; i < 3; ++i) pose_only.shape_mean(f, 4 * i) = 1.0f;
+  pose_only.joint_regressor = m.joint_regressor;
+  return BodyModel::Create(std::move(pose_only));
+}
+
 }  // namespace
 
 absl::Status TrainOptions::Validate() const {
@@ -946,6 +1000,8 @@ absl::Status TrainOptions::Validate() const {
   if (!(lambda_smooth > 0)) return absl::InvalidArgumentError("lambda_smooth: must be > 0");
   if (!(lambda_sym >= 0)) return absl::InvalidArgumentError("lambda_sym: must be >= 0");
   if (!(pose_ridge > 0)) return absl::InvalidArgumentError("pose_ridge: must be > 0");
+  if (!(pose_ridge_per_joint >= 0)) return absl::InvalidArgumentError("pose_ridge_per_joint: must be >= 0");
+  if (validation_poses < 0) return absl::InvalidArgumentError("validation_poses: must be >= 0");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
   if (joints_per_face < 1 || joints_per_face > kJointsPerFace)
     return absl::InvalidArgumentError(absl::StrCat("joints_per_face: must be in [1, ", kJointsPerFace, "]"));
@@ -990,7 +1046,9 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"joints_per_face", o.joints_per_face},
                            {"neighbour_joints", o.neighbour_joints},
                            {"pose_refits", o.pose_refits},
-                           {"pose_refit_iterations", o.pose_refit_iterations}}}};
+                           {"pose_refit_iterations", o.pose_refit_iterations},
+                           {"pose_ridge_per_joint", o.pose_ridge_per_joint},
+                           {"validation_poses", o.validation_poses}}}};
 
   const int n_shape = o.max_shape_bodies > 0 ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)
                                              : data.shapes.train_sym.num_meshes;
@@ -1028,10 +1086,10 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
       }
     });
   }
-  const int n_samples = pt.num_meshes * (symmetric ? 2 : 1);
-  std::vector<PoseSample> samples(n_samples);
-  ParallelFor(n_samples, threads, [&](int i) {
-    PoseSample& s = samples[i];
+  const int n_all = pt.num_meshes * (symmetric ? 2 : 1);
+  std::vector<PoseSample> all_samples(n_all);
+  ParallelFor(n_all, threads, [&](int i) {
+    PoseSample& s = all_samples[i];
     const bool mir = i >= pt.num_meshes;
     const int src = mir ? i - pt.num_meshes : i;
     s.mesh = mir ? mirrored[src].data() : View(pt, src).p;
@@ -1048,18 +1106,53 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     // R_b = R_b(pose) R_b(rest)ᵀ, makes the two agree: the rest sample gets θ = 0 and the
     // registration's edges ≈ R_f S_subj Q ē with no rotation left over for Q to absorb.
     std::vector<std::vector<Eigen::Matrix3d>> rest_world(2 * n_subjects);
-    for (const PoseSample& s : samples)
+    for (const PoseSample& s : all_samples)
       if (s.pose_name == "rest" || s.pose_name == "mirror:rest") rest_world[s.subject] = s.world;
-    ParallelFor(n_samples, threads, [&](int i) {
-      PoseSample& s = samples[i];
+    ParallelFor(n_all, threads, [&](int i) {
+      PoseSample& s = all_samples[i];
       const std::vector<Eigen::Matrix3d>& r = rest_world[s.subject];
       if (r.empty()) return;  // no rest registration: the subject shape is I as well
       for (int p = 0; p < body.num_parts(); ++p) s.world[p] = s.world[p] * r[p].transpose();
       s.features = JointFeatures(body.parts, s.world);
     });
   }
-  say(absl::StrFormat("pose samples: %d (%d registrations%s)", n_samples, pt.num_meshes,
+  // Validation poses: every registration of them (and every interpolation that involves one) is
+  // left out of the pose training, and the model's error on them is reported, so that settings
+  // can be compared on poses the model has not seen without touching the test set.
+  SYMSCAPE_ASSIGN_OR_RETURN(const std::vector<std::string> validation_names,
+                            PickValidationPoses(data.poses.train_records, o.validation_poses));
+  const std::set<std::string> validation_set(validation_names.begin(), validation_names.end());
+  std::vector<int> train_regs, validation_regs;
+  for (int i = 0; i < pt.num_meshes; ++i) {
+    const std::string& name = data.poses.train_records[i].pose_name;
+    const std::vector<std::string> bases = BasePoseNames(name);
+    const bool involved = std::any_of(bases.begin(), bases.end(),
+                                      [&](const std::string& b) { return validation_set.count(b) > 0; });
+    if (!involved) {
+      train_regs.push_back(i);
+    } else if (validation_set.count(name) > 0) {
+      validation_regs.push_back(i);  // interpolations with a validation pose are simply dropped
+    }
+  }
+  // Training samples: the training registrations, then (kSymmetric) their mirror images in the
+  // same order, so that sample i + n_train is the mirror of sample i.
+  const int n_train = static_cast<int>(train_regs.size());
+  std::vector<PoseSample> samples;
+  samples.reserve(n_train * (symmetric ? 2 : 1));
+  for (int i : train_regs) samples.push_back(std::move(all_samples[i]));
+  if (symmetric)
+    for (int i : train_regs) samples.push_back(std::move(all_samples[i + pt.num_meshes]));
+  std::vector<PoseSample> validation;
+  for (int i : validation_regs) validation.push_back(std::move(all_samples[i]));
+  all_samples.clear();
+  const int n_samples = static_cast<int>(samples.size());
+  say(absl::StrFormat("pose samples: %d (%d registrations%s)", n_samples, n_train,
                       symmetric ? " + mirror images" : ""));
+  if (!validation_names.empty())
+    say(absl::StrFormat("validation poses: %s (%d registrations held out of the pose training, %d "
+                        "interpolations with them dropped)",
+                        absl::StrJoin(validation_names, ", "), static_cast<int>(validation_regs.size()),
+                        pt.num_meshes - n_train - static_cast<int>(validation_regs.size())));
 
   // Subject shapes from each subject's rest-pose registration (no symmetry term: real subjects are
   // asymmetric).
@@ -1102,19 +1195,9 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     // to spread the per-face errors of the stitched mesh, so at test time Q and W are read at
     // other poses than they were trained at. Refit every training pose with the model itself
     // (its W and Q, the subject's own shape), then train W and Q again at those poses.
-    ModelData pose_only;
-    pose_only.variant = m.variant;
-    pose_only.body = body;
-    pose_only.blend_parts = m.blend_parts;
-    pose_only.blend_weights = m.blend_weights;
-    pose_only.face_joints = m.face_joints;
-    pose_only.pose_coeffs = m.pose_coeffs;
-    pose_only.shape_mean.resize(nf, 9);
-    for (int f = 0; f < nf; ++f) pose_only.shape_mean.row(f) = identity_q.row(f).cast<float>();
-    pose_only.joint_regressor = m.joint_regressor;
-    auto current = BodyModel::Create(std::move(pose_only));
+    auto current = PoseOnlyModel(m);
     if (!current.ok()) return current.status();
-    const int n_fit = pt.num_meshes;  // mirror images take the mirrored pose of their original
+    const int n_fit = n_train;  // mirror images take the mirrored pose of their original
     std::atomic<int> fitted{0};
     ParallelFor(n_fit, threads, [&](int i) {
       PoseSample& s = samples[i];
@@ -1126,7 +1209,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
       s.world = WorldRotations(body.parts, pose);
       s.features = JointFeatures(body.parts, s.world);
       if (symmetric) {
-        PoseSample& ms = samples[i + pt.num_meshes];
+        PoseSample& ms = samples[i + n_train];
         ms.world = WorldRotations(body.parts, MirrorPose(body.parts, pose));
         ms.features = JointFeatures(body.parts, ms.world);
       }
@@ -1145,7 +1228,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     auto stitcher = internal::Stitcher::Create(body.faces, nv);
     if (!stitcher.ok()) return stitcher.status();
     const nlohmann::json residual =
-        PoseTrainingResidual(body, trainer, samples, pt.num_meshes, 24, *stitcher, threads);
+        PoseTrainingResidual(body, trainer, samples, n_train, 24, *stitcher, threads);
     say(absl::StrFormat("pose training residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
                         residual["m_abs_mm"].get<double>(), residual["m_abs_mm_without_q"].get<double>(),
                         residual["meshes"].get<int>()));
@@ -1168,7 +1251,44 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                               entry["m_abs_mm"].get<double>());
     say("  by mesh (mm):" + line);
     info["pose_training_residual"] = residual;
+    if (!validation.empty()) {
+      // The validation registrations' poses are fitted by the trained model itself (as the
+      // refits fit the training poses and as a test fit would), with the subject's own shape, so
+      // that the residual is the pose model's error on poses it has not seen.
+      auto current = PoseOnlyModel(m);
+      if (!current.ok()) return current.status();
+      const int n_val = std::min(static_cast<int>(validation.size()), kMaxValidationMeshes);
+      std::vector<PoseSample> picked(n_val);
+      for (int k = 0; k < n_val; ++k)
+        picked[k] = validation[static_cast<size_t>(static_cast<int64_t>(k) * validation.size() / n_val)];
+      const int iterations = std::max(o.pose_refit_iterations, 8);
+      ParallelFor(n_val, threads, [&](int k) {
+        PoseSample& s = picked[k];
+        Vertices target(nv, 3);
+        for (int i = 0; i < nv; ++i)
+          for (int c = 0; c < 3; ++c) target(i, c) = s.mesh[3 * i + c];
+        const Pose pose = FitPoseWithFaceShapes(**current, subject_shapes[s.subject], target,
+                                                PoseFromWorld(body.parts, s.world), iterations);
+        s.world = WorldRotations(body.parts, pose);
+        s.features = JointFeatures(body.parts, s.world);
+      });
+      const nlohmann::json vres = PoseTrainingResidual(body, trainer, picked, n_val, n_val, *stitcher, threads);
+      say(absl::StrFormat("pose validation residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
+                          vres["m_abs_mm"].get<double>(), vres["m_abs_mm_without_q"].get<double>(),
+                          vres["meshes"].get<int>()));
+      line.clear();
+      for (const auto& [name, v] : vres["by_part_mm"].items())
+        line += absl::StrFormat(" %s %.1f", name, v.get<double>());
+      say("  by part (mm):" + line);
+      line.clear();
+      for (const auto& entry : vres["by_mesh"])
+        line += absl::StrFormat(" %s/%d %.1f", entry["pose"].get<std::string>(), entry["subject"].get<int>(),
+                                entry["m_abs_mm"].get<double>());
+      say("  by mesh (mm):" + line);
+      info["pose_validation_residual"] = vres;
+    }
   }
+  info["validation_poses"] = validation_names;
   mirrored.clear();
 
   // --- Shape space.
@@ -1254,7 +1374,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   if (o.variant == Variant::kVertex) m.shape_basis.resize(0, 9 * nf);
 
   info["shape_bodies"] = n_shape;
-  info["pose_registrations"] = pt.num_meshes;
+  info["pose_registrations"] = n_train;
+  info["pose_validation_registrations"] = static_cast<int>(validation_regs.size());
   info["pose_samples"] = n_samples;
   info["shape_components"] = o.variant == Variant::kVertex ? m.vertex_basis.rows() : m.shape_basis.rows();
   info["asym_components"] = m.asym_basis.rows();

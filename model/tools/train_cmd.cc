@@ -36,6 +36,12 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   cmd->add_option("--pose-ridge", a->options.pose_ridge, "ridge of the pose coefficients towards 0 (relative)")
       ->capture_default_str();
+  cmd->add_option("--pose-ridge-per-joint", a->options.pose_ridge_per_joint,
+                  "added to the pose ridge for every joint slot a face uses past the first")
+      ->capture_default_str();
+  cmd->add_option("--validation-poses", a->options.validation_poses,
+                  "training poses left out of the pose training and reported as pose_validation_residual")
+      ->capture_default_str();
   cmd->add_flag("--fix-rest-q,!--free-rest-q", a->options.fix_rest_q,
                "Q at the rest pose fixed to I (else regressed with a ridge towards I)")
       ->capture_default_str();

@@ -305,6 +305,100 @@ TEST(TrainTest, MoreJointSlotsFitTheToyBetter) {
                                       << " slots " << residual[1] << " mm";
 }
 
+// validation_poses leaves those MakeHuman poses (and the interpolations with them) out of the pose
+// training: W and Q equal those trained on the dataset without them, and their registrations'
+// error is reported next to the training residual.
+TEST(TrainTest, ValidationPosesAreLeftOutOfThePoseTraining) {
+  const auto truth = ToyTruth();
+  Dataset d = MakeToyDataset(*truth, 6, 3, 5, 17);
+  // Two interpolation records: one between training poses, one with a validation pose.
+  const Vertices first = d.poses.train.Mesh(1), second = d.poses.train.Mesh(3);
+  d.poses.train.Append(first);
+  d.poses.train_records.push_back({0, "p1+p3@0.50", "train", Pose::Rest(truth->num_parts())});
+  d.poses.train.Append(second);
+  d.poses.train_records.push_back({0, "p2+p3@0.50", "train", Pose::Rest(truth->num_parts())});
+  TrainOptions o;
+  o.asym_components = 0;
+  o.pose_refits = 1;
+  o.validation_poses = 2;  // of p1..p5 sorted: p2 and p4
+  auto held = Train(d, o);
+  ASSERT_TRUE(held.ok()) << held.status();
+  const nlohmann::json info = nlohmann::json::parse(held->training_info);
+  EXPECT_EQ(info["validation_poses"], nlohmann::json::array({"p2", "p4"}));
+  EXPECT_EQ(info["options"]["validation_poses"].get<int>(), 2);
+  const int train_subjects = 2;  // the last subject is held out of the dataset's training split
+  EXPECT_EQ(info["pose_validation_registrations"].get<int>(), 2 * train_subjects);
+  EXPECT_EQ(info["pose_registrations"].get<int>(), d.poses.train.num_meshes - 2 * train_subjects - 1);
+  ASSERT_TRUE(info.contains("pose_validation_residual")) << info.dump();
+  const nlohmann::json& v = info["pose_validation_residual"];
+  EXPECT_EQ(v["meshes"].get<int>(), 2 * train_subjects);
+  EXPECT_GT(v["m_abs_mm"].get<double>(), 0.0);
+  EXPECT_LT(v["m_abs_mm"].get<double>(), v["m_abs_mm_without_q"].get<double>());
+  for (const auto& mesh : v["by_mesh"])
+    EXPECT_TRUE(mesh["pose"] == "p2" || mesh["pose"] == "p4") << mesh.dump();
+  for (const auto& mesh : info["pose_training_residual"]["by_mesh"])
+    EXPECT_TRUE(mesh["pose"] != "p2" && mesh["pose"] != "p4" && mesh["pose"] != "p2+p3@0.50") << mesh.dump();
+
+  // The same pose model as training on the dataset without those registrations.
+  Dataset without = d;
+  without.poses.train = MeshSet{};
+  without.poses.train.num_vertices = d.poses.train.num_vertices;
+  without.poses.train_records.clear();
+  for (int i = 0; i < d.poses.train.num_meshes; ++i) {
+    const std::string& name = d.poses.train_records[i].pose_name;
+    if (name == "p2" || name == "p4" || name == "p2+p3@0.50") continue;
+    without.poses.train.Append(d.poses.train.Mesh(i));
+    without.poses.train_records.push_back(d.poses.train_records[i]);
+  }
+  o.validation_poses = 0;
+  auto reference = Train(without, o);
+  ASSERT_TRUE(reference.ok()) << reference.status();
+  EXPECT_TRUE(held->pose_coeffs == reference->pose_coeffs);
+  EXPECT_TRUE(held->blend_weights == reference->blend_weights);
+  EXPECT_FALSE(nlohmann::json::parse(reference->training_info).contains("pose_validation_residual"));
+
+  // Every pose but rest held out leaves nothing to train on.
+  o.validation_poses = 5;
+  auto too_many = Train(d, o);
+  EXPECT_EQ(too_many.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(std::string(too_many.status().message()).find("validation_poses: 5 requested"), std::string::npos)
+      << too_many.status();
+}
+
+// pose_ridge_per_joint shrinks the pose coefficients of faces with more than one joint slot and
+// leaves the one-slot faces' as they were (each face's W and Q are solved on their own).
+TEST(TrainTest, PoseRidgePerJointShrinksOnlyMultiJointFaces) {
+  const auto truth = ToyTruth();
+  const Dataset d = MakeToyDataset(*truth, 6, 3, 4, 19);
+  TrainOptions o;
+  o.asym_components = 0;
+  o.pose_refits = 0;
+  auto plain = Train(d, o);
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  o.pose_ridge_per_joint = 10.0;
+  auto ridged = Train(d, o);
+  ASSERT_TRUE(ridged.ok()) << ridged.status();
+  double multi_plain = 0, multi_ridged = 0;
+  int one_slot = 0, multi_slot = 0;
+  for (int f = 0; f < d.body.num_faces(); ++f) {
+    int slots = 0;
+    for (int j = 0; j < kJointsPerFace; ++j) slots += plain->face_joints(f, j) >= 0;
+    const auto a = plain->pose_coeffs.row(f).tail(kQCoeffsPerFace - 9);
+    const auto b = ridged->pose_coeffs.row(f).tail(kQCoeffsPerFace - 9);
+    if (slots == 1) {
+      ++one_slot;
+      ASSERT_TRUE(a == b) << "face " << f;
+    } else if (slots > 1) {
+      ++multi_slot;
+      multi_plain += a.squaredNorm();
+      multi_ridged += b.squaredNorm();
+    }
+  }
+  ASSERT_GT(one_slot, 0);
+  ASSERT_GT(multi_slot, 0);
+  EXPECT_LT(multi_ridged, 0.5 * multi_plain) << multi_ridged << " vs " << multi_plain;
+}
+
 TEST(TrainTest, RejectsBadOptionsAndTinyData) {
   TrainOptions o;
   o.alternations = 0;
@@ -323,6 +417,12 @@ TEST(TrainTest, RejectsBadOptionsAndTinyData) {
     EXPECT_NE(std::string(o.Validate().message()).find("joints_per_face: must be in [1, 4]"), std::string::npos)
         << o.Validate();
   }
+  o = TrainOptions{};
+  o.validation_poses = -1;
+  EXPECT_NE(std::string(o.Validate().message()).find("validation_poses"), std::string::npos);
+  o = TrainOptions{};
+  o.pose_ridge_per_joint = -0.5;
+  EXPECT_NE(std::string(o.Validate().message()).find("pose_ridge_per_joint"), std::string::npos);
   o = TrainOptions{};
   o.pose_core_weight = 1.5;
   EXPECT_NE(std::string(o.Validate().message()).find("pose_core_weight"), std::string::npos);

@@ -21,6 +21,15 @@ struct TrainOptions {
   double lambda_smooth = 0.1;     // λ1 of Eq. 9, scaled by the mean squared edge length
   double lambda_sym = 1000.0;     // λ2 of Eq. 10 (kSymmetric only), same scaling
   double pose_ridge = 0.01;       // ridge of the pose coefficients Q^q towards 0 (relative)
+  // Added to pose_ridge for every joint slot a face uses past the first: the ridge grows with the
+  // number of pose coefficients a face has to fit the training poses with. >= 0.
+  double pose_ridge_per_joint = 0.0;
+  // This many of the training set's MakeHuman poses (evenly spread over their sorted names; never
+  // rest) are left out of the pose training, with every interpolation involving them, and the
+  // model's error on their registrations (poses fitted by the model, subject shapes known) is
+  // reported as training_info's pose_validation_residual. For choosing settings without the test
+  // set; 0 = train on every pose.
+  int validation_poses = 0;
   // Q⁰ = I (Q(0) = I: the rest-pose geometry belongs to S, as the subject shapes the pose training
   // uses were solved with Q = I). False regresses Q⁰ too (ridge towards I); kept for comparison.
   bool fix_rest_q = true;
