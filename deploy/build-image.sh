@@ -6,7 +6,9 @@
 #   deploy/build-image.sh base              # debootstrap bookworm, import as $SYMSCAPE_BASE_IMAGE
 #   deploy/build-image.sh build [TARGET]    # deploy/Dockerfile on that base (runtime|with-model)
 #   deploy/build-image.sh smoke MODEL       # run the image on MODEL: SERVING, health, a synthesis
-#                                           # and a fit, clean stop
+#                                           # and a fit, clean stop; then the image's HEALTHCHECK:
+#                                           # healthy on the default command, failing when the
+#                                           # server is not on its port
 #
 # `build` makes the base first when it is missing. Environment:
 #   SYMSCAPE_IMAGE       the image tag (default localhost/symscape:latest)
@@ -102,6 +104,57 @@ free_port() {
   python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'
 }
 
+# The image's own HEALTHCHECK, run the way a container engine runs it (`podman healthcheck run`
+# execs the command inside the container): on a container started with the image's default
+# command, so on its real port, it must turn healthy; on one whose server listens elsewhere it
+# must fail. podman without systemd does not schedule the checks itself (it logs that), so they
+# are run here by hand. The containers get no network (--network none): only their own loopback,
+# which is where the check connects.
+healthcheck_smoke() {
+  local model="$1" timeout_s="$2" hc ok=sym-hc-ok-$$ bad=sym-hc-bad-$$ t0 status
+  hc="$("${PODMAN[@]}" image inspect --format '{{json .Config.Healthcheck}}' "$IMAGE")" ||
+    die "cannot inspect $IMAGE"
+  grep -q '"health"' <<<"$hc" ||
+    die "$IMAGE has no HEALTHCHECK (config: $hc); an OCI-format build drops it, build with --format docker"
+  log "image HEALTHCHECK: $hc"
+  # shellcheck disable=SC2064  # the names are fixed now
+  trap "'${PODMAN[0]}' ${PODMAN[*]:1} rm -f '$ok' '$bad' >/dev/null 2>&1 || true" EXIT
+  "${PODMAN[@]}" run -d --name "$ok" --network none "${RUN_ARGS[@]}" \
+    -v "$(readlink -f "$model")":/models/default.ssm:ro "$IMAGE" >/dev/null ||
+    die "podman run (default command) failed"
+  t0=$SECONDS
+  until "${PODMAN[@]}" healthcheck run "$ok" >/dev/null 2>&1; do
+    if [ "$("${PODMAN[@]}" inspect --format '{{.State.Running}}' "$ok" 2>/dev/null)" != true ]; then
+      "${PODMAN[@]}" logs "$ok" >&2 || true
+      die "the container with the default command stopped before its health check passed"
+    fi
+    [ $((SECONDS - t0)) -lt "$timeout_s" ] || die "the HEALTHCHECK did not pass within $timeout_s s"
+    sleep 1
+  done
+  status="$("${PODMAN[@]}" inspect --format '{{.State.Health.Status}}' "$ok")"
+  [ "$status" = healthy ] || die "the HEALTHCHECK passed but the container's health is '$status'"
+  log "HEALTHCHECK: healthy $((SECONDS - t0)) s after start (default command, model mounted)"
+  # The check must be able to fail: a server on another port than the one it probes.
+  "${PODMAN[@]}" run -d --name "$bad" --network none "${RUN_ARGS[@]}" \
+    -v "$(readlink -f "$model")":/models/default.ssm:ro "$IMAGE" \
+    --model /models/default.ssm --listen 127.0.0.1:50052 >/dev/null || die "podman run (port 50052) failed"
+  t0=$SECONDS
+  until grep -Eq 'SERVING [0-9.]+ ms after start' <("${PODMAN[@]}" logs "$bad" 2>&1); do
+    [ "$("${PODMAN[@]}" inspect --format '{{.State.Running}}' "$bad" 2>/dev/null)" = true ] ||
+      die "the container on port 50052 stopped"
+    [ $((SECONDS - t0)) -lt "$timeout_s" ] || die "the server on port 50052 logged no SERVING in $timeout_s s"
+    sleep 1
+  done
+  if "${PODMAN[@]}" healthcheck run "$bad" >/dev/null 2>&1; then
+    die "the HEALTHCHECK passed on a container whose server does not listen on 50051"
+  fi
+  status="$("${PODMAN[@]}" inspect --format '{{.State.Health.Status}}' "$bad")"
+  [ "$status" != healthy ] || die "a failed HEALTHCHECK left the container healthy"
+  log "HEALTHCHECK: fails on a server listening on another port (health '$status': in its start period)"
+  "${PODMAN[@]}" rm -f "$ok" "$bad" >/dev/null 2>&1 || true
+  trap - EXIT
+}
+
 smoke() {
   local model="${1:-}"
   [ -n "$model" ] || die "usage: $0 smoke MODEL.ssm"
@@ -134,14 +187,17 @@ smoke() {
   "${PODMAN[@]}" exec "$name" /usr/local/bin/symscape-client --server "127.0.0.1:$port" health >&2
   # Real work through the image's own client: syntheses and fits of a scan sampled from the
   # model (bench synthesizes the body, samples it and fits it), every answer checked.
-  local out
-  out="$("${PODMAN[@]}" exec "$name" /usr/local/bin/symscape-client --server "127.0.0.1:$port" \
-    bench --duration 2 --concurrency 1 --mix synth=1,fit=1 --fit-points 5000 --timeout 300 2>&1)" ||
-    die "bench inside the container failed: $out"
-  printf '%s\n' "$out" >&2
-  grep -q "errors: none" <<<"$out" || die "bench inside the container had errors"
-  grep -Eq "fit +[1-9][0-9]* requests" <<<"$out" || die "no fit completed inside the container"
-  grep -Eq "synth +[1-9][0-9]* requests" <<<"$out" || die "no synthesis completed inside the container"
+  # One short bench per method: a closed-loop bench always completes its first request, while
+  # one mixed bench on a busy machine may spend its whole duration on a single fit.
+  local out op
+  for op in synth fit; do
+    out="$("${PODMAN[@]}" exec "$name" /usr/local/bin/symscape-client --server "127.0.0.1:$port" \
+      bench --duration 1 --concurrency 1 --mix "$op=1" --fit-points 5000 --timeout 300 2>&1)" ||
+      die "bench ($op) inside the container failed: $out"
+    printf '%s\n' "$out" >&2
+    grep -q "errors: none" <<<"$out" || die "bench ($op) inside the container had errors"
+    grep -Eq "$op +[1-9][0-9]* requests" <<<"$out" || die "no $op request completed inside the container"
+  done
   # And from outside the container, with the host's client when one is built.
   if [ -x "$SYMSCAPE_BIN/symscape-client" ]; then
     "$SYMSCAPE_BIN/symscape-client" --server "127.0.0.1:$port" info >&2 ||
@@ -157,6 +213,9 @@ smoke() {
     die "the server exited with $rc after SIGTERM"
   }
   log "server exited 0 after SIGTERM in $((SECONDS - t0)) s"
+  "${PODMAN[@]}" rm -f "$name" >/dev/null 2>&1 || true
+  trap - EXIT
+  healthcheck_smoke "$model" "$timeout_s"
   log "smoke test passed"
 }
 
