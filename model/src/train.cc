@@ -1257,22 +1257,37 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
       // that the residual is the pose model's error on poses it has not seen.
       auto current = PoseOnlyModel(m);
       if (!current.ok()) return current.status();
-      const int n_val = std::min(static_cast<int>(validation.size()), kMaxValidationMeshes);
-      std::vector<PoseSample> picked(n_val);
-      for (int k = 0; k < n_val; ++k)
-        picked[k] = validation[static_cast<size_t>(static_cast<int64_t>(k) * validation.size() / n_val)];
       const int iterations = std::max(o.pose_refit_iterations, 8);
-      ParallelFor(n_val, threads, [&](int k) {
-        PoseSample& s = picked[k];
-        Vertices target(nv, 3);
-        for (int i = 0; i < nv; ++i)
-          for (int c = 0; c < 3; ++c) target(i, c) = s.mesh[3 * i + c];
-        const Pose pose = FitPoseWithFaceShapes(**current, subject_shapes[s.subject], target,
-                                                PoseFromWorld(body.parts, s.world), iterations);
-        s.world = WorldRotations(body.parts, pose);
-        s.features = JointFeatures(body.parts, s.world);
-      });
+      // `count` samples spread evenly over the first `n` of `from`, their poses fitted.
+      auto fitted = [&](const std::vector<PoseSample>& from, int n, int count) {
+        count = std::min(n, count);
+        std::vector<PoseSample> picked(count);
+        for (int k = 0; k < count; ++k) picked[k] = from[static_cast<size_t>(static_cast<int64_t>(k) * n / count)];
+        ParallelFor(count, threads, [&](int k) {
+          PoseSample& s = picked[k];
+          Vertices target(nv, 3);
+          for (int i = 0; i < nv; ++i)
+            for (int c = 0; c < 3; ++c) target(i, c) = s.mesh[3 * i + c];
+          const Pose pose = FitPoseWithFaceShapes(**current, subject_shapes[s.subject], target,
+                                                  PoseFromWorld(body.parts, s.world), iterations);
+          s.world = WorldRotations(body.parts, pose);
+          s.features = JointFeatures(body.parts, s.world);
+        });
+        return picked;
+      };
+      const std::vector<PoseSample> picked =
+          fitted(validation, static_cast<int>(validation.size()), kMaxValidationMeshes);
+      const int n_val = static_cast<int>(picked.size());
       const nlohmann::json vres = PoseTrainingResidual(body, trainer, picked, n_val, n_val, *stitcher, threads);
+      // The training residual above is measured at the poses the last refit found with the model
+      // before its last W/Q step (or at the Procrustes poses); measured like the validation one
+      // (poses fitted by the final model), the two differ only by the poses being seen or not.
+      const std::vector<PoseSample> train_picked = fitted(samples, n_train, 24);
+      const nlohmann::json tres = PoseTrainingResidual(body, trainer, train_picked, static_cast<int>(train_picked.size()),
+                                                       static_cast<int>(train_picked.size()), *stitcher, threads);
+      say(absl::StrFormat("pose training residual, poses fitted by the final model: M_abs %.2f mm over %d meshes",
+                          tres["m_abs_mm"].get<double>(), tres["meshes"].get<int>()));
+      info["pose_training_residual_fitted"] = tres;
       say(absl::StrFormat("pose validation residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
                           vres["m_abs_mm"].get<double>(), vres["m_abs_mm_without_q"].get<double>(),
                           vres["meshes"].get<int>()));

@@ -334,6 +334,8 @@ TEST(TrainTest, ValidationPosesAreLeftOutOfThePoseTraining) {
   EXPECT_EQ(v["meshes"].get<int>(), 2 * train_subjects);
   EXPECT_GT(v["m_abs_mm"].get<double>(), 0.0);
   EXPECT_LT(v["m_abs_mm"].get<double>(), v["m_abs_mm_without_q"].get<double>());
+  ASSERT_TRUE(info.contains("pose_training_residual_fitted")) << info.dump();
+  EXPECT_GT(info["pose_training_residual_fitted"]["m_abs_mm"].get<double>(), 0.0);
   for (const auto& mesh : v["by_mesh"])
     EXPECT_TRUE(mesh["pose"] == "p2" || mesh["pose"] == "p4") << mesh.dump();
   for (const auto& mesh : info["pose_training_residual"]["by_mesh"])
