@@ -704,9 +704,25 @@ nlohmann::json PoseTrainingResidual(const BodyTemplate& body, const PoseTrainer&
   nlohmann::json meshes = nlohmann::json::array();
   for (int k = 0; k < n; ++k) {
     const PoseSample& s = samples[pick[k]];
+    // Per part: the mesh's residual and the angle of the part's rotation relative to its parent,
+    // which tell a pose the model cannot express from a part whose rotation is ill-defined.
+    std::vector<double> sum(np, 0.0);
+    std::vector<int> cnt(np, 0);
+    for (size_t i = 0; i < with_q[k].size(); ++i) {
+      sum[part_of[i]] += with_q[k][i];
+      ++cnt[part_of[i]];
+    }
+    nlohmann::json by_part = nlohmann::json::object(), angle = nlohmann::json::object();
+    const Pose pose = PoseFromWorld(body.parts, s.world);
+    for (int p = 0; p < np; ++p) {
+      if (cnt[p] > 0) by_part[body.parts.names[p]] = sum[p] / cnt[p];
+      angle[body.parts.names[p]] = pose.rotations[p].norm() * 180.0 / M_PI;
+    }
     meshes.push_back({{"subject", s.subject}, {"pose", s.pose_name},
                       {"m_abs_mm", std::accumulate(with_q[k].begin(), with_q[k].end(), 0.0) /
-                                       std::max<size_t>(1, with_q[k].size())}});
+                                       std::max<size_t>(1, with_q[k].size())},
+                      {"by_part_mm", by_part},
+                      {"rotation_deg", angle}});
   }
   nlohmann::json subjects = nlohmann::json::object();
   for (const auto& [s, v] : by_subject) subjects[std::to_string(s)] = v.first / std::max<int64_t>(1, v.second);
