@@ -91,6 +91,14 @@ constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this 
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
 constexpr int kMaxFineIterations = 12;
+// Limb rescue after the coarse stage: scan points this far from the model are unexplained; the
+// rescue runs when more than this fraction of the scan is (3% are the benchmark's outliers).
+constexpr double kUnexplainedM = 0.05;
+constexpr double kRescueUnexplained = 0.04;
+constexpr int kRescueIterations = 6;
+constexpr int kRescueRounds = 2;  // a second round only after a first that scored better
+// Alignment::reference of the diagnostic start given in FitOptions::start.
+constexpr int kGivenStart = -2;
 
 double Now() {
   return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
@@ -240,8 +248,13 @@ class Fitter {
   // (a.reference >= 0) in that library pose, placed where its posed reference was. Sets every
   // member of BodyState.
   absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
-  // Truncated mean distance between mesh and scan (both directions unless partial).
-  absl::StatusOr<double> Score();
+  // Truncated mean distance between mesh and scan (both directions unless partial). `unexplained`
+  // (may be null): the fraction of the scored scan points farther than kUnexplainedM from the mesh.
+  absl::StatusOr<double> Score(double* unexplained = nullptr);
+  // When many scan points are left unexplained after the coarse stage (a limb of the scan that no
+  // part of the model covers), swings the limbs to the best-scoring directions and refits; the
+  // result is kept only when it scores better. `iterations` counts the refit's iterations.
+  absl::Status RescueLimbs(double dead_zone_m, int* iterations);
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
   void SearchLimbs();
   // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
@@ -753,7 +766,11 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   if (scan_index_ == nullptr) scan_index_ = std::make_unique<PointIndex>();
   SYMSCAPE_RETURN_IF_ERROR(scan_index_->Build(scan_));
   const bool posed = a.reference >= 0 && a.reference < static_cast<int>(library_.size());
-  pose_ = posed ? library_[a.reference] : Pose::Rest(model_.num_parts());
+  if (a.reference == kGivenStart && options_.start.has_value()) {
+    pose_ = options_.start->pose;
+  } else {
+    pose_ = posed ? library_[a.reference] : Pose::Rest(model_.num_parts());
+  }
   prior_pose_ = pose_;
   shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
   shape_.asym_coefficients = Eigen::VectorXd::Zero(
@@ -775,16 +792,66 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   return absl::OkStatus();
 }
 
-absl::StatusOr<double> Fitter::Score() {
+absl::StatusOr<double> Fitter::Score(double* unexplained) {
   constexpr double kTruncationM = 0.05;
   Matches matches;
   SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints,
                                       std::numeric_limits<double>::infinity(), 0.0, &matches));
   double s2m = 0, m2s = 0;
-  for (const ScanMatch& m : matches.scan_to_model) s2m += std::min(m.surface.distance, kTruncationM);
+  int far = 0;
+  for (const ScanMatch& m : matches.scan_to_model) {
+    s2m += std::min(m.surface.distance, kTruncationM);
+    far += m.surface.distance > kUnexplainedM;
+  }
+  if (unexplained != nullptr) {
+    *unexplained = static_cast<double>(far) / std::max<size_t>(1, matches.scan_to_model.size());
+  }
   for (const ModelMatch& m : matches.model_to_scan) m2s += std::min(m.distance, kTruncationM);
   return s2m / std::max<size_t>(1, matches.scan_to_model.size()) +
          (matches.model_to_scan.empty() ? 0.0 : m2s / matches.model_to_scan.size());
+}
+
+absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
+  const double loss_scale = loss_scale_m_;
+  double unexplained = 0;
+  SYMSCAPE_ASSIGN_OR_RETURN(double best_score, Score(&unexplained));
+  for (int round = 0; round < kRescueRounds && unexplained >= kRescueUnexplained; ++round) {
+    if (stopper_.Check()) break;
+    // The body state to go back to (the scan and its index do not change here).
+    const ShapeParams shape = shape_;
+    const Pose pose = pose_, prior = prior_pose_;
+    const FaceMatrix S = S_, Q = Q_, R = R_;
+    const EdgeMatrix qe = qe_, edges = edges_;
+    const Vertices mesh = mesh_;
+    SearchLimbs();
+    // The limbs are where the search put them: the joint prior must not pull them back.
+    prior_pose_ = pose_;
+    // The first articulated iterations' wide gate and loss again, so that the moved limbs are
+    // matched to the points they were moved to.
+    for (int k = 0; k < kRescueIterations && !stopper_.Check(); ++k) {
+      double mean = 0, moved = 0;
+      SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(kRigidIterations + k, dead_zone_m, &mean, &moved));
+      ++*iterations;
+    }
+    SYMSCAPE_ASSIGN_OR_RETURN(const double score, Score(&unexplained));
+    if (score < best_score) {
+      best_score = score;
+      prior_pose_ = pose_;
+      continue;
+    }
+    shape_ = shape;
+    pose_ = pose;
+    prior_pose_ = prior;
+    S_ = S;
+    Q_ = Q;
+    R_ = R;
+    qe_ = qe;
+    edges_ = edges;
+    mesh_ = mesh;
+    break;
+  }
+  loss_scale_m_ = loss_scale;
+  return absl::OkStatus();
 }
 
 absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
@@ -815,8 +882,17 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   align_in.partial = options_.partial;
   align_in.num_threads = options_.num_threads;
   align_in.should_stop = [this] { return stopper_.Check(); };
-  SYMSCAPE_ASSIGN_OR_RETURN(internal::AlignmentSearch search, internal::FindAlignment(align_in));
-  if (options_.pose_hypotheses) {
+  internal::AlignmentSearch search;
+  if (options_.start.has_value()) {
+    internal::Alignment given;
+    given.rotation = options_.start->rotation;
+    given.translation = options_.start->translation;
+    given.reference = kGivenStart;
+    search.finalists.push_back(given);
+  } else {
+    SYMSCAPE_ASSIGN_OR_RETURN(search, internal::FindAlignment(align_in));
+  }
+  if (options_.pose_hypotheses && !options_.start.has_value()) {
     SYMSCAPE_ASSIGN_OR_RETURN(
         const internal::AlignmentSearch posed,
         internal::FindPosedAlignment(align_in, kPosedReferences, kPosedFinalists));
@@ -915,7 +991,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   summary.up_axis_used =
       internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
   summary.start_pose =
-      alignment.reference < static_cast<int>(library_.size()) ? alignment.reference : -1;
+      alignment.reference >= 0 && alignment.reference < static_cast<int>(library_.size())
+          ? alignment.reference
+          : -1;
   summary.start_hypotheses = static_cast<int>(trials.size());
   summary.stages.push_back({"align", align_iterations, Now() - t0});
 
@@ -942,6 +1020,13 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     last_mean = mean;
   }
   summary.stages.push_back({"coarse", coarse_done, Now() - t0});
+
+  // --- limbs
+  t0 = Now();
+  int rescue_iterations = 0;
+  // Like the start trials, a restart: its iterations do not count against the stages' budget.
+  SYMSCAPE_RETURN_IF_ERROR(RescueLimbs(dead_zone_m, &rescue_iterations));
+  summary.stages.push_back({"limbs", rescue_iterations, Now() - t0});
 
   // --- fine
   t0 = Now();

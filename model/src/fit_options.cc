@@ -131,6 +131,22 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
     return absl::InvalidArgumentError(
         absl::StrCat("num_threads must be in [1, 256], got ", num_threads));
   }
+  if (start.has_value()) {
+    if (static_cast<int>(start->pose.rotations.size()) != model.num_parts()) {
+      return absl::InvalidArgumentError(absl::StrCat("start.pose has ", start->pose.rotations.size(),
+                                                     " part rotations, the model has ",
+                                                     model.num_parts(), " parts"));
+    }
+    bool finite = start->rotation.allFinite() && start->translation.allFinite() &&
+                  start->pose.translation.allFinite();
+    for (const Eigen::Vector3d& r : start->pose.rotations) finite = finite && r.allFinite();
+    if (!finite) return absl::InvalidArgumentError("start has a non-finite value");
+    const double orthogonality =
+        (start->rotation.transpose() * start->rotation - Eigen::Matrix3d::Identity()).norm();
+    if (orthogonality > 1e-6 || start->rotation.determinant() < 0) {
+      return absl::InvalidArgumentError("start.rotation is not a rotation matrix");
+    }
+  }
   if (model.variant() == Variant::kVertex) {
     return absl::InvalidArgumentError(
         "the model's variant 'vertex' has no per-face deformation; fitting needs a symmetric, "

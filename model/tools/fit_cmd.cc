@@ -22,6 +22,7 @@
 #include "symscape/model_io.h"
 #include "symscape/scan_io.h"
 #include "symscape/scan_synth.h"
+#include "symscape/train.h"
 #include "internal/fit_pose_library.h"
 
 namespace symscape::tools {
@@ -191,6 +192,10 @@ struct BenchArgs {
   bool search_limbs = false;
   bool no_pose_hypotheses = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
+  int offset = 0;            // first test mesh of each set (a disjoint set: offset < step)
+  // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
+  // the articulated stages are measured apart from the search for their start.
+  bool start_from_truth = false;
 };
 
 // CPU time of the calling thread: on a shared machine wall time measures the neighbours too.
@@ -232,7 +237,7 @@ int RunBench(BenchArgs args) {
     // (poses.json): a stride that is a multiple of the block would pick one pose every time, so
     // the posed set steps one record further each time.
     const int step = std::max(1, set.num_meshes / std::max(1, args.count)) + (&set == &data->poses.test);
-    for (int i = 0, n = 0; i < set.num_meshes && n < args.count; i += step, ++n) {
+    for (int i = args.offset, n = 0; i < set.num_meshes && n < args.count; i += step, ++n) {
       truths.emplace_back(std::string(name) + "#" + std::to_string(i), set.Mesh(i));
     }
   };
@@ -283,6 +288,22 @@ int RunBench(BenchArgs args) {
     o.search_limbs = args.search_limbs;
     o.pose_hypotheses = !args.no_pose_hypotheses;
     o.max_points = std::max(o.max_points, scan->cloud.size());
+    if (args.start_from_truth) {
+      // The scan is R_s x_truth * u + t_s (u: scan units per metre), so in metres the model frame
+      // is x = R_s^T (x_metric - t_s / u). The pose is placed where the truth's centroid is.
+      FitOptions::Start start;
+      start.rotation = scan->rotation.transpose();
+      start.translation = -start.rotation * scan->translation / so.units_per_metre;
+      start.pose = EstimatePose((*model)->body(), truths[i].second);
+      start.pose.translation.setZero();
+      ShapeParams mean_shape;
+      mean_shape.coefficients = Eigen::VectorXd::Zero(args.components);
+      absl::StatusOr<Vertices> posed = (*model)->Synthesize(mean_shape, start.pose);
+      if (!posed.ok()) return fail(truths[i].first, posed.status());
+      start.pose.translation =
+          (truths[i].second.colwise().mean() - posed->colwise().mean()).transpose();
+      o.start = start;
+    }
     const double cpu0 = ThreadCpuSeconds();
     absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
     const double cpu_s = ThreadCpuSeconds() - cpu0;
@@ -301,10 +322,11 @@ int RunBench(BenchArgs args) {
     seconds.push_back(r->summary.seconds);
     cpu.push_back(cpu_s);
     sym.push_back(sym_mm);
-    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm  %s  %6.3f s (cpu %.3f s)  %s"
+    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm, %4.1f%% > 5 cm  %s  %6.3f s (cpu %.3f s)  %s"
                 "  start %s (%d tried)\n",
                 truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
-                err_mm, r->summary.scan_to_model.median_mm, ok ? "oriented" : "MISORIENTED",
+                err_mm, r->summary.scan_to_model.median_mm, 100.0 * r->summary.outlier_fraction,
+                ok ? "oriented" : "MISORIENTED",
                 r->summary.seconds, cpu_s, r->summary.message.c_str(),
                 r->summary.start_pose < 0 ? "rest" : ("library #" + std::to_string(r->summary.start_pose)).c_str(),
                 r->summary.start_hypotheses);
@@ -460,6 +482,11 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_flag("--no-pose-hypotheses", b->no_pose_hypotheses,
                   "start from the rest pose only, not from the model's pose library");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
+  bench->add_option("--offset", b->offset,
+                    "first test mesh of each set; an offset below the set's step gives a disjoint set")
+      ->capture_default_str();
+  bench->add_flag("--start-from-truth", b->start_from_truth,
+                  "diagnostic: start from the true placement and Procrustes pose (no search)");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 

@@ -3,6 +3,7 @@
 #define SYMSCAPE_FIT_H_
 
 #include <functional>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -58,6 +59,17 @@ struct FitOptions {
   // starts decide. Without a library (older model files) the fit starts from the rest pose only.
   bool pose_hypotheses = true;
 
+  // Diagnostics (fit-bench --start-from-truth, tests): a known placement and pose to start from.
+  // The orientation search and the start trials are skipped, so that the articulated stages can
+  // be measured apart from the search that normally finds their start. Never set by a user-facing
+  // path; the scan's units are still resolved as usual.
+  struct Start {
+    // x_model = rotation * x_metric + translation (x_metric: the scan in metres, scan axes).
+    Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
+    Eigen::Vector3d translation = Eigen::Vector3d::Zero();
+    Pose pose;  // model frame; its translation places the root part's centroid
+  };
+  std::optional<Start> start;
   // Polled between iterations; returning true stops the fit (termination kCancelled).
   std::function<bool()> should_stop;
   // Called between iterations (may be empty).
