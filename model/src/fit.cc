@@ -97,6 +97,9 @@ constexpr double kUnexplainedM = 0.05;
 constexpr double kRescueUnexplained = 0.04;
 constexpr int kRescueIterations = 6;
 constexpr int kRescueRounds = 2;  // a second round only after a first that scored better
+// A rescue is kept only when it lowers the score by 10%: on the held-out posed scans smaller gains
+// were as often limbs moved onto the wrong points (M_abs 34 and 51 mm worse) as wins of a few mm.
+constexpr double kRescueMinGain = 0.9;
 // Alignment::reference of the diagnostic start given in FitOptions::start.
 constexpr int kGivenStart = -2;
 
@@ -815,7 +818,8 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
   const double loss_scale = loss_scale_m_;
   double unexplained = 0;
   SYMSCAPE_ASSIGN_OR_RETURN(double best_score, Score(&unexplained));
-  for (int round = 0; round < kRescueRounds && unexplained >= kRescueUnexplained; ++round) {
+  const int rounds = options_.rescue_limbs ? kRescueRounds : 0;
+  for (int round = 0; round < rounds && unexplained >= kRescueUnexplained; ++round) {
     if (stopper_.Check()) break;
     // The body state to go back to (the scan and its index do not change here).
     const ShapeParams shape = shape_;
@@ -834,7 +838,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
       ++*iterations;
     }
     SYMSCAPE_ASSIGN_OR_RETURN(const double score, Score(&unexplained));
-    if (score < best_score) {
+    if (score < kRescueMinGain * best_score) {
       best_score = score;
       prior_pose_ = pose_;
       continue;

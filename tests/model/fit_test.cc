@@ -209,8 +209,96 @@ TEST_F(FitTest, StartsAPosedScanFromTheNearestLibraryPose) {
   EXPECT_GT(MeanVertexDistance(from_rest->mesh, c.scan.truth_scan), 5 * m_abs);
 }
 
+// FitOptions::start for a posed case: the true placement and `pose`, the root centroid placed at
+// the truth's (the shape is the mean until the fit finds it).
+FitOptions::Start GivenStart(const PosedCase& c, const BodyModel& toy, Pose pose) {
+  FitOptions::Start start;
+  const SyntheticScan& scan = c.scan.scan;
+  start.rotation = scan.rotation.transpose();
+  start.translation = -start.rotation * scan.translation / scan.units_per_metre;
+  pose.translation.setZero();
+  absl::StatusOr<Vertices> mean = toy.Synthesize(ShapeParams{}, pose);
+  EXPECT_TRUE(mean.ok()) << mean.status();
+  if (mean.ok()) {
+    pose.translation = (c.scan.truth.colwise().mean() - mean->colwise().mean()).transpose();
+  }
+  start.pose = pose;
+  return start;
+}
+
+// The diagnostic start skips the orientation and start search: one start, the given one, and a
+// fit from the true pose lands where the searched fit does or better.
+TEST_F(FitTest, StartsFromAGivenPlacementAndPose) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  FitOptions o = Options();
+  o.start = GivenStart(c, model(), c.pose);
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->summary.start_hypotheses, 1);
+  EXPECT_EQ(r->summary.start_pose, -1);
+  EXPECT_EQ(r->summary.stages[0].stage, "align");
+  EXPECT_EQ(r->summary.stages[0].iterations, 0);
+  EXPECT_LT((r->summary.rotation - o.start->rotation).norm(), 1e-12);
+  EXPECT_LT(MeanVertexDistance(r->mesh, c.scan.truth_scan), 0.015) << r->summary.message;
+
+  FitOptions bad = Options();
+  bad.start = o.start;
+  bad.start->pose.rotations.pop_back();
+  EXPECT_EQ(Fit(*c.model, c.scan.scan.cloud, bad).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  bad.start = o.start;
+  bad.start->rotation(0, 0) = 2;
+  EXPECT_EQ(Fit(*c.model, c.scan.scan.cloud, bad).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  bad.start = o.start;
+  bad.start->pose.rotations[3].x() = std::numeric_limits<double>::quiet_NaN();
+  EXPECT_EQ(Fit(*c.model, c.scan.scan.cloud, bad).status().code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
+// The limb rescue runs only when the coarse stage leaves scan points unexplained: a scan whose
+// arms are swung 75-80° and a leg 70° forward, fitted from a start with those limbs at rest, has
+// it run (and FitOptions::rescue_limbs turns it off); a near-rest scan skips it. On this toy the
+// coarse stage brings the arms back by itself, so the rescue is only checked to run and to leave
+// a whole result, not to win (the default model's posed scans are where it wins).
+TEST_F(FitTest, RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  Pose wrong = c.pose;
+  for (int b : c.moved) wrong.rotations[b].setZero();
+  FitOptions o = Options();
+  o.start = GivenStart(c, model(), wrong);
+  FitOptions without = o;
+  without.rescue_limbs = false;
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
+  absl::StatusOr<FitResult> plain = Fit(*c.model, c.scan.scan.cloud, without);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  const auto stage = [](const FitResult& f, const std::string& name) {
+    for (const StageTiming& st : f.summary.stages) {
+      if (st.stage == name) return st.iterations;
+    }
+    return -1;
+  };
+  EXPECT_GT(stage(*r, "limbs"), 0);
+  EXPECT_EQ(stage(*plain, "limbs"), 0);
+  EXPECT_TRUE(r->mesh.allFinite());
+  EXPECT_EQ(r->mesh.rows(), model().num_vertices());
+  EXPECT_NE(r->summary.termination, FitSummary::Termination::kNotRun);
+  // The thigh, 70° off, is not found by either (recorded, not asserted).
+  RecordProperty("m_abs_mm", std::to_string(1000 * MeanVertexDistance(r->mesh, c.scan.truth_scan)));
+  RecordProperty("m_abs_without_rescue_mm",
+                 std::to_string(1000 * MeanVertexDistance(plain->mesh, c.scan.truth_scan)));
+
+  const testutil::ScanFixture near_rest = Scan(3, 0.3, Synth(4000, 3));
+  absl::StatusOr<FitResult> rest = Fit(model(), near_rest.scan.cloud, Options());
+  ASSERT_TRUE(rest.ok()) << rest.status();
+  EXPECT_EQ(stage(*rest, "limbs"), 0);
+}
+
 // Acceptance test of issue 4 on the toy body: the same posed scan to 8 mm. Disabled: the fit
-// above converges at 9.5 mm (limbs within 0.2 rad, the rest of the error not yet located).
+// above converges at 8.9 mm (limbs within 0.2 rad, the rest of the error not yet located).
 TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);

@@ -58,6 +58,10 @@ struct FitOptions {
   // tried as a start, with its own orientation search, and the short articulated fits of the best
   // starts decide. Without a library (older model files) the fit starts from the rest pose only.
   bool pose_hypotheses = true;
+  // After the coarse stage, when more than 4% of the scan points are over 5 cm from the model
+  // (a limb the model does not cover), search the limbs' directions again and refit; the result is
+  // kept only when it scores better. Costs nothing on scans the coarse stage explains.
+  bool rescue_limbs = true;
 
   // Diagnostics (fit-bench --start-from-truth, tests): a known placement and pose to start from.
   // The orientation search and the start trials are skipped, so that the articulated stages can
