@@ -30,6 +30,14 @@ CONCURRENCY=4
 # its health change). Raise these only to investigate a regression.
 KILL_LOSS_BOUND="${SYMSCAPE_KILL_LOSS_BOUND:-0}"
 DRAIN_LOSS_BOUND="${SYMSCAPE_DRAIN_LOSS_BOUND:-0}"
+# Sanitizer builds run several times slower (SYMSCAPE_SLOW_FACTOR from tests/CMakeLists.txt):
+# the load runs, their request counts and the time bounds are stretched by that factor, and the
+# tiny model is trained without its pose-refit round (minutes under ASan, and the balancing and
+# failover checked here do not depend on it). What is checked is the same.
+SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
+[[ "$SLOW" =~ ^[1-9][0-9]*$ ]] || { printf 'SYMSCAPE_SLOW_FACTOR=%s: not a positive integer\n' "$SLOW" >&2; exit 1; }
+TRAIN_ARGS=()
+if [ "$SLOW" -gt 1 ]; then TRAIN_ARGS=(--pose-refits 0); fi
 
 say() { printf '[cluster_test] %s\n' "$*" >&2; }
 fail() {
@@ -74,8 +82,8 @@ skip_without_makehuman
 
 # ---- 1. a tiny model -------------------------------------------------------------------------
 t0=$SECONDS
-tiny_model "$WORK"
-say "tiny model prepared and trained in $((SECONDS - t0)) s"
+tiny_model "$WORK" "${TRAIN_ARGS[@]}"
+say "tiny model prepared and trained in $((SECONDS - t0)) s${TRAIN_ARGS[*]:+ (${TRAIN_ARGS[*]})}"
 
 # ---- 2. three replicas ----------------------------------------------------------------------
 SYMSCAPE_MODEL="$WORK/model.ssm" SYMSCAPE_CLUSTER_PORT=0 SYMSCAPE_CLUSTER_LOG_DIR="$WORK/logs" \
@@ -85,7 +93,7 @@ CLUSTER_PID=$!
 t0=$SECONDS
 until grep -q '^servers ' "$WORK/cluster.out"; do
   kill -0 "$CLUSTER_PID" 2>/dev/null || fail "local-cluster.sh exited before the replicas were SERVING"
-  [ $((SECONDS - t0)) -lt 120 ] || fail "the replicas were not SERVING after 120 s"
+  [ $((SECONDS - t0)) -lt $((120 * SLOW)) ] || fail "the replicas were not SERVING after $((120 * SLOW)) s"
   sleep 0.2
 done
 say "3 replicas SERVING $((SECONDS - t0)) s after local-cluster.sh started"
@@ -106,17 +114,18 @@ LIST="$(IFS=,; printf '%s' "${ADDRS[*]}")"
 grep -qx "servers $LIST" "$WORK/cluster.out" || fail "the servers line is not the replicas' addresses"
 [ "$(printf '%s\n' "${ADDRS[@]}" | sort -u | wc -l)" -eq 3 ] || fail "two replicas share an address"
 for i in 0 1 2; do
-  "$CLIENT" --server "${ADDRS[$i]}" health --timeout 5 >/dev/null ||
+  "$CLIENT" --server "${ADDRS[$i]}" health --timeout $((5 * SLOW)) >/dev/null ||
     fail "replica $((i + 1)) at ${ADDRS[$i]} is not SERVING"
 done
 
 # Successful Synthesize calls replica I (1-based) has logged.
 served() { grep -c 'method=Synthesize .*status=OK' "$WORK/logs/replica-$1.log" || true; }
 
-# bench NAME SECONDS: closed-loop Synthesize load over all three addresses, in the background.
+# bench NAME SECONDS: closed-loop Synthesize load over all three addresses, in the background,
+# for SECONDS times SLOW.
 bench() {
-  "$CLIENT" --server "$LIST" bench --duration "$2" --concurrency "$CONCURRENCY" --mix synth=1 \
-    --timeout 20 --json "$WORK/bench-$1.json" >"$WORK/bench-$1.txt" 2>&1 &
+  "$CLIENT" --server "$LIST" bench --duration $(($2 * SLOW)) --concurrency "$CONCURRENCY" --mix synth=1 \
+    --timeout $((20 * SLOW)) --json "$WORK/bench-$1.json" >"$WORK/bench-$1.txt" 2>&1 &
   BENCH_PID=$!
 }
 bench_wait() {
@@ -136,7 +145,7 @@ errors="$(json "$WORK/bench-spread.json" 'Object.values(r.errors).reduce((a, b) 
 s1="$(served 1)" s2="$(served 2)" s3="$(served 3)"
 say "spread: $requests requests, $errors errors; replicas served $s1 / $s2 / $s3"
 [ "$errors" -eq 0 ] || fail "bench reported errors: $(json "$WORK/bench-spread.json" 'JSON.stringify(r.errors)')"
-[ "$requests" -ge 30 ] || fail "only $requests requests in 3 s"
+[ "$requests" -ge 30 ] || fail "only $requests requests in $((3 * SLOW)) s"
 total=$((s1 + s2 + s3))
 [ "$total" -ge "$requests" ] || fail "the replica logs show $total requests, the client sent $requests"
 for s in "$s1" "$s2" "$s3"; do
@@ -147,19 +156,19 @@ done
 # ---- 4. SIGTERM one replica under load: it drains, nothing is lost --------------------------
 before2="$(served 2)" before3="$(served 3)"
 bench drain 6
-sleep 2
+sleep $((2 * SLOW))
 kill -TERM "${REPLICA_PIDS[0]}"
 t_term=$SECONDS
 bench_wait drain
 # --grace-s 5: the replica must be gone within its grace period (plus slack for a busy machine).
 while kill -0 "${REPLICA_PIDS[0]}" 2>/dev/null; do
-  [ $((SECONDS - t_term)) -lt 15 ] || fail "replica 1 still runs 15 s after SIGTERM (grace 5 s)"
+  [ $((SECONDS - t_term)) -lt $((15 * SLOW)) ] || fail "replica 1 still runs $((15 * SLOW)) s after SIGTERM (grace 5 s)"
   sleep 0.1
 done
 requests="$(json "$WORK/bench-drain.json" 'r.requests')"
 errors="$(json "$WORK/bench-drain.json" 'Object.values(r.errors).reduce((a, b) => a + b, 0)')"
 raced="$(json "$WORK/bench-drain.json" '(r.errors.UNAVAILABLE || 0) + (r.errors.CANCELLED || 0)')"
-say "drain: replica 1 got SIGTERM 2 s into a 6 s run: $requests requests, $errors failed" \
+say "drain: replica 1 got SIGTERM $((2 * SLOW)) s into a $((6 * SLOW)) s run: $requests requests, $errors failed" \
   "$(json "$WORK/bench-drain.json" 'JSON.stringify(r.errors)')"
 [ "$errors" -eq "$raced" ] ||
   fail "failures other than UNAVAILABLE/CANCELLED while replica 1 drained: $(json "$WORK/bench-drain.json" 'JSON.stringify(r.errors)')"
@@ -175,7 +184,7 @@ grep -q 'stopped' "$WORK/logs/replica-1.log" || fail "replica 1 did not finish i
 # reported_exit I PID ADDR STATUS: local-cluster.sh logged that replica I exited with STATUS.
 reported_exit() {
   local line="replica $1 (pid $2, $3) exited with status $4" _
-  for _ in $(seq 1 50); do
+  for _ in $(seq 1 $((50 * SLOW))); do
     grep -qF "$line" "$WORK/cluster.err" && return 0
     sleep 0.1
   done
@@ -188,7 +197,7 @@ reported_exit 1 "${REPLICA_PIDS[0]}" "${ADDRS[0]}" 0
 # ---- 5. SIGKILL another replica under load: the survivor carries on ------------------------
 before3="$(served 3)"
 bench kill 6
-sleep 2
+sleep $((2 * SLOW))
 kill -KILL "${REPLICA_PIDS[1]}"
 bench_wait kill
 requests="$(json "$WORK/bench-kill.json" 'r.requests')"
@@ -196,7 +205,7 @@ ok="$(json "$WORK/bench-kill.json" 'r.ops.synth.requests - r.ops.synth.errors')"
 errors="$(json "$WORK/bench-kill.json" 'Object.values(r.errors).reduce((a, b) => a + b, 0)')"
 unavailable="$(json "$WORK/bench-kill.json" 'r.errors.UNAVAILABLE || 0')"
 after3="$(served 3)"
-say "kill: replica 2 got SIGKILL 2 s into a 6 s run: $requests requests, $errors failed" \
+say "kill: replica 2 got SIGKILL $((2 * SLOW)) s into a $((6 * SLOW)) s run: $requests requests, $errors failed" \
   "(UNAVAILABLE $unavailable); replica 3 served $((after3 - before3))"
 [ "$errors" -eq "$unavailable" ] ||
   fail "failures other than UNAVAILABLE: $(json "$WORK/bench-kill.json" 'JSON.stringify(r.errors)')"
@@ -210,7 +219,7 @@ errors="$(json "$WORK/bench-after.json" 'Object.values(r.errors).reduce((a, b) =
 say "after: $(json "$WORK/bench-after.json" 'r.requests') requests over the address list, $errors errors"
 [ "$errors" -eq 0 ] ||
   fail "with replicas 1 and 2 down: $(json "$WORK/bench-after.json" 'JSON.stringify(r.errors)')"
-"$CLIENT" --server "$LIST" info --timeout 10 >/dev/null ||
+"$CLIENT" --server "$LIST" info --timeout $((10 * SLOW)) >/dev/null ||
   fail "info over the address list failed with two of three replicas down"
 reported_exit 2 "${REPLICA_PIDS[1]}" "${ADDRS[1]}" 137
 
@@ -219,7 +228,7 @@ kill -TERM "$CLUSTER_PID"
 rc=0
 t0=$SECONDS
 while kill -0 "$CLUSTER_PID" 2>/dev/null; do
-  [ $((SECONDS - t0)) -lt 30 ] || fail "local-cluster.sh still runs 30 s after SIGTERM"
+  [ $((SECONDS - t0)) -lt $((30 * SLOW)) ] || fail "local-cluster.sh still runs $((30 * SLOW)) s after SIGTERM"
   sleep 0.1
 done
 wait "$CLUSTER_PID" || rc=$?

@@ -31,7 +31,15 @@ S2M_MATCH_MM=0.5
 # Sanitizer builds run several times slower (SYMSCAPE_SLOW_FACTOR from tests/CMakeLists.txt):
 # the fits get proportionally longer time limits so that they still end converged.
 SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
+# The server accepts time limits up to 600 s (options.time_limit_s); the in-process fit, which
+# has no such cap, gets the same limit so that both fits stay the same.
 FIT_TIME_LIMIT_S=$((120 * SLOW))
+[ "$FIT_TIME_LIMIT_S" -le 600 ] || FIT_TIME_LIMIT_S=600
+# The tiny model's pose-refit round (train --pose-refits, default 1) takes minutes under ASan
+# for what it adds to this test (a model closer to its training poses); sanitizer builds train
+# without it. Everything checked below is the same.
+TRAIN_ARGS=()
+if [ "$SLOW" -gt 1 ]; then TRAIN_ARGS=(--pose-refits 0); fi
 
 say() { printf '[e2e_test] %s\n' "$*" >&2; }
 fail() {
@@ -64,8 +72,8 @@ json() { node -e 'const r = require(process.argv[1]); console.log(eval(process.a
 
 # ---- 1. a tiny real model ----------------------------------------------------------------
 t0=$SECONDS
-tiny_model "$WORK"
-say "reduced dataset prepared and model trained in $((SECONDS - t0)) s"
+tiny_model "$WORK" "${TRAIN_ARGS[@]}"
+say "reduced dataset prepared and model trained in $((SECONDS - t0)) s${TRAIN_ARGS[*]:+ (${TRAIN_ARGS[*]})}"
 
 # ---- 2. a scan of a held-out body, and its in-process fit ----------------------------------
 mkdir -p "$WORK/scans"
@@ -86,14 +94,14 @@ t0=$SECONDS
 port=""
 until [ -n "$port" ]; do
   kill -0 "$SERVER_PID" 2>/dev/null || fail "the server exited before SERVING"
-  [ $((SECONDS - t0)) -lt 60 ] || fail "the server logged no port after 60 s"
+  [ $((SECONDS - t0)) -lt $((60 * SLOW)) ] || fail "the server logged no port after $((60 * SLOW)) s"
   sleep 0.1
   port="$(sed -n 's/.*(port \([0-9]*\)).*/\1/p' "$WORK/server.log" | head -n 1)"
 done
 ADDR="127.0.0.1:$port"
-"$CLIENT" --server "$ADDR" health --timeout 10 >"$WORK/health.txt" 2>&1 ||
+"$CLIENT" --server "$ADDR" health --timeout $((10 * SLOW)) >"$WORK/health.txt" 2>&1 ||
   fail "health on $ADDR: not SERVING"
-"$CLIENT" --server "$ADDR" info --timeout 10 >"$WORK/info.txt" 2>&1 || fail "info failed"
+"$CLIENT" --server "$ADDR" info --timeout $((10 * SLOW)) >"$WORK/info.txt" 2>&1 || fail "info failed"
 num_vertices="$(sed -n 's/.*(\([0-9]*\) vertices.*/\1/p' "$WORK/server.log" | head -n 1)"
 [ -n "$num_vertices" ] || fail "no vertex count in the server's start line"
 say "server SERVING on $ADDR ($num_vertices vertices) $((SECONDS - t0)) s after start"

@@ -34,14 +34,16 @@ skip_without_makehuman() {
 # tiny_model DIR: prepares a reduced real dataset in DIR/data (8 multi-shape bodies, one held
 # out; 3 multi-pose subjects with 1 pose each) and trains a symmetric model on it with 4 shape
 # and 2 antisymmetric components into DIR/model.ssm. About a minute on 2 cores. Logs go to
-# DIR/prepare.txt and DIR/train.txt; on failure their tails are shown.
+# DIR/prepare.txt and DIR/train.txt; on failure their tails are shown. Further arguments are
+# passed to `train` (e.g. `--pose-refits 0` where the binaries are sanitizer builds).
 tiny_model() {
   local dir="$1"
+  shift
   "$BIN/symscape-model" prepare --makehuman "$MAKEHUMAN" --out "$dir/data" \
     --shapes 8 --subjects 3 --poses 1 >"$dir/prepare.txt" 2>&1 ||
     { tail -n 20 "$dir/prepare.txt" >&2; fail "prepare failed"; }
   "$BIN/symscape-model" train --data "$dir/data" --variant symmetric --out "$dir/model.ssm" \
-    --max-shape-bodies 6 --shape-components 4 --asym-components 2 >"$dir/train.txt" 2>&1 ||
+    --max-shape-bodies 6 --shape-components 4 --asym-components 2 "$@" >"$dir/train.txt" 2>&1 ||
     { tail -n 20 "$dir/train.txt" >&2; fail "train failed"; }
   [ -f "$dir/model.ssm" ] || fail "train wrote no model"
 }
