@@ -100,6 +100,11 @@ constexpr int kRescueRounds = 2;  // a second round only after a first that scor
 // A rescue is kept only when it lowers the score by 10%: on the held-out posed scans smaller gains
 // were as often limbs moved onto the wrong points (M_abs 34 and 51 mm worse) as wins of a few mm.
 constexpr double kRescueMinGain = 0.9;
+// Front/back check of a library start: the same pose turned 180° about the up axis gets this many
+// coarse iterations (at least; as many as the start trials ran) and replaces the start when it
+// then scores better. Posed silhouettes seen from the front and the back differ by little (fight01
+// was fitted facing backwards), and the orientation search's rigid scores do not tell them apart.
+constexpr int kFlipIterations = 6;
 // Alignment::reference of the diagnostic start given in FitOptions::start.
 constexpr int kGivenStart = -2;
 
@@ -260,6 +265,12 @@ class Fitter {
   absl::Status RescueLimbs(double dead_zone_m, int* iterations);
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
   void SearchLimbs();
+  // For the current start (a library pose, `*coarse_iterations` iterations into the schedule):
+  // fits the same pose turned 180° about the up axis for as many iterations (at least
+  // kFlipIterations, the current start is advanced to match) and keeps whichever scores better.
+  absl::Status CheckFrontBack(const Vertices& scan_metric, double dead_zone_m,
+                              internal::Alignment* alignment, int* coarse_iterations,
+                              int* align_iterations);
   // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
   Vertices CurrentPivots() const;
 
@@ -858,6 +869,46 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
   return absl::OkStatus();
 }
 
+absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zone_m,
+                                    internal::Alignment* alignment, int* coarse_iterations,
+                                    int* align_iterations) {
+  const int n = std::max(*coarse_iterations, kFlipIterations);
+  double mean = 0, moved = 0;
+  for (int k = *coarse_iterations; k < n && !stopper_.Check(); ++k) {
+    SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
+    ++*align_iterations;
+  }
+  *coarse_iterations = n;
+  if (stopper_.Check()) return absl::OkStatus();
+  SYMSCAPE_ASSIGN_OR_RETURN(const double score, Score());
+  const double loss_scale = loss_scale_m_;
+
+  // The scan turned about the vertical line through its centroid in the model frame (model up is
+  // +y): the body then meets it from the other side.
+  internal::Alignment flipped = *alignment;
+  const Eigen::Matrix3d turn = Eigen::Vector3d(-1, 1, -1).asDiagonal();
+  const Eigen::Vector3d centre = scan_.colwise().mean().transpose();
+  flipped.rotation = turn * alignment->rotation;
+  flipped.translation = turn * (alignment->translation - centre) + centre;
+  BodyState current;
+  SwapState(&current);
+  SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, flipped));
+  for (int k = 0; k < n && !stopper_.Check(); ++k) {
+    SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
+    ++*align_iterations;
+  }
+  if (!stopper_.Check()) {
+    SYMSCAPE_ASSIGN_OR_RETURN(const double flipped_score, Score());
+    if (flipped_score < score) {
+      *alignment = flipped;
+      return absl::OkStatus();
+    }
+  }
+  SwapState(&current);  // back to the start as it was
+  loss_scale_m_ = loss_scale;
+  return absl::OkStatus();
+}
+
 absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   FitResult result;
   FitSummary& summary = result.summary;
@@ -987,6 +1038,13 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     }
   } else {
     SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
+  }
+  if (options_.front_back_check && alignment.reference >= 0 &&
+      alignment.reference < static_cast<int>(library_.size()) && !stopper_.Check()) {
+    // Only library starts: a rest-pose start is the scan's own pose, and the rest body's front and
+    // back are told apart by the rigid search.
+    SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,
+                                            &coarse_iterations, &align_iterations));
   }
   summary.scale = metres;
   summary.rotation = alignment.rotation;

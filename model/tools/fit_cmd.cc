@@ -192,6 +192,7 @@ struct BenchArgs {
   bool search_limbs = false;
   bool no_pose_hypotheses = false;
   bool no_limb_rescue = false;
+  bool no_front_back = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
   int offset = 0;            // first test mesh of each set (a disjoint set: offset < step)
   // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
@@ -289,6 +290,7 @@ int RunBench(BenchArgs args) {
     o.search_limbs = args.search_limbs;
     o.pose_hypotheses = !args.no_pose_hypotheses;
     o.rescue_limbs = !args.no_limb_rescue;
+    o.front_back_check = !args.no_front_back;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     if (args.start_from_truth) {
       // The scan is R_s x_truth * u + t_s (u: scan units per metre), so in metres the model frame
@@ -485,6 +487,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "start from the rest pose only, not from the model's pose library");
   bench->add_flag("--no-limb-rescue", b->no_limb_rescue,
                   "no limb rescue after the coarse stage (FitOptions::rescue_limbs)");
+  bench->add_flag("--no-front-back", b->no_front_back,
+                  "no front/back check of a library start (FitOptions::front_back_check)");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
   bench->add_option("--offset", b->offset,
                     "first test mesh of each set; an offset below the set's step gives a disjoint set")

@@ -209,6 +209,41 @@ TEST_F(FitTest, StartsAPosedScanFromTheNearestLibraryPose) {
   EXPECT_GT(MeanVertexDistance(from_rest->mesh, c.scan.truth_scan), 5 * m_abs);
 }
 
+// The front/back check of a library start fits the start's pose turned 180° about the up axis as
+// well (more start iterations) and keeps the better one: here the start facing the right way, so
+// the result faces the scan's way with or without the check; a rest-pose start skips it and its
+// result is unchanged.
+TEST_F(FitTest, FrontBackCheckKeepsTheBetterFacingOfALibraryStart) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  FitOptions without = Options();
+  without.front_back_check = false;
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, Options());
+  absl::StatusOr<FitResult> plain = Fit(*c.model, c.scan.scan.cloud, without);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  EXPECT_EQ(r->summary.start_pose, 0);
+  ASSERT_FALSE(r->summary.stages.empty());
+  ASSERT_FALSE(plain->summary.stages.empty());
+  EXPECT_GT(r->summary.stages[0].iterations, plain->summary.stages[0].iterations);
+  // Facing: the fitted placement agrees with the scan's true rotation (not turned 180°).
+  const Eigen::Matrix3d d = r->summary.rotation * c.scan.scan.rotation;
+  EXPECT_LT(MatrixToAxisAngle(d).norm(), 0.2);
+  EXPECT_LT(MeanVertexDistance(r->mesh, c.scan.truth_scan), 0.015) << r->summary.message;
+
+  const testutil::ScanFixture near_rest = Scan(3, 0.3, Synth(4000, 3));
+  FitOptions rest_without = Options();
+  rest_without.front_back_check = false;
+  rest_without.pose_hypotheses = false;
+  FitOptions rest_with = rest_without;
+  rest_with.front_back_check = true;
+  absl::StatusOr<FitResult> a = Fit(model(), near_rest.scan.cloud, rest_with);
+  absl::StatusOr<FitResult> b = Fit(model(), near_rest.scan.cloud, rest_without);
+  ASSERT_TRUE(a.ok()) << a.status();
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_EQ(a->mesh, b->mesh);
+}
+
 // FitOptions::start for a posed case: the true placement and `pose`, the root centroid placed at
 // the truth's (the shape is the mean until the fit finds it).
 FitOptions::Start GivenStart(const PosedCase& c, const BodyModel& toy, Pose pose) {

@@ -62,6 +62,9 @@ struct FitOptions {
   // (a limb the model does not cover), search the limbs' directions again and refit; the result is
   // kept only when it scores better. Costs nothing on scans the coarse stage explains.
   bool rescue_limbs = true;
+  // When the fit starts from a library pose, also fit that pose turned 180° about the up axis for
+  // a few iterations and keep the better-scoring one (posed scans can be matched facing backwards).
+  bool front_back_check = true;
 
   // Diagnostics (fit-bench --start-from-truth, tests): a known placement and pose to start from.
   // The orientation search and the start trials are skipped, so that the articulated stages can
