@@ -20,9 +20,10 @@ PREPARE_SOURCES=(model/src/prepare.cc model/src/makehuman.cc)
 # writes.
 read -r -a TRAIN_ARGS <<<"${SYMSCAPE_TRAIN_ARGS:-}"
 TRAIN_VARIANT="symmetric"
-# eval.cc holds the Levenberg-Marquardt pose fit that training's pose refits use; the pose library
-# and the stitching solve also go into what train writes.
-TRAIN_SOURCES=(model/src/train.cc model/src/body_model.cc model/src/model_io.cc model/src/eval.cc
+# train.h holds the training defaults; eval.cc holds the Levenberg-Marquardt pose fit that
+# training's pose refits use; the pose library and the stitching solve also go into what train
+# writes.
+TRAIN_SOURCES=(model/include/symscape/train.h model/src/train.cc model/src/body_model.cc model/src/model_io.cc model/src/eval.cc
   model/src/pose.cc model/src/internal/stitching.cc model/src/internal/fit_pose_library.cc)
 
 # Where the server listens (printed before it starts).

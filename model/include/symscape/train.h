@@ -55,7 +55,11 @@ struct TrainOptions {
   bool neighbour_joints = false;
   // After the W/Q alternations, refit every training pose with the trained model (LM, the
   // subject's own shape) and train W and Q again at those poses; this many rounds, in [0, 5].
-  int pose_refits = 1;
+  // Each round moves the poses on: after one, some (gym01's forearms and shins by 20–25°) are
+  // still far from where the final model fits them. With 5 validation poses on the default
+  // dataset the validation residual is 6.40 mm with no refit, 5.79 with one and 5.62 with two,
+  // for about 300 s more CPU per round.
+  int pose_refits = 2;
   int pose_refit_iterations = 8;  // LM iterations per refitted pose, in [1, 100]
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
