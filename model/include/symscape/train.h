@@ -58,8 +58,10 @@ struct TrainOptions {
   // Each round moves the poses on: after one, some (gym01's forearms and shins by 20–25°) are
   // still far from where the final model fits them. With 5 validation poses on the default
   // dataset the validation residual is 6.40 mm with no refit, 5.79 with one and 5.62 with two,
-  // for about 300 s more CPU per round.
-  int pose_refits = 2;
+  // for about 300 s more CPU per round. The default stays at one: on the full eval the second
+  // round moved held-out poses from 8.34 to 7.88 mm but held-out subjects from 10.86 to 11.88 mm,
+  // and it adds about 70% to the training time.
+  int pose_refits = 1;
   int pose_refit_iterations = 8;  // LM iterations per refitted pose, in [1, 100]
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
