@@ -239,18 +239,28 @@ class Fitter {
     EdgeMatrix qe, edges;
     Vertices mesh;
   };
+  // Calls fn(member, saved) for every body member of the fitter and its slot in *s (all of
+  // BodyState but the scan and its index).
+  template <typename Fn>
+  void ForEachBodyMember(BodyState* s, Fn fn) {
+    fn(shape_, s->shape);
+    fn(pose_, s->pose);
+    fn(prior_pose_, s->prior_pose);
+    fn(S_, s->S);
+    fn(Q_, s->Q);
+    fn(R_, s->R);
+    fn(qe_, s->qe);
+    fn(edges_, s->edges);
+    fn(mesh_, s->mesh);
+  }
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
     std::swap(scan_index_, s->scan_index);
-    std::swap(shape_, s->shape);
-    std::swap(pose_, s->pose);
-    std::swap(prior_pose_, s->prior_pose);
-    std::swap(S_, s->S);
-    std::swap(Q_, s->Q);
-    std::swap(R_, s->R);
-    std::swap(qe_, s->qe);
-    std::swap(edges_, s->edges);
-    std::swap(mesh_, s->mesh);
+    ForEachBodyMember(s, [](auto& member, auto& saved) { std::swap(member, saved); });
+  }
+  // True when `reference` names a pose of the model's library (not rest, not the given start).
+  bool IsLibraryStart(int reference) const {
+    return reference >= 0 && reference < static_cast<int>(library_.size());
   }
   // Places the scan in the model frame by `a` and resets the body to the mean shape, at rest or
   // (a.reference >= 0) in that library pose, placed where its posed reference was. Sets every
@@ -779,7 +789,7 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
   if (scan_index_ == nullptr) scan_index_ = std::make_unique<PointIndex>();
   SYMSCAPE_RETURN_IF_ERROR(scan_index_->Build(scan_));
-  const bool posed = a.reference >= 0 && a.reference < static_cast<int>(library_.size());
+  const bool posed = IsLibraryStart(a.reference);
   if (a.reference == kGivenStart && options_.start.has_value()) {
     pose_ = options_.start->pose;
   } else {
@@ -833,11 +843,8 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
   for (int round = 0; round < rounds && unexplained >= kRescueUnexplained; ++round) {
     if (stopper_.Check()) break;
     // The body state to go back to (the scan and its index do not change here).
-    const ShapeParams shape = shape_;
-    const Pose pose = pose_, prior = prior_pose_;
-    const FaceMatrix S = S_, Q = Q_, R = R_;
-    const EdgeMatrix qe = qe_, edges = edges_;
-    const Vertices mesh = mesh_;
+    BodyState saved;
+    ForEachBodyMember(&saved, [](const auto& member, auto& slot) { slot = member; });
     SearchLimbs();
     // The limbs are where the search put them: the joint prior must not pull them back.
     prior_pose_ = pose_;
@@ -854,15 +861,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
       prior_pose_ = pose_;
       continue;
     }
-    shape_ = shape;
-    pose_ = pose;
-    prior_pose_ = prior;
-    S_ = S;
-    Q_ = Q;
-    R_ = R;
-    qe_ = qe;
-    edges_ = edges;
-    mesh_ = mesh;
+    ForEachBodyMember(&saved, [](auto& member, auto& slot) { member = std::move(slot); });
     break;
   }
   loss_scale_m_ = loss_scale;
@@ -1039,8 +1038,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   } else {
     SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
   }
-  if (options_.front_back_check && alignment.reference >= 0 &&
-      alignment.reference < static_cast<int>(library_.size()) && !stopper_.Check()) {
+  if (options_.front_back_check && IsLibraryStart(alignment.reference) && !stopper_.Check()) {
     // Only library starts: a rest-pose start is the scan's own pose, and the rest body's front and
     // back are told apart by the rigid search.
     SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,
@@ -1052,10 +1050,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   summary.units_used = units_used;
   summary.up_axis_used =
       internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
-  summary.start_pose =
-      alignment.reference >= 0 && alignment.reference < static_cast<int>(library_.size())
-          ? alignment.reference
-          : -1;
+  summary.start_pose = IsLibraryStart(alignment.reference) ? alignment.reference : -1;
   summary.start_hypotheses = static_cast<int>(trials.size());
   summary.stages.push_back({"align", align_iterations, Now() - t0});
 
