@@ -1206,6 +1206,18 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     }
   }
   if (o.variant != Variant::kVertex) trainer.QStep(threads);
+  // Fits one sample's pose with `model` (its W and Q, the subject's own shape), from the pose it
+  // has, and stores the fitted pose's rotations and features in it.
+  auto refit_sample = [&](const BodyModel& model, PoseSample& s, int iterations) {
+    Vertices target(nv, 3);
+    for (int k = 0; k < nv; ++k)
+      for (int c = 0; c < 3; ++c) target(k, c) = s.mesh[3 * k + c];
+    const Pose pose = FitPoseWithFaceShapes(model, subject_shapes[s.subject], target,
+                                            PoseFromWorld(body.parts, s.world), iterations);
+    s.world = WorldRotations(body.parts, pose);
+    s.features = JointFeatures(body.parts, s.world);
+    return pose;
+  };
   for (int refit = 0; refit < o.pose_refits && o.variant != Variant::kVertex; ++refit) {
     // Procrustes rotations are not the poses the trained model fits best: the fitter turns parts
     // to spread the per-face errors of the stitched mesh, so at test time Q and W are read at
@@ -1216,14 +1228,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     const int n_fit = n_train;  // mirror images take the mirrored pose of their original
     std::atomic<int> fitted{0};
     ParallelFor(n_fit, threads, [&](int i) {
-      PoseSample& s = samples[i];
-      Vertices target(nv, 3);
-      for (int k = 0; k < nv; ++k)
-        for (int c = 0; c < 3; ++c) target(k, c) = s.mesh[3 * k + c];
-      const Pose pose = FitPoseWithFaceShapes(**current, subject_shapes[s.subject], target,
-                                              PoseFromWorld(body.parts, s.world), o.pose_refit_iterations);
-      s.world = WorldRotations(body.parts, pose);
-      s.features = JointFeatures(body.parts, s.world);
+      const Pose pose = refit_sample(**current, samples[i], o.pose_refit_iterations);
       if (symmetric) {
         PoseSample& ms = samples[i + n_train];
         ms.world = WorldRotations(body.parts, MirrorPose(body.parts, pose));
@@ -1279,16 +1284,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
         count = std::min(n, count);
         std::vector<PoseSample> picked(count);
         for (int k = 0; k < count; ++k) picked[k] = from[static_cast<size_t>(static_cast<int64_t>(k) * n / count)];
-        ParallelFor(count, threads, [&](int k) {
-          PoseSample& s = picked[k];
-          Vertices target(nv, 3);
-          for (int i = 0; i < nv; ++i)
-            for (int c = 0; c < 3; ++c) target(i, c) = s.mesh[3 * i + c];
-          const Pose pose = FitPoseWithFaceShapes(**current, subject_shapes[s.subject], target,
-                                                  PoseFromWorld(body.parts, s.world), iterations);
-          s.world = WorldRotations(body.parts, pose);
-          s.features = JointFeatures(body.parts, s.world);
-        });
+        ParallelFor(count, threads, [&](int k) { refit_sample(**current, picked[k], iterations); });
         return picked;
       };
       const std::vector<PoseSample> picked =
