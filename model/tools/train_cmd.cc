@@ -1,5 +1,10 @@
 // `symscape-model train`: train one variant on a prepared dataset and write the model file.
+#include <unistd.h>
+
+#include <cerrno>
 #include <cstdio>
+#include <cstring>
+#include <filesystem>
 #include <string>
 
 #include "commands.h"
@@ -8,6 +13,31 @@
 #include "symscape/train.h"
 
 namespace symscape::tools {
+
+namespace {
+
+// Training takes minutes and the model is written only at the end, so an --out that cannot be
+// written is refused before any work: its folder must exist and be writable, and it must not
+// itself be a folder. (The final write is still atomic and reports its own errors.)
+absl::Status CheckOutputFile(const std::string& flag, const std::string& path) {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  if (fs::is_directory(path, ec)) {
+    return absl::InvalidArgumentError(flag + ": '" + path + "' is a folder, not a file");
+  }
+  fs::path dir = fs::path(path).parent_path();
+  if (dir.empty()) dir = ".";
+  if (!fs::is_directory(dir, ec)) {
+    return absl::NotFoundError(flag + ": folder '" + dir.string() + "' does not exist");
+  }
+  if (access(dir.c_str(), W_OK) != 0) {
+    return absl::PermissionDeniedError(flag + ": cannot write into folder '" + dir.string() +
+                                       "': " + std::strerror(errno));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
 
 void AddTrainCommand(CLI::App& app, int* exit_code) {
   auto* cmd = app.add_subcommand("train", "Train the model (or a baseline) on a prepared dataset");
@@ -43,22 +73,26 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
                   "training poses left out of the pose training and reported as pose_validation_residual")
       ->capture_default_str();
   cmd->add_flag("--fix-rest-q,!--free-rest-q", a->options.fix_rest_q,
-               "Q at the rest pose fixed to I (else regressed with a ridge towards I)")
+               "Q at the rest pose fixed to I (the default; --free-rest-q regresses it with a ridge "
+               "towards I)")
       ->capture_default_str();
   cmd->add_flag("--subject-relative-poses,!--template-relative-poses", a->options.subject_relative_poses,
-               "training poses measured from each subject's rest registration (else from the template)")
+               "training poses measured from each subject's rest registration (default: from the "
+               "template)")
       ->capture_default_str();
   cmd->add_option("--pose-core-weight", a->options.pose_core_weight,
                   "Procrustes poses from vertices with at least this weight on the part (0 = dominant part)")
       ->capture_default_str();
   cmd->add_flag("--blend-neighbour-parts,!--blend-skin-parts", a->options.blend_neighbour_parts,
-               "blend weights may also use the parts adjacent to a face's own (else only skin-weight parts)")
+               "blend weights may also use the parts adjacent to a face's own (default: only "
+               "skin-weight parts)")
       ->capture_default_str();
   cmd->add_option("--joints-per-face", a->options.joints_per_face,
                   "joint slots of the pose-dependent deformation Q per face (1 to 4)")
       ->capture_default_str();
   cmd->add_flag("--neighbour-joints,!--own-part-joints", a->options.neighbour_joints,
-               "free joint slots also take the adjacent parts' joints (else only the face part's own)")
+               "free joint slots also take the adjacent parts' joints (default: only the face part's "
+               "own)")
       ->capture_default_str();
   cmd->add_option("--pose-refits", a->options.pose_refits,
                   "rounds of refitting the training poses with the trained model, then W and Q again")
@@ -75,6 +109,9 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
     auto variant = ParseVariant(a->variant);
     if (!variant.ok()) return fail(variant.status());
     a->options.variant = *variant;
+    // Option and output checks first: loading the dataset takes seconds and training minutes.
+    if (absl::Status valid = a->options.Validate(); !valid.ok()) return fail(valid);
+    if (absl::Status out = CheckOutputFile("--out", a->out); !out.ok()) return fail(out);
     a->options.progress = [](const std::string& line) { std::fprintf(stderr, "train %s\n", line.c_str()); };
     std::fprintf(stderr, "train: loading %s\n", a->data.c_str());
     auto data = LoadDataset(a->data);
