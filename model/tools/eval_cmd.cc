@@ -1,6 +1,10 @@
 // `symscape-model eval`: the paper's experiments on the held-out sets, as JSON and SVG plots.
+#include <unistd.h>
+
+#include <cerrno>
 #include <chrono>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -21,6 +25,30 @@ std::string FormatMm(const nlohmann::json& v) {
   char buf[32];
   std::snprintf(buf, sizeof(buf), "%.1f", v.get<double>());
   return buf;
+}
+
+// The evaluation takes minutes and writes its outputs only at the end, so outputs that cannot be
+// written are refused before any work: the report's folder must exist and be writable and the
+// report must not be a folder; --plots must be a folder or not exist yet (it is created).
+absl::Status CheckOutputs(const std::string& json, const std::string& plots) {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  if (fs::is_directory(json, ec)) {
+    return absl::InvalidArgumentError("--json: '" + json + "' is a folder, not a file");
+  }
+  fs::path dir = fs::path(json).parent_path();
+  if (dir.empty()) dir = ".";
+  if (!fs::is_directory(dir, ec)) {
+    return absl::NotFoundError("--json: folder '" + dir.string() + "' does not exist");
+  }
+  if (access(dir.c_str(), W_OK) != 0) {
+    return absl::PermissionDeniedError("--json: cannot write into folder '" + dir.string() +
+                                       "': " + std::strerror(errno));
+  }
+  if (!plots.empty() && fs::exists(plots, ec) && !fs::is_directory(plots, ec)) {
+    return absl::InvalidArgumentError("--plots: '" + plots + "' exists and is not a folder");
+  }
+  return absl::OkStatus();
 }
 }  // namespace
 
@@ -49,7 +77,8 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--pose-iterations", a->options.pose_iterations, "Levenberg-Marquardt iterations per pose fit")
       ->capture_default_str();
   cmd->add_flag("--pose-oracle,!--no-pose-oracle", a->options.pose_oracle,
-               "also fit each pose mesh from its ground-truth rotations (pose_diagnostics)")
+               "also fit each pose mesh from its ground-truth rotations (pose_diagnostics; on by "
+               "default)")
       ->capture_default_str();
   cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
   cmd->callback([a, exit_code] {
@@ -91,6 +120,9 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
     }
     if (a->model.empty() || a->data.empty() || a->json.empty())
       return fail(absl::InvalidArgumentError("--model, --data and --json are required (or --redraw)"));
+    // Option and output checks first: loading takes seconds and the evaluation minutes.
+    if (absl::Status valid = a->options.Validate(); !valid.ok()) return fail(valid);
+    if (absl::Status out = CheckOutputs(a->json, a->plots); !out.ok()) return fail(out);
     a->options.progress = [](const std::string& line) { std::fprintf(stderr, "eval %s\n", line.c_str()); };
     const auto t0 = std::chrono::steady_clock::now();
     auto model = LoadModel(a->model);
