@@ -27,7 +27,7 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(1, 2047));
   app.add_option("--max-attempts", channel_config.max_attempts,
-                 "Attempts per idempotent call on UNAVAILABLE (1 = no retries)")
+                 "Attempts per idempotent call on UNAVAILABLE or CANCELLED (1 = no retries)")
       ->capture_default_str()
       ->check(CLI::Range(1, 5));
   app.add_flag("--tls", channel_config.tls, "Use TLS, verifying the server with the system roots");
