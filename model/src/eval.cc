@@ -5,6 +5,7 @@
 #include <array>
 #include <chrono>
 #include <cmath>
+#include <limits>
 #include <map>
 #include <mutex>
 #include <numeric>
@@ -187,6 +188,13 @@ class PoseFitter {
 
   static constexpr double kRelativeTolerance = 1e-5;
 
+  // The fitter's model mesh at `p` (its shape, however it was given); empty if it fails.
+  Vertices MeshAt(const Pose& p) const {
+    State st;
+    if (!Evaluate(p, &st)) return Vertices();
+    return Unflat(st.r + target_);
+  }
+
   // Fits from `pose`; `*cost_out` (if given) receives the final squared residual.
   Pose Fit(Pose pose, int iterations, double* cost_out) {
     State st;
@@ -360,24 +368,47 @@ Pose BestTranslation(const BodyModel& model, const ShapeParams& shape, const Ver
   return pose;
 }
 
-// Shape and pose of one registration: alternate pose LM and the linear shape fit.
+// Shape and pose of one registration: the linear shape fit and pose LM, alternated. The shape is
+// fitted first, at the Procrustes pose: the LM started from the mean body turns parts to make up
+// for the body's size and proportions (on the default dataset, rest registrations of subjects far
+// from the mean came out with the root turned by 35-94° and joints bent by 80-153°, 11-17 mm from
+// their own registration), and a shape fitted at such a pose is not the subject's. The rounds keep
+// the (shape, pose) with the lowest error against `target`; `*error_mm` (if given) receives it.
 void FitShapeAndPose(const BodyModel& model, const Vertices& target, int k, int iterations,
-                     ShapeParams* shape, Pose* pose) {
-
+                     ShapeParams* shape, Pose* pose, double* error_mm = nullptr) {
   *shape = ShapeParams{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
   *pose = EstimatePose(model.body(), target);
-  for (int round = 0; round < 3; ++round) {
-    *pose = FitPoseToRegistration(model, *shape, target, *pose, iterations, nullptr);
-    if (k == 0) break;
+  auto error_of = [&](const ShapeParams& s, const Pose& p) {
+    auto v = model.Synthesize(s, p);
+    return v.ok() ? VertexErrors(*v, target).mean_mm : std::numeric_limits<double>::infinity();
+  };
+  // The shape fit at `at` (its translation folded into the pose); false if the fields fail.
+  auto fit_shape = [&](const Pose& at, ShapeParams* s, Pose* p) {
     Eigen::VectorXd base;
     ShapeParams zero{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
-    auto F = ComponentFields(model, zero, *pose, k, false, &base, 1);
-    if (!F.ok()) return;
-    FieldFit fit(base, *F);
+    auto F = ComponentFields(model, zero, at, k, false, &base, 1);
+    if (!F.ok()) return false;
     Eigen::VectorXd c;
-    fit.Fit(Flat(target), k, &c);
-    shape->coefficients = c;
+    FieldFit(base, *F).Fit(Flat(target), k, &c);
+    *s = ShapeParams{c, Eigen::VectorXd()};
+    *p = BestTranslation(model, *s, target, at);
+    return true;
+  };
+  if (k > 0) fit_shape(*pose, shape, pose);
+  *pose = BestTranslation(model, *shape, target, *pose);
+  double best = error_of(*shape, *pose);
+  for (int round = 0; round < 3; ++round) {
+    ShapeParams s = *shape;
+    Pose p = FitPoseToRegistration(model, s, target, *pose, iterations, nullptr);
+    if (k > 0 && !fit_shape(p, &s, &p)) break;
+    const double e = error_of(s, p);
+    if (!(e < best)) break;
+    best = e;
+    *shape = std::move(s);
+    *pose = std::move(p);
+    if (k == 0) break;
   }
+  if (error_mm) *error_mm = best;
 }
 
 double Median(std::vector<double> v) {
@@ -389,6 +420,36 @@ double Median(std::vector<double> v) {
 double Mean(const std::vector<double>& v) {
   if (v.empty()) return -1;
   return std::accumulate(v.begin(), v.end(), 0.0) / v.size();
+}
+
+// Enclosed volume of a closed mesh (divergence theorem), in the mesh's units cubed.
+double MeshVolume(const Vertices& v, const Faces& faces) {
+  double six_v = 0;
+  for (int f = 0; f < faces.rows(); ++f)
+    six_v += v.row(faces(f, 0)).dot(v.row(faces(f, 1)).cross(v.row(faces(f, 2))));
+  return six_v / 6.0;
+}
+
+// Mean distance (mm) of `idx`'s vertices of `a` from `b` after the rigid motion of those vertices
+// that best aligns them (Kabsch): the part's error that is not a misplacement of the part.
+double RigidlyAlignedError(const Vertices& a, const Vertices& b, const std::vector<int>& idx) {
+  if (idx.empty()) return 0;
+  Eigen::Vector3d ma = Eigen::Vector3d::Zero(), mb = Eigen::Vector3d::Zero();
+  for (int i : idx) {
+    ma += a.row(i).transpose();
+    mb += b.row(i).transpose();
+  }
+  ma /= static_cast<double>(idx.size());
+  mb /= static_cast<double>(idx.size());
+  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
+  for (int i : idx) H += (b.row(i).transpose() - mb) * (a.row(i).transpose() - ma).transpose();
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
+  if ((svd.matrixU() * svd.matrixV().transpose()).determinant() < 0) D(2, 2) = -1;
+  const Eigen::Matrix3d R = svd.matrixU() * D * svd.matrixV().transpose();
+  double sum = 0;
+  for (int i : idx) sum += (R * (a.row(i).transpose() - ma) - (b.row(i).transpose() - mb)).norm();
+  return 1000.0 * sum / static_cast<double>(idx.size());
 }
 
 }  // namespace
@@ -549,6 +610,9 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   for (int i = 0; i < data.poses.train.num_meshes; ++i)
     if (data.poses.train_records[i].pose_name == "rest") train_rest[data.poses.train_records[i].subject] = i;
   std::map<int, ShapeParams> subject_shape;
+  // Per subject, how well its shape was estimated and how far its body is from the template (the
+  // pose error's dependence on the subject is read against these).
+  std::map<int, nlohmann::json> subject_info;
   std::mutex mu;
   std::vector<std::pair<int, Vertices>> shape_jobs;
   std::vector<int> heldout_targets;
@@ -574,25 +638,50 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   for (int i : heldout_pose) train_subjects.insert(data.poses.test_records[i].subject);
   for (int s : train_subjects)
     if (train_rest.count(s)) shape_jobs.emplace_back(s, data.poses.train.Mesh(train_rest[s]));
+  const double template_volume = MeshVolume(model.body().vertices, model.body().faces);
+  const double template_height =
+      model.body().vertices.col(1).maxCoeff() - model.body().vertices.col(1).minCoeff();
   ParallelFor(static_cast<int>(shape_jobs.size()), threads, [&](int i) {
     ShapeParams sh;
     Pose p;
-    FitShapeAndPose(model, shape_jobs[i].second, kp, o.pose_iterations, &sh, &p);
+    const Vertices& x = shape_jobs[i].second;
+    double source_mm = -1;
+    FitShapeAndPose(model, x, kp, o.pose_iterations, &sh, &p, &source_mm);
+    nlohmann::json info;
+    info["source_m_abs_mm"] = source_mm;
+    double max_deg = 0;
+    for (int b = 1; b < np; ++b) max_deg = std::max(max_deg, p.rotations[b].norm() * 180.0 / M_PI);
+    info["source_root_deg"] = p.rotations[0].norm() * 180.0 / M_PI;
+    info["source_max_joint_deg"] = max_deg;
+    info["volume_ratio"] = MeshVolume(x, model.body().faces) / template_volume;
+    info["height_ratio"] = (x.col(1).maxCoeff() - x.col(1).minCoeff()) / template_height;
     std::lock_guard<std::mutex> l(mu);
     subject_shape[shape_jobs[i].first] = sh;
+    subject_info[shape_jobs[i].first] = std::move(info);
   });
   say(absl::StrFormat("pose experiment: %zu subject shapes", shape_jobs.size()));
+  // With the oracle diagnostics, each subject's own per-face shapes too (solved from the same
+  // registration as training solves its subjects' shapes): the pose fit with them has no
+  // shape-space error, so it separates the pose model from the shape estimate.
+  std::map<int, Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>> own_shape;
+  if (o.pose_oracle && model.variant() != Variant::kVertex) {
+    std::vector<Vertices> rests;
+    for (const auto& job : shape_jobs) rests.push_back(job.second);
+    auto solved = SolveRestFaceShapes(model.body(), rests, TrainOptions().lambda_smooth);
+    if (!solved.ok()) return solved.status();
+    for (size_t i = 0; i < shape_jobs.size(); ++i) own_shape[shape_jobs[i].first] = std::move((*solved)[i]);
+  }
   // Each pose set is fitted from the Procrustes start (the reported numbers) and, to separate the
   // fitter's error from the model's, with the ground-truth part rotations the dataset stores:
   // the truth itself (only the translation fitted), the LM started from the truth, and the truth
   // with the shape refitted on the mesh itself (the model's floor at that pose: no fitter and no
   // shape-transfer error left).
   struct PoseErrors {
-    std::vector<double> lm, oracle_pose, oracle_start, oracle_refit, lm_refit;
+    std::vector<double> lm, oracle_pose, oracle_start, oracle_refit, lm_refit, lm_own;
     // The LM fit's error by part (each vertex in its dominant part), by subject and by mesh:
     // where the error lives.
-    std::vector<double> part_sum;
-    std::vector<int64_t> part_count;
+    std::vector<double> part_sum, part_rigid_sum;  // rigid: after each part's best rigid motion
+    std::vector<int64_t> part_count, part_meshes;
     std::map<int, std::vector<double>> by_subject;
     nlohmann::json by_mesh = nlohmann::json::array();
   };
@@ -605,11 +694,13 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
         part_of[v] = inf.part;
       }
   }
+  std::vector<std::vector<int>> part_vertices(np);
+  for (int v = 0; v < model.num_vertices(); ++v) part_vertices[part_of[v]].push_back(v);
   auto pose_error = [&](const MeshSet& set, const std::vector<PoseRecord>& recs,
                         const std::vector<int>& idx) {
     const size_t n = idx.size();
-    std::vector<std::array<double, 5>> errs(n, {-1, -1, -1, -1, -1});
-    std::vector<std::vector<double>> lm_vertex(n);
+    std::vector<std::array<double, 6>> errs(n, {-1, -1, -1, -1, -1, -1});
+    std::vector<std::vector<double>> lm_vertex(n), lm_part_rigid(n);
     ParallelFor(static_cast<int>(n), threads, [&](int i) {
       const Vertices x = set.Mesh(idx[i]);
       auto it = subject_shape.find(recs[idx[i]].subject);
@@ -621,8 +712,16 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       };
       const Pose p = FitPoseToRegistration(model, sh, x, EstimatePose(model.body(), x), o.pose_iterations,
                                            nullptr);
-      if (auto v = model.Synthesize(sh, p); v.ok()) errs[i][0] = VertexErrors(*v, x, &lm_vertex[i]).mean_mm;
+      if (auto v = model.Synthesize(sh, p); v.ok()) {
+        errs[i][0] = VertexErrors(*v, x, &lm_vertex[i]).mean_mm;
+        for (int b = 0; b < np; ++b) lm_part_rigid[i].push_back(RigidlyAlignedError(*v, x, part_vertices[b]));
+      }
       if (!o.pose_oracle) return;
+      if (auto own = own_shape.find(recs[idx[i]].subject); own != own_shape.end()) {
+        PoseFitter fitter(model, own->second, x);
+        const Vertices v = fitter.MeshAt(fitter.Fit(EstimatePose(model.body(), x), o.pose_iterations, nullptr));
+        if (v.rows() == x.rows()) errs[i][5] = VertexErrors(v, x).mean_mm;
+      }
       auto refit_at = [&](const Pose& at) {
         Eigen::VectorXd fbase;
         ShapeParams zero_k{Eigen::VectorXd::Zero(kp), Eigen::VectorXd()};
@@ -637,16 +736,33 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     });
     PoseErrors out;
     out.part_sum.assign(np, 0.0);
+    out.part_rigid_sum.assign(np, 0.0);
     out.part_count.assign(np, 0);
+    out.part_meshes.assign(np, 0);
     for (size_t i = 0; i < n; ++i) {
       if (errs[i][0] < 0) continue;
+      std::vector<double> mesh_part(np, 0.0);
       for (size_t v = 0; v < lm_vertex[i].size(); ++v) {
         out.part_sum[part_of[v]] += lm_vertex[i][v];
+        mesh_part[part_of[v]] += lm_vertex[i][v];
         ++out.part_count[part_of[v]];
       }
+      nlohmann::json parts = nlohmann::json::object(), rigid = nlohmann::json::object();
+      for (int b = 0; b < np && lm_part_rigid[i].size() == static_cast<size_t>(np); ++b) {
+        if (part_vertices[b].empty()) continue;
+        parts[model.body().parts.names[b]] = mesh_part[b] / static_cast<double>(part_vertices[b].size());
+        rigid[model.body().parts.names[b]] = lm_part_rigid[i][b];
+        out.part_rigid_sum[b] += lm_part_rigid[i][b];
+        ++out.part_meshes[b];
+      }
       out.by_subject[recs[idx[i]].subject].push_back(errs[i][0]);
-      out.by_mesh.push_back(
-          {{"subject", recs[idx[i]].subject}, {"pose", recs[idx[i]].pose_name}, {"m_abs_mm", errs[i][0]}});
+      nlohmann::json entry = {{"subject", recs[idx[i]].subject},
+                              {"pose", recs[idx[i]].pose_name},
+                              {"m_abs_mm", errs[i][0]},
+                              {"by_part_mm", parts},
+                              {"by_part_rigidly_aligned_mm", rigid}};
+      if (errs[i][5] >= 0) entry["own_shape_m_abs_mm"] = errs[i][5];
+      out.by_mesh.push_back(std::move(entry));
     }
     for (const auto& e : errs) {
       if (e[0] >= 0) out.lm.push_back(e[0]);
@@ -654,21 +770,29 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       if (e[2] >= 0) out.oracle_start.push_back(e[2]);
       if (e[3] >= 0) out.oracle_refit.push_back(e[3]);
       if (e[4] >= 0) out.lm_refit.push_back(e[4]);
+      if (e[5] >= 0) out.lm_own.push_back(e[5]);
     }
     return out;
   };
   nlohmann::json diagnostics, breakdown;
   auto diagnose = [&](const std::string& name, const PoseErrors& e) {
-    nlohmann::json parts = nlohmann::json::object(), subjects = nlohmann::json::object();
-    for (int b = 0; b < np; ++b)
+    nlohmann::json parts = nlohmann::json::object(), rigid = nlohmann::json::object(),
+                   subjects = nlohmann::json::object();
+    for (int b = 0; b < np; ++b) {
       if (e.part_count[b] > 0) parts[model.body().parts.names[b]] = e.part_sum[b] / e.part_count[b];
+      if (e.part_meshes[b] > 0) rigid[model.body().parts.names[b]] = e.part_rigid_sum[b] / e.part_meshes[b];
+    }
     for (const auto& [s, v] : e.by_subject) subjects[std::to_string(s)] = Mean(v);
-    breakdown[name] = {{"by_part_mm", parts}, {"by_subject_mm", subjects}, {"by_mesh", e.by_mesh}};
+    breakdown[name] = {{"by_part_mm", parts},
+                       {"by_part_rigidly_aligned_mm", rigid},
+                       {"by_subject_mm", subjects},
+                       {"by_mesh", e.by_mesh}};
     diagnostics[name] = {{"lm_from_procrustes_m_abs_mm", Mean(e.lm)},
                          {"truth_pose_m_abs_mm", Mean(e.oracle_pose)},
                          {"lm_from_truth_m_abs_mm", Mean(e.oracle_start)},
                          {"truth_pose_refit_shape_m_abs_mm", Mean(e.oracle_refit)},
                          {"lm_pose_refit_shape_m_abs_mm", Mean(e.lm_refit)},
+                         {"lm_own_shape_m_abs_mm", Mean(e.lm_own)},
                          {"meshes", e.lm.size()}};
   };
   const auto e_heldout = pose_error(data.poses.test, data.poses.test_records, heldout_targets);
@@ -688,6 +812,9 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   diagnose("heldout_pose", e_hpose);
   if (o.pose_oracle) report["pose_diagnostics"] = diagnostics;
   report["pose_error_breakdown"] = breakdown;
+  nlohmann::json subjects = nlohmann::json::object();
+  for (auto& [sid, info] : subject_info) subjects[std::to_string(sid)] = std::move(info);
+  report["pose_subjects"] = std::move(subjects);
   report["pose_shape_components"] = kp;
   say("pose experiments done");
 

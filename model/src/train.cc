@@ -1029,6 +1029,22 @@ absl::Status TrainOptions::Validate() const {
   return absl::OkStatus();
 }
 
+absl::StatusOr<std::vector<Mat9>> SolveRestFaceShapes(const BodyTemplate& body,
+                                                      const std::vector<Vertices>& rest_meshes,
+                                                      double lambda_smooth) {
+  if (!(lambda_smooth > 0)) return absl::InvalidArgumentError("lambda_smooth: must be > 0");
+  for (size_t i = 0; i < rest_meshes.size(); ++i)
+    if (rest_meshes[i].rows() != body.num_vertices())
+      return absl::InvalidArgumentError(absl::StrFormat("rest mesh %d has %d vertices, the template %d", i,
+                                                        rest_meshes[i].rows(), body.num_vertices()));
+  if (rest_meshes.empty()) return std::vector<Mat9>();
+  Mat9 identity_q(body.num_faces(), 9);
+  for (int f = 0; f < body.num_faces(); ++f) SetRow9(&identity_q, f, Eigen::Matrix3d::Identity());
+  ShapeSolver solver(body, identity_q, lambda_smooth, 0.0);
+  if (!solver.ok()) return absl::InternalError("shape system factorisation failed");
+  return solver.Solve(rest_meshes);
+}
+
 Pose EstimatePose(const BodyTemplate& body, const Vertices& mesh) {
   return PoseFromWorld(body.parts, WorldRotationsByProcrustes(body, DominantPartVertices(body), mesh));
 }

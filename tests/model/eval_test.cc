@@ -252,6 +252,84 @@ TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
   EXPECT_LT(h["truth_pose_refit_shape_m_abs_mm"].get<double>(), 1e-3);
 }
 
+// A subject far from the mean body (every shape coefficient at 4 standard deviations: a much
+// bigger, differently proportioned body): its shape is estimated from its rest mesh before any
+// pose is fitted, so the estimate is the subject's own and its posed meshes are fitted as well as
+// those of an average subject. Starting the LM from the mean body instead turns the parts to make
+// up for the body's size, and the shape fitted at that pose is not the subject's.
+TEST(EvalTest, SubjectShapeFarFromTheMeanIsEstimatedBeforeThePose) {
+  const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
+  ASSERT_NE(model_ptr, nullptr);
+  const BodyModel& model = *model_ptr;
+  Dataset d = EmptyDataset(model);
+  const int np = model.num_parts();
+  ShapeParams shape;
+  shape.coefficients = 4.0 * model.data().shape_variances.head(4).cast<double>().cwiseSqrt();
+  for (int s = 1; s < 4; s += 2) shape.coefficients[s] = -shape.coefficients[s];
+  const Pose rest = Pose::Rest(np);
+  const Vertices rest_mesh = *model.Synthesize(shape, rest);
+  const Vertices mean_mesh = *model.Synthesize(ShapeParams{}, rest);
+  // The body really is far from the mean: centimetres on average.
+  ASSERT_GT(1000.0 * (rest_mesh - mean_mesh).rowwise().norm().mean(), 10.0);
+  d.poses.subject_rest.Append(rest_mesh);
+  d.poses.test.Append(rest_mesh);
+  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  for (int k = 0; k < 2; ++k) {
+    const Pose p = testutil::RandomPose(np, 0.4, 0.0, 60 + k);
+    d.poses.test.Append(*model.Synthesize(shape, p));
+    d.poses.test_records.push_back({0, "p" + std::to_string(k), "heldout_subject", p});
+  }
+  d.shapes.test_sym.Append(rest_mesh);
+  d.shapes.test_raw.Append(rest_mesh);
+  EvalOptions o;
+  o.components = {4};
+  o.pose_shape_components = 4;
+  o.pose_iterations = 30;
+  o.threads = 1;
+  auto report = Evaluate(model, d, o, -1, nullptr);
+  ASSERT_TRUE(report.ok()) << report.status();
+  const nlohmann::json r = nlohmann::json::parse(*report);
+  ASSERT_TRUE(r["pose_subjects"].contains("0")) << r["pose_subjects"].dump();
+  const auto& subject = r["pose_subjects"]["0"];
+  EXPECT_LT(subject["source_m_abs_mm"].get<double>(), 0.05) << subject.dump();
+  EXPECT_LT(subject["source_max_joint_deg"].get<double>(), 1.0) << subject.dump();
+  EXPECT_GT(subject["volume_ratio"].get<double>(), 1.0);  // the first component is a scale
+  EXPECT_LT(r["pose_m_abs_mm"].get<double>(), 0.2) << r["pose_diagnostics"].dump();
+  // The fit with the subject's own per-face shapes (solved from its rest mesh, with the solve's
+  // smoothing) is near the truth too, and every mesh reports it and its parts' errors.
+  const auto& b = r["pose_error_breakdown"]["heldout_subject"];
+  ASSERT_EQ(b["by_mesh"].size(), 2u);
+  for (const auto& m : b["by_mesh"]) {
+    EXPECT_LT(m["own_shape_m_abs_mm"].get<double>(), 0.5) << m.dump();
+    for (const auto& [part, mm] : m["by_part_rigidly_aligned_mm"].items())
+      EXPECT_LE(mm.get<double>(), m["by_part_mm"][part].get<double>() + 1e-9) << part;
+  }
+}
+
+// The subjects' own per-face shapes: a rest mesh made by S_f(β) gives back (nearly) its S_f, and
+// a mesh of the wrong size is refused by name.
+TEST(EvalTest, SolveRestFaceShapesRecoversTheGeneratingShape) {
+  const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
+  ASSERT_NE(model_ptr, nullptr);
+  const BodyModel& model = *model_ptr;
+  const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 23);
+  const Vertices rest_mesh = *model.Synthesize(shape, Pose::Rest(model.num_parts()));
+  auto solved = SolveRestFaceShapes(model.body(), {rest_mesh}, 0.1);
+  ASSERT_TRUE(solved.ok()) << solved.status();
+  ASSERT_EQ(solved->size(), 1u);
+  const auto truth = model.FaceShapes(shape);
+  ASSERT_TRUE(truth.ok());
+  // The smoothing pulls neighbouring faces together, so not exact; the shape matrices differ from
+  // the identity by about 0.1 here.
+  const double err = ((*solved)[0] - *truth).cwiseAbs().mean();
+  const double spread = (*truth - model.FaceShapes(ShapeParams{})->eval()).cwiseAbs().mean();
+  EXPECT_LT(err, 0.25 * spread) << err << " against " << spread;
+  auto bad = SolveRestFaceShapes(model.body(), {rest_mesh.topRows(5)}, 0.1);
+  ASSERT_FALSE(bad.ok());
+  EXPECT_NE(bad.status().message().find("rest mesh 0"), std::string::npos) << bad.status();
+  EXPECT_FALSE(SolveRestFaceShapes(model.body(), {rest_mesh}, 0.0).ok());
+}
+
 // The pose fit with per-face shape matrices given directly (what training's pose refits use):
 // on the generating model with its own S_f(β) it recovers the pose that made the mesh.
 TEST(EvalTest, FitPoseWithFaceShapesRecoversTheGeneratingPose) {

@@ -32,8 +32,12 @@ struct EvalOptions {
 // [{components, m_abs_mm, max_mm, min_mm}], symmetry_error_mm, asymmetry, pose_m_abs_mm,
 // pose_mirrored_m_abs_mm, pose_unmirrored_m_abs_mm, pose_heldout_m_abs_mm, pose_diagnostics
 // (with pose_oracle: per pose set, the LM fit next to fits using the dataset's true rotations and
-// with the shape refitted on the mesh itself), pose_error_breakdown (per pose set, the LM fit's
-// error by part, each vertex in its dominant part, by subject and by mesh), synthesis_ms,
+// with the shape refitted on the mesh itself, and with the subject's own per-face shapes, which
+// leaves out the shape space's error), pose_error_breakdown (per pose set, the LM fit's error by
+// part, each vertex in its dominant part, also after each part's best rigid motion, by subject
+// and by mesh), pose_subjects (per subject: the error of its estimated shape and pose on the
+// registration they were estimated from, that pose's root and largest joint angle, and its body's
+// volume and height against the template's), synthesis_ms,
 // synthesis_all_ms, skinning_frame_ms, load_ms (filled by the caller when it loaded the file;
 // -1 otherwise). `per_vertex_error_mm` receives the per-vertex error of the first test body with
 // all components (for the heat map); may be null.

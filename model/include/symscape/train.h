@@ -75,6 +75,13 @@ struct TrainOptions {
 // dataset is too small for the request.
 absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& options);
 
+// Each rest-pose mesh's own per-face shape matrices S_f (|F| x 9, row-major), solved as training
+// solves the pose subjects' shapes: Eq. 7-9 with Q = I and no symmetry term (real subjects are
+// asymmetric), λ1 = `lambda_smooth` scaled by the mean squared edge length. One factorisation
+// for all meshes. InvalidArgument for a mesh that does not have the template's vertex count.
+absl::StatusOr<std::vector<Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>>> SolveRestFaceShapes(
+    const BodyTemplate& body, const std::vector<Vertices>& rest_meshes, double lambda_smooth);
+
 // Per-part rigid rotations (world, Procrustes/Kabsch) aligning the template's part vertices with
 // `mesh`, converted to a Pose (relative rotations; translation 0).
 Pose EstimatePose(const BodyTemplate& body, const Vertices& mesh);
