@@ -5,6 +5,7 @@
 #include <cstdio>
 #include <iostream>
 #include <string>
+#include <vector>
 
 #include "client/batch_fit.h"
 #include "client/body_model_client.h"
@@ -126,7 +127,21 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   bench_cmd->add_option("--json", bench.json, "JSON report");
 
-  CLI11_PARSE(app, argc, argv);
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    // CLI11 reports a misspelt command as a missing one; name it instead.
+    const std::vector<std::string> rest = app.remaining();
+    if (!rest.empty() && !rest.front().empty() && rest.front()[0] != '-' && app.get_subcommands().empty()) {
+      std::string names;
+      for (const CLI::App* sub : app.get_subcommands([](CLI::App*) { return true; }))
+        names += (names.empty() ? "" : ", ") + sub->get_name();
+      std::fprintf(stderr, "symscape-client: unknown command '%s' (commands: %s)\n", rest.front().c_str(),
+                   names.c_str());
+      return 1;
+    }
+    return app.exit(e);
+  }
 
   // The health command must see NOT_SERVING, not have the balancer hide the backend.
   if (health->parsed()) channel_config.lb_health_check = false;

@@ -1,5 +1,7 @@
 // symscape-model: prepare data, train, evaluate and fit the symmetricSCAPE model.
 #include <cstdio>
+#include <string>
+#include <vector>
 
 #include <CLI/CLI.hpp>
 
@@ -17,6 +19,16 @@ int main(int argc, char** argv) {
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
+    // CLI11 reports a misspelt command as a missing one; name it instead.
+    const std::vector<std::string> rest = app.remaining();
+    if (!rest.empty() && !rest.front().empty() && rest.front()[0] != '-' && app.get_subcommands().empty()) {
+      std::string names;
+      for (const CLI::App* sub : app.get_subcommands([](CLI::App*) { return true; }))
+        names += (names.empty() ? "" : ", ") + sub->get_name();
+      std::fprintf(stderr, "symscape-model: unknown command '%s' (commands: %s)\n", rest.front().c_str(),
+                   names.c_str());
+      return 1;
+    }
     return app.exit(e);
   }
   return exit_code;
