@@ -58,10 +58,10 @@ struct TrainOptions {
   // Each round moves the poses on: after one, some (gym01's forearms and shins by 20–25°) are
   // still far from where the final model fits them. With 5 validation poses on the default
   // dataset the validation residual is 6.40 mm with no refit, 5.79 with one and 5.62 with two,
-  // for about 300 s more CPU per round. The default stays at one: on the full eval the second
-  // round moved held-out poses from 8.34 to 7.88 mm but held-out subjects from 10.86 to 11.88 mm,
-  // and it adds about 70% to the training time.
-  int pose_refits = 1;
+  // for about 300 s more CPU per round (about 70% more training time for the second). On the full
+  // eval the second round moves held-out poses from 5.23 to 5.03 mm, held-out subjects from 7.00
+  // to 6.62 mm and mirrored poses from 6.23 to 5.95 mm, so the default is two.
+  int pose_refits = 2;
   int pose_refit_iterations = 8;  // LM iterations per refitted pose, in [1, 100]
   int threads = 0;                // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
