@@ -274,7 +274,8 @@ class Fitter {
   // result is kept only when it scores better. `iterations` counts the refit's iterations.
   absl::Status RescueLimbs(double dead_zone_m, int* iterations);
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
-  void SearchLimbs();
+  // `chains`: the two-part chain search (LimbSearchInputs::chains).
+  void SearchLimbs(bool chains = false);
   // For the current start (a library pose, `*coarse_iterations` iterations into the schedule):
   // fits the same pose turned 180° about the up axis for as many iterations (at least
   // kFlipIterations, the current start is advanced to match) and keeps whichever scores better.
@@ -283,6 +284,19 @@ class Fitter {
                               int* align_iterations);
   // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
   Vertices CurrentPivots() const;
+  // Model frame (metres) to the scan's frame and units, by the alignment the fit settled on.
+  Vertices ToScan(const Vertices& v) const {
+    return Vertices(((v.rowwise() - alignment_.translation.transpose()) * alignment_.rotation) /
+                    metres_);
+  }
+  // Passes the current body to FitOptions::snapshot (diagnostics), if set.
+  void Snapshot(const char* stage) const {
+    if (!options_.snapshot) return;
+    FitSnapshot s;
+    s.stage = stage;
+    s.mesh = ToScan(mesh_);
+    options_.snapshot(s);
+  }
 
   const BodyModel& model_;
   const FitOptions& options_;
@@ -302,6 +316,9 @@ class Fitter {
   Vertices scan_;
   std::unique_ptr<PointIndex> scan_index_;
   std::vector<int> scan_order_, vertex_order_;
+  // The alignment the fit goes on from once the start is chosen, and metres per scan unit.
+  internal::Alignment alignment_;
+  double metres_ = 1;
 
   // State.
   ShapeParams shape_;
@@ -719,7 +736,7 @@ Vertices Fitter::CurrentPivots() const {
   return internal::PartPivots(layout_, mesh_, fallback);
 }
 
-void Fitter::SearchLimbs() {
+void Fitter::SearchLimbs(bool chains) {
   const PartTree& tree = body_.parts;
   const int nb = tree.size();
   const Vertices pivots = CurrentPivots();
@@ -731,6 +748,7 @@ void Fitter::SearchLimbs() {
   in.scan = &scan_;
   in.scan_order = &scan_order_;
   in.partial = options_.partial;
+  in.chains = chains;
   const internal::LimbSearchResult found = internal::SearchLimbs(in);
   if (found.parts_moved == 0) return;
   std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
@@ -845,17 +863,43 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
     // The body state to go back to (the scan and its index do not change here).
     BodyState saved;
     ForEachBodyMember(&saved, [](const auto& member, auto& slot) { slot = member; });
-    SearchLimbs();
-    // The limbs are where the search put them: the joint prior must not pull them back.
-    prior_pose_ = pose_;
-    // The first articulated iterations' wide gate and loss again, so that the moved limbs are
-    // matched to the points they were moved to.
-    for (int k = 0; k < kRescueIterations && !stopper_.Check(); ++k) {
-      double mean = 0, moved = 0;
-      SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(kRigidIterations + k, dead_zone_m, &mean, &moved));
-      ++*iterations;
+    // Two searches from the same body, each refitted: every part swung whole, and the two-part
+    // chains with their bends scored on the points the rest of the body leaves (it lays a folded
+    // arm onto a straight one, but on its own it lost the legs of a seated scan that the first
+    // finds). The better-scoring refit goes on.
+    BodyState first;
+    double score = std::numeric_limits<double>::infinity(), first_unexplained = 0;
+    for (const bool chains : {false, true}) {
+      if (stopper_.Check()) break;
+      if (chains) {
+        ForEachBodyMember(&first, [](const auto& member, auto& slot) { slot = member; });
+        ForEachBodyMember(&saved, [](auto& member, const auto& slot) { member = slot; });
+      }
+      SearchLimbs(chains);
+      Snapshot(chains ? "chain-search" : "limb-search");
+      // The limbs are where the search put them: the joint prior must not pull them back.
+      prior_pose_ = pose_;
+      // The first articulated iterations' wide gate and loss again, so that the moved limbs are
+      // matched to the points they were moved to.
+      for (int k = 0; k < kRescueIterations && !stopper_.Check(); ++k) {
+        double mean = 0, moved = 0;
+        SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(kRigidIterations + k, dead_zone_m, &mean, &moved));
+        ++*iterations;
+      }
+      Snapshot(chains ? "chain-refit" : "limb-refit");
+      double refit_unexplained = 0;
+      SYMSCAPE_ASSIGN_OR_RETURN(const double refit, Score(&refit_unexplained));
+      if (!chains) {
+        score = refit;
+        first_unexplained = refit_unexplained;
+      } else if (refit < score) {
+        score = refit;
+        first_unexplained = refit_unexplained;
+      } else {
+        ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
+      }
     }
-    SYMSCAPE_ASSIGN_OR_RETURN(const double score, Score(&unexplained));
+    unexplained = first_unexplained;
     if (score < kRescueMinGain * best_score) {
       best_score = score;
       prior_pose_ = pose_;
@@ -1044,6 +1088,18 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,
                                             &coarse_iterations, &align_iterations));
   }
+  alignment_ = alignment;
+  metres_ = metres;
+  if (options_.snapshot) {
+    // The chosen start as it was placed, before its articulated iterations: built again from the
+    // alignment, then the fit's own state is put back (only for diagnostics).
+    BodyState current;
+    SwapState(&current);
+    SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
+    Snapshot("align");
+    SwapState(&current);
+    Snapshot("start");
+  }
   summary.scale = metres;
   summary.rotation = alignment.rotation;
   summary.translation = alignment.translation;
@@ -1077,6 +1133,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     last_mean = mean;
   }
   summary.stages.push_back({"coarse", coarse_done, Now() - t0});
+  Snapshot("coarse");
 
   // --- limbs
   t0 = Now();
@@ -1084,6 +1141,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // Like the start trials, a restart: its iterations do not count against the stages' budget.
   SYMSCAPE_RETURN_IF_ERROR(RescueLimbs(dead_zone_m, &rescue_iterations));
   summary.stages.push_back({"limbs", rescue_iterations, Now() - t0});
+  Snapshot("rescue");
 
   // --- fine
   t0 = Now();
@@ -1157,14 +1215,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
                                  " fine)");
 
   // --- outputs: scan frame and units for the meshes; the neutral body in metres.
-  const auto to_scan = [&](const Vertices& v) {
-    return Vertices(((v.rowwise() - alignment.translation.transpose()) * alignment.rotation) /
-                    metres);
-  };
   result.shape = shape_;
   result.pose = pose_;
-  result.mesh = to_scan(mesh_);
-  if (options_.return_registration) result.registration = to_scan(V);
+  result.mesh = ToScan(mesh_);
+  if (options_.return_registration) result.registration = ToScan(V);
+  Snapshot("final");
   SYMSCAPE_ASSIGN_OR_RETURN(result.neutral, model_.Synthesize(shape_, Pose::Rest(nb)));
   summary.seconds = Now() - start_;
   return result;

@@ -198,6 +198,8 @@ struct BenchArgs {
   // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
   // the articulated stages are measured apart from the search for their start.
   bool start_from_truth = false;
+  // Diagnostic: print the error of the body as each stage of the fit leaves it (FitSnapshot).
+  bool stages = false;
 };
 
 // CPU time of the calling thread: on a shared machine wall time measures the neighbours too.
@@ -205,6 +207,72 @@ double ThreadCpuSeconds() {
   timespec ts{};
   clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
   return static_cast<double>(ts.tv_sec) + 1e-9 * static_cast<double>(ts.tv_nsec);
+}
+
+// The part every vertex belongs to most (its largest skinning weight).
+std::vector<int> MainParts(const BodyTemplate& body) {
+  std::vector<int> main(body.num_vertices(), 0);
+  for (int v = 0; v < body.num_vertices(); ++v) {
+    double best = -1;
+    for (const SkinInfluence& inf : body.skin_weights[v]) {
+      if (inf.weight > best) best = inf.weight, main[v] = inf.part;
+    }
+  }
+  return main;
+}
+
+// Rotation angle (degrees) of the best rigid motion (Kabsch) taking the rows `rows` of `from`
+// onto the same rows of `to`.
+double RotationToDeg(const Vertices& from, const Vertices& to, const std::vector<int>& rows) {
+  if (rows.size() < 3) return 0;
+  Vertices a(rows.size(), 3), b(rows.size(), 3);
+  for (size_t k = 0; k < rows.size(); ++k) a.row(k) = from.row(rows[k]), b.row(k) = to.row(rows[k]);
+  const Eigen::RowVector3d ca = a.colwise().mean(), cb = b.colwise().mean();
+  const Eigen::Matrix3d H = (a.rowwise() - ca).transpose() * (b.rowwise() - cb);
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
+  if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
+  const Eigen::Matrix3d rot = svd.matrixV() * D * svd.matrixU().transpose();
+  return Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI;
+}
+
+// One line per stage snapshot: M_abs, the rotation of the core (pelvis, abdomen, chest) against
+// the truth, and the mean error of each limb chain, all in mm of the scan's metric frame.
+std::string StageLine(const BodyTemplate& body, const std::vector<int>& main_part,
+                      const FitSnapshot& snap, const Vertices& truth_scan, double units_per_metre) {
+  const PartTree& tree = body.parts;
+  const auto part = [&](const char* name) {
+    const auto it = std::find(tree.names.begin(), tree.names.end(), name);
+    return it == tree.names.end() ? -1 : static_cast<int>(it - tree.names.begin());
+  };
+  const Eigen::VectorXd d =
+      1000.0 * (snap.mesh - truth_scan).rowwise().norm() / units_per_metre;
+  const auto chain_error = [&](std::initializer_list<const char*> names) {
+    std::vector<int> parts;
+    for (const char* n : names) parts.push_back(part(n));
+    double sum = 0;
+    int count = 0;
+    for (int v = 0; v < static_cast<int>(d.size()); ++v) {
+      if (std::find(parts.begin(), parts.end(), main_part[v]) != parts.end()) sum += d[v], ++count;
+    }
+    return count > 0 ? sum / count : 0.0;
+  };
+  std::vector<int> core;
+  const int pelvis = part("pelvis"), abdomen = part("abdomen"), chest = part("chest");
+  for (int v = 0; v < static_cast<int>(main_part.size()); ++v) {
+    if (main_part[v] == pelvis || main_part[v] == abdomen || main_part[v] == chest) core.push_back(v);
+  }
+  char line[512];
+  std::snprintf(line, sizeof(line),
+                "    stage %-11s M_abs %7.1f  core %5.1f deg %6.1f mm  arm.L %6.1f  arm.R %6.1f  "
+                "leg.L %6.1f  leg.R %6.1f  head %6.1f mm",
+                snap.stage.c_str(), d.mean(), RotationToDeg(snap.mesh, truth_scan, core),
+                chain_error({"pelvis", "abdomen", "chest"}),
+                chain_error({"upperarm.L", "forearm.L", "hand.L"}),
+                chain_error({"upperarm.R", "forearm.R", "hand.R"}),
+                chain_error({"thigh.L", "shin.L", "foot.L"}),
+                chain_error({"thigh.R", "shin.R", "foot.R"}), chain_error({"neck", "head"}));
+  return line;
 }
 
 double Median(std::vector<double> v) {
@@ -308,13 +376,21 @@ int RunBench(BenchArgs args) {
           (truths[i].second.colwise().mean() - posed->colwise().mean()).transpose();
       o.start = start;
     }
+    const Vertices truth_scan =
+        ((truths[i].second * scan->rotation.transpose()) * so.units_per_metre).rowwise() +
+        scan->translation.transpose();
+    std::vector<std::string> stage_lines;
+    if (args.stages) {
+      const std::vector<int> main_part = MainParts((*model)->body());
+      o.snapshot = [&, main_part](const FitSnapshot& snap) {
+        stage_lines.push_back(
+            StageLine((*model)->body(), main_part, snap, truth_scan, so.units_per_metre));
+      };
+    }
     const double cpu0 = ThreadCpuSeconds();
     absl::StatusOr<FitResult> r = Fit(**model, scan->cloud, o);
     const double cpu_s = ThreadCpuSeconds() - cpu0;
     if (!r.ok()) return fail(truths[i].first, r.status());
-    const Vertices truth_scan =
-        ((truths[i].second * scan->rotation.transpose()) * so.units_per_metre).rowwise() +
-        scan->translation.transpose();
     const double err_mm =
         1000.0 * (r->mesh - truth_scan).rowwise().norm().mean() / so.units_per_metre;
     // Right orientation: the alignment undoes the synthetic rotation up to a small residual.
@@ -370,6 +446,7 @@ int RunBench(BenchArgs args) {
       }
       std::printf("  | body rotation to truth %.1f deg\n",
                   Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI);
+      for (const std::string& line : stage_lines) std::printf("%s\n", line.c_str());
     }
     std::fflush(stdout);
     rows.push_back({{"scan", truths[i].first},
@@ -495,6 +572,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   bench->add_flag("--start-from-truth", b->start_from_truth,
                   "diagnostic: start from the true placement and Procrustes pose (no search)");
+  bench->add_flag("--stages", b->stages,
+                  "diagnostic: the error (core rotation, limb chains) after every stage of each fit");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 

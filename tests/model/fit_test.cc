@@ -332,6 +332,39 @@ TEST_F(FitTest, RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained) {
   EXPECT_EQ(stage(*rest, "limbs"), 0);
 }
 
+TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  Pose wrong = c.pose;
+  for (int b : c.moved) wrong.rotations[b].setZero();
+  FitOptions plain = Options();
+  plain.start = GivenStart(c, model(), wrong);
+  FitOptions watched = plain;
+  std::vector<FitSnapshot> snaps;
+  watched.snapshot = [&](const FitSnapshot& s) { snaps.push_back(s); };
+  absl::StatusOr<FitResult> a = Fit(*c.model, c.scan.scan.cloud, plain);
+  absl::StatusOr<FitResult> b = Fit(*c.model, c.scan.scan.cloud, watched);
+  ASSERT_TRUE(a.ok()) << a.status();
+  ASSERT_TRUE(b.ok()) << b.status();
+  EXPECT_EQ(a->mesh, b->mesh);
+  std::vector<std::string> stages;
+  for (const FitSnapshot& s : snaps) {
+    stages.push_back(s.stage);
+    EXPECT_EQ(s.mesh.rows(), model().num_vertices()) << s.stage;
+    EXPECT_TRUE(s.mesh.allFinite()) << s.stage;
+  }
+  // The rescue runs on this scan (RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained): one round
+  // at least, each with both searches and their refits.
+  ASSERT_GE(stages.size(), 9u);
+  EXPECT_EQ(std::vector<std::string>(stages.begin(), stages.begin() + 7),
+            (std::vector<std::string>{"align", "start", "coarse", "limb-search", "limb-refit",
+                                      "chain-search", "chain-refit"}));
+  EXPECT_EQ(stages[stages.size() - 2], "rescue");
+  EXPECT_EQ(stages.back(), "final");
+  // The final snapshot is the result, in the scan's frame.
+  EXPECT_EQ(snaps.back().mesh, b->mesh);
+}
+
 // Acceptance test of issue 4 on the toy body: the same posed scan to 8 mm. Disabled: the fit
 // above converges at 8.9 mm (limbs within 0.2 rad, the rest of the error not yet located).
 TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
@@ -811,6 +844,55 @@ TEST(LimbSearchTest, SwingsARaisedArmAndABentLegIntoPlace) {
     const int b = static_cast<int>(
         std::find(body.parts.names.begin(), body.parts.names.end(), name) - body.parts.names.begin());
     EXPECT_LT(MatrixToAxisAngle(found.world_delta[b]).norm(), 0.15) << name;
+  }
+}
+
+TEST(LimbSearchTest, ChainSearchLaysAFoldedArmOntoAStraightOne) {
+  const ModelData data = testutil::MakeToyModelData(2, 5);
+  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
+  ASSERT_TRUE(model.ok()) << model.status();
+  const BodyTemplate& body = (*model)->body();
+  const int nb = body.num_parts();
+  const int arm = 5, forearm = 6, hand = 7;
+  ASSERT_EQ(body.parts.names[forearm], "forearm.L");
+  // The body starts with the forearm folded back onto the upper arm; the scan's arm is raised
+  // and straight.
+  Pose folded = Pose::Rest(nb);
+  folded.rotations[forearm] = Eigen::Vector3d(0, 0, 2.6);
+  Pose straight = Pose::Rest(nb);
+  straight.rotations[arm] = Eigen::Vector3d(0, 0.3, 1.4);
+  absl::StatusOr<Vertices> start = (*model)->Synthesize(ShapeParams{}, folded);
+  absl::StatusOr<Vertices> target = (*model)->Synthesize(ShapeParams{}, straight);
+  ASSERT_TRUE(start.ok() && target.ok());
+  const Vertices scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
+  std::vector<int> order(scan.rows());
+  std::iota(order.begin(), order.end(), 0);
+  std::shuffle(order.begin(), order.end(), std::mt19937(4));
+  const internal::PartLayout layout = internal::MakePartLayout(body);
+  const std::vector<Eigen::Isometry3d> motion = PartTransforms(body.parts, body.joints, folded);
+  Vertices fallback(nb, 3);
+  for (int b = 0; b < nb; ++b) fallback.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
+  const Vertices pivots = internal::PartPivots(layout, *start, fallback);
+
+  internal::LimbSearchInputs in;
+  in.tree = &body.parts;
+  in.vertex_part = &layout.vertex_part;
+  in.mesh = &*start;
+  in.pivots = &pivots;
+  in.scan = &scan;
+  in.scan_order = &order;
+  in.chains = true;
+  const internal::LimbSearchResult found = internal::SearchLimbs(in);
+  // Directions from each joint to the next, in the rest frame, carried by the world rotations.
+  const Vertices rest_pivots = internal::PartPivots(
+      layout, *(*model)->Synthesize(ShapeParams{}, Pose::Rest(nb)), body.joints);
+  const std::vector<Eigen::Matrix3d> start_world = WorldRotations(body.parts, folded);
+  const std::vector<Eigen::Matrix3d> truth_world = WorldRotations(body.parts, straight);
+  for (const auto& [b, child] : {std::pair{arm, forearm}, std::pair{forearm, hand}}) {
+    const Eigen::Vector3d u = (rest_pivots.row(child) - rest_pivots.row(b)).transpose().normalized();
+    const double cos_angle =
+        (found.world_delta[b] * start_world[b] * u).dot(truth_world[b] * u);
+    EXPECT_GT(cos_angle, std::cos(20 * M_PI / 180)) << body.parts.names[b];
   }
 }
 

@@ -35,6 +35,17 @@ struct FitProgress {
   double scan_to_model_mm = -1;  // current mean distance
 };
 
+// The body as one stage of the fit left it (FitOptions::snapshot, diagnostics).
+struct FitSnapshot {
+  // "align": the chosen start as placed, before any articulated iteration; "start": after the
+  // start trials and the front/back check; "coarse": after the coarse stage; "limb-search" and
+  // "chain-search": right after each limb search of a rescue round (whole parts, two-part
+  // chains), "limb-refit" and "chain-refit": after their refits; "rescue": after the limb rescue
+  // (kept or not); "final": the result.
+  std::string stage;
+  Vertices mesh;  // T(β, θ) in the scan's frame and units
+};
+
 // Controls Fit(). Defaults suit a full-body scan.
 struct FitOptions {
   int shape_components = 20;        // symmetric shape components used, 0..model's count
@@ -81,6 +92,9 @@ struct FitOptions {
   std::function<bool()> should_stop;
   // Called between iterations (may be empty).
   std::function<void(const FitProgress&)> progress;
+  // Diagnostics (fit-bench --stages): called with the body after each stage (may be empty; the
+  // fit's result is the same either way).
+  std::function<void(const FitSnapshot&)> snapshot;
 
   // InvalidArgument naming the first field out of range.
   absl::Status Validate(const BodyModel& model) const;

@@ -20,6 +20,14 @@ constexpr int kMaxMovingVertices = 250;
 constexpr int kMaxFixedVertices = 4000;
 constexpr double kReachMarginM = 0.05;
 constexpr int kMinLocalScanPoints = 20;
+// Scan points this close to the rest of the body are its own: a moved limb lying on them (an arm
+// folded back onto its upper arm, a leg moved onto the other leg) explains nothing new, so the
+// limb's mesh-to-scan term measures only the distance to the points the rest of the body leaves.
+constexpr double kClaimedM = 0.03;
+// The top part of a two-part chain (upper arm + forearm, thigh + shin) is scored with the best of
+// these bends of its child for every direction it is tried in: swung whole, a bent arm cannot be
+// laid onto a straight one (the forearm folded back keeps the limb short wherever it points).
+constexpr int kBendDirections = 10;
 // A part leaves where it is only for a clearly better place. A limb near its place gains a
 // millimetre or two by snapping to the nearest candidate, which the articulated fit gives back
 // (and a twist it may lose); a limb in the wrong place gains centimetres.
@@ -45,20 +53,35 @@ std::vector<int> Thin(const std::vector<int>& rows, int cap) {
 
 // Scores candidate placements of one part's moving vertices against the scan points near its
 // joint. Mean over those points of the distance to the nearer of the fixed mesh and the moved
-// vertices, plus the mean distance of the moved vertices to those points, both truncated.
+// vertices, plus the mean distance of the moved vertices to those points (with `free_only`, to
+// those of them that the fixed mesh does not already explain, kClaimedM), both truncated.
 class PlacementScorer {
  public:
   PlacementScorer(Eigen::MatrixXd local, std::vector<double> fixed_distance,
-                  Eigen::MatrixXd moving_rel, Eigen::Vector3d pivot, double m2s_weight)
+                  Eigen::MatrixXd moving_rel, Eigen::Vector3d pivot, double m2s_weight,
+                  bool free_only)
       : local_(std::move(local)),
         fixed_(std::move(fixed_distance)),
         moving_rel_(std::move(moving_rel)),
         pivot_(pivot),
         m2s_weight_(m2s_weight),
-        local_sq_(local_.rowwise().squaredNorm()) {}
+        local_sq_(local_.rowwise().squaredNorm()) {
+    free_.resize(fixed_.size());
+    for (size_t i = 0; i < fixed_.size(); ++i) free_[i] = !free_only || fixed_[i] > kClaimedM;
+  }
 
   double Score(const Eigen::Matrix3d& R) {
     moved_ = (moving_rel_ * R.transpose()).rowwise() + pivot_.transpose();
+    return ScoreMoved();
+  }
+  // The moving vertices placed as `moved` (same rows as moving_rel).
+  double ScorePlaced(const Eigen::MatrixXd& moved) {
+    moved_ = moved;
+    return ScoreMoved();
+  }
+
+ private:
+  double ScoreMoved() {
     const Eigen::VectorXd moved_sq = moved_.rowwise().squaredNorm();
     cross_.noalias() = local_ * moved_.transpose();
     const Eigen::Index nl = local_.rows(), nm = moved_.rows();
@@ -69,7 +92,11 @@ class PlacementScorer {
       for (Eigen::Index j = 0; j < nm; ++j) {
         const double d2 = local_sq_[i] + moved_sq[j] - 2 * cross_(i, j);
         row_min = std::min(row_min, d2);
-        col_min_[j] = std::min(col_min_[j], d2);
+      }
+      if (free_[i]) {
+        for (Eigen::Index j = 0; j < nm; ++j) {
+          col_min_[j] = std::min(col_min_[j], local_sq_[i] + moved_sq[j] - 2 * cross_(i, j));
+        }
       }
       s2m += std::sqrt(std::max(0.0, row_min));
     }
@@ -78,9 +105,9 @@ class PlacementScorer {
     return s2m / static_cast<double>(nl) + m2s_weight_ * m2s / static_cast<double>(nm);
   }
 
- private:
   Eigen::MatrixXd local_;
   std::vector<double> fixed_;  // truncated
+  std::vector<char> free_;     // not explained by the fixed mesh
   Eigen::MatrixXd moving_rel_;
   Eigen::Vector3d pivot_;
   double m2s_weight_;
@@ -157,8 +184,34 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
     Eigen::Vector3d u = pivots.row(children[b][0]).transpose() - p;
     if (!(u.norm() > 1e-6)) continue;
     u.normalize();
-    double reach = 0;
-    for (int i : moving) reach = std::max(reach, (work.row(i).transpose() - p).norm());
+    // The top of a two-part chain: its child (with the child's own subtree, the lower group) may
+    // also bend at its joint, so each direction of the top part is scored with its best bend.
+    const int child = children[b][0];
+    const bool chain = in.chains && children[child].size() == 1;
+    std::vector<char> in_lower(nb, 0);
+    if (chain) {
+      in_lower[child] = 1;
+      for (int c = child + 1; c < nb; ++c) in_lower[c] = tree.parent[c] >= 0 && in_lower[tree.parent[c]];
+    }
+    const auto lower_vertex = [&](int i) {
+      const int part = vertex_part[i];
+      return part >= 0 && part < nb && in_lower[part];
+    };
+    const Eigen::Vector3d p2 = pivots.row(child).transpose();
+    const Eigen::Vector3d e = p2 - p;  // top joint to the bend joint
+    Eigen::Vector3d u2 = Eigen::Vector3d::Zero();
+    if (chain) u2 = pivots.row(children[child][0]).transpose() - p2;
+    const bool bends = chain && u2.norm() > 1e-6;
+    if (bends) u2.normalize();
+    double reach = 0, lower_reach = 0;
+    for (int i : moving) {
+      reach = std::max(reach, (work.row(i).transpose() - p).norm());
+      if (bends && lower_vertex(i)) {
+        lower_reach = std::max(lower_reach, (work.row(i).transpose() - p2).norm());
+      }
+    }
+    // A folded chain reaches as far as it would straightened.
+    if (bends) reach = std::max(reach, e.norm() + lower_reach);
 
     std::vector<int> near;
     for (int k = 0; k < ns; ++k) {
@@ -184,28 +237,67 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
       if (nearest[k] >= 0) fixed_distance[k] = std::min(kTruncationM, std::sqrt(d2[k]));
     }
 
-    const std::vector<int> moving_rows = Thin(moving, kMaxMovingVertices);
+    // Moving rows relative to the top joint: the top part's first, then the lower group's.
+    std::vector<int> moving_rows = Thin(moving, kMaxMovingVertices);
+    if (bends) {
+      std::stable_partition(moving_rows.begin(), moving_rows.end(),
+                            [&](int i) { return !lower_vertex(i); });
+    }
+    const Eigen::Index num_upper =
+        bends ? std::count_if(moving_rows.begin(), moving_rows.end(),
+                              [&](int i) { return !lower_vertex(i); })
+              : static_cast<Eigen::Index>(moving_rows.size());
     Eigen::MatrixXd moving_rel(moving_rows.size(), 3);
     for (size_t k = 0; k < moving_rows.size(); ++k) {
       moving_rel.row(k) = work.row(moving_rows[k]) - p.transpose();
     }
+    const Eigen::Index num_lower = static_cast<Eigen::Index>(moving_rows.size()) - num_upper;
+    // The lower group relative to the bend joint.
+    const Eigen::MatrixXd lower_rel =
+        moving_rel.bottomRows(num_lower).rowwise() - e.transpose();
+    const Eigen::MatrixXd upper_rel = moving_rel.topRows(num_upper);
     PlacementScorer scorer(std::move(local), std::move(fixed_distance), std::move(moving_rel), p,
-                           m2s_weight);
+                           m2s_weight, /*free_only=*/in.chains);
 
     const double stay = scorer.Score(Eigen::Matrix3d::Identity());
     ++result.candidates;
     double best = stay;
     Eigen::Vector3d best_dir = u;
     Eigen::Matrix3d best_R = Eigen::Matrix3d::Identity();
+    Eigen::Matrix3d best_lower_R = Eigen::Matrix3d::Identity();  // world rotation of the lower group
+    const std::vector<Eigen::Vector3d> bend_dirs =
+        bends ? SphereDirections(kBendDirections) : std::vector<Eigen::Vector3d>();
+    Eigen::MatrixXd moved(upper_rel.rows() + lower_rel.rows(), 3);
     const auto consider = [&](const Eigen::Vector3d& d) {
       const Eigen::Matrix3d R = Swing(u, d);
-      const double s = scorer.Score(R);
-      ++result.candidates;
-      if (s < best) {
-        best = s;
-        best_dir = d;
-        best_R = R;
+      if (!bends) {
+        const double s = scorer.Score(R);
+        ++result.candidates;
+        if (s < best) {
+          best = s;
+          best_dir = d;
+          best_R = R;
+        }
+        return;
       }
+      moved.topRows(num_upper) = (upper_rel * R.transpose()).rowwise() + p.transpose();
+      const Eigen::Vector3d bend_joint = p + R * e;
+      const Eigen::Vector3d moved_u2 = R * u2;
+      const auto try_lower = [&](const Eigen::Matrix3d& RL) {
+        moved.bottomRows(num_lower) =
+            (lower_rel * RL.transpose()).rowwise() + bend_joint.transpose();
+        const double s = scorer.ScorePlaced(moved);
+        ++result.candidates;
+        if (s < best) {
+          best = s;
+          best_dir = d;
+          best_R = R;
+          best_lower_R = RL;
+        }
+      };
+      try_lower(R);                          // the bend as it is
+      try_lower(Swing(moved_u2, d) * R);     // straight
+      for (const Eigen::Vector3d& b2 : bend_dirs) try_lower(Swing(moved_u2, b2) * R);
     };
     for (const Eigen::Vector3d& d : sphere) consider(d);
     for (const double angle : kRefineAnglesRad) {
@@ -220,12 +312,26 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
     if (!(best < stay - kMinGainM)) continue;
 
     ++result.parts_moved;
+    if (!bends) {
+      for (int c = 0; c < nb; ++c) {
+        if (!in_subtree[c]) continue;
+        result.world_delta[c] = best_R * result.world_delta[c];
+        if (c != b) pivots.row(c) = (p + best_R * (pivots.row(c).transpose() - p)).transpose();
+      }
+      for (int i : moving) work.row(i) = (p + best_R * (work.row(i).transpose() - p)).transpose();
+      continue;
+    }
+    const Eigen::Vector3d bend_joint = p + best_R * e;
+    const auto place = [&](int part, const Eigen::Vector3d& x) -> Eigen::Vector3d {
+      return in_lower[part] ? Eigen::Vector3d(bend_joint + best_lower_R * (x - p2))
+                            : Eigen::Vector3d(p + best_R * (x - p));
+    };
     for (int c = 0; c < nb; ++c) {
       if (!in_subtree[c]) continue;
-      result.world_delta[c] = best_R * result.world_delta[c];
-      if (c != b) pivots.row(c) = (p + best_R * (pivots.row(c).transpose() - p)).transpose();
+      result.world_delta[c] = (in_lower[c] ? best_lower_R : best_R) * result.world_delta[c];
+      if (c != b) pivots.row(c) = place(c, pivots.row(c).transpose()).transpose();
     }
-    for (int i : moving) work.row(i) = (p + best_R * (work.row(i).transpose() - p)).transpose();
+    for (int i : moving) work.row(i) = place(vertex_part[i], work.row(i).transpose()).transpose();
   }
   return result;
 }

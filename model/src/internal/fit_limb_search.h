@@ -31,6 +31,11 @@ struct LimbSearchInputs {
   // Rows of *scan in a fixed random order; a prefix of it is the scored sample.
   const std::vector<int>* scan_order = nullptr;
   bool partial = false;  // single view: the mesh-to-scan term counts half (backs are unseen)
+  // The top part of a two-part chain (upper arm, thigh) is tried with its child bent to a few
+  // directions as well, each of its own directions scored with the best bend; and a moved limb's
+  // mesh-to-scan term counts only the scan points the rest of the body leaves unexplained (a limb
+  // folded onto its parent, or moved onto the other leg, explains nothing new).
+  bool chains = false;
 };
 
 struct LimbSearchResult {
