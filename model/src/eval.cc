@@ -374,9 +374,10 @@ Pose BestTranslation(const BodyModel& model, const ShapeParams& shape, const Ver
 // from the mean came out with the root turned by 35-94° and joints bent by 80-153°, 11-17 mm from
 // their own registration), and a shape fitted at such a pose is not the subject's. The rounds keep
 // the (shape, pose) with the lowest error against `target`; `*error_mm` (if given) receives it.
-void FitShapeAndPose(const BodyModel& model, const Vertices& target, int k, int iterations,
+// `ka` antisymmetric components are fitted with the k symmetric ones (0: a symmetric shape).
+void FitShapeAndPose(const BodyModel& model, const Vertices& target, int k, int ka, int iterations,
                      ShapeParams* shape, Pose* pose, double* error_mm = nullptr) {
-  *shape = ShapeParams{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
+  *shape = ShapeParams{Eigen::VectorXd::Zero(k), Eigen::VectorXd::Zero(ka)};
   *pose = EstimatePose(model.body(), target);
   auto error_of = [&](const ShapeParams& s, const Pose& p) {
     auto v = model.Synthesize(s, p);
@@ -384,29 +385,36 @@ void FitShapeAndPose(const BodyModel& model, const Vertices& target, int k, int 
   };
   // The shape fit at `at` (its translation folded into the pose); false if the fields fail.
   auto fit_shape = [&](const Pose& at, ShapeParams* s, Pose* p) {
-    Eigen::VectorXd base;
-    ShapeParams zero{Eigen::VectorXd::Zero(k), Eigen::VectorXd()};
+    Eigen::VectorXd base, asym_base;
+    ShapeParams zero{Eigen::VectorXd::Zero(k), Eigen::VectorXd::Zero(ka)};
     auto F = ComponentFields(model, zero, at, k, false, &base, 1);
     if (!F.ok()) return false;
+    Eigen::MatrixXd fields = std::move(*F);
+    if (ka > 0) {
+      auto Fa = ComponentFields(model, zero, at, ka, true, &asym_base, 1);
+      if (!Fa.ok()) return false;
+      fields.conservativeResize(Eigen::NoChange, k + ka);
+      fields.rightCols(ka) = *Fa;
+    }
     Eigen::VectorXd c;
-    FieldFit(base, *F).Fit(Flat(target), k, &c);
-    *s = ShapeParams{c, Eigen::VectorXd()};
+    FieldFit(base, fields).Fit(Flat(target), k + ka, &c);
+    *s = ShapeParams{c.head(k), c.tail(ka)};
     *p = BestTranslation(model, *s, target, at);
     return true;
   };
-  if (k > 0) fit_shape(*pose, shape, pose);
+  if (k + ka > 0) fit_shape(*pose, shape, pose);
   *pose = BestTranslation(model, *shape, target, *pose);
   double best = error_of(*shape, *pose);
   for (int round = 0; round < 3; ++round) {
     ShapeParams s = *shape;
     Pose p = FitPoseToRegistration(model, s, target, *pose, iterations, nullptr);
-    if (k > 0 && !fit_shape(p, &s, &p)) break;
+    if (k + ka > 0 && !fit_shape(p, &s, &p)) break;
     const double e = error_of(s, p);
     if (!(e < best)) break;
     best = e;
     *shape = std::move(s);
     *pose = std::move(p);
-    if (k == 0) break;
+    if (k + ka == 0) break;
   }
   if (error_mm) *error_mm = best;
 }
@@ -468,6 +476,7 @@ absl::Status EvalOptions::Validate() const {
     if (k < 0) return absl::InvalidArgumentError("components: must be >= 0");
   if (max_test_bodies < 0) return absl::InvalidArgumentError("max_test_bodies: must be >= 0");
   if (pose_shape_components < 0) return absl::InvalidArgumentError("pose_shape_components: must be >= 0");
+  if (pose_asym_components < 0) return absl::InvalidArgumentError("pose_asym_components: must be >= 0");
   if (max_pose_meshes < 0) return absl::InvalidArgumentError("max_pose_meshes: must be >= 0");
   if (pose_iterations < 1) return absl::InvalidArgumentError("pose_iterations: must be >= 1");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
@@ -586,6 +595,7 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
 
   // --- Pose (paper Fig. 6): shape from one pose of a subject, other poses fitted with it fixed.
   const int kp = std::min(o.pose_shape_components, kmax);
+  const int kpa = std::min(o.pose_asym_components, model.num_asym_components());
   std::map<int, std::vector<int>> heldout_by_subject;
   std::vector<int> mirrored, heldout_pose;
   for (int i = 0; i < data.poses.test.num_meshes; ++i) {
@@ -646,7 +656,7 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     Pose p;
     const Vertices& x = shape_jobs[i].second;
     double source_mm = -1;
-    FitShapeAndPose(model, x, kp, o.pose_iterations, &sh, &p, &source_mm);
+    FitShapeAndPose(model, x, kp, kpa, o.pose_iterations, &sh, &p, &source_mm);
     nlohmann::json info;
     info["source_m_abs_mm"] = source_mm;
     double max_deg = 0;
@@ -705,7 +715,10 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       const Vertices x = set.Mesh(idx[i]);
       auto it = subject_shape.find(recs[idx[i]].subject);
       if (it == subject_shape.end()) return;
-      const ShapeParams& sh = it->second;
+      ShapeParams sh = it->second;
+      // A mirrored registration is the mirror image of the subject: its antisymmetric part is
+      // the subject's with the sign flipped (mirror(½(S − mirror S)) = −½(S − mirror S)).
+      if (recs[idx[i]].kind == "mirrored") sh.asym_coefficients = -sh.asym_coefficients;
       auto error_at = [&](const ShapeParams& s, const Pose& p) {
         auto v = model.Synthesize(s, p);
         return v.ok() ? VertexErrors(*v, x).mean_mm : -1.0;
@@ -816,6 +829,7 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   for (auto& [sid, info] : subject_info) subjects[std::to_string(sid)] = std::move(info);
   report["pose_subjects"] = std::move(subjects);
   report["pose_shape_components"] = kp;
+  report["pose_asym_components"] = kpa;
   say("pose experiments done");
 
   // --- Timings (one thread).

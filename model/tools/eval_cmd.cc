@@ -74,6 +74,9 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--pose-shape-components", a->options.pose_shape_components,
                   "components used to estimate a subject's shape")
       ->capture_default_str();
+  cmd->add_option("--pose-asym-components", a->options.pose_asym_components,
+                  "antisymmetric components estimated with them (mirrored poses get them negated)")
+      ->capture_default_str();
   cmd->add_option("--pose-iterations", a->options.pose_iterations, "Levenberg-Marquardt iterations per pose fit")
       ->capture_default_str();
   cmd->add_flag("--pose-oracle,!--no-pose-oracle", a->options.pose_oracle,

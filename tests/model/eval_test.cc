@@ -306,6 +306,67 @@ TEST(EvalTest, SubjectShapeFarFromTheMeanIsEstimatedBeforeThePose) {
   }
 }
 
+// An asymmetric training subject and the mirror image of one of its poses: with the antisymmetric
+// components in the shape estimate, its rest mesh is fitted exactly, and the mirrored pose is
+// fitted with the antisymmetric coefficients negated (the mirror image's asymmetry is the
+// subject's mirrored); without them the asymmetry stays in the error.
+TEST(EvalTest, PoseAsymComponentsFitAsymmetricSubjectsAndTheirMirrorImages) {
+  testutil::ToyModelOptions to;
+  to.num_shape_components = 4;
+  to.num_asym_components = 2;
+  to.pose_coeff_scale = 0.01;
+  to.seed = 3;
+  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
+  ASSERT_TRUE(model_or.ok()) << model_or.status();
+  const BodyModel& model = **model_or;
+  Dataset d = EmptyDataset(model);
+  const int np = model.num_parts(), nv = model.num_vertices();
+  ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 24);
+  shape.asym_coefficients = 3.0 * model.data().asym_variances.head(2).cast<double>().cwiseSqrt();
+  const Pose rest = Pose::Rest(np);
+  const Vertices rest_mesh = *model.Synthesize(shape, rest);
+  const Pose p = testutil::RandomPose(np, 0.4, 0.0, 70);
+  const Vertices posed = *model.Synthesize(shape, p);
+  Vertices mirror(nv, 3);
+  for (int v = 0; v < nv; ++v) {
+    mirror.row(v) = posed.row(model.body().vertex_mirror[v]);
+    mirror(v, 0) = -mirror(v, 0);
+  }
+  d.poses.subject_rest.Append(rest_mesh);
+  d.poses.train.Append(rest_mesh);
+  d.poses.train_records.push_back({0, "rest", "train", rest});
+  d.poses.train.Append(posed);
+  d.poses.train_records.push_back({0, "p", "train", p});
+  d.poses.test.Append(mirror);
+  d.poses.test_records.push_back({0, "mirror:p", "mirrored", MirrorPose(model.body().parts, p)});
+  d.shapes.test_sym.Append(rest_mesh);
+  d.shapes.test_raw.Append(rest_mesh);
+  auto run = [&](int asym) {
+    EvalOptions o;
+    o.components = {4};
+    o.pose_shape_components = 4;
+    o.pose_asym_components = asym;
+    o.pose_iterations = 30;
+    o.pose_oracle = false;
+    o.threads = 1;
+    auto report = Evaluate(model, d, o, -1, nullptr);
+    EXPECT_TRUE(report.ok()) << report.status();
+    return report.ok() ? nlohmann::json::parse(*report) : nlohmann::json::object();
+  };
+  const nlohmann::json with = run(2), without = run(0);
+  ASSERT_TRUE(with.contains("pose_subjects") && without.contains("pose_subjects"));
+  EXPECT_EQ(with["pose_asym_components"].get<int>(), 2);
+  // Measured: 0.09 mm on the rest mesh (the LM leaves joints 0.5° off), 0.07 mm on both posed
+  // meshes; without the antisymmetric components 5.2 and 4.9 mm.
+  EXPECT_LT(with["pose_subjects"]["0"]["source_m_abs_mm"].get<double>(), 0.2) << with.dump();
+  EXPECT_LT(with["pose_mirrored_m_abs_mm"].get<double>(), 0.2);
+  EXPECT_LT(with["pose_unmirrored_m_abs_mm"].get<double>(), 0.2);
+  // The mirror image is fitted as well as the original only with the coefficients negated.
+  EXPECT_NEAR(with["pose_mirrored_m_abs_mm"].get<double>(), with["pose_unmirrored_m_abs_mm"].get<double>(), 0.01);
+  EXPECT_GT(without["pose_subjects"]["0"]["source_m_abs_mm"].get<double>(), 1.0);
+  EXPECT_GT(without["pose_mirrored_m_abs_mm"].get<double>(), 1.0);
+}
+
 // The subjects' own per-face shapes: a rest mesh made by S_f(β) gives back (nearly) its S_f, and
 // a mesh of the wrong size is refused by name.
 TEST(EvalTest, SolveRestFaceShapesRecoversTheGeneratingShape) {
@@ -365,6 +426,11 @@ TEST(EvalTest, RejectsBadOptions) {
   o = EvalOptions();
   o.components = {-1};
   EXPECT_FALSE(Evaluate(*model, d, o, -1, nullptr).ok());
+  o = EvalOptions();
+  o.pose_asym_components = -1;
+  report = Evaluate(*model, d, o, -1, nullptr);
+  ASSERT_FALSE(report.ok());
+  EXPECT_NE(report.status().message().find("pose_asym_components"), std::string::npos);
 }
 
 }  // namespace

@@ -17,6 +17,10 @@ struct EvalOptions {
   std::vector<int> components = {2, 5, 10, 20, 50, 100, 200, 300};  // shape curve points, >= 0
   int max_test_bodies = 0;        // shape experiments on at most this many test bodies (0 = all)
   int pose_shape_components = 50; // components used to estimate a subject's shape from one pose
+  // Antisymmetric components estimated with them (the pose subjects are raw, asymmetric bodies;
+  // a mirrored registration gets the subject's antisymmetric coefficients negated). 0 keeps the
+  // shape symmetric, as for the variants without an antisymmetric space.
+  int pose_asym_components = 0;
   int max_pose_meshes = 40;       // per pose experiment (0 = all)
   int pose_iterations = 15;       // Levenberg-Marquardt iterations per pose fit, >= 1
   // Also fit every pose mesh with its ground-truth part rotations (fixed, as the LM start, and
