@@ -545,7 +545,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   auto b = std::make_shared<BenchArgs>();
   bench->add_option("--model", b->model, "model file (.ssm)")->required();
   bench->add_option("--dataset", b->dataset, "dataset folder (symscape-model prepare)")->required();
-  bench->add_option("--set", b->set, "shapes | poses | both")->capture_default_str();
+  bench->add_option("--set", b->set, "shapes | poses | both")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"shapes", "poses", "both"}));
   bench->add_option("--count", b->count, "scans per set")->capture_default_str();
   bench->add_option("--points", b->points, "surface points per scan")->capture_default_str();
   bench->add_option("--noise-mm", b->noise_mm, "Gaussian noise sigma")->capture_default_str();
