@@ -32,7 +32,7 @@ KILL_LOSS_BOUND="${SYMSCAPE_KILL_LOSS_BOUND:-0}"
 DRAIN_LOSS_BOUND="${SYMSCAPE_DRAIN_LOSS_BOUND:-0}"
 # Sanitizer builds run several times slower (SYMSCAPE_SLOW_FACTOR from tests/CMakeLists.txt):
 # the load runs, their request counts and the time bounds are stretched by that factor, and the
-# tiny model is trained without its pose-refit round (minutes under ASan, and the balancing and
+# tiny model is trained without its pose-refit rounds (minutes under ASan, and the balancing and
 # failover checked here do not depend on it). What is checked is the same.
 SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
 [[ "$SLOW" =~ ^[1-9][0-9]*$ ]] || { printf 'SYMSCAPE_SLOW_FACTOR=%s: not a positive integer\n' "$SLOW" >&2; exit 1; }

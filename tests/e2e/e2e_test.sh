@@ -35,7 +35,7 @@ SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
 # has no such cap, gets the same limit so that both fits stay the same.
 FIT_TIME_LIMIT_S=$((120 * SLOW))
 [ "$FIT_TIME_LIMIT_S" -le 600 ] || FIT_TIME_LIMIT_S=600
-# The tiny model's pose-refit round (train --pose-refits, default 1) takes minutes under ASan
+# The tiny model's pose-refit rounds (train --pose-refits, default 2) take minutes under ASan
 # for what it adds to this test (a model closer to its training poses); sanitizer builds train
 # without it. Everything checked below is the same.
 TRAIN_ARGS=()
