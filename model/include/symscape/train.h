@@ -47,11 +47,12 @@ struct TrainOptions {
   // Joint slots of Q each face fills (model.md: Q is linear in the (R − I) features of the joints
   // adjacent to the face's part), in [1, kJointsPerFace]: the face part's own joints (its own and
   // its children's) nearest first, then, with neighbour_joints, the adjacent parts' (the parent's
-  // own joint and the siblings'), nearest first. On the default dataset 4 slots with the
-  // neighbours' joints cut the training residual from 8.0 to 7.1 mm and held-out subjects from
-  // 10.9 to 10.5 mm, but held-out poses went from 8.3 to 8.9 mm (more coefficients that fit the
-  // training poses and extrapolate worse), so the default stays at the two nearest own joints.
-  int joints_per_face = 2;
+  // own joint and the siblings'), nearest first. On the default dataset, with two refit rounds,
+  // 3 slots give 5.58 mm on the validation poses against 5.62 mm with 2 (and held-out poses 4.99
+  // against 5.03 mm, held-out subjects 6.43 against 6.62); 4 slots with the neighbours' joints fit
+  // the training poses better and extrapolate worse (validation 6.89 against 6.40 mm without
+  // refits), so the default is the three nearest own joints.
+  int joints_per_face = 3;
   bool neighbour_joints = false;
   // After the W/Q alternations, refit every training pose with the trained model (LM, the
   // subject's own shape) and train W and Q again at those poses; this many rounds, in [0, 5].
