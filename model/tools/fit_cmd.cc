@@ -12,6 +12,7 @@
 
 #include <Eigen/Geometry>
 #include <Eigen/SVD>
+#include "absl/strings/str_format.h"
 #include <nlohmann/json.hpp>
 
 #include "commands.h"
@@ -20,6 +21,7 @@
 #include "symscape/dataset.h"
 #include "symscape/fit.h"
 #include "symscape/model_io.h"
+#include "symscape/pose.h"
 #include "symscape/scan_io.h"
 #include "symscape/scan_synth.h"
 #include "symscape/train.h"
@@ -275,6 +277,44 @@ std::string StageLine(const BodyTemplate& body, const std::vector<int>& main_par
   return line;
 }
 
+// Enclosed volume of a closed mesh (divergence theorem over its faces), m^3 for a mesh in metres.
+double MeshVolume(const Vertices& v, const Faces& faces) {
+  double sum = 0;
+  for (int f = 0; f < faces.rows(); ++f) {
+    const Eigen::Vector3d a = v.row(faces(f, 0)), b = v.row(faces(f, 1)), c = v.row(faces(f, 2));
+    sum += a.dot(b.cross(c));
+  }
+  return std::abs(sum) / 6.0;
+}
+
+// Diagnostic for the stage lines: whether the fit bent joints or turned parts to make up for the
+// body's size (the eval's shape estimate from the mean body did, issue 4). Prints the truth's
+// volume and height (extent along the model's up axis, meaningful for rest bodies) against the
+// mean body's, and the three joints whose parent-relative rotation differs most from the
+// truth's Procrustes pose.
+std::string JointLine(const BodyTemplate& body, const Vertices& mean_rest, const Vertices& truth,
+                      const Pose& fitted) {
+  const Pose procrustes = EstimatePose(body, truth);
+  std::vector<std::pair<double, int>> joints;
+  for (int b = 0; b < body.num_parts(); ++b) {
+    if (body.parts.parent[b] < 0) continue;  // the root's rotation includes the scan's frame
+    const Eigen::Matrix3d rf = AxisAngleToMatrix(fitted.rotations[b]);
+    const Eigen::Matrix3d rt = AxisAngleToMatrix(procrustes.rotations[b]);
+    joints.push_back({Eigen::AngleAxisd(rf.transpose() * rt).angle() * 180.0 / M_PI, b});
+  }
+  std::sort(joints.rbegin(), joints.rend());
+  const auto height = [](const Vertices& v) { return v.col(1).maxCoeff() - v.col(1).minCoeff(); };
+  std::string line = absl::StrFormat(
+      "    size   volume %.2fx height %.2fx the mean body  | joints off the truth's",
+      MeshVolume(truth, body.faces) / MeshVolume(mean_rest, body.faces),
+      height(truth) / height(mean_rest));
+  for (size_t k = 0; k < std::min<size_t>(3, joints.size()); ++k) {
+    absl::StrAppendFormat(&line, "  %s %.1f deg", body.parts.names[joints[k].second],
+                          joints[k].first);
+  }
+  return line;
+}
+
 double Median(std::vector<double> v) {
   if (v.empty()) return -1;
   std::sort(v.begin(), v.end());
@@ -446,6 +486,14 @@ int RunBench(BenchArgs args) {
       }
       std::printf("  | body rotation to truth %.1f deg\n",
                   Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI);
+      if (args.stages) {
+        ShapeParams mean_shape;
+        mean_shape.coefficients = Eigen::VectorXd::Zero(args.components);
+        absl::StatusOr<Vertices> mean_rest =
+            (*model)->Synthesize(mean_shape, Pose::Rest(body.num_parts()));
+        if (!mean_rest.ok()) return fail(truths[i].first, mean_rest.status());
+        std::printf("%s\n", JointLine(body, *mean_rest, truths[i].second, r->pose).c_str());
+      }
       for (const std::string& line : stage_lines) std::printf("%s\n", line.c_str());
     }
     std::fflush(stdout);
