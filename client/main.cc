@@ -5,12 +5,14 @@
 #include <cstdio>
 #include <iostream>
 #include <string>
+#include <optional>
 #include <vector>
 
 #include "client/batch_fit.h"
 #include "client/body_model_client.h"
 #include "client/channel.h"
 #include "client/commands.h"
+#include "symscape/cli_parse.h"
 
 int main(int argc, char** argv) {
   using symscape::client::AnimateCommand;
@@ -127,21 +129,7 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   bench_cmd->add_option("--json", bench.json, "JSON report");
 
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    // CLI11 reports a misspelt command as a missing one; name it instead.
-    const std::vector<std::string> rest = app.remaining();
-    if (!rest.empty() && !rest.front().empty() && rest.front()[0] != '-' && app.get_subcommands().empty()) {
-      std::string names;
-      for (const CLI::App* sub : app.get_subcommands([](CLI::App*) { return true; }))
-        names += (names.empty() ? "" : ", ") + sub->get_name();
-      std::fprintf(stderr, "symscape-client: unknown command '%s' (commands: %s)\n", rest.front().c_str(),
-                   names.c_str());
-      return 1;
-    }
-    return app.exit(e);
-  }
+  if (std::optional<int> code = symscape::ParseCommandLine("symscape-client", app, argc, argv)) return *code;
 
   // The health command must see NOT_SERVING, not have the balancer hide the backend.
   if (health->parsed()) channel_config.lb_health_check = false;
