@@ -1,10 +1,6 @@
 // `symscape-model eval`: the paper's experiments on the held-out sets, as JSON and SVG plots.
-#include <unistd.h>
-
-#include <cerrno>
 #include <chrono>
 #include <cstdio>
-#include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
@@ -27,25 +23,12 @@ std::string FormatMm(const nlohmann::json& v) {
   return buf;
 }
 
-// The evaluation takes minutes and writes its outputs only at the end, so outputs that cannot be
-// written are refused before any work: the report's folder must exist and be writable and the
-// report must not be a folder; --plots must be a folder or not exist yet (it is created).
+// The evaluation writes its outputs only at the end: the report as CheckOutputFile wants it, and
+// --plots a folder or not there yet (it is created).
 absl::Status CheckOutputs(const std::string& json, const std::string& plots) {
-  namespace fs = std::filesystem;
+  if (absl::Status out = CheckOutputFile("--json", json); !out.ok()) return out;
   std::error_code ec;
-  if (fs::is_directory(json, ec)) {
-    return absl::InvalidArgumentError("--json: '" + json + "' is a folder, not a file");
-  }
-  fs::path dir = fs::path(json).parent_path();
-  if (dir.empty()) dir = ".";
-  if (!fs::is_directory(dir, ec)) {
-    return absl::NotFoundError("--json: folder '" + dir.string() + "' does not exist");
-  }
-  if (access(dir.c_str(), W_OK) != 0) {
-    return absl::PermissionDeniedError("--json: cannot write into folder '" + dir.string() +
-                                       "': " + std::strerror(errno));
-  }
-  if (!plots.empty() && fs::exists(plots, ec) && !fs::is_directory(plots, ec)) {
+  if (!plots.empty() && std::filesystem::exists(plots, ec) && !std::filesystem::is_directory(plots, ec)) {
     return absl::InvalidArgumentError("--plots: '" + plots + "' exists and is not a folder");
   }
   return absl::OkStatus();

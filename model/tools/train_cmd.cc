@@ -1,10 +1,5 @@
 // `symscape-model train`: train one variant on a prepared dataset and write the model file.
-#include <unistd.h>
-
-#include <cerrno>
 #include <cstdio>
-#include <cstring>
-#include <filesystem>
 #include <string>
 
 #include "commands.h"
@@ -13,31 +8,6 @@
 #include "symscape/train.h"
 
 namespace symscape::tools {
-
-namespace {
-
-// Training takes minutes and the model is written only at the end, so an --out that cannot be
-// written is refused before any work: its folder must exist and be writable, and it must not
-// itself be a folder. (The final write is still atomic and reports its own errors.)
-absl::Status CheckOutputFile(const std::string& flag, const std::string& path) {
-  namespace fs = std::filesystem;
-  std::error_code ec;
-  if (fs::is_directory(path, ec)) {
-    return absl::InvalidArgumentError(flag + ": '" + path + "' is a folder, not a file");
-  }
-  fs::path dir = fs::path(path).parent_path();
-  if (dir.empty()) dir = ".";
-  if (!fs::is_directory(dir, ec)) {
-    return absl::NotFoundError(flag + ": folder '" + dir.string() + "' does not exist");
-  }
-  if (access(dir.c_str(), W_OK) != 0) {
-    return absl::PermissionDeniedError(flag + ": cannot write into folder '" + dir.string() +
-                                       "': " + std::strerror(errno));
-  }
-  return absl::OkStatus();
-}
-
-}  // namespace
 
 void AddTrainCommand(CLI::App& app, int* exit_code) {
   auto* cmd = app.add_subcommand("train", "Train the model (or a baseline) on a prepared dataset");
