@@ -223,12 +223,9 @@ std::vector<int> MainParts(const BodyTemplate& body) {
   return main;
 }
 
-// Rotation angle (degrees) of the best rigid motion (Kabsch) taking the rows `rows` of `from`
-// onto the same rows of `to`.
-double RotationToDeg(const Vertices& from, const Vertices& to, const std::vector<int>& rows) {
-  if (rows.size() < 3) return 0;
-  Vertices a(rows.size(), 3), b(rows.size(), 3);
-  for (size_t k = 0; k < rows.size(); ++k) a.row(k) = from.row(rows[k]), b.row(k) = to.row(rows[k]);
+// Rotation angle (degrees) of the best rigid motion (Kabsch) taking the rows of `a` onto the
+// same rows of `b`.
+double RotationDeg(const Vertices& a, const Vertices& b) {
   const Eigen::RowVector3d ca = a.colwise().mean(), cb = b.colwise().mean();
   const Eigen::Matrix3d H = (a.rowwise() - ca).transpose() * (b.rowwise() - cb);
   Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
@@ -236,6 +233,14 @@ double RotationToDeg(const Vertices& from, const Vertices& to, const std::vector
   if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
   const Eigen::Matrix3d rot = svd.matrixV() * D * svd.matrixU().transpose();
   return Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI;
+}
+
+// The same for the rows `rows` of `from` and `to` only (0 for fewer than 3 rows).
+double RotationToDeg(const Vertices& from, const Vertices& to, const std::vector<int>& rows) {
+  if (rows.size() < 3) return 0;
+  Vertices a(rows.size(), 3), b(rows.size(), 3);
+  for (size_t k = 0; k < rows.size(); ++k) a.row(k) = from.row(rows[k]), b.row(k) = to.row(rows[k]);
+  return RotationDeg(a, b);
 }
 
 // One line per stage snapshot: M_abs, the rotation of the core (pelvis, abdomen, chest) against
@@ -474,18 +479,11 @@ int RunBench(BenchArgs args) {
         if (part_count[b] > 0) parts.push_back({1000.0 * part_sum[b] / part_count[b], b});
       }
       std::sort(parts.rbegin(), parts.rend());
-      const Eigen::RowVector3d cf = r->mesh.colwise().mean(), ct = truth_scan.colwise().mean();
-      const Eigen::Matrix3d H = (r->mesh.rowwise() - cf).transpose() * (truth_scan.rowwise() - ct);
-      Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
-      Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
-      if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
-      const Eigen::Matrix3d rot = svd.matrixV() * D * svd.matrixU().transpose();
       std::printf("    worst parts");
       for (size_t k = 0; k < std::min<size_t>(3, parts.size()); ++k) {
         std::printf("  %s %.1f mm", body.parts.names[parts[k].second].c_str(), parts[k].first);
       }
-      std::printf("  | body rotation to truth %.1f deg\n",
-                  Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI);
+      std::printf("  | body rotation to truth %.1f deg\n", RotationDeg(r->mesh, truth_scan));
       if (args.stages) {
         ShapeParams mean_shape;
         mean_shape.coefficients = Eigen::VectorXd::Zero(args.components);
