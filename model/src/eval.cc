@@ -17,6 +17,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "internal/kabsch.h"
 #include "internal/parallel.h"
 #include "symscape/status_macros.h"
 #include "symscape/train.h"
@@ -442,21 +443,12 @@ double MeshVolume(const Vertices& v, const Faces& faces) {
 // that best aligns them (Kabsch): the part's error that is not a misplacement of the part.
 double RigidlyAlignedError(const Vertices& a, const Vertices& b, const std::vector<int>& idx) {
   if (idx.empty()) return 0;
-  Eigen::Vector3d ma = Eigen::Vector3d::Zero(), mb = Eigen::Vector3d::Zero();
-  for (int i : idx) {
-    ma += a.row(i).transpose();
-    mb += b.row(i).transpose();
-  }
-  ma /= static_cast<double>(idx.size());
-  mb /= static_cast<double>(idx.size());
-  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
-  for (int i : idx) H += (b.row(i).transpose() - mb) * (a.row(i).transpose() - ma).transpose();
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
-  if ((svd.matrixU() * svd.matrixV().transpose()).determinant() < 0) D(2, 2) = -1;
-  const Eigen::Matrix3d R = svd.matrixU() * D * svd.matrixV().transpose();
+  const internal::RigidAlignment r = internal::Kabsch(a, b, idx);
   double sum = 0;
-  for (int i : idx) sum += (R * (a.row(i).transpose() - ma) - (b.row(i).transpose() - mb)).norm();
+  for (int i : idx)
+    sum += (r.rotation * (a.row(i).transpose() - r.source_centroid) -
+            (b.row(i).transpose() - r.target_centroid))
+               .norm();
   return 1000.0 * sum / static_cast<double>(idx.size());
 }
 

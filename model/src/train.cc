@@ -20,6 +20,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "internal/fit_pose_library.h"
+#include "internal/kabsch.h"
 #include "internal/parallel.h"
 #include "internal/stitching.h"
 #include "symscape/eval.h"
@@ -100,31 +101,12 @@ std::vector<std::vector<int>> PartCoreVertices(const BodyTemplate& body, double 
   return out;
 }
 
-// Kabsch: the rotation R minimising Σ ‖R (x_i − x̄) − (y_i − ȳ)‖².
-template <typename Mesh>
-Eigen::Matrix3d Kabsch(const Vertices& x, const Mesh& y, const std::vector<int>& idx) {
-  Eigen::Vector3d mx = Eigen::Vector3d::Zero(), my = Eigen::Vector3d::Zero();
-  for (int i : idx) {
-    mx += x.row(i).transpose();
-    my += Eigen::Vector3d(y(i, 0), y(i, 1), y(i, 2));
-  }
-  mx /= static_cast<double>(idx.size());
-  my /= static_cast<double>(idx.size());
-  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
-  for (int i : idx) H += (Eigen::Vector3d(y(i, 0), y(i, 1), y(i, 2)) - my) *
-                         (x.row(i).transpose() - mx).transpose();
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
-  if ((svd.matrixU() * svd.matrixV().transpose()).determinant() < 0) D(2, 2) = -1;
-  return svd.matrixU() * D * svd.matrixV().transpose();
-}
-
 template <typename Mesh>
 std::vector<Eigen::Matrix3d> WorldRotationsByProcrustes(const BodyTemplate& body,
                                                         const std::vector<std::vector<int>>& pv,
                                                         const Mesh& mesh) {
   std::vector<Eigen::Matrix3d> R(body.num_parts());
-  for (int p = 0; p < body.num_parts(); ++p) R[p] = Kabsch(body.vertices, mesh, pv[p]);
+  for (int p = 0; p < body.num_parts(); ++p) R[p] = internal::Kabsch(body.vertices, mesh, pv[p]).rotation;
   return R;
 }
 
@@ -509,6 +491,8 @@ class PoseTrainer {
       } else {
         Yt = Nm.ldlt().solve(rhs);
       }
+      if (o_.pose_rank > 0 && o_.pose_rank < 9 && nphi > 1)
+        LimitPoseRank(G, E, pose_ridge * std::max(1, used), &Yt);
       float* out = m_->pose_coeffs.row(f).data();
       std::fill(out, out + kQCoeffsPerFace, 0.0f);
       for (int i = 0; i < 9; ++i) out[i] = static_cast<float>(Yt(i % 3, i / 3));
@@ -520,6 +504,52 @@ class PoseTrainer {
       }
     });
     if (Symmetric()) MirrorPoseCoeffs();
+  }
+
+  // The face's pose coefficients as a map C from its pose features to the 9 entries of Q − Q⁰
+  // (C(3a + b, q − 1) = Q^q(a, b)), replaced by its best rank-`pose_rank` approximation in the
+  // metric the training error puts on it: Σ_s ‖ΔQ(θ_s) ē‖² = ‖(I₃ ⊗ E^½) ΔC G^½‖² over the samples
+  // (G the features' Gram matrix, E = Σ_k ē_k ē_kᵀ). Whitening both sides, truncating the SVD and
+  // mapping back keeps the r feature combinations and deformation directions that matter most on
+  // the training poses and drops the rest, which a new pose would otherwise read as noise. E has
+  // no extent along the face normal and G may be singular, so both get the ridge's share on the
+  // diagonal. `Yt` is the solved system: Yt(3q + b, a) = Q^q(a, b), q = 0 being Q⁰ (unchanged).
+  void LimitPoseRank(const Eigen::MatrixXd& gram, const Eigen::Matrix3d& E, double ridge,
+                     Eigen::MatrixXd* Yt) const {
+    const int nq = static_cast<int>(Yt->rows()) / 3 - 1;
+    Eigen::MatrixXd C(9, nq);
+    for (int q = 0; q < nq; ++q)
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) C(3 * a + b, q) = (*Yt)(3 * (q + 1) + b, a);
+    // Symmetric square roots (and their inverses) by eigendecomposition.
+    auto roots = [](const Eigen::MatrixXd& M, Eigen::MatrixXd* root, Eigen::MatrixXd* inv_root) {
+      Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(M);
+      const Eigen::VectorXd l = es.eigenvalues().cwiseMax(1e-300);
+      *root = es.eigenvectors() * l.cwiseSqrt().asDiagonal() * es.eigenvectors().transpose();
+      *inv_root = es.eigenvectors() * l.cwiseSqrt().cwiseInverse().asDiagonal() * es.eigenvectors().transpose();
+    };
+    // The system's pose block is G ⊗ E + ridge·tr(E)·I = tr(E)·((G + ridge I) ⊗ E/tr(E)), up to
+    // the ridge's cross term; the scalar tr(E) does not change the truncation.
+    Eigen::MatrixXd Gp = gram.bottomRightCorner(nq, nq);
+    Gp.diagonal().array() += ridge;
+    Eigen::MatrixXd Er = E / std::max(E.trace(), 1e-300);
+    Er.diagonal().array() += 1e-2;
+    Eigen::MatrixXd g_root, g_inv, e_root, e_inv;
+    roots(Gp, &g_root, &g_inv);
+    roots(Er, &e_root, &e_inv);
+    Eigen::MatrixXd left = Eigen::MatrixXd::Zero(9, 9), left_inv = Eigen::MatrixXd::Zero(9, 9);
+    for (int a = 0; a < 3; ++a) {
+      left.block(3 * a, 3 * a, 3, 3) = e_root;
+      left_inv.block(3 * a, 3 * a, 3, 3) = e_inv;
+    }
+    Eigen::JacobiSVD<Eigen::MatrixXd> svd(left * C * g_root, Eigen::ComputeThinU | Eigen::ComputeThinV);
+    const int r = std::min<int>(o_.pose_rank, static_cast<int>(svd.singularValues().size()));
+    const Eigen::MatrixXd whitened = svd.matrixU().leftCols(r) * svd.singularValues().head(r).asDiagonal() *
+                                     svd.matrixV().leftCols(r).transpose();
+    C = left_inv * whitened * g_inv;
+    for (int q = 0; q < nq; ++q)
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) (*Yt)(3 * (q + 1) + b, a) = C(3 * a + b, q);
   }
 
   // Eq. 5: blend weights on the simplex over each face's candidate parts.
@@ -1017,6 +1047,7 @@ absl::Status TrainOptions::Validate() const {
   if (!(lambda_sym >= 0)) return absl::InvalidArgumentError("lambda_sym: must be >= 0");
   if (!(pose_ridge > 0)) return absl::InvalidArgumentError("pose_ridge: must be > 0");
   if (!(pose_ridge_per_joint >= 0)) return absl::InvalidArgumentError("pose_ridge_per_joint: must be >= 0");
+  if (pose_rank < 0 || pose_rank > 9) return absl::InvalidArgumentError("pose_rank: must be in [0, 9]");
   if (validation_poses < 0) return absl::InvalidArgumentError("validation_poses: must be >= 0");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
   if (joints_per_face < 1 || joints_per_face > kJointsPerFace)
@@ -1080,6 +1111,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"pose_refits", o.pose_refits},
                            {"pose_refit_iterations", o.pose_refit_iterations},
                            {"pose_ridge_per_joint", o.pose_ridge_per_joint},
+                           {"pose_rank", o.pose_rank},
                            {"validation_poses", o.validation_poses}}}};
 
   const int n_shape = o.max_shape_bodies > 0 ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)

@@ -39,6 +39,9 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--pose-ridge-per-joint", a->options.pose_ridge_per_joint,
                   "added to the pose ridge for every joint slot a face uses past the first")
       ->capture_default_str();
+  cmd->add_option("--pose-rank", a->options.pose_rank,
+                  "rank limit on each face's map from pose features to Q (1 to 8; 0 = none)")
+      ->capture_default_str();
   cmd->add_option("--validation-poses", a->options.validation_poses,
                   "training poses left out of the pose training and reported as pose_validation_residual")
       ->capture_default_str();

@@ -24,6 +24,10 @@ struct TrainOptions {
   // Added to pose_ridge for every joint slot a face uses past the first: the ridge grows with the
   // number of pose coefficients a face has to fit the training poses with. >= 0.
   double pose_ridge_per_joint = 0.0;
+  // Rank limit on each face's pose coefficients (model.md: keep the number of pose coefficients
+  // small): the map from the face's pose features to Q − Q⁰ is replaced by its best rank-r
+  // approximation in the training error's metric, r in [1, 8]; 0 or 9 = no limit (9 is full rank).
+  int pose_rank = 0;
   // This many of the training set's MakeHuman poses (evenly spread over their sorted names; never
   // rest) are left out of the pose training, with every interpolation involving them, and the
   // model's error on their registrations (poses fitted by the model, subject shapes known) is
