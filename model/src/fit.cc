@@ -8,7 +8,8 @@
 //                 few components first, subsampled points
 //   fine          the paper's alternation with free vertices V: correspondences on V, V by the
 //                 sparse stitching solve with point terms, θ by a Ceres solve of the stitching
-//                 energy against V, β by a linear solve against V's edges
+//                 energy against V plus point terms on the model mesh, β by a linear solve against
+//                 V's edges
 //   registration  a last V step against the final model (only when asked for V)
 #include "symscape/fit.h"
 
@@ -73,6 +74,10 @@ constexpr int kCoarseScanPoints = 1500;
 constexpr int kCoarseModelPoints = 1500;
 constexpr int kFineScanPoints = 6000;
 constexpr int kFineModelPoints = 6000;
+// Point terms of the fine stage's θ step (beside V's edges): as many as the coarse stage's, 6000
+// were no better from the true pose (10.9 mm median either way) and cost more.
+constexpr int kFinePoseScanPoints = 1500;
+constexpr int kFinePoseModelPoints = 1500;
 constexpr int kStatsScanPoints = 20000;
 constexpr int kStatsModelPoints = 20000;
 constexpr int kFewComponents = 5;          // coarse iterations before all components are used
@@ -427,7 +432,7 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
 
 // θ with β fixed. With points: every part moves by its own world rotation and translation, tied
 // at the joints (or, when `rigid`, the whole body moves with the root). With `target` (V): the
-// stitching energy against V's edges (Eq. 11, the paper's θ step).
+// stitching energy against V's edges (Eq. 11, the paper's θ step). The fine stage gives both.
 absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bool rigid,
                               int* ceres_iterations) {
   const PartTree& tree = body_.parts;
@@ -1159,8 +1164,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     SYMSCAPE_RETURN_IF_ERROR(Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
     const Vertices before = mesh_;
     SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+    // θ against V's edges alone drifts: the stitching energy sees every part's shape but not where
+    // a chain of parts ends up, and V slides along the surface. From the true pose the fine stage
+    // made 7 of 8 posed scans worse that way (the coarse stage's 7.7 mm to 12.1 on one, hands and
+    // pelvis 20-30 mm off). The coarse stage's point terms on the model mesh, subsampled, keep the
+    // parts on the scan while the edges refine them.
+    Matches mesh_matches;
+    SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kFinePoseScanPoints, kFinePoseModelPoints, 5 * scale,
+                                        dead_zone_m, &mesh_matches));
     int ceres_iterations = 0;
-    SYMSCAPE_RETURN_IF_ERROR(PoseStep(nullptr, &V, /*rigid=*/false, &ceres_iterations));
+    SYMSCAPE_RETURN_IF_ERROR(PoseStep(&mesh_matches, &V, /*rigid=*/false, &ceres_iterations));
     SYMSCAPE_RETURN_IF_ERROR(ShapeStepEdges(V, all));
     Synthesize();
     PlaceOnto(V);

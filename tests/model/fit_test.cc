@@ -1057,5 +1057,32 @@ TEST(FitAlignTest, UnitsFromExtent) {
   EXPECT_FALSE(internal::ResolveUnits(body, Units::kMillimetres, &used).ok());
 }
 
+// From the true pose the fine stage must not walk the parts far from where the coarse stage left
+// them. With θ fitted to V's edges alone it did (on this toy: coarse 1.7 mm, final 8.7); with the
+// point terms on the model mesh in its θ step it ends at 5.9. Still worse than the coarse stage:
+// β fitted to V's edges is what remains (README known gaps), so the bound sits between the two.
+TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  FitOptions o = Options();
+  o.start = GivenStart(c, model(), c.pose);
+  double coarse = -1;
+  o.snapshot = [&](const FitSnapshot& s) {
+    if (s.stage == "coarse") coarse = MeanVertexDistance(s.mesh, c.scan.truth_scan);
+  };
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_GT(coarse, 0);
+  ASSERT_GT(r->summary.stages.size(), 3u);
+  EXPECT_EQ(r->summary.stages[3].stage, "fine");
+  EXPECT_GT(r->summary.stages[3].iterations, 0);
+  const double final_error = MeanVertexDistance(r->mesh, c.scan.truth_scan);
+  RecordProperty("coarse_mm", std::to_string(1000 * coarse));
+  RecordProperty("final_mm", std::to_string(1000 * final_error));
+  EXPECT_LT(coarse, 0.003);
+  EXPECT_LT(final_error, 0.007) << "coarse " << 1000 * coarse << " mm, final "
+                                << 1000 * final_error << " mm";
+}
+
 }  // namespace
 }  // namespace symscape
