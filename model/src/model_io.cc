@@ -15,6 +15,10 @@
 // Version 3 widens the face joints from 2 to kJointsPerFace (4) columns and the pose coefficients
 // from 171 to kQCoeffsPerFace (333); versions 1 and 2 are read at their old widths and widened
 // with empty slots (joint -1, coefficients 0), which is the same model.
+// Version 4 stores only the joint slots the model uses: s = 1 + the last slot any face fills
+// (0 to kJointsPerFace), face joints faces x s and pose coefficients faces x 9 (1 + 9 s) (Q⁰,
+// then slot by slot, as in memory); reading widens them with empty slots as for versions 1-2.
+// Three slots save 81 floats per face (8.7 MB on the default template) against version 3.
 // Skinning weights are CSR (i32 count per vertex, i32 parts, f64 weights); the joint regressor
 // is three parallel arrays (i32 part, i32 vertex, f32 weight).
 //
@@ -406,6 +410,9 @@ class PayloadReader {
     return absl::OkStatus();
   }
 
+  // A field whose dimensions disagree with another's (the first problem is the one reported).
+  void Malformed(const std::string& message) { Fail(absl::StrCat("malformed payload: ", message)); }
+
  private:
   bool ok() const { return io_error_.ok() && problem_.empty(); }
   void Fail(std::string message) {
@@ -516,6 +523,51 @@ void ReadLegacyPoseModel(Io* io, ModelData* d) {
 
 // The payload, field by field. `Data` is `const ModelData` for writing and `ModelData` for
 // reading; both sides call this one function, so their orders cannot drift apart.
+// Version 4: the slots up to the last one any face fills (empty slots read no feature, so the
+// model is unchanged when the trailing ones are dropped).
+int StoredJointSlots(const ModelData& d) {
+  int slots = 0;
+  for (Eigen::Index f = 0; f < d.face_joints.rows(); ++f)
+    for (int j = slots; j < kJointsPerFace; ++j)
+      if (d.face_joints(f, j) >= 0) slots = j + 1;
+  return slots;
+}
+
+using StoredFaceJoints = Eigen::Matrix<int, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+using StoredPoseCoeffs = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+template <typename Io>
+void WriteStoredPoseModel(Io* io, const ModelData& d) {
+  const int slots = StoredJointSlots(d);
+  const StoredFaceJoints joints = d.face_joints.leftCols(slots);
+  const StoredPoseCoeffs coeffs = d.pose_coeffs.leftCols(9 * (1 + slots * kFeaturesPerJoint));
+  io->Matrix(&joints, "face joints");
+  io->Matrix(&coeffs, "pose coefficients");
+}
+
+template <typename Io>
+void ReadStoredPoseModel(Io* io, ModelData* d) {
+  StoredFaceJoints joints;
+  StoredPoseCoeffs coeffs;
+  io->Matrix(&joints, "face joints");
+  io->Matrix(&coeffs, "pose coefficients");
+  const Eigen::Index slots = joints.cols();
+  if (slots > kJointsPerFace) {
+    io->Malformed(absl::StrCat("face joints has ", slots, " slots, at most ", kJointsPerFace));
+    return;
+  }
+  if (coeffs.rows() != joints.rows() || coeffs.cols() != 9 * (1 + slots * kFeaturesPerJoint)) {
+    io->Malformed(absl::StrCat("pose coefficients is ", coeffs.rows(), " x ", coeffs.cols(), ", expected ",
+                               joints.rows(), " x ", 9 * (1 + slots * kFeaturesPerJoint), " for ", slots,
+                               " joint slots"));
+    return;
+  }
+  d->face_joints.setConstant(joints.rows(), kJointsPerFace, -1);
+  d->face_joints.leftCols(slots) = joints;
+  d->pose_coeffs.setZero(coeffs.rows(), kQCoeffsPerFace);
+  d->pose_coeffs.leftCols(coeffs.cols()) = coeffs;
+}
+
 template <typename Io, typename Data>
 void VisitPayload(Io* io, Data* d, uint32_t version) {
   auto& body = d->body;
@@ -534,13 +586,14 @@ void VisitPayload(Io* io, Data* d, uint32_t version) {
   if constexpr (!std::is_const_v<Data>) {
     if (version < 3) {
       ReadLegacyPoseModel(io, d);
-    } else {
+    } else if (version == 3) {
       io->Matrix(&d->face_joints, "face joints");
       io->Matrix(&d->pose_coeffs, "pose coefficients");
+    } else {
+      ReadStoredPoseModel(io, d);
     }
   } else {
-    io->Matrix(&d->face_joints, "face joints");
-    io->Matrix(&d->pose_coeffs, "pose coefficients");
+    WriteStoredPoseModel(io, *d);  // the writer writes the current version only
   }
   io->Matrix(&d->shape_mean, "shape mean");
   io->Matrix(&d->shape_basis, "shape basis");

@@ -260,7 +260,7 @@ TEST_F(ModelIoTest, OtherVersionIsRejected) {
   for (const absl::Status& s :
        {ReadModelData(Path("m.ssm")).status(), ReadModelFileInfo(Path("m.ssm")).status()}) {
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 3)"));
+    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 4)"));
   }
 }
 
@@ -282,20 +282,26 @@ ModelData MakeTwoSlotSampleData(uint32_t seed) {
   return d;
 }
 
-// A version 2 file of `d` (two joint slots) from the current file's bytes: the face joints and
-// pose coefficients at their old widths (2 and 171 columns), the rest unchanged.
+// Replaces the unique occurrence of `from` in the payload of `bytes` with `to`.
+void ReplacePayloadBytes(std::string* bytes, const std::string& from, const std::string& to) {
+  const size_t at = bytes->find(from, kHeaderBytes);
+  ASSERT_NE(at, std::string::npos);
+  ASSERT_EQ(bytes->find(from, at + 1), std::string::npos);  // unique
+  bytes->replace(at, from.size(), to);
+}
+
+using FaceJoints = Eigen::Matrix<int, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+using PoseCoeffs = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+// A version 2 file of `d` (two joint slots) from the current file's bytes. The current version
+// stores only the slots in use, so the face joints and pose coefficients are already at version
+// 2's widths (2 and 171 columns): only the version differs.
 std::string AsVersion2(const ModelData& d, const std::string& current_bytes) {
   std::string bytes = current_bytes;
-  const auto replace = [&](const std::string& from, const std::string& to) {
-    const size_t at = bytes.find(from, kHeaderBytes);
-    ASSERT_NE(at, std::string::npos);
-    ASSERT_EQ(bytes.find(from, at + 1), std::string::npos);  // unique
-    bytes.replace(at, from.size(), to);
-  };
-  const Eigen::Matrix<int, Eigen::Dynamic, 2, Eigen::RowMajor> joints = d.face_joints.leftCols(2);
-  const Eigen::Matrix<float, Eigen::Dynamic, 171, Eigen::RowMajor> coeffs = d.pose_coeffs.leftCols(171);
-  replace(MatrixBytes(d.face_joints), MatrixBytes(joints));
-  replace(MatrixBytes(d.pose_coeffs), MatrixBytes(coeffs));
+  const FaceJoints joints = d.face_joints.leftCols(2);
+  const PoseCoeffs coeffs = d.pose_coeffs.leftCols(171);
+  EXPECT_NE(bytes.find(MatrixBytes(joints), kHeaderBytes), std::string::npos);
+  EXPECT_NE(bytes.find(MatrixBytes(coeffs), kHeaderBytes), std::string::npos);
   Poke<uint32_t>(&bytes, kVersionOffset, 2);
   ResealPayload(&bytes);
   return bytes;
@@ -316,7 +322,7 @@ TEST_F(ModelIoTest, Version2FilesLoadWithTheExtraJointSlotsEmpty) {
   const ModelData data = MakeTwoSlotSampleData(3);
   ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
   const std::string v2 = AsVersion2(data, ReadFileBytes(Path("m.ssm")));
-  ASSERT_LT(v2.size(), ReadFileBytes(Path("m.ssm")).size());
+  ASSERT_EQ(v2.size(), ReadFileBytes(Path("m.ssm")).size());  // two slots: the same layout
   WriteFileBytes(Path("v2.ssm"), v2);
   const absl::StatusOr<ModelData> read = ReadModelData(Path("v2.ssm"));
   ASSERT_TRUE(read.ok()) << read.status();
@@ -327,14 +333,85 @@ TEST_F(ModelIoTest, Version2FilesLoadWithTheExtraJointSlotsEmpty) {
   // Saving it again writes the current version, which reads back the same.
   ASSERT_TRUE(SaveModel(*read, Path("again.ssm")).ok());
   EXPECT_EQ(ReadFileBytes(Path("again.ssm")), ReadFileBytes(Path("m.ssm")));
-  // A current-width face-joint matrix in a file that says version 2 is refused by name.
-  std::string wide = ReadFileBytes(Path("m.ssm"));
+  // A four-slot face-joint matrix in a file that says version 2 is refused by name.
+  ASSERT_TRUE(SaveModel(MakeSampleData(3), Path("m4.ssm")).ok());
+  std::string wide = ReadFileBytes(Path("m4.ssm"));
   Poke<uint32_t>(&wide, kVersionOffset, 2);
   ResealPayload(&wide);
   WriteFileBytes(Path("wide.ssm"), wide);
   const absl::Status s = ReadModelData(Path("wide.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
   EXPECT_THAT(Message(s), HasSubstr("face joints is 4 x 4, expected any x 2"));
+}
+
+// The current version stores only the joint slots in use: a three-slot model is smaller than
+// its version 3 file (all four slots) by the fourth slot's joint and 81 coefficients per face,
+// and both read back as the same model; a version 3 file is read at its fixed width.
+TEST_F(ModelIoTest, OnlyTheUsedJointSlotsAreStoredAndVersion3FilesStillLoad) {
+  ModelData data = MakeSampleData(5);
+  data.face_joints.col(3).setConstant(-1);
+  data.pose_coeffs.rightCols(kFeaturesPerJoint * 9).setZero();
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const std::string current = ReadFileBytes(Path("m.ssm"));
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  ExpectBitExact(data, *read);
+  // The same model as version 3 wrote it.
+  std::string v3 = current;
+  const FaceJoints joints3 = data.face_joints.leftCols(3);
+  const PoseCoeffs coeffs3 = data.pose_coeffs.leftCols(9 * (1 + 3 * kFeaturesPerJoint));
+  ReplacePayloadBytes(&v3, MatrixBytes(joints3), MatrixBytes(data.face_joints));
+  ReplacePayloadBytes(&v3, MatrixBytes(coeffs3), MatrixBytes(data.pose_coeffs));
+  Poke<uint32_t>(&v3, kVersionOffset, 3);
+  ResealPayload(&v3);
+  const size_t nf = static_cast<size_t>(data.face_joints.rows());
+  EXPECT_EQ(v3.size() - current.size(), nf * (sizeof(int) + sizeof(float) * 9 * kFeaturesPerJoint));
+  WriteFileBytes(Path("v3.ssm"), v3);
+  const absl::StatusOr<ModelData> read3 = ReadModelData(Path("v3.ssm"));
+  ASSERT_TRUE(read3.ok()) << read3.status();
+  ExpectBitExact(data, *read3);
+  absl::StatusOr<ModelFileInfo> info = ReadModelFileInfo(Path("v3.ssm"));
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_EQ(info->version, 3u);
+  ASSERT_TRUE(SaveModel(*read3, Path("again.ssm")).ok());
+  EXPECT_EQ(ReadFileBytes(Path("again.ssm")), current);
+  // Version 3 has four slots: the current file's three-slot matrix is refused there by name.
+  std::string narrow = current;
+  Poke<uint32_t>(&narrow, kVersionOffset, 3);
+  ResealPayload(&narrow);
+  WriteFileBytes(Path("narrow.ssm"), narrow);
+  absl::Status s = ReadModelData(Path("narrow.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("face joints is 4 x 3, expected any x 4"));
+  // Pose coefficients that do not match the stored slots are refused with both widths.
+  std::string mismatched = current;
+  const PoseCoeffs coeffs2 = data.pose_coeffs.leftCols(9 * (1 + 2 * kFeaturesPerJoint));
+  ReplacePayloadBytes(&mismatched, MatrixBytes(coeffs3), MatrixBytes(coeffs2));
+  ResealPayload(&mismatched);
+  WriteFileBytes(Path("mismatched.ssm"), mismatched);
+  s = ReadModelData(Path("mismatched.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("pose coefficients is 4 x 171, expected 4 x 252 for 3 joint slots"));
+  // More slots than the runtime has.
+  std::string too_many = current;
+  const FaceJoints joints5 = FaceJoints::Constant(static_cast<Eigen::Index>(nf), 5, 1);
+  ReplacePayloadBytes(&too_many, MatrixBytes(joints3), MatrixBytes(joints5));
+  ResealPayload(&too_many);
+  WriteFileBytes(Path("too_many.ssm"), too_many);
+  s = ReadModelData(Path("too_many.ssm")).status();
+  EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("face joints has 5 slots, at most 4"));
+}
+
+// A model with no joint slot in use (every face_joints entry empty) stores none.
+TEST_F(ModelIoTest, AModelWithoutJointSlotsRoundTrips) {
+  ModelData data = MakeSampleData(6);
+  data.face_joints.setConstant(-1);
+  data.pose_coeffs.rightCols(kQCoeffsPerFace - 9).setZero();
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  ExpectBitExact(data, *read);
 }
 
 TEST_F(ModelIoTest, Version1FilesLoadWithAnEmptyPoseLibrary) {
