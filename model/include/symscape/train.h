@@ -27,6 +27,8 @@ struct TrainOptions {
   // Rank limit on each face's pose coefficients (model.md: keep the number of pose coefficients
   // small): the map from the face's pose features to Q − Q⁰ is replaced by its best rank-r
   // approximation in the training error's metric, r in [1, 8]; 0 or 9 = no limit (9 is full rank).
+  // Rank 3 costs little (validation 6.30 against 6.22 mm without refits, 3 joint slots: the pose
+  // deformation of a face is nearly rank 3) but does not help unseen poses, so it is off.
   int pose_rank = 0;
   // This many of the training set's MakeHuman poses (evenly spread over their sorted names; never
   // rest) are left out of the pose training, with every interpolation involving them, and the
@@ -65,7 +67,9 @@ struct TrainOptions {
   // dataset the validation residual is 6.40 mm with no refit, 5.79 with one and 5.62 with two,
   // for about 300 s more CPU per round (about 70% more training time for the second). On the full
   // eval the second round moves held-out poses from 5.23 to 5.03 mm, held-out subjects from 7.00
-  // to 6.62 mm and mirrored poses from 6.23 to 5.95 mm, so the default is two.
+  // to 6.62 mm and mirrored poses from 6.23 to 5.95 mm, so the default is two. A third round (3
+  // joint slots) leaves validation at 5.58 mm (training poses 4.47 against 4.52 mm) for 47% more
+  // CPU: the remaining error is not the poses' convergence.
   int pose_refits = 2;
   int pose_refit_iterations = 8;  // LM iterations per refitted pose, in [1, 100]
   int threads = 0;                // 0 = all cores
