@@ -365,9 +365,9 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
   EXPECT_EQ(snaps.back().mesh, b->mesh);
 }
 
-// Acceptance test of issue 4 on the toy body: the same posed scan to 8 mm. Disabled: the fit
-// above converges at 8.9 mm (limbs within 0.2 rad, the rest of the error not yet located).
-TEST_F(FitTest, DISABLED_RecoversLimbsFarFromTheRestPose) {
+// Acceptance test of issue 4 on the toy body: the same posed scan to 8 mm. It stopped at 8.9 mm
+// while the fine stage fitted θ to V's edges alone; with point terms in that step it ends at 6.2.
+TEST_F(FitTest, RecoversLimbsFarFromTheRestPose) {
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);
   absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, Options());
