@@ -1118,7 +1118,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // --- coarse
   t0 = Now();
   int used = 0;
-  const int coarse_cap = std::max(1, (options_.max_iterations * 3 + 4) / 5);
+  // The coarse stage may use the whole iteration budget until it converges; the fine stage gets
+  // what is left. It used to stop at 3/5 of the budget: a small body (0.55x the mean body's volume)
+  // started from its true pose was then still gaining 1.5 mm per iteration (40 mm at the cap,
+  // 31.7 with the whole budget), while converging fits (every rest scan) stop well before.
+  const int coarse_cap = options_.max_iterations;
   bool coarse_converged = false;
   double last_mean = -1;
   const double scale = options_.robust_loss_scale_m;

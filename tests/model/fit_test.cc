@@ -1084,5 +1084,37 @@ TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
                                 << 1000 * final_error << " mm";
 }
 
+// The coarse stage runs until it converges, within the whole iteration budget (it used to stop at
+// 3/5 of it, still gaining on bodies far from the mean); the fine stage gets what is left. Its
+// loss scale reaches the option's only after 9 iterations, so with a budget of 8 it cannot
+// converge and takes all of it; with the default budget a near-rest fit converges early and the
+// fine stage runs.
+TEST_F(FitTest, CoarseStageUsesTheBudgetUntilItConverges) {
+  const auto iterations = [](const FitResult& f, const std::string& name) {
+    for (const StageTiming& st : f.summary.stages) {
+      if (st.stage == name) return st.iterations;
+    }
+    return -1;
+  };
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  FitOptions o = Options();
+  o.start = GivenStart(c, model(), c.pose);
+  o.rescue_limbs = false;
+  o.max_iterations = 8;
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(iterations(*r, "coarse"), 8);
+  EXPECT_EQ(iterations(*r, "fine"), 0);
+  EXPECT_EQ(r->summary.termination, FitSummary::Termination::kIterationLimit);
+  EXPECT_TRUE(r->mesh.allFinite());
+
+  o.max_iterations = FitOptions().max_iterations;
+  absl::StatusOr<FitResult> full = Fit(*c.model, c.scan.scan.cloud, o);
+  ASSERT_TRUE(full.ok()) << full.status();
+  EXPECT_LT(iterations(*full, "coarse"), o.max_iterations);
+  EXPECT_GT(iterations(*full, "fine"), 0);
+}
+
 }  // namespace
 }  // namespace symscape
