@@ -894,10 +894,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
       Snapshot(chains ? "chain-refit" : "limb-refit");
       double refit_unexplained = 0;
       SYMSCAPE_ASSIGN_OR_RETURN(const double refit, Score(&refit_unexplained));
-      if (!chains) {
-        score = refit;
-        first_unexplained = refit_unexplained;
-      } else if (refit < score) {
+      if (!chains || refit < score) {
         score = refit;
         first_unexplained = refit_unexplained;
       } else {

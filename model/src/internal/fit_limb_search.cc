@@ -89,13 +89,16 @@ class PlacementScorer {
     double s2m = 0;
     for (Eigen::Index i = 0; i < nl; ++i) {
       double row_min = fixed_[i] * fixed_[i];
-      for (Eigen::Index j = 0; j < nm; ++j) {
-        const double d2 = local_sq_[i] + moved_sq[j] - 2 * cross_(i, j);
-        row_min = std::min(row_min, d2);
-      }
+      // Each distance once: a free point's also goes into the column minima (model to scan).
       if (free_[i]) {
         for (Eigen::Index j = 0; j < nm; ++j) {
-          col_min_[j] = std::min(col_min_[j], local_sq_[i] + moved_sq[j] - 2 * cross_(i, j));
+          const double d2 = local_sq_[i] + moved_sq[j] - 2 * cross_(i, j);
+          row_min = std::min(row_min, d2);
+          col_min_[j] = std::min(col_min_[j], d2);
+        }
+      } else {
+        for (Eigen::Index j = 0; j < nm; ++j) {
+          row_min = std::min(row_min, local_sq_[i] + moved_sq[j] - 2 * cross_(i, j));
         }
       }
       s2m += std::sqrt(std::max(0.0, row_min));
