@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <limits>
 #include <random>
 #include <vector>
 #include <memory>
@@ -25,6 +26,7 @@
 #include "symscape/scan_io.h"
 #include "symscape/scan_synth.h"
 #include "symscape/train.h"
+#include "internal/fit_model_cache.h"
 #include "internal/fit_pose_library.h"
 
 namespace symscape::tools {
@@ -200,6 +202,10 @@ struct BenchArgs {
   // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
   // the articulated stages are measured apart from the search for their start.
   bool start_from_truth = false;
+  // Diagnostic: start every fit from the true placement and the library pose nearest the truth's
+  // Procrustes pose (NearestLibraryPose) with the truth's root rotation: how far the articulated
+  // stages get from the best start the library has.
+  bool start_from_library = false;
   // Diagnostic: print the error of the body as each stage of the fit leaves it (FitSnapshot).
   bool stages = false;
 };
@@ -320,6 +326,34 @@ std::string JointLine(const BodyTemplate& body, const Vertices& mean_rest, const
   return line;
 }
 
+// Mean angle (degrees) between the parent-relative rotations of the non-root parts of `a` and `b`:
+// how far apart two poses are in their joints, whatever their root rotations.
+double MeanJointAngleDeg(const PartTree& tree, const Pose& a, const Pose& b) {
+  double sum = 0;
+  int n = 0;
+  for (int p = 0; p < tree.size(); ++p) {
+    if (tree.parent[p] < 0) continue;
+    const Eigen::Matrix3d d =
+        AxisAngleToMatrix(a.rotations[p]).transpose() * AxisAngleToMatrix(b.rotations[p]);
+    sum += Eigen::AngleAxisd(d).angle() * 180.0 / M_PI;
+    ++n;
+  }
+  return n > 0 ? sum / n : 0.0;
+}
+
+// The library row nearest `pose` by MeanJointAngleDeg (-1 for an empty library); `deg` gets the
+// distance.
+int NearestLibraryPose(const PartTree& tree, const std::vector<Pose>& library, const Pose& pose,
+                       double* deg) {
+  int best = -1;
+  *deg = std::numeric_limits<double>::infinity();
+  for (size_t r = 0; r < library.size(); ++r) {
+    const double d = MeanJointAngleDeg(tree, library[r], pose);
+    if (d < *deg) *deg = d, best = static_cast<int>(r);
+  }
+  return best;
+}
+
 double Median(std::vector<double> v) {
   if (v.empty()) return -1;
   std::sort(v.begin(), v.end());
@@ -405,13 +439,29 @@ int RunBench(BenchArgs args) {
     o.rescue_limbs = !args.no_limb_rescue;
     o.front_back_check = !args.no_front_back;
     o.max_points = std::max(o.max_points, scan->cloud.size());
-    if (args.start_from_truth) {
+    // The fit's own starts: the model's library and what the fit adds to it.
+    absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
+        internal::GetFitModelCache(**model);
+    if (!cache.ok()) return fail("--model", cache.status());
+    const std::vector<Pose>& library = (*cache)->library;
+    const Pose truth_pose = EstimatePose((*model)->body(), truths[i].second);
+    double nearest_deg = 0;
+    const int nearest =
+        NearestLibraryPose((*model)->body().parts, library, truth_pose, &nearest_deg);
+    if (args.start_from_truth || (args.start_from_library && nearest >= 0)) {
       // The scan is R_s x_truth * u + t_s (u: scan units per metre), so in metres the model frame
       // is x = R_s^T (x_metric - t_s / u). The pose is placed where the truth's centroid is.
       FitOptions::Start start;
       start.rotation = scan->rotation.transpose();
       start.translation = -start.rotation * scan->translation / so.units_per_metre;
-      start.pose = EstimatePose((*model)->body(), truths[i].second);
+      start.pose = truth_pose;
+      if (!args.start_from_truth) {
+        // The truth's root rotation: the placement stays the truth's, only the joints change.
+        const std::vector<int>& parent = (*model)->body().parts.parent;
+        for (size_t p = 0; p < parent.size(); ++p) {
+          if (parent[p] >= 0) start.pose.rotations[p] = library[nearest].rotations[p];
+        }
+      }
       start.pose.translation.setZero();
       ShapeParams mean_shape;
       mean_shape.coefficients = Eigen::VectorXd::Zero(args.components);
@@ -448,13 +498,13 @@ int RunBench(BenchArgs args) {
     cpu.push_back(cpu_s);
     sym.push_back(sym_mm);
     std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm, %4.1f%% > 5 cm  %s  %6.3f s (cpu %.3f s)  %s"
-                "  start %s (%d tried)\n",
+                "  start %s (%d tried)  nearest library #%d (%.1f deg)\n",
                 truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
                 err_mm, r->summary.scan_to_model.median_mm, 100.0 * r->summary.outlier_fraction,
                 ok ? "oriented" : "MISORIENTED",
                 r->summary.seconds, cpu_s, r->summary.message.c_str(),
                 r->summary.start_pose < 0 ? "rest" : ("library #" + std::to_string(r->summary.start_pose)).c_str(),
-                r->summary.start_hypotheses);
+                r->summary.start_hypotheses, nearest, nearest_deg);
     for (const StageTiming& st : r->summary.stages) {
       std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
     }
@@ -502,6 +552,8 @@ int RunBench(BenchArgs args) {
                     {"cpu_seconds", cpu_s},
                     {"oriented", ok},
                     {"start_pose", r->summary.start_pose},
+                    {"nearest_library_pose", nearest},
+                    {"nearest_library_deg", nearest_deg},
                     {"termination", TerminationName(r->summary.termination)},
                     {"neutral_symmetry_mm", sym_mm}});
   }
@@ -622,6 +674,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "diagnostic: start from the true placement and Procrustes pose (no search)");
   bench->add_flag("--stages", b->stages,
                   "diagnostic: the error (core rotation, limb chains) after every stage of each fit");
+  bench->add_flag("--start-from-library", b->start_from_library,
+                  "diagnostic: start from the true placement and the library pose nearest the "
+                  "truth's joints");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 
