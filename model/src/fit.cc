@@ -92,6 +92,10 @@ constexpr double kTrialPruneRatio = 1.6;
 constexpr size_t kMaxOrientationTrials = 4;
 constexpr int kPosedReferences = 10;       // library poses given an orientation search
 constexpr int kPosedFinalists = 6;         // their best orientations given the longer ICP
+// A scan is clearly posed when the best library pose's rigid score is below this fraction of the
+// rest pose's; it then has this many more library poses searched (the next by the descriptor).
+constexpr double kPosedScanRatio = 0.8;
+constexpr int kMorePosedReferences = 20;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
@@ -998,6 +1002,24 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
         internal::FindPosedAlignment(align_in, kPosedReferences, kPosedFinalists));
     search.candidates += posed.candidates;
     search.iterations += posed.iterations;
+    // A scan that a library pose fits clearly better than the rest pose is posed, and the
+    // descriptor only roughly ranks posed bodies (the library pose nearest a held-out pose's
+    // joints ranked 3rd to 52nd of 75): the next references get the same orientation search.
+    // (The posed references end with the rest pose, which does not count.)
+    const auto library_best = std::find_if(
+        posed.finalists.begin(), posed.finalists.end(),
+        [this](const internal::Alignment& a) { return IsLibraryStart(a.reference); });
+    if (library_best != posed.finalists.end() &&
+        library_best->score_m < kPosedScanRatio * search.finalists.front().score_m) {
+      SYMSCAPE_ASSIGN_OR_RETURN(
+          const internal::AlignmentSearch wider,
+          internal::FindPosedAlignment(align_in, kMorePosedReferences, kPosedFinalists,
+                                       kPosedReferences));
+      search.candidates += wider.candidates;
+      search.iterations += wider.iterations;
+      search.finalists.insert(search.finalists.end(), wider.finalists.begin(),
+                              wider.finalists.end());
+    }
     search.finalists.insert(search.finalists.end(), posed.finalists.begin(), posed.finalists.end());
     std::stable_sort(search.finalists.begin(), search.finalists.end(),
                      [](const internal::Alignment& a, const internal::Alignment& b) {

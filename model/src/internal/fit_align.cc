@@ -476,7 +476,7 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
 }
 
 absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int keep_references,
-                                                   int finalists) {
+                                                   int finalists, int skip_references) {
   AlignmentSearch out;
   if (in.references == nullptr) return absl::InternalError("FindPosedAlignment: no references");
   const std::vector<AlignReference>& references = in.references->posed;
@@ -497,6 +497,10 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     ranked.push_back({d, static_cast<int>(r)});
   }
   std::sort(ranked.begin(), ranked.end());
+  const int skip = in.partial ? 2 * skip_references : skip_references;
+  ranked.erase(ranked.begin(),
+               ranked.begin() + std::clamp<int>(skip, 0, static_cast<int>(ranked.size())));
+  if (ranked.empty()) return out;
   const int keep = std::min<int>(ranked.size(), std::max(1, in.partial ? 2 * keep_references
                                                                         : keep_references));
 

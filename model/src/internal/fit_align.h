@@ -86,9 +86,11 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in);
 // (the distribution of distances from the centroid) and only the `keep_references` closest are
 // searched; the best `finalists` orientations over all of them get the longer ICP. Scores are
 // comparable with FindAlignment's; Alignment::reference is the posed reference's index. Empty
-// when there are no posed references.
+// when there are no posed references. `skip_references`: the closest this many (doubled for a
+// single view, like keep_references) are left out, for a wider search after a first one over
+// them; empty when none are left.
 absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int keep_references,
-                                                   int finalists);
+                                                   int finalists, int skip_references = 0);
 
 // The scan axis (with sign) closest to `direction` (scan frame).
 UpAxis NearestAxis(const Eigen::Vector3d& direction);

@@ -1,5 +1,6 @@
 #include "internal/fit_model_cache.h"
 
+#include <optional>
 #include <random>
 #include <utility>
 
@@ -76,6 +77,16 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
       fallback.row(b) = (rest_motion[b] * body.joints.row(b).transpose()).transpose();
     }
     const Vertices joints = PartPivots(c->layout, mesh, fallback);
+    // The arms-out pose is a common way to stand for a scan, and no training pose is near it:
+    // it joins the library as one more start unless the rest pose (a body modelled in a
+    // T-pose) or a training pose is already within the library's own spacing of it.
+    if (const std::optional<Pose> arms_out = ArmsOutPose(body.parts, joints)) {
+      bool near = PoseDifference(body.parts, rest, *arms_out) < kLibraryMinDifferenceRad;
+      for (const Pose& p : c->library) {
+        near = near || PoseDifference(body.parts, p, *arms_out) < kLibraryMinDifferenceRad;
+      }
+      if (!near) c->library.push_back(*arms_out);
+    }
     std::vector<Pose> poses = c->library;
     posed_refs.reserve(poses.size() + 1);
     poses.push_back(rest);  // the rest pose competes on the same terms

@@ -31,7 +31,9 @@ struct FitModelCache {
   Vertices mean_rest;         // T(0, rest): the mean body in the rest pose
   double mean_area_m2 = 0;    // its surface area
 
-  // The pose library (ModelData::pose_library) as poses; empty without one.
+  // The pose library (ModelData::pose_library) as poses, then (when the model has a library) the
+  // arms-out pose (ArmsOutPose) unless a row is near it; empty without a library. A fit's
+  // FitSummary::start_pose indexes these rows, so a start past the model's rows is the arms-out pose.
   std::vector<Pose> library;
   // Fixed surface samples (face, barycentric weights) drawn by area on the mean body.
   std::vector<int> sample_faces;

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <string>
 
 #include <Eigen/Geometry>
 
@@ -49,6 +50,32 @@ PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
     for (int b = 0; b < nb; ++b) out.block<1, 3>(static_cast<Eigen::Index>(k), 3 * b) = kept[k].rotations[b].transpose();
   }
   return out;
+}
+
+std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints) {
+  const auto part = [&](const std::string& name) {
+    const auto it = std::find(tree.names.begin(), tree.names.end(), name);
+    return it == tree.names.end() ? -1 : static_cast<int>(it - tree.names.begin());
+  };
+  if (joints.rows() != tree.size()) return std::nullopt;
+  Pose p = Pose::Rest(tree.size());
+  for (const auto& [side, x] : {std::pair<const char*, double>{"L", 1.0}, {"R", -1.0}}) {
+    const int upper = part(std::string("upperarm.") + side);
+    const int fore = part(std::string("forearm.") + side);
+    const int hand = part(std::string("hand.") + side);
+    if (upper < 0 || fore < 0 || hand < 0) return std::nullopt;
+    // In the rest pose every world rotation is the identity, so the upper arm's world rotation
+    // is its parent-relative one and the forearm's is relative to the upper arm's.
+    const Eigen::Vector3d out(x, 0, 0);
+    const Eigen::Vector3d upper_dir = (joints.row(fore) - joints.row(upper)).transpose();
+    const Eigen::Vector3d fore_dir = (joints.row(hand) - joints.row(fore)).transpose();
+    if (upper_dir.norm() < 1e-9 || fore_dir.norm() < 1e-9) return std::nullopt;
+    const Eigen::Matrix3d ru = Eigen::Quaterniond::FromTwoVectors(upper_dir, out).toRotationMatrix();
+    const Eigen::Matrix3d rf = Eigen::Quaterniond::FromTwoVectors(fore_dir, out).toRotationMatrix();
+    p.rotations[upper] = MatrixToAxisAngle(ru);
+    p.rotations[fore] = MatrixToAxisAngle(ru.transpose() * rf);
+  }
+  return p;
 }
 
 std::vector<Pose> LibraryPoses(const ModelData& data) {

@@ -4,6 +4,7 @@
 #ifndef SYMSCAPE_INTERNAL_FIT_POSE_LIBRARY_H_
 #define SYMSCAPE_INTERNAL_FIT_POSE_LIBRARY_H_
 
+#include <optional>
 #include <vector>
 
 #include <Eigen/Core>
@@ -30,6 +31,15 @@ PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
 
 // Largest angle (radians) between the world rotations of any part in `a` and `b`.
 double PoseDifference(const PartTree& tree, const Pose& a, const Pose& b);
+
+// The rest pose with both arms raised sideways to horizontal and straight (a T-pose): each upper
+// arm and forearm turned by the least rotation that points it along ±x (.L at +x), the hands
+// following their forearms. No training pose has the arms out, and from the rest pose or any
+// library pose the articulated fit does not raise them that far (the held-out T-pose was fitted
+// with the hands 0.65 m off). `joints`: row b is where part b meets its parent, in the rest pose.
+// Mirror-consistent for a symmetric body. Empty when the tree has no upperarm/forearm/hand.L/.R
+// or an arm part has no length.
+std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints);
 
 // The library of `data` as poses (translation zero); rows that are not 3|B| finite numbers are
 // skipped (the model file's reader already refuses them).

@@ -1,0 +1,218 @@
+// The fit's start search: the arms-out start that joins the pose library (fit_pose_library.h,
+// fit_model_cache.h).
+#include <cmath>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include <Eigen/Geometry>
+
+#include "gtest/gtest.h"
+#include "internal/correspondence.h"
+#include "internal/fit_align.h"
+#include "internal/fit_model_cache.h"
+#include "internal/fit_pose_library.h"
+#include "symscape/body_model.h"
+#include "symscape/body_template.h"
+#include "symscape/pose.h"
+#include "testutil/toy_body.h"
+
+namespace symscape {
+namespace {
+
+int Part(const PartTree& tree, const std::string& name) {
+  for (int b = 0; b < tree.size(); ++b) {
+    if (tree.names[b] == name) return b;
+  }
+  ADD_FAILURE() << "no part " << name;
+  return 0;
+}
+
+// Joints of the default tree for a body standing with its arms hanging 50° below horizontal and
+// bent a little forward at the elbows, mirror-symmetric about x = 0 (y up, facing +z).
+Vertices ArmsDownJoints(const PartTree& tree) {
+  Vertices j = Vertices::Zero(tree.size(), 3);
+  const auto set = [&](const std::string& name, double x, double y, double z) {
+    j.row(Part(tree, name)) << x, y, z;
+  };
+  set("pelvis", 0, 1.0, 0);
+  set("abdomen", 0, 1.1, 0);
+  set("chest", 0, 1.25, 0);
+  set("neck", 0, 1.5, 0);
+  set("head", 0, 1.6, 0);
+  for (const auto& [side, s] : {std::pair<std::string, double>{"L", 1.0}, {"R", -1.0}}) {
+    const double down = 50 * M_PI / 180;
+    set("upperarm." + side, s * 0.2, 1.45, 0);
+    set("forearm." + side, s * (0.2 + 0.28 * std::cos(down)), 1.45 - 0.28 * std::sin(down), 0);
+    set("hand." + side, s * (0.2 + 0.52 * std::cos(down)), 1.45 - 0.52 * std::sin(down), 0.06);
+    set("thigh." + side, s * 0.1, 0.95, 0);
+    set("shin." + side, s * 0.1, 0.5, 0);
+    set("foot." + side, s * 0.1, 0.08, 0);
+  }
+  return j;
+}
+
+TEST(FitSearchTest, ArmsOutPoseRaisesBothArmsToHorizontalAndStraightensThem) {
+  const PartTree tree = DefaultPartTree();
+  const Vertices joints = ArmsDownJoints(tree);
+  const std::optional<Pose> p = internal::ArmsOutPose(tree, joints);
+  ASSERT_TRUE(p.has_value());
+  // Where the pose puts the joints: elbow and wrist at the shoulder's height, straight out
+  // sideways at their rest distances from the shoulder.
+  const std::vector<Eigen::Isometry3d> motion = PartTransforms(tree, joints, *p);
+  for (const auto& [side, s] : {std::pair<std::string, double>{"L", 1.0}, {"R", -1.0}}) {
+    const int upper = Part(tree, "upperarm." + side), fore = Part(tree, "forearm." + side),
+              hand = Part(tree, "hand." + side);
+    const Eigen::Vector3d shoulder = motion[upper] * joints.row(upper).transpose();
+    const Eigen::Vector3d elbow = motion[fore] * joints.row(fore).transpose();
+    const Eigen::Vector3d wrist = motion[hand] * joints.row(hand).transpose();
+    const double upper_len = (joints.row(fore) - joints.row(upper)).norm();
+    const double fore_len = (joints.row(hand) - joints.row(fore)).norm();
+    EXPECT_NEAR((elbow - shoulder).x(), s * upper_len, 1e-9) << side;
+    EXPECT_NEAR((wrist - elbow).x(), s * fore_len, 1e-9) << side;
+    EXPECT_NEAR(elbow.y(), shoulder.y(), 1e-9) << side;
+    EXPECT_NEAR(wrist.y(), shoulder.y(), 1e-9) << side;
+    EXPECT_NEAR(wrist.z(), shoulder.z(), 1e-9) << side;
+  }
+  // Nothing but the arms moves, and the pose is its own mirror image.
+  for (const char* name : {"pelvis", "abdomen", "chest", "neck", "head", "thigh.L", "shin.R",
+                           "foot.L", "hand.L", "hand.R"}) {
+    EXPECT_LT(p->rotations[Part(tree, name)].norm(), 1e-12) << name;
+  }
+  EXPECT_LT(internal::PoseDifference(tree, *p, MirrorPose(tree, *p)), 1e-9);
+  EXPECT_GT(internal::PoseDifference(tree, *p, Pose::Rest(tree.size())), 40 * M_PI / 180);
+}
+
+TEST(FitSearchTest, ArmsOutPoseNeedsArms) {
+  PartTree tree = DefaultPartTree();
+  const Vertices joints = ArmsDownJoints(tree);
+  EXPECT_FALSE(internal::ArmsOutPose(tree, joints.topRows(3)).has_value());  // joints per part
+  Vertices folded = joints;  // a forearm of no length
+  folded.row(Part(tree, "hand.L")) = folded.row(Part(tree, "forearm.L"));
+  EXPECT_FALSE(internal::ArmsOutPose(tree, folded).has_value());
+  tree.names[Part(tree, "forearm.R")] = "lowerarm.R";
+  EXPECT_FALSE(internal::ArmsOutPose(tree, joints).has_value());
+}
+
+// The toy body is modelled in a T-pose: its rest pose is the arms-out pose, so the cache adds no
+// row to the model's library (and none to a model without one).
+TEST(FitSearchTest, CacheAddsNoArmsOutRowNearTheRestPose) {
+  ModelData data = testutil::MakeToyModelData(4, 3);
+  const int nb = data.body.num_parts();
+  {
+    absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+    ASSERT_TRUE(m.ok()) << m.status();
+    absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
+        internal::BuildFitModelCache(**m);
+    ASSERT_TRUE(c.ok()) << c.status();
+    EXPECT_TRUE((*c)->library.empty());
+  }
+  Pose bent = Pose::Rest(nb);
+  bent.rotations[Part(data.body.parts, "thigh.L")] = Eigen::Vector3d(1.0, 0, 0);
+  data.pose_library = bent.ToVector().head(3 * nb).transpose();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+  ASSERT_TRUE(m.ok()) << m.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
+      internal::BuildFitModelCache(**m);
+  ASSERT_TRUE(c.ok()) << c.status();
+  ASSERT_EQ((*c)->library.size(), 1u);
+  // One posed reference per library row, then the rest pose.
+  EXPECT_EQ((*c)->align.posed.size(), 2u);
+}
+
+// The toy body with its arms lowered 50° (template vertices and joints skinned into that pose):
+// its cache adds the arms-out pose after the model's library row, and the pose raises the arms by
+// about those 50°.
+TEST(FitSearchTest, CacheAddsTheArmsOutPoseForABodyWithItsArmsDown) {
+  ModelData data = testutil::MakeToyModelData(4, 3);
+  BodyTemplate& body = data.body;
+  const PartTree& tree = body.parts;
+  const int nb = body.num_parts();
+  const double down = 50 * M_PI / 180;
+  Pose lowered = Pose::Rest(nb);
+  lowered.rotations[Part(tree, "upperarm.L")] = Eigen::Vector3d(0, 0, -down);
+  lowered.rotations[Part(tree, "upperarm.R")] = Eigen::Vector3d(0, 0, down);
+  const std::vector<Eigen::Isometry3d> motion = PartTransforms(tree, body.joints, lowered);
+  for (int v = 0; v < body.num_vertices(); ++v) {
+    Eigen::Vector3d y = Eigen::Vector3d::Zero();
+    double w = 0;
+    for (const SkinInfluence& inf : body.skin_weights[v]) {
+      y += inf.weight * (motion[inf.part] * body.vertices.row(v).transpose());
+      w += inf.weight;
+    }
+    body.vertices.row(v) = (y / w).transpose();
+  }
+  Vertices joints = body.joints;
+  for (int b = 0; b < nb; ++b) joints.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
+  body.joints = joints;
+  Pose bent = Pose::Rest(nb);
+  bent.rotations[Part(tree, "thigh.L")] = Eigen::Vector3d(1.0, 0, 0);
+  data.pose_library = bent.ToVector().head(3 * nb).transpose();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+  ASSERT_TRUE(m.ok()) << m.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
+      internal::BuildFitModelCache(**m);
+  ASSERT_TRUE(c.ok()) << c.status();
+  ASSERT_EQ((*c)->library.size(), 2u);
+  EXPECT_LT(internal::PoseDifference(tree, (*c)->library[0], bent), 1e-12);
+  EXPECT_EQ((*c)->align.posed.size(), 3u);  // both rows, then the rest pose
+  const Pose& out = (*c)->library[1];
+  const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, out);
+  for (const auto& [side, s] : {std::pair<std::string, double>{"L", 1.0}, {"R", -1.0}}) {
+    for (const char* part : {"upperarm.", "forearm."}) {
+      // The arm's rest direction (down and out) turned back to ±x, within the pivots' placement.
+      const Eigen::Vector3d arm_down(s * std::cos(down), -std::sin(down), 0);
+      const Eigen::Vector3d raised = world[Part(tree, part + side)] * arm_down;
+      EXPECT_GT(raised.dot(Eigen::Vector3d(s, 0, 0)), std::cos(8 * M_PI / 180)) << part << side;
+    }
+  }
+  EXPECT_LT(internal::PoseDifference(tree, out, MirrorPose(tree, out)), 1e-6);
+}
+
+// The wider library search leaves out the references a first search had: the closest reference
+// by the descriptor is the only one a one-reference search returns, and never one that skips it.
+TEST(FitSearchTest, PosedAlignmentSkipsTheClosestReferences) {
+  ModelData data = testutil::MakeToyModelData(4, 3);
+  const int nb = data.body.num_parts();
+  std::vector<Pose> library(3, Pose::Rest(nb));
+  library[0].rotations[Part(data.body.parts, "thigh.L")] = Eigen::Vector3d(1.2, 0, 0);
+  library[1].rotations[Part(data.body.parts, "upperarm.R")] = Eigen::Vector3d(0, 0, 1.2);
+  library[2].rotations[Part(data.body.parts, "shin.R")] = Eigen::Vector3d(-1.4, 0, 0);
+  data.pose_library.resize(3, 3 * nb);
+  for (int k = 0; k < 3; ++k) data.pose_library.row(k) = library[k].ToVector().head(3 * nb).transpose();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+  ASSERT_TRUE(m.ok()) << m.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
+      internal::BuildFitModelCache(**m);
+  ASSERT_TRUE(c.ok()) << c.status();
+  const int num_refs = static_cast<int>((*c)->align.posed.size());
+  ASSERT_EQ(num_refs, 4);  // three library poses and the rest pose
+  // The scan: the second library pose's reference, turned and moved.
+  const Eigen::Matrix3d turn = Eigen::AngleAxisd(0.7, Eigen::Vector3d::UnitY()).toRotationMatrix();
+  const Vertices scan =
+      ((*c)->align.posed[1].points * turn.transpose()).rowwise() + Eigen::RowVector3d(0.3, 0, -0.2);
+  internal::PointIndex index;
+  ASSERT_TRUE(index.Build(scan).ok());
+  internal::AlignInputs in;
+  in.scan = &scan;
+  in.scan_index = &index;
+  in.references = &(*c)->align;
+  absl::StatusOr<internal::AlignmentSearch> first = internal::FindPosedAlignment(in, 1, 4);
+  ASSERT_TRUE(first.ok()) << first.status();
+  ASSERT_FALSE(first->finalists.empty());
+  const int closest = first->finalists.front().reference;
+  for (const internal::Alignment& a : first->finalists) EXPECT_EQ(a.reference, closest);
+  EXPECT_EQ(closest, 1);  // the scan's own pose
+  absl::StatusOr<internal::AlignmentSearch> rest = internal::FindPosedAlignment(in, num_refs, 4, 1);
+  ASSERT_TRUE(rest.ok()) << rest.status();
+  EXPECT_FALSE(rest->finalists.empty());
+  for (const internal::Alignment& a : rest->finalists) EXPECT_NE(a.reference, closest);
+  absl::StatusOr<internal::AlignmentSearch> none =
+      internal::FindPosedAlignment(in, num_refs, 4, num_refs);
+  ASSERT_TRUE(none.ok()) << none.status();
+  EXPECT_TRUE(none->finalists.empty());
+}
+
+}  // namespace
+}  // namespace symscape
