@@ -125,7 +125,8 @@ struct FitSummary {
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();
   Units units_used = Units::kMetres;
   UpAxis up_axis_used = UpAxis::kY;
-  // Row of the model's pose library the fit started from; -1 for the rest pose.
+  // The start the fit kept: -1 for the rest pose, 0..n-1 for row n of the model's pose library;
+  // n and above are the fit's own starts appended after the model's rows (the arms-out pose).
   int start_pose = -1;
   int start_hypotheses = 0;  // starts (orientation and pose) given a short articulated fit
 };
