@@ -45,6 +45,11 @@ std::vector<int> PartTree::Children(int b) const {
   return children;
 }
 
+int PartTree::Find(const std::string& name) const {
+  const auto it = std::find(names.begin(), names.end(), name);
+  return it == names.end() ? -1 : static_cast<int>(it - names.begin());
+}
+
 absl::Status PartTree::Validate() const {
   const int n = size();
   if (n < 1) return Invalid("names: the tree needs at least one part");

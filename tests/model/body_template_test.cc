@@ -60,6 +60,13 @@ TEST(PartTreeTest, ChildrenInIndexOrder) {
   EXPECT_TRUE(tree.Children(99).empty());
 }
 
+TEST(PartTreeTest, FindNamesEachPartAndNothingElse) {
+  const PartTree tree = DefaultPartTree();
+  for (int b = 0; b < tree.size(); ++b) EXPECT_EQ(tree.Find(tree.names[b]), b) << tree.names[b];
+  EXPECT_EQ(tree.Find("tail"), -1);
+  EXPECT_EQ(tree.Find(""), -1);
+}
+
 TEST(PartTreeTest, ValidateRejectsBrokenTrees) {
   {
     PartTree t = DefaultPartTree();

@@ -22,9 +22,8 @@ namespace symscape {
 namespace {
 
 int Part(const PartTree& tree, const std::string& name) {
-  for (int b = 0; b < tree.size(); ++b) {
-    if (tree.names[b] == name) return b;
-  }
+  const int b = tree.Find(name);
+  if (b >= 0) return b;
   ADD_FAILURE() << "no part " << name;
   return 0;
 }

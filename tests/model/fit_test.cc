@@ -137,9 +137,9 @@ PosedCase MakePosedCase(const ModelData& data, const BodyModel& toy) {
   c.pose = testutil::RandomPose(toy.num_parts(), 0.1, 0.05, 21);
   const PartTree& tree = toy.body().parts;
   const auto part = [&](const char* name) {
-    const auto it = std::find(tree.names.begin(), tree.names.end(), name);
-    EXPECT_NE(it, tree.names.end()) << name;
-    return static_cast<int>(it - tree.names.begin());
+    const int b = tree.Find(name);
+    EXPECT_GE(b, 0) << name;
+    return b;
   };
   // Rest: T-pose, arms along ±x, legs along -y.
   c.pose.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.3);   // +x swung 75° up
@@ -472,10 +472,7 @@ TEST_F(FitTest, ConcurrentFitsOnOneModelMatchSequentialFits) {
 // the rest pose, nothing twice, and never a test pose.
 TEST_F(FitTest, PoseLibraryKeepsDistinctTrainingPosesAndTheirMirrors) {
   const PartTree& tree = model().body().parts;
-  const auto part = [&](const char* name) {
-    return static_cast<int>(std::find(tree.names.begin(), tree.names.end(), name) -
-                            tree.names.begin());
-  };
+  const auto part = [&](const char* name) { return tree.Find(name); };
   const auto posed = [&](const char* name, const Eigen::Vector3d& w) {
     Pose p = Pose::Rest(parts());
     p.rotations[part(name)] = w;
@@ -841,8 +838,8 @@ TEST(LimbSearchTest, SwingsARaisedArmAndABentLegIntoPlace) {
   }
   // Parts that were in place stay there.
   for (const char* name : {"upperarm.R", "thigh.R"}) {
-    const int b = static_cast<int>(
-        std::find(body.parts.names.begin(), body.parts.names.end(), name) - body.parts.names.begin());
+    const int b = body.parts.Find(name);
+    ASSERT_GE(b, 0) << name;
     EXPECT_LT(MatrixToAxisAngle(found.world_delta[b]).norm(), 0.15) << name;
   }
 }

@@ -19,6 +19,8 @@ struct PartTree {
   int size() const { return static_cast<int>(names.size()); }
   // Children of part b, in index order.
   std::vector<int> Children(int b) const;
+  // Index of the part called `name`, -1 when there is none.
+  int Find(const std::string& name) const;
   // InvalidArgument when sizes disagree, a parent is not earlier, or the mirror is no involution.
   absl::Status Validate() const;
 };

@@ -53,16 +53,12 @@ PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
 }
 
 std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints) {
-  const auto part = [&](const std::string& name) {
-    const auto it = std::find(tree.names.begin(), tree.names.end(), name);
-    return it == tree.names.end() ? -1 : static_cast<int>(it - tree.names.begin());
-  };
   if (joints.rows() != tree.size()) return std::nullopt;
   Pose p = Pose::Rest(tree.size());
   for (const auto& [side, x] : {std::pair<const char*, double>{"L", 1.0}, {"R", -1.0}}) {
-    const int upper = part(std::string("upperarm.") + side);
-    const int fore = part(std::string("forearm.") + side);
-    const int hand = part(std::string("hand.") + side);
+    const int upper = tree.Find(std::string("upperarm.") + side);
+    const int fore = tree.Find(std::string("forearm.") + side);
+    const int hand = tree.Find(std::string("hand.") + side);
     if (upper < 0 || fore < 0 || hand < 0) return std::nullopt;
     // In the rest pose every world rotation is the identity, so the upper arm's world rotation
     // is its parent-relative one and the forearm's is relative to the upper arm's.
