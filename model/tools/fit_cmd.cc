@@ -4,6 +4,7 @@
 #include <cmath>
 #include <cstdio>
 #include <limits>
+#include <numeric>
 #include <random>
 #include <vector>
 #include <memory>
@@ -28,6 +29,7 @@
 #include "symscape/train.h"
 #include "internal/fit_model_cache.h"
 #include "internal/fit_pose_library.h"
+#include "internal/kabsch.h"
 
 namespace symscape::tools {
 namespace {
@@ -229,24 +231,18 @@ std::vector<int> MainParts(const BodyTemplate& body) {
   return main;
 }
 
-// Rotation angle (degrees) of the best rigid motion (Kabsch) taking the rows of `a` onto the
-// same rows of `b`.
-double RotationDeg(const Vertices& a, const Vertices& b) {
-  const Eigen::RowVector3d ca = a.colwise().mean(), cb = b.colwise().mean();
-  const Eigen::Matrix3d H = (a.rowwise() - ca).transpose() * (b.rowwise() - cb);
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
-  if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
-  const Eigen::Matrix3d rot = svd.matrixV() * D * svd.matrixU().transpose();
-  return Eigen::AngleAxisd(rot).angle() * 180.0 / M_PI;
-}
-
-// The same for the rows `rows` of `from` and `to` only (0 for fewer than 3 rows).
+// Rotation angle (degrees) of the best rigid motion (Kabsch) taking the rows `rows` of `from` onto
+// the same rows of `to` (0 for fewer than 3 rows).
 double RotationToDeg(const Vertices& from, const Vertices& to, const std::vector<int>& rows) {
   if (rows.size() < 3) return 0;
-  Vertices a(rows.size(), 3), b(rows.size(), 3);
-  for (size_t k = 0; k < rows.size(); ++k) a.row(k) = from.row(rows[k]), b.row(k) = to.row(rows[k]);
-  return RotationDeg(a, b);
+  return Eigen::AngleAxisd(internal::Kabsch(from, to, rows).rotation).angle() * 180.0 / M_PI;
+}
+
+// The same over all rows.
+double RotationDeg(const Vertices& a, const Vertices& b) {
+  std::vector<int> rows(a.rows());
+  std::iota(rows.begin(), rows.end(), 0);
+  return RotationToDeg(a, b, rows);
 }
 
 // One line per stage snapshot: M_abs, the rotation of the core (pelvis, abdomen, chest) against
@@ -254,10 +250,7 @@ double RotationToDeg(const Vertices& from, const Vertices& to, const std::vector
 std::string StageLine(const BodyTemplate& body, const std::vector<int>& main_part,
                       const FitSnapshot& snap, const Vertices& truth_scan, double units_per_metre) {
   const PartTree& tree = body.parts;
-  const auto part = [&](const char* name) {
-    const auto it = std::find(tree.names.begin(), tree.names.end(), name);
-    return it == tree.names.end() ? -1 : static_cast<int>(it - tree.names.begin());
-  };
+  const auto part = [&](const char* name) { return tree.Find(name); };
   const Eigen::VectorXd d =
       1000.0 * (snap.mesh - truth_scan).rowwise().norm() / units_per_metre;
   const auto chain_error = [&](std::initializer_list<const char*> names) {
