@@ -801,7 +801,7 @@ std::vector<int> FaceJointCandidates(const BodyTemplate& body, int f, bool neigh
 // Initial W from the vertices' skin weights (top kMaxBlendParts parts, the face's own part always
 // included); face joints: the first `joints_per_face` of FaceJointCandidates.
 void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbour_support,
-                        int joints_per_face, bool neighbour_joints, ModelData* m) {
+                        int max_blend_parts, int joints_per_face, bool neighbour_joints, ModelData* m) {
   const int nf = body.num_faces(), np = body.num_parts();
   m->blend_parts.setConstant(nf, kMaxBlendParts, -1);
   m->blend_weights.setZero(nf, kMaxBlendParts);
@@ -817,7 +817,7 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbou
     std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return w[a] > w[b]; });
     std::vector<int> chosen = {own};
     for (int p : order)
-      if (p != own && w[p] > 1e-6 && static_cast<int>(chosen.size()) < kMaxBlendParts) chosen.push_back(p);
+      if (p != own && w[p] > 1e-6 && static_cast<int>(chosen.size()) < max_blend_parts) chosen.push_back(p);
     if (neighbour_support) {
       // Free slots go to the parts adjacent to the face's own (its parent and children), nearest
       // joint first, with the minimum weight below: the W step can then blend a face with the
@@ -832,7 +832,7 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbou
         adjacent.emplace_back((body.joints.row(c).transpose() - centre).squaredNorm(), c);
       std::stable_sort(adjacent.begin(), adjacent.end());
       for (const auto& [d2, p] : adjacent)
-        if (static_cast<int>(chosen.size()) < kMaxBlendParts &&
+        if (static_cast<int>(chosen.size()) < max_blend_parts &&
             std::find(chosen.begin(), chosen.end(), p) == chosen.end())
           chosen.push_back(p);
     }
@@ -1052,6 +1052,8 @@ absl::Status TrainOptions::Validate() const {
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
   if (joints_per_face < 1 || joints_per_face > kJointsPerFace)
     return absl::InvalidArgumentError(absl::StrCat("joints_per_face: must be in [1, ", kJointsPerFace, "]"));
+  if (blend_parts < 1 || blend_parts > kMaxBlendParts)
+    return absl::InvalidArgumentError(absl::StrCat("blend_parts: must be in [1, ", kMaxBlendParts, "]"));
   if (pose_refits < 0 || pose_refits > 5) return absl::InvalidArgumentError("pose_refits: must be in [0, 5]");
   if (pose_refit_iterations < 1 || pose_refit_iterations > 100)
     return absl::InvalidArgumentError("pose_refit_iterations: must be in [1, 100]");
@@ -1106,6 +1108,7 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"subject_relative_poses", o.subject_relative_poses},
                            {"pose_core_weight", o.pose_core_weight},
                            {"blend_neighbour_parts", o.blend_neighbour_parts},
+                           {"blend_parts", o.blend_parts},
                            {"joints_per_face", o.joints_per_face},
                            {"neighbour_joints", o.neighbour_joints},
                            {"pose_refits", o.pose_refits},
@@ -1123,7 +1126,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   m.variant = o.variant;
   m.body = body;
   m.manifest_digest = data.manifest_digest;
-  InitBlendAndJoints(body, o.variant, o.blend_neighbour_parts, o.joints_per_face, o.neighbour_joints, &m);
+  InitBlendAndJoints(body, o.variant, o.blend_neighbour_parts, o.blend_parts, o.joints_per_face,
+                     o.neighbour_joints, &m);
 
   m.joint_regressor = TrainJointRegressor(body, data.shapes.train_sym, data.shapes.train_joints, 400);
   say(absl::StrFormat("joint regressor: %zu entries", m.joint_regressor.size()));

@@ -60,6 +60,9 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
                "blend weights may also use the parts adjacent to a face's own (default: only "
                "skin-weight parts)")
       ->capture_default_str();
+  cmd->add_option("--blend-parts", a->options.blend_parts,
+                  "at most this many parts in a face's blend weights (1 = the face's own part only)")
+      ->capture_default_str();
   cmd->add_option("--joints-per-face", a->options.joints_per_face,
                   "joint slots of the pose-dependent deformation Q per face (1 to 4)")
       ->capture_default_str();

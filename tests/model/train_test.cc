@@ -286,6 +286,54 @@ TEST(TrainTest, JointsPerFaceFillsTheSlotsFromTheJointsAroundTheFace) {
   }
 }
 
+// blend_parts caps the support of each face's W: the face's own part first, at most that many
+// parts, weights on the simplex, mirror faces on the mirrored parts; 1 leaves every face rigidly in
+// its own part (R_f = R_b, as SCAPE's). The toy's skin weights blend faces near the joints, so
+// the default support does use more than two parts somewhere.
+TEST(TrainTest, BlendPartsCapsEachFacesBlendSupport) {
+  const auto truth = ToyTruth();
+  const Dataset d = MakeToyDataset(*truth, 6, 3, 2, 9);
+  const BodyTemplate& body = d.body;
+  int widest[kMaxBlendParts + 1] = {0, 0, 0, 0, 0};
+  for (int cap : {1, 2, kMaxBlendParts}) {
+    SCOPED_TRACE(testing::Message() << "blend_parts " << cap);
+    TrainOptions o;
+    o.asym_components = 0;
+    o.pose_refits = 0;
+    o.blend_parts = cap;
+    auto m = Train(d, o);
+    ASSERT_TRUE(m.ok()) << m.status();
+    for (int f = 0; f < body.num_faces(); ++f) {
+      ASSERT_EQ(m->blend_parts(f, 0), body.face_part[f]) << "face " << f;
+      int used = 0;
+      double sum = 0;
+      for (int k = 0; k < kMaxBlendParts; ++k) {
+        const int p = m->blend_parts(f, k);
+        if (p < 0) {
+          ASSERT_EQ(m->blend_weights(f, k), 0.0f) << "face " << f;
+          continue;
+        }
+        ++used;
+        ASSERT_GE(m->blend_weights(f, k), 0.0f) << "face " << f;
+        sum += m->blend_weights(f, k);
+        ASSERT_EQ(m->blend_parts(body.face_mirror[f], k), body.parts.mirror[p]) << "face " << f;
+        ASSERT_EQ(m->blend_weights(body.face_mirror[f], k), m->blend_weights(f, k)) << "face " << f;
+      }
+      ASSERT_LE(used, cap) << "face " << f;
+      ASSERT_NEAR(sum, 1.0, 1e-5) << "face " << f;
+      if (cap == 1) {
+        ASSERT_EQ(m->blend_weights(f, 0), 1.0f) << "face " << f;
+      }
+      widest[cap] = std::max(widest[cap], used);
+    }
+    auto model = BodyModel::Create(*m);
+    EXPECT_TRUE(model.ok()) << model.status();
+  }
+  EXPECT_EQ(widest[1], 1);
+  EXPECT_EQ(widest[2], 2);
+  EXPECT_GT(widest[kMaxBlendParts], 2);
+}
+
 // The toy's generating Q reads every joint of a face's part (up to kJointsPerFace: the chest's
 // faces all four, its own, the neck's and both shoulders'), so the trained model with all the
 // slots fits the training registrations better than with two.
@@ -498,6 +546,12 @@ TEST(TrainTest, RejectsBadOptionsAndTinyData) {
   o.pose_ridge_per_joint = 0;
   o.pose_rank = 10;
   EXPECT_NE(std::string(o.Validate().message()).find("pose_rank"), std::string::npos);
+  for (int bad : {0, kMaxBlendParts + 1}) {
+    o = TrainOptions{};
+    o.blend_parts = bad;
+    EXPECT_NE(std::string(o.Validate().message()).find("blend_parts: must be in [1, 4]"), std::string::npos)
+        << o.Validate();
+  }
   o = TrainOptions{};
   o.pose_core_weight = 1.5;
   EXPECT_NE(std::string(o.Validate().message()).find("pose_core_weight"), std::string::npos);

@@ -50,6 +50,10 @@ struct TrainOptions {
   // The blend W of each face may also use the parts adjacent to its own (parent, children) in
   // its free slots, not only the parts its vertices' skin weights name.
   bool blend_neighbour_parts = false;
+  // At most this many parts per face in the blend W (model.md: only a few non-zero), in
+  // [1, kMaxBlendParts]: the face's own part and its strongest skin-weight parts (then, with
+  // blend_neighbour_parts, the adjacent ones). 1 makes R_f the face part's rotation, as SCAPE's.
+  int blend_parts = kMaxBlendParts;
   // Joint slots of Q each face fills (model.md: Q is linear in the (R − I) features of the joints
   // adjacent to the face's part), in [1, kJointsPerFace]: the face part's own joints (its own and
   // its children's) nearest first, then, with neighbour_joints, the adjacent parts' (the parent's
