@@ -53,6 +53,9 @@ struct TrainOptions {
   // At most this many parts per face in the blend W (model.md: only a few non-zero), in
   // [1, kMaxBlendParts]: the face's own part and its strongest skin-weight parts (then, with
   // blend_neighbour_parts, the adjacent ones). 1 makes R_f the face part's rotation, as SCAPE's.
+  // On the default dataset's validation split (5 poses, no refits, 3 joint slots) 2 parts give
+  // 6.22 mm as 4 do (the W step already puts the weight on at most two parts) and 1 gives 6.34 mm,
+  // so the support stays at kMaxBlendParts.
   int blend_parts = kMaxBlendParts;
   // Joint slots of Q each face fills (model.md: Q is linear in the (R − I) features of the joints
   // adjacent to the face's part), in [1, kJointsPerFace]: the face part's own joints (its own and
