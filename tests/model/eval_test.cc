@@ -252,6 +252,44 @@ TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
   EXPECT_LT(h["truth_pose_refit_shape_m_abs_mm"].get<double>(), 1e-3);
 }
 
+// By default the pose experiment estimates a subject's shape with the model's whole shape space
+// (at most the 300 components a default model has): on a toy subject that uses every component
+// the estimate from its rest mesh is near exact, and with only the first two components it is not.
+TEST(EvalTest, PoseExperimentEstimatesTheShapeWithEveryComponentByDefault) {
+  const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
+  ASSERT_NE(model_ptr, nullptr);
+  const BodyModel& model = *model_ptr;
+  ASSERT_LE(model.num_shape_components(), EvalOptions{}.pose_shape_components);
+  Dataset d = EmptyDataset(model);
+  const int np = model.num_parts();
+  const ShapeParams shape = testutil::RandomShape(model.data(), model.num_shape_components(), 0, 23);
+  const Pose rest = Pose::Rest(np);
+  d.poses.subject_rest.Append(*model.Synthesize(shape, rest));
+  d.poses.test.Append(*model.Synthesize(shape, rest));
+  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  const Pose p = testutil::RandomPose(np, 0.4, 0.0, 44);
+  d.poses.test.Append(*model.Synthesize(shape, p));
+  d.poses.test_records.push_back({0, "p0", "heldout_subject", p});
+  d.shapes.test_sym.Append(*model.Synthesize(shape, rest));
+  d.shapes.test_raw.Append(*model.Synthesize(shape, rest));
+  double source_mm[2] = {-1, -1};
+  for (int run = 0; run < 2; ++run) {
+    EvalOptions o;
+    o.components = {2};
+    if (run == 1) o.pose_shape_components = 2;
+    o.pose_iterations = 30;
+    o.pose_oracle = false;
+    o.threads = 1;
+    auto report = Evaluate(model, d, o, -1, nullptr);
+    ASSERT_TRUE(report.ok()) << report.status();
+    const nlohmann::json r = nlohmann::json::parse(*report);
+    EXPECT_EQ(r["pose_shape_components"].get<int>(), run == 0 ? model.num_shape_components() : 2);
+    source_mm[run] = r["pose_subjects"]["0"]["source_m_abs_mm"].get<double>();
+  }
+  EXPECT_LT(source_mm[0], 0.05);
+  EXPECT_GT(source_mm[1], 10 * source_mm[0]);
+}
+
 // A subject far from the mean body (every shape coefficient at 4 standard deviations: a much
 // bigger, differently proportioned body): its shape is estimated from its rest mesh before any
 // pose is fitted, so the estimate is the subject's own and its posed meshes are fitted as well as

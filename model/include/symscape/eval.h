@@ -16,7 +16,12 @@ namespace symscape {
 struct EvalOptions {
   std::vector<int> components = {2, 5, 10, 20, 50, 100, 200, 300};  // shape curve points, >= 0
   int max_test_bodies = 0;        // shape experiments on at most this many test bodies (0 = all)
-  int pose_shape_components = 50; // components used to estimate a subject's shape from one pose
+  // Components used to estimate a subject's shape from one pose (at most the model's): by default
+  // the whole shape space, as the paper fits the model to the subject's first pose. Chosen on the
+  // training split's subjects (the unmirrored set: training poses of training subjects): on the
+  // default model 300 components give 5.15 mm there against 5.90 with the 50 used before (their
+  // rest registrations are reproduced to 1.5-2.1 mm against 2.4-4.9).
+  int pose_shape_components = 300;
   // Antisymmetric components estimated with them (the pose subjects are raw, asymmetric bodies;
   // a mirrored registration gets the subject's antisymmetric coefficients negated). 0 keeps the
   // shape symmetric, as for the variants without an antisymmetric space.
