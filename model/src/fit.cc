@@ -9,7 +9,7 @@
 //   fine          the paper's alternation with free vertices V: correspondences on V, V by the
 //                 sparse stitching solve with point terms, θ by a Ceres solve of the stitching
 //                 energy against V plus point terms on the model mesh, β by a linear solve against
-//                 V's edges
+//                 those point terms (a single view: against V's edges)
 //   registration  a last V step against the final model (only when asked for V)
 #include "symscape/fit.h"
 
@@ -17,6 +17,7 @@
 #include <chrono>
 #include <cmath>
 #include <exception>
+#include <limits>
 #include <memory>
 #include <new>
 #include <numeric>
@@ -78,6 +79,15 @@ constexpr int kFineModelPoints = 6000;
 // were no better from the true pose (10.9 mm median either way) and cost more.
 constexpr int kFinePoseScanPoints = 1500;
 constexpr int kFinePoseModelPoints = 1500;
+// Model-to-scan targets. A scan point is isolated (a scanner's stray point; the benchmark's uniform
+// outliers) when its kIsolationNeighbours-th nearest scan point is farther than kIsolationFactor
+// times the median of that distance over kIsolationSample points of the scan (the scan's own
+// spacing, whatever its units, density or view). A vertex whose nearest scan point is isolated is
+// matched to the nearest of its kTargetCandidates nearest scan points that is not.
+constexpr int kIsolationNeighbours = 4;
+constexpr double kIsolationFactor = 4.0;
+constexpr int kIsolationSample = 256;
+constexpr int kTargetCandidates = 16;
 constexpr int kStatsScanPoints = 20000;
 constexpr int kStatsModelPoints = 20000;
 constexpr int kFewComponents = 5;          // coarse iterations before all components are used
@@ -224,10 +234,21 @@ class Fitter {
   // `dead_zone_m` > 0 shortens model-to-scan pairs by that much and drops shorter ones.
   absl::Status Correspond(const Vertices& surface, int num_scan, int num_model, double gate,
                           double dead_zone_m, Matches* out);
+  // Classifies the scan rows in `rows` that are not classified yet (isolated_).
+  void ClassifyScanRows(std::vector<int> rows);
+  // Replaces every isolated nearest scan point in `nearest` (of the query rows `which` of
+  // `queries`) by the nearest scan point that is not isolated (-1 when none is near).
+  void AvoidIsolatedTargets(const Vertices& queries, const std::vector<int>& which,
+                            std::vector<int>* nearest, std::vector<double>* d2);
   absl::Status PoseStep(const Matches* matches, const Vertices* target, bool rigid,
                         int* ceres_iterations);
   absl::Status ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps);
   absl::Status ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps);
+  // The normal equations of the two β steps (J^T J and J^T r over `comps`).
+  void PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
+                        Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
+  void EdgeShapeSystem(const Vertices& target, const std::vector<Component>& comps,
+                       Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
   absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
                           const Eigen::VectorXd& Jtr);
   absl::Status VertexStep(const Matches& matches, Vertices* V);
@@ -325,6 +346,11 @@ class Fitter {
   Vertices scan_;
   std::unique_ptr<PointIndex> scan_index_;
   std::vector<int> scan_order_, vertex_order_;
+  // Per scan row (the same rows in every placement of the scan): -1 not classified yet, 0 on a
+  // surface, 1 isolated (see kIsolationNeighbours). Filled on demand, only for the rows that come
+  // up as model-to-scan targets.
+  std::vector<signed char> isolated_;
+  double isolation_radius_m_ = -1;  // from the scan's median spacing, on first use
   // The alignment the fit goes on from once the start is chosen, and metres per scan unit.
   internal::Alignment alignment_;
   double metres_ = 1;
@@ -417,6 +443,14 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
     const std::vector<int> verts(
         vertex_order_.begin(), vertex_order_.begin() + std::min<int>(num_model, vertex_order_.size()));
     scan_index_->Nearest(surface, &verts, options_.num_threads, &nearest, &d2);
+    // An isolated scan point is no evidence of a surface there. Beyond the scan's surface (the
+    // legs of a body smaller than the mean hanging below the scan's feet, a limb off to the side)
+    // such points are nearer than the surface, and matched to them the vertices stay where they
+    // are, while the scan-to-model terms see nothing wrong (the scan's feet lie on the model's
+    // shins). Started from its true pose, #125 of the posed bench (0.8x the mean body's height,
+    // uniform outliers in its bounding box) kept its feet 10-16 cm below the scan's: 31.7 mm
+    // M_abs, 6.5 mm without the outliers, 6.0 mm with them and this.
+    AvoidIsolatedTargets(surface, verts, &nearest, &d2);
     for (size_t q = 0; q < verts.size(); ++q) {
       const double d = std::sqrt(d2[q]);
       if (nearest[q] < 0 || d > gate) continue;
@@ -432,6 +466,64 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
     }
   }
   return absl::OkStatus();
+}
+
+void Fitter::ClassifyScanRows(std::vector<int> rows) {
+  if (isolated_.size() != static_cast<size_t>(scan_.rows())) isolated_.assign(scan_.rows(), -1);
+  std::vector<int> nn;
+  std::vector<double> d2;
+  const int k = kIsolationNeighbours + 1;  // the query point itself comes first
+  if (isolation_radius_m_ < 0) {
+    std::vector<int> sample(scan_order_.begin(),
+                            scan_order_.begin() + std::min<size_t>(kIsolationSample, scan_order_.size()));
+    scan_index_->KNearest(scan_, &sample, k, options_.num_threads, &nn, &d2);
+    std::vector<double> far(sample.size());
+    for (size_t i = 0; i < sample.size(); ++i) far[i] = d2[k * i + k - 1];
+    std::nth_element(far.begin(), far.begin() + far.size() / 2, far.end());
+    // A scan of fewer points than the neighbour count has no isolated points to find.
+    isolation_radius_m_ =
+        far.empty() || !std::isfinite(far[far.size() / 2])
+            ? std::numeric_limits<double>::infinity()
+            : kIsolationFactor * std::sqrt(far[far.size() / 2]);
+  }
+  rows.erase(std::remove_if(rows.begin(), rows.end(),
+                            [this](int r) { return r < 0 || isolated_[r] >= 0; }),
+             rows.end());
+  std::sort(rows.begin(), rows.end());
+  rows.erase(std::unique(rows.begin(), rows.end()), rows.end());
+  if (rows.empty()) return;
+  scan_index_->KNearest(scan_, &rows, k, options_.num_threads, &nn, &d2);
+  const double r2 = isolation_radius_m_ * isolation_radius_m_;
+  for (size_t i = 0; i < rows.size(); ++i) isolated_[rows[i]] = d2[k * i + k - 1] > r2 ? 1 : 0;
+}
+
+void Fitter::AvoidIsolatedTargets(const Vertices& queries, const std::vector<int>& which,
+                                  std::vector<int>* nearest, std::vector<double>* d2) {
+  ClassifyScanRows(*nearest);
+  std::vector<int> redo, redo_rows;
+  for (size_t q = 0; q < nearest->size(); ++q) {
+    if ((*nearest)[q] >= 0 && isolated_[(*nearest)[q]] == 1) {
+      redo.push_back(static_cast<int>(q));
+      redo_rows.push_back(which[q]);
+    }
+  }
+  if (redo.empty()) return;
+  std::vector<int> nn;
+  std::vector<double> nd2;
+  scan_index_->KNearest(queries, &redo_rows, kTargetCandidates, options_.num_threads, &nn, &nd2);
+  ClassifyScanRows(nn);
+  for (size_t i = 0; i < redo.size(); ++i) {
+    int& target = (*nearest)[redo[i]];
+    target = -1;
+    for (int j = 0; j < kTargetCandidates; ++j) {
+      const int c = nn[kTargetCandidates * i + j];
+      if (c >= 0 && isolated_[c] == 0) {
+        target = c;
+        (*d2)[redo[i]] = nd2[kTargetCandidates * i + j];
+        break;
+      }
+    }
+  }
 }
 
 // θ with β fixed. With points: every part moves by its own world rotation and translation, tied
@@ -631,8 +723,16 @@ absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen
 }
 
 absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps) {
+  if (comps.empty()) return absl::OkStatus();
+  Eigen::MatrixXd JtJ;
+  Eigen::VectorXd Jtr;
+  PointShapeSystem(matches, comps, &JtJ, &Jtr);
+  return SolveShape(comps, JtJ, Jtr);
+}
+
+void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
+                              Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
   const int n = static_cast<int>(comps.size());
-  if (n == 0) return absl::OkStatus();
   // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
   std::vector<Vertices> basis(n);
   for (int i = 0; i < n; ++i) basis[i] = Stitched(ComponentEdges(comps[i]), Eigen::Vector3d::Zero());
@@ -680,14 +780,21 @@ absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<C
           [&](int i) { return Eigen::Vector3d(basis[i].row(m.vertex).transpose()); });
     }
   }
-  const Eigen::MatrixXd JtJ = J.transpose() * J;
-  const Eigen::VectorXd Jtr = J.transpose() * r;
-  return SolveShape(comps, JtJ, Jtr);
+  *JtJ = J.transpose() * J;
+  *Jtr = J.transpose() * r;
 }
 
 absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps) {
+  if (comps.empty()) return absl::OkStatus();
+  Eigen::MatrixXd JtJ;
+  Eigen::VectorXd Jtr;
+  EdgeShapeSystem(target, comps, &JtJ, &Jtr);
+  return SolveShape(comps, JtJ, Jtr);
+}
+
+void Fitter::EdgeShapeSystem(const Vertices& target, const std::vector<Component>& comps,
+                             Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
   const int n = static_cast<int>(comps.size());
-  if (n == 0) return absl::OkStatus();
   const int nf = model_.num_faces();
   const double w = std::sqrt(kEffectiveEdges / (2.0 * nf)) / kEdgeSigmaM;
   Eigen::MatrixXd J(6 * nf, n);
@@ -702,7 +809,8 @@ absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Co
     residual.block<1, 3>(f, 3) = edges_.block<1, 3>(f, 3) - (target.row(body_.faces(f, 2)) - v1);
   }
   const Eigen::VectorXd r = w * Eigen::Map<const Eigen::VectorXd>(residual.data(), 6 * nf);
-  return SolveShape(comps, J.transpose() * J, J.transpose() * r);
+  *JtJ = J.transpose() * J;
+  *Jtr = J.transpose() * r;
 }
 
 absl::Status Fitter::VertexStep(const Matches& matches, Vertices* V) {
@@ -1197,7 +1305,18 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
                                         dead_zone_m, &mesh_matches));
     int ceres_iterations = 0;
     SYMSCAPE_RETURN_IF_ERROR(PoseStep(&mesh_matches, &V, /*rigid=*/false, &ceres_iterations));
-    SYMSCAPE_RETURN_IF_ERROR(ShapeStepEdges(V, all));
+    if (options_.partial) {
+      SYMSCAPE_RETURN_IF_ERROR(ShapeStepEdges(V, all));
+    } else {
+      // β by the point terms on the model mesh at the new pose (their matches from before the θ
+      // step, moved with the mesh), not by V's edges: V slides along the surface, and its edges
+      // let β trade the parts' lengths for what the pose got wrong. From the true pose: median
+      // 8.81 -> 8.20 mm, worst 13.13 -> 11.77; held-out shapes 4.61 -> 4.41 mm (worst 6.30 ->
+      // 6.14). A single view keeps the edges: without the model-to-scan terms the points leave
+      // the unseen side to the prior (single-view worst 7.70 -> 7.87 mm by points).
+      Synthesize();
+      SYMSCAPE_RETURN_IF_ERROR(ShapeStepPoints(mesh_matches, all));
+    }
     Synthesize();
     PlaceOnto(V);
     ++fine_iterations;

@@ -1113,5 +1113,82 @@ TEST_F(FitTest, CoarseStageUsesTheBudgetUntilItConverges) {
   EXPECT_GT(iterations(*full, "fine"), 0);
 }
 
+// The k nearest points come nearest first and agree with a brute-force search; past the indexed
+// points' count the entries stay empty (index -1, infinite distance).
+TEST(CorrespondenceTest, KNearestMatchesBruteForce) {
+  std::mt19937 rng(5);
+  std::uniform_real_distribution<double> u(-1, 1);
+  Vertices pts(300, 3), q(50, 3);
+  for (int i = 0; i < pts.rows(); ++i) pts.row(i) << u(rng), u(rng), u(rng);
+  for (int i = 0; i < q.rows(); ++i) q.row(i) << u(rng), u(rng), u(rng);
+  internal::PointIndex index;
+  ASSERT_TRUE(index.Build(pts).ok());
+  const std::vector<int> which = {3, 0, 17, 49};
+  constexpr int k = 5;
+  std::vector<int> idx;
+  std::vector<double> d2;
+  index.KNearest(q, &which, k, 2, &idx, &d2);
+  ASSERT_EQ(idx.size(), which.size() * k);
+  ASSERT_EQ(d2.size(), which.size() * k);
+  for (size_t i = 0; i < which.size(); ++i) {
+    std::vector<double> all(pts.rows());
+    for (int p = 0; p < pts.rows(); ++p) all[p] = (pts.row(p) - q.row(which[i])).squaredNorm();
+    std::sort(all.begin(), all.end());
+    for (int j = 0; j < k; ++j) {
+      ASSERT_GE(idx[k * i + j], 0);
+      EXPECT_NEAR(d2[k * i + j], (pts.row(idx[k * i + j]) - q.row(which[i])).squaredNorm(), 1e-12);
+      EXPECT_NEAR(d2[k * i + j], all[j], 1e-6) << i << " " << j;
+    }
+  }
+  internal::PointIndex small;
+  ASSERT_TRUE(small.Build(pts.topRows(3)).ok());
+  small.KNearest(q, nullptr, k, 1, &idx, &d2);
+  ASSERT_EQ(idx.size(), static_cast<size_t>(q.rows()) * k);
+  for (int i = 0; i < q.rows(); ++i) {
+    for (int j = 0; j < 3; ++j) EXPECT_GE(idx[k * i + j], 0);
+    for (int j = 3; j < k; ++j) {
+      EXPECT_EQ(idx[k * i + j], -1);
+      EXPECT_TRUE(std::isinf(d2[k * i + j]));
+    }
+  }
+}
+
+// A body much smaller than the mean (a fifth smaller), started from its true pose, in a scan with
+// uniform outliers in its bounding box: the mean body's limbs reach beyond the scan's, and the
+// nearest scan points of their vertices are outliers, not the scan's surface. Matched to those,
+// the limbs stayed too long (the posed bench's #125 from its true pose: feet 10-16 cm below the
+// scan's). The model-to-scan terms use the nearest scan point with others around it, so the
+// outliers cost little against the same scan without them (here 5.7 mm against 6.0; 61 mm when
+// the vertices were matched to the outliers).
+TEST_F(FitTest, OutliersBeyondTheScanDoNotHoldASmallBodysLimbs) {
+  ShapeParams shape;
+  shape.coefficients = Eigen::VectorXd::Zero(4);
+  shape.coefficients[0] = -5 * std::sqrt(data_->shape_variances[0]);  // 4% per deviation
+  const Pose pose = testutil::RandomPose(parts(), 0.1, 0.05, 5);
+  const auto fit_error = [&](double outliers) {
+    ScanSynthOptions synth = Synth(6000, 5);
+    synth.outlier_fraction = outliers;
+    synth.random_rotation = true;
+    absl::StatusOr<testutil::ScanFixture> s = testutil::MakeScan(model(), shape, pose, synth);
+    EXPECT_TRUE(s.ok()) << s.status();
+    if (!s.ok()) return -1.0;
+    PosedCase c;
+    c.scan = *s;
+    FitOptions o = Options();
+    o.start = GivenStart(c, model(), pose);
+    absl::StatusOr<FitResult> r = Fit(model(), s->scan.cloud, o);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() ? MeanVertexDistance(r->mesh, s->truth_scan) : -1.0;
+  };
+  const double clean = fit_error(0.0);
+  const double with_outliers = fit_error(0.15);
+  RecordProperty("clean_mm", std::to_string(1000 * clean));
+  RecordProperty("outliers_mm", std::to_string(1000 * with_outliers));
+  ASSERT_GT(clean, 0);
+  EXPECT_LT(clean, 0.008);
+  EXPECT_LT(with_outliers, 1.5 * clean) << "clean " << 1000 * clean << " mm, with outliers "
+                                        << 1000 * with_outliers << " mm";
+}
+
 }  // namespace
 }  // namespace symscape

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <exception>
+#include <limits>
 
 #include <flann/flann.hpp>
 
@@ -74,6 +75,44 @@ void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which,
     (*index)[i] = nn[i];
     // Recomputed in double: the tree's float distance loses precision far from the origin.
     (*squared_distance)[i] = (queries.row(row) - impl_->points.row(nn[i])).squaredNorm();
+  }
+}
+
+void PointIndex::KNearest(const Vertices& queries, const std::vector<int>* which, int k,
+                          int num_threads, std::vector<int>* index,
+                          std::vector<double>* squared_distance) const {
+  const int n = which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
+  k = std::max(1, k);
+  index->assign(static_cast<size_t>(n) * k, -1);
+  squared_distance->assign(static_cast<size_t>(n) * k, std::numeric_limits<double>::infinity());
+  if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
+  const int found = std::min(k, impl_->size);
+  std::vector<float> q(3 * static_cast<size_t>(n));
+  for (int i = 0; i < n; ++i) {
+    const int row = which != nullptr ? (*which)[i] : i;
+    for (int c = 0; c < 3; ++c) q[3 * i + c] = static_cast<float>(queries(row, c));
+  }
+  std::vector<int> nn(static_cast<size_t>(n) * found, -1);
+  std::vector<float> nd(static_cast<size_t>(n) * found, 0.0f);
+  const flann::Matrix<float> query_mat(q.data(), n, 3);
+  flann::Matrix<int> index_mat(nn.data(), n, found);
+  flann::Matrix<float> dist_mat(nd.data(), n, found);
+  flann::SearchParams params(-1, 0.0f, /*sorted=*/true);
+  params.cores = std::max(1, num_threads);
+  try {
+    impl_->tree->knnSearch(query_mat, index_mat, dist_mat, found, params);
+  } catch (const std::exception&) {
+    return;
+  }
+  for (int i = 0; i < n; ++i) {
+    const int row = which != nullptr ? (*which)[i] : i;
+    for (int j = 0; j < found; ++j) {
+      const int p = nn[static_cast<size_t>(i) * found + j];
+      if (p < 0 || p >= impl_->size) continue;
+      (*index)[static_cast<size_t>(i) * k + j] = p;
+      (*squared_distance)[static_cast<size_t>(i) * k + j] =
+          (queries.row(row) - impl_->points.row(p)).squaredNorm();
+    }
   }
 }
 

@@ -29,6 +29,11 @@ class PointIndex {
   // `num_threads` contiguous batches.
   void Nearest(const Vertices& queries, const std::vector<int>* which, int num_threads,
                std::vector<int>* index, std::vector<double>* squared_distance) const;
+  // The `k` (>= 1) nearest indexed points of each query, nearest first: entries k*i .. k*i+k-1
+  // belong to query i. Where fewer than k points are indexed the rest get index -1 and an
+  // infinite distance.
+  void KNearest(const Vertices& queries, const std::vector<int>* which, int k, int num_threads,
+                std::vector<int>* index, std::vector<double>* squared_distance) const;
 
  private:
   struct Impl;
