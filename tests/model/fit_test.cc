@@ -1056,8 +1056,9 @@ TEST(FitAlignTest, UnitsFromExtent) {
 
 // From the true pose the fine stage must not walk the parts far from where the coarse stage left
 // them. With θ fitted to V's edges alone it did (on this toy: coarse 1.7 mm, final 8.7); with the
-// point terms on the model mesh in its θ step it ends at 5.9. Still worse than the coarse stage:
-// β fitted to V's edges is what remains (README known gaps), so the bound sits between the two.
+// point terms on the model mesh in its θ step it ended at 5.9, and with β fitted to those point
+// terms instead of V's edges (full scans) at 3.8. Still worse than the coarse stage, so the bound
+// sits between the two.
 TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);
@@ -1077,7 +1078,7 @@ TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
   RecordProperty("coarse_mm", std::to_string(1000 * coarse));
   RecordProperty("final_mm", std::to_string(1000 * final_error));
   EXPECT_LT(coarse, 0.003);
-  EXPECT_LT(final_error, 0.007) << "coarse " << 1000 * coarse << " mm, final "
+  EXPECT_LT(final_error, 0.005) << "coarse " << 1000 * coarse << " mm, final "
                                 << 1000 * final_error << " mm";
 }
 
