@@ -106,6 +106,13 @@ constexpr int kPosedFinalists = 6;         // their best orientations given the 
 // rest pose's; it then has this many more library poses searched (the next by the descriptor).
 constexpr double kPosedScanRatio = 0.8;
 constexpr int kMorePosedReferences = 20;
+// A full scan is a rest scan, and gets no library search, when the fractions of its points off
+// the rest body and of the rest body off it (internal::RestCoverage, 5 cm; 3% of a benchmark
+// scan's points are outliers) sum to less than this. Measured on synthetic scans of 40 held-out
+// shapes: 0.027-0.127; of 40 held-out posed registrations: 0.115 (a near-rest pose whose fit
+// starts from rest either way), then 0.18-1.16; of the 16 posed benchmark scans 0.177-0.94 but
+// for the near-rest #187 (0.029).
+constexpr double kRestScanUnexplained = 0.15;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
@@ -124,6 +131,9 @@ constexpr double kRescueMinGain = 0.9;
 // then scores better. Posed silhouettes seen from the front and the back differ by little (fight01
 // was fitted facing backwards), and the orientation search's rigid scores do not tell them apart.
 constexpr int kFlipIterations = 6;
+// Start trials of one pose closer than this in rotation are the same start (the orientation
+// searches keep finalists at least this far apart).
+constexpr double kSameStartRad = M_PI / 6;
 // Alignment::reference of the diagnostic start given in FitOptions::start.
 constexpr int kGivenStart = -2;
 
@@ -291,6 +301,14 @@ class Fitter {
   // True when `reference` names a pose of the model's library (not rest, not the given start).
   bool IsLibraryStart(int reference) const {
     return reference >= 0 && reference < static_cast<int>(library_.size());
+  }
+  // True when `a` and `b` start the same pose (rest for anything but a library start) turned
+  // less than kSameStartRad apart: the same start, placed twice.
+  bool SameStart(const internal::Alignment& a, const internal::Alignment& b) const {
+    const int pa = IsLibraryStart(a.reference) ? a.reference : -1;
+    const int pb = IsLibraryStart(b.reference) ? b.reference : -1;
+    return pa == pb &&
+           Eigen::AngleAxisd(a.rotation.transpose() * b.rotation).angle() < kSameStartRad;
   }
   // Places the scan in the model frame by `a` and resets the body to the mean shape, at rest or
   // (a.reference >= 0) in that library pose, placed where its posed reference was. Sets every
@@ -1104,7 +1122,39 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   } else {
     SYMSCAPE_ASSIGN_OR_RETURN(search, internal::FindAlignment(align_in));
   }
-  if (options_.pose_hypotheses && !options_.start.has_value()) {
+  // A full scan that the rest pose explains (few scan points off the rest body and few of the
+  // body's samples off the scan) is not searched against the library: on the benchmark's rest
+  // scans that search cost about a quarter of the fit and its starts more in trials, and a library
+  // start that won a rest scan's trials was its worst fit (shape #25: 19.9 mm, hands bent 100°).
+  // Its rest reference is still searched: the rest search's reference, the mean body's vertices,
+  // crowds in the face and hands and places a small body by its head, with the feet 11 cm off,
+  // and from there the fit bends the feet instead of shrinking the body (shapes #25 and #125: 38
+  // and 43 mm from that start alone, 4.4 and 3.9 mm with the rest reference's start beside it).
+  // Single views see half of the body, so every sample the view misses would count as uncovered:
+  // they keep the whole search.
+  bool rest_scan = false;
+  if (options_.pose_hypotheses && !options_.start.has_value() && !options_.partial &&
+      !cache_->align.posed.empty()) {
+    SYMSCAPE_ASSIGN_OR_RETURN(const internal::RestCoverage coverage,
+                              internal::MeasureRestCoverage(align_in, search.finalists));
+    search.iterations += coverage.iterations;
+    rest_scan = coverage.scan_far + coverage.body_far < kRestScanUnexplained;
+    if (rest_scan) {
+      const int rest_reference = static_cast<int>(cache_->align.posed.size()) - 1;
+      SYMSCAPE_ASSIGN_OR_RETURN(
+          const internal::AlignmentSearch rest_samples,
+          internal::FindPosedAlignment(align_in, 1, kPosedFinalists, 0, rest_reference));
+      search.candidates += rest_samples.candidates;
+      search.iterations += rest_samples.iterations;
+      search.finalists.insert(search.finalists.end(), rest_samples.finalists.begin(),
+                              rest_samples.finalists.end());
+      std::stable_sort(search.finalists.begin(), search.finalists.end(),
+                       [](const internal::Alignment& a, const internal::Alignment& b) {
+                         return a.score_m < b.score_m;
+                       });
+    }
+  }
+  if (options_.pose_hypotheses && !options_.start.has_value() && !rest_scan) {
     SYMSCAPE_ASSIGN_OR_RETURN(
         const internal::AlignmentSearch posed,
         internal::FindPosedAlignment(align_in, kPosedReferences, kPosedFinalists));
@@ -1198,6 +1248,25 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       for (Trial& t : states) {
         t.alive = t.alive && t.score <= kTrialPruneRatio * best;
         alive += t.alive;
+      }
+      // Two trials of one start pose in about the same orientation (the rest pose placed by the
+      // rest search and by the posed search's rest reference) are one hypothesis placed twice:
+      // the articulated fit takes both to the same body (on the benchmark's rest scans they
+      // scored within 1.5% of each other after 10 iterations, 20 iterations spent on one fit),
+      // unless one placement starts it off badly, which its first round shows. Only the better
+      // scoring goes on. (Single views keep both: there it changed the benchmark's scans by
+      // -0.15 to +0.08 mm, and their time is not the goal.)
+      for (Trial& t : states) {
+        for (const Trial& u : states) {
+          if (options_.partial || &t == &u || !t.alive || !u.alive ||
+              !SameStart(t.alignment, u.alignment)) {
+            continue;
+          }
+          if (u.score < t.score || (u.score == t.score && &u < &t)) {
+            t.alive = false;
+            --alive;
+          }
+        }
       }
     }
     Trial* winner = &states.front();

@@ -192,6 +192,10 @@ struct BenchArgs {
   uint32_t seed = 1;
   double shape_prior = FitOptions().shape_prior_weight;
   int only = -1;  // a single test mesh of the set
+  // Only the scan at this position of the selected set (from 0), synthesised exactly as in the
+  // whole set's run (same seed, units, rotation and view), so that one scan of a set's run can be
+  // measured or profiled on its own.
+  int pick = -1;
   // Wall-clock budget per fit. On a loaded machine the default cuts fits short that take far less
   // CPU time: raise it to measure the fitter rather than the neighbours.
   double time_limit_s = FitOptions().time_limit_s;
@@ -412,6 +416,7 @@ int RunBench(BenchArgs args) {
     so.seed = args.seed + static_cast<uint32_t>(i);
     so.partial = args.partial;
     const double yaw = uni(rng);
+    if (args.pick >= 0 && static_cast<int>(i) != args.pick) continue;
     so.view_direction = Eigen::Vector3d(std::sin(yaw), 0.0, std::cos(yaw));
     absl::StatusOr<SyntheticScan> scan = SynthesizeScan(truths[i].second, (*model)->body().faces, so);
     if (!scan.ok()) return fail(truths[i].first, scan.status());
@@ -552,7 +557,7 @@ int RunBench(BenchArgs args) {
   }
   std::printf("scans %zu  median M_abs %.2f mm  median time %.3f s (cpu %.3f s)  oriented %d/%zu  "
               "median neutral symmetry error %.4f mm\n",
-              truths.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, truths.size(),
+              m_abs.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, m_abs.size(),
               Median(sym));
   if (!args.report.empty()) {
     const nlohmann::json report = {{"scans", rows},
@@ -649,6 +654,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
   bench->add_option("--only", b->only, "fit only this test mesh of each set");
+  bench->add_option("--pick", b->pick,
+                    "fit only the scan at this position of the selected set (from 0), the same "
+                    "synthetic scan as in the whole set's run");
   bench->add_option("--time-limit", b->time_limit_s, "wall-clock budget per fit in seconds")
       ->capture_default_str();
   bench->add_flag("--search-limbs", b->search_limbs,

@@ -213,5 +213,51 @@ TEST(FitSearchTest, PosedAlignmentSkipsTheClosestReferences) {
   EXPECT_TRUE(none->finalists.empty());
 }
 
+// The rest pose explains a rest scan and not a posed one: a scan of the rest reference leaves
+// almost nothing unexplained, one of a library pose with a thigh raised 69° leaves the leg's points
+// off the rest body and the rest body's leg off the scan. A search restricted to one reference
+// returns only that reference.
+TEST(FitSearchTest, RestCoverageTellsARestScanFromAPosedOne) {
+  ModelData data = testutil::MakeToyModelData(4, 3);
+  const int nb = data.body.num_parts();
+  Pose bent = Pose::Rest(nb);
+  bent.rotations[Part(data.body.parts, "thigh.L")] = Eigen::Vector3d(1.2, 0, 0);
+  data.pose_library = bent.ToVector().head(3 * nb).transpose();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+  ASSERT_TRUE(m.ok()) << m.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
+      internal::BuildFitModelCache(**m);
+  ASSERT_TRUE(c.ok()) << c.status();
+  ASSERT_EQ((*c)->align.posed.size(), 2u);  // the bent pose, then rest
+  const Eigen::Matrix3d turn = Eigen::AngleAxisd(0.7, Eigen::Vector3d::UnitY()).toRotationMatrix();
+  double sums[2] = {0, 0};
+  for (int k = 0; k < 2; ++k) {
+    const Vertices scan =
+        ((*c)->align.posed[k].points * turn.transpose()).rowwise() + Eigen::RowVector3d(0.3, 0, -0.2);
+    internal::PointIndex index;
+    ASSERT_TRUE(index.Build(scan).ok());
+    internal::AlignInputs in;
+    in.scan = &scan;
+    in.scan_index = &index;
+    in.references = &(*c)->align;
+    absl::StatusOr<internal::AlignmentSearch> rest = internal::FindAlignment(in);
+    ASSERT_TRUE(rest.ok()) << rest.status();
+    absl::StatusOr<internal::RestCoverage> coverage =
+        internal::MeasureRestCoverage(in, rest->finalists);
+    ASSERT_TRUE(coverage.ok()) << coverage.status();
+    EXPECT_GT(coverage->iterations, 0);
+    sums[k] = coverage->scan_far + coverage->body_far;
+    absl::StatusOr<internal::AlignmentSearch> only =
+        internal::FindPosedAlignment(in, 1, 4, 0, /*only_reference=*/1);
+    ASSERT_TRUE(only.ok()) << only.status();
+    ASSERT_FALSE(only->finalists.empty());
+    for (const internal::Alignment& a : only->finalists) EXPECT_EQ(a.reference, 1);
+    EXPECT_FALSE(internal::FindPosedAlignment(in, 1, 4, 0, /*only_reference=*/2).ok());
+    EXPECT_FALSE(internal::MeasureRestCoverage(in, {}).ok());
+  }
+  EXPECT_LT(sums[1], 0.02);
+  EXPECT_GT(sums[0], 0.2);
+}
+
 }  // namespace
 }  // namespace symscape

@@ -261,6 +261,31 @@ void AddCandidates(const Vertices& scan, const Principal& pa, const std::vector<
   }
 }
 
+// Candidates closer than this to an earlier one of the same reference are the same start (the
+// facings are 45° apart).
+constexpr double kDuplicateCandidateRad = 15.0 * M_PI / 180.0;
+
+// Drops the candidates from `first` on that turn the scan within kDuplicateCandidateRad of an
+// earlier one from `first` on (their translations follow from the rotation). When two of a body's
+// principal axes are long (arms out, a wide stance), each long scan axis as up with its facings
+// maps onto each long reference axis as y with its facings: the same orientations twice. The
+// search then refined two copies of one (wrong) orientation per reference and never the right
+// one (#87 of the second posed set: its own library pose's right orientation ranked 3rd and 4th
+// of 64, as a pair, and the scan was fitted 180° off).
+void DropDuplicateCandidates(size_t first, std::vector<Candidate>* candidates) {
+  std::vector<Candidate>& c = *candidates;
+  size_t kept = first;
+  for (size_t i = first; i < c.size(); ++i) {
+    bool duplicate = false;
+    for (size_t j = first; j < kept && !duplicate; ++j) {
+      duplicate = Eigen::AngleAxisd(c[j].sim.R.transpose() * c[i].sim.R).angle() <
+                  kDuplicateCandidateRad;
+    }
+    if (!duplicate) c[kept++] = c[i];
+  }
+  c.resize(kept);
+}
+
 // The posed search's first pass (every facing of every up candidate against every kept reference,
 // some 500 ICPs for a standing full scan) only ranks one reference's orientations, 45° or more
 // apart: on a full scan, two iterations on 100 points per direction tell them apart, and the best
@@ -475,8 +500,62 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
   return out;
 }
 
+absl::StatusOr<RestCoverage> MeasureRestCoverage(const AlignInputs& in,
+                                                 const std::vector<Alignment>& rest) {
+  if (in.references == nullptr || in.references->posed.empty()) {
+    return absl::InvalidArgumentError("MeasureRestCoverage: no rest body at surface samples");
+  }
+  if (rest.empty()) return absl::InvalidArgumentError("MeasureRestCoverage: no rest alignment");
+  const Vertices& scan = *in.scan;
+  const AlignReference& ref = in.references->posed.back();  // the rest pose
+  IcpSetup setup;
+  setup.in = &in;
+  setup.ref_sub = &ref.points;
+  setup.ref_index = &ref.index;
+  std::mt19937 rng(12345);
+  setup.scan_sample.resize(scan.rows());
+  std::iota(setup.scan_sample.begin(), setup.scan_sample.end(), 0);
+  std::shuffle(setup.scan_sample.begin(), setup.scan_sample.end(), rng);
+  setup.ref_sample.resize(ref.points.rows());
+  std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
+  std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
+
+  constexpr double kFarM = 0.05;
+  constexpr int kCoverageScanPoints = 3000;
+  const int ns = std::min<int>(kCoverageScanPoints, scan.rows());
+  Vertices moved(ns, 3), back(ref.points.rows(), 3);
+  std::vector<int> idx;
+  std::vector<double> d2;
+  RestCoverage out;
+  for (const Alignment& a : rest) {
+    if (in.should_stop && in.should_stop()) break;
+    Similarity sim;
+    sim.R = a.rotation;
+    sim.t = a.translation;
+    RunIcp(setup, 8, 600, /*with_scale=*/true, &sim);
+    out.iterations += 8;
+    for (int i = 0; i < ns; ++i) moved.row(i) = sim.Apply(scan.row(setup.scan_sample[i]).transpose());
+    ref.index.Nearest(moved, nullptr, in.num_threads, &idx, &d2);
+    const double scan_far =
+        std::count_if(d2.begin(), d2.end(), [](double d) { return d > kFarM * kFarM; }) /
+        static_cast<double>(std::max(ns, 1));
+    for (int j = 0; j < ref.points.rows(); ++j) back.row(j) = sim.Inverse(ref.points.row(j).transpose());
+    in.scan_index->Nearest(back, nullptr, in.num_threads, &idx, &d2);
+    const double far_scan = kFarM / sim.s;  // the scan's metres are the model's over s
+    const double body_far =
+        std::count_if(d2.begin(), d2.end(), [&](double d) { return d > far_scan * far_scan; }) /
+        static_cast<double>(std::max<Eigen::Index>(back.rows(), 1));
+    if (scan_far + body_far < out.scan_far + out.body_far) {
+      out.scan_far = scan_far;
+      out.body_far = body_far;
+    }
+  }
+  return out;
+}
+
 absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int keep_references,
-                                                   int finalists, int skip_references) {
+                                                   int finalists, int skip_references,
+                                                   int only_reference) {
   AlignmentSearch out;
   if (in.references == nullptr) return absl::InternalError("FindPosedAlignment: no references");
   const std::vector<AlignReference>& references = in.references->posed;
@@ -497,6 +576,15 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     ranked.push_back({d, static_cast<int>(r)});
   }
   std::sort(ranked.begin(), ranked.end());
+  if (only_reference >= 0) {
+    if (only_reference >= static_cast<int>(references.size())) {
+      return absl::InvalidArgumentError(absl::StrCat("FindPosedAlignment: no posed reference ",
+                                                     only_reference));
+    }
+    ranked.assign(1, {0.0, only_reference});
+    skip_references = 0;
+    keep_references = 1;
+  }
   const int skip = in.partial ? 2 * skip_references : skip_references;
   ranked.erase(ranked.begin(),
                ranked.begin() + std::clamp<int>(skip, 0, static_cast<int>(ranked.size())));
@@ -535,6 +623,7 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
       frame.col(2) = frame.col(0).cross(frame.col(1));
       AddCandidates(scan, pa, ups, frame, ref.centre, k, &candidates);
     }
+    DropDuplicateCandidates(first, &candidates);
     for (size_t c = first; c < candidates.size(); ++c) {
       if (in.should_stop && in.should_stop()) break;
       candidates[c].score = RunIcp(setup, coarse_iterations, coarse_points, /*with_scale=*/true,

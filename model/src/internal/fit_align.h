@@ -88,9 +88,27 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in);
 // comparable with FindAlignment's; Alignment::reference is the posed reference's index. Empty
 // when there are no posed references. `skip_references`: the closest this many (doubled for a
 // single view, like keep_references) are left out, for a wider search after a first one over
-// them; empty when none are left.
+// them; empty when none are left. `only_reference` >= 0: that reference alone is searched (no
+// ranking; keep_references and skip_references are not used).
 absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int keep_references,
-                                                   int finalists, int skip_references = 0);
+                                                   int finalists, int skip_references = 0,
+                                                   int only_reference = -1);
+
+// How much of a full scan the rest pose leaves unexplained. From each of `rest` (FindAlignment's
+// finalists), a similarity ICP against the rest body at the posed references' area-weighted
+// surface samples (their last reference is the rest pose; the scale takes out the body's size),
+// then the fraction of (sampled) scan points farther than 5 cm from the body and the fraction of
+// the body's samples farther than 5 cm from the scan. A posed limb leaves both: its scan points
+// off the rest body and the rest body's limb off the scan. The orientation with the smallest sum
+// is reported.
+struct RestCoverage {
+  double scan_far = 1;
+  double body_far = 1;
+  int iterations = 0;  // ICP iterations
+};
+// InvalidArgument without posed references or with `rest` empty.
+absl::StatusOr<RestCoverage> MeasureRestCoverage(const AlignInputs& in,
+                                                 const std::vector<Alignment>& rest);
 
 // The scan axis (with sign) closest to `direction` (scan frame).
 UpAxis NearestAxis(const Eigen::Vector3d& direction);
