@@ -131,6 +131,24 @@ struct IcpSetup {
   std::vector<int> ref_sample;    // rows of *ref_sub
 };
 
+// An ICP setup against one reference, with the scan's and the reference's rows in one fixed
+// shuffled order (seed 12345: scan rows first, then the reference's), so the same scan always
+// gets the same samples.
+IcpSetup MakeIcpSetup(const AlignInputs& in, const AlignReference& ref) {
+  IcpSetup setup;
+  setup.in = &in;
+  setup.ref_sub = &ref.points;
+  setup.ref_index = &ref.index;
+  std::mt19937 rng(12345);
+  setup.scan_sample.resize(in.scan->rows());
+  std::iota(setup.scan_sample.begin(), setup.scan_sample.end(), 0);
+  std::shuffle(setup.scan_sample.begin(), setup.scan_sample.end(), rng);
+  setup.ref_sample.resize(ref.points.rows());
+  std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
+  std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
+  return setup;
+}
+
 // Runs `iterations` ICP steps from `sim`; returns the truncated mean distance (both directions
 // for full scans).
 double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_scale,
@@ -448,17 +466,7 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
   const Vertices& scan = *in.scan;
   const AlignReference& ref = in.references->rest;
 
-  IcpSetup setup;
-  setup.in = &in;
-  setup.ref_sub = &ref.points;
-  setup.ref_index = &ref.index;
-  std::mt19937 rng(12345);
-  setup.scan_sample.resize(scan.rows());
-  std::iota(setup.scan_sample.begin(), setup.scan_sample.end(), 0);
-  std::shuffle(setup.scan_sample.begin(), setup.scan_sample.end(), rng);
-  setup.ref_sample.resize(ref.points.rows());
-  std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
-  std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
+  const IcpSetup setup = MakeIcpSetup(in, ref);
 
   const Principal pa = PrincipalAxes(scan);
   const Eigen::Vector3d& ref_centre = ref.centre;
@@ -508,17 +516,7 @@ absl::StatusOr<RestCoverage> MeasureRestCoverage(const AlignInputs& in,
   if (rest.empty()) return absl::InvalidArgumentError("MeasureRestCoverage: no rest alignment");
   const Vertices& scan = *in.scan;
   const AlignReference& ref = in.references->posed.back();  // the rest pose
-  IcpSetup setup;
-  setup.in = &in;
-  setup.ref_sub = &ref.points;
-  setup.ref_index = &ref.index;
-  std::mt19937 rng(12345);
-  setup.scan_sample.resize(scan.rows());
-  std::iota(setup.scan_sample.begin(), setup.scan_sample.end(), 0);
-  std::shuffle(setup.scan_sample.begin(), setup.scan_sample.end(), rng);
-  setup.ref_sample.resize(ref.points.rows());
-  std::iota(setup.ref_sample.begin(), setup.ref_sample.end(), 0);
-  std::shuffle(setup.ref_sample.begin(), setup.ref_sample.end(), rng);
+  const IcpSetup setup = MakeIcpSetup(in, ref);
 
   constexpr double kFarM = 0.05;
   constexpr int kCoverageScanPoints = 3000;
