@@ -134,6 +134,18 @@ constexpr int kFlipIterations = 6;
 // Start trials of one pose closer than this in rotation are the same start (the orientation
 // searches keep finalists at least this far apart).
 constexpr double kSameStartRad = M_PI / 6;
+
+// Adds a further orientation search's counts and finalists to `into`, keeping its finalists best
+// first (a stable sort: among equal scores the earlier search's finalist stays ahead).
+void MergeSearch(const internal::AlignmentSearch& from, internal::AlignmentSearch* into) {
+  into->candidates += from.candidates;
+  into->iterations += from.iterations;
+  into->finalists.insert(into->finalists.end(), from.finalists.begin(), from.finalists.end());
+  std::stable_sort(into->finalists.begin(), into->finalists.end(),
+                   [](const internal::Alignment& a, const internal::Alignment& b) {
+                     return a.score_m < b.score_m;
+                   });
+}
 // Alignment::reference of the diagnostic start given in FitOptions::start.
 constexpr int kGivenStart = -2;
 
@@ -1144,22 +1156,13 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       SYMSCAPE_ASSIGN_OR_RETURN(
           const internal::AlignmentSearch rest_samples,
           internal::FindPosedAlignment(align_in, 1, kPosedFinalists, 0, rest_reference));
-      search.candidates += rest_samples.candidates;
-      search.iterations += rest_samples.iterations;
-      search.finalists.insert(search.finalists.end(), rest_samples.finalists.begin(),
-                              rest_samples.finalists.end());
-      std::stable_sort(search.finalists.begin(), search.finalists.end(),
-                       [](const internal::Alignment& a, const internal::Alignment& b) {
-                         return a.score_m < b.score_m;
-                       });
+      MergeSearch(rest_samples, &search);
     }
   }
   if (options_.pose_hypotheses && !options_.start.has_value() && !rest_scan) {
     SYMSCAPE_ASSIGN_OR_RETURN(
         const internal::AlignmentSearch posed,
         internal::FindPosedAlignment(align_in, kPosedReferences, kPosedFinalists));
-    search.candidates += posed.candidates;
-    search.iterations += posed.iterations;
     // A scan that a library pose fits clearly better than the rest pose is posed, and the
     // descriptor only roughly ranks posed bodies (the library pose nearest a held-out pose's
     // joints ranked 3rd to 52nd of 75): the next references get the same orientation search.
@@ -1173,16 +1176,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
           const internal::AlignmentSearch wider,
           internal::FindPosedAlignment(align_in, kMorePosedReferences, kPosedFinalists,
                                        kPosedReferences));
-      search.candidates += wider.candidates;
-      search.iterations += wider.iterations;
-      search.finalists.insert(search.finalists.end(), wider.finalists.begin(),
-                              wider.finalists.end());
+      MergeSearch(wider, &search);
     }
-    search.finalists.insert(search.finalists.end(), posed.finalists.begin(), posed.finalists.end());
-    std::stable_sort(search.finalists.begin(), search.finalists.end(),
-                     [](const internal::Alignment& a, const internal::Alignment& b) {
-                       return a.score_m < b.score_m;
-                     });
+    MergeSearch(posed, &search);
   }
 
   std::mt19937 rng(7);
