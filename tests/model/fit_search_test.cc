@@ -28,6 +28,36 @@ int Part(const PartTree& tree, const std::string& name) {
   return 0;
 }
 
+// The fit cache of a model made from `data` (the cache holds all it needs of the model); a model
+// or a cache that cannot be built fails the test.
+void BuildCache(const ModelData& data, std::shared_ptr<const internal::FitModelCache>* cache) {
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+  ASSERT_TRUE(m.ok()) << m.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
+      internal::BuildFitModelCache(**m);
+  ASSERT_TRUE(c.ok()) << c.status();
+  *cache = *std::move(c);
+}
+
+// A scan made of one posed reference's points turned 0.7 rad about y and moved, its index, and
+// the orientation search's inputs over it and the references it came from.
+struct TurnedScan {
+  Vertices points;
+  internal::PointIndex index;
+  internal::AlignInputs in;
+};
+
+// Fills `scan` from posed reference `k` of `cache`; an index that cannot be built fails the test.
+void MakeTurnedScan(const internal::FitModelCache& cache, int k, TurnedScan* scan) {
+  const Eigen::Matrix3d turn = Eigen::AngleAxisd(0.7, Eigen::Vector3d::UnitY()).toRotationMatrix();
+  scan->points =
+      (cache.align.posed[k].points * turn.transpose()).rowwise() + Eigen::RowVector3d(0.3, 0, -0.2);
+  ASSERT_TRUE(scan->index.Build(scan->points).ok());
+  scan->in.scan = &scan->points;
+  scan->in.scan_index = &scan->index;
+  scan->in.references = &cache.align;
+}
+
 // Joints of the default tree for a body standing with its arms hanging 50° below horizontal and
 // bent a little forward at the elbows, mirror-symmetric about x = 0 (y up, facing +z).
 Vertices ArmsDownJoints(const PartTree& tree) {
@@ -100,24 +130,18 @@ TEST(FitSearchTest, CacheAddsNoArmsOutRowNearTheRestPose) {
   ModelData data = testutil::MakeToyModelData(4, 3);
   const int nb = data.body.num_parts();
   {
-    absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
-    ASSERT_TRUE(m.ok()) << m.status();
-    absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
-        internal::BuildFitModelCache(**m);
-    ASSERT_TRUE(c.ok()) << c.status();
-    EXPECT_TRUE((*c)->library.empty());
+    std::shared_ptr<const internal::FitModelCache> c;
+    ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
+    EXPECT_TRUE(c->library.empty());
   }
   Pose bent = Pose::Rest(nb);
   bent.rotations[Part(data.body.parts, "thigh.L")] = Eigen::Vector3d(1.0, 0, 0);
   data.pose_library = bent.ToVector().head(3 * nb).transpose();
-  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
-  ASSERT_TRUE(m.ok()) << m.status();
-  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
-      internal::BuildFitModelCache(**m);
-  ASSERT_TRUE(c.ok()) << c.status();
-  ASSERT_EQ((*c)->library.size(), 1u);
+  std::shared_ptr<const internal::FitModelCache> c;
+  ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
+  ASSERT_EQ(c->library.size(), 1u);
   // One posed reference per library row, then the rest pose.
-  EXPECT_EQ((*c)->align.posed.size(), 2u);
+  EXPECT_EQ(c->align.posed.size(), 2u);
 }
 
 // The toy body with its arms lowered 50° (template vertices and joints skinned into that pose):
@@ -148,15 +172,12 @@ TEST(FitSearchTest, CacheAddsTheArmsOutPoseForABodyWithItsArmsDown) {
   Pose bent = Pose::Rest(nb);
   bent.rotations[Part(tree, "thigh.L")] = Eigen::Vector3d(1.0, 0, 0);
   data.pose_library = bent.ToVector().head(3 * nb).transpose();
-  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
-  ASSERT_TRUE(m.ok()) << m.status();
-  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
-      internal::BuildFitModelCache(**m);
-  ASSERT_TRUE(c.ok()) << c.status();
-  ASSERT_EQ((*c)->library.size(), 2u);
-  EXPECT_LT(internal::PoseDifference(tree, (*c)->library[0], bent), 1e-12);
-  EXPECT_EQ((*c)->align.posed.size(), 3u);  // both rows, then the rest pose
-  const Pose& out = (*c)->library[1];
+  std::shared_ptr<const internal::FitModelCache> c;
+  ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
+  ASSERT_EQ(c->library.size(), 2u);
+  EXPECT_LT(internal::PoseDifference(tree, c->library[0], bent), 1e-12);
+  EXPECT_EQ(c->align.posed.size(), 3u);  // both rows, then the rest pose
+  const Pose& out = c->library[1];
   const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, out);
   for (const auto& [side, s] : {std::pair<std::string, double>{"L", 1.0}, {"R", -1.0}}) {
     for (const char* part : {"upperarm.", "forearm."}) {
@@ -180,23 +201,14 @@ TEST(FitSearchTest, PosedAlignmentSkipsTheClosestReferences) {
   library[2].rotations[Part(data.body.parts, "shin.R")] = Eigen::Vector3d(-1.4, 0, 0);
   data.pose_library.resize(3, 3 * nb);
   for (int k = 0; k < 3; ++k) data.pose_library.row(k) = library[k].ToVector().head(3 * nb).transpose();
-  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
-  ASSERT_TRUE(m.ok()) << m.status();
-  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
-      internal::BuildFitModelCache(**m);
-  ASSERT_TRUE(c.ok()) << c.status();
-  const int num_refs = static_cast<int>((*c)->align.posed.size());
+  std::shared_ptr<const internal::FitModelCache> c;
+  ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
+  const int num_refs = static_cast<int>(c->align.posed.size());
   ASSERT_EQ(num_refs, 4);  // three library poses and the rest pose
   // The scan: the second library pose's reference, turned and moved.
-  const Eigen::Matrix3d turn = Eigen::AngleAxisd(0.7, Eigen::Vector3d::UnitY()).toRotationMatrix();
-  const Vertices scan =
-      ((*c)->align.posed[1].points * turn.transpose()).rowwise() + Eigen::RowVector3d(0.3, 0, -0.2);
-  internal::PointIndex index;
-  ASSERT_TRUE(index.Build(scan).ok());
-  internal::AlignInputs in;
-  in.scan = &scan;
-  in.scan_index = &index;
-  in.references = &(*c)->align;
+  TurnedScan scan;
+  ASSERT_NO_FATAL_FAILURE(MakeTurnedScan(*c, 1, &scan));
+  const internal::AlignInputs& in = scan.in;
   absl::StatusOr<internal::AlignmentSearch> first = internal::FindPosedAlignment(in, 1, 4);
   ASSERT_TRUE(first.ok()) << first.status();
   ASSERT_FALSE(first->finalists.empty());
@@ -223,23 +235,14 @@ TEST(FitSearchTest, RestCoverageTellsARestScanFromAPosedOne) {
   Pose bent = Pose::Rest(nb);
   bent.rotations[Part(data.body.parts, "thigh.L")] = Eigen::Vector3d(1.2, 0, 0);
   data.pose_library = bent.ToVector().head(3 * nb).transpose();
-  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
-  ASSERT_TRUE(m.ok()) << m.status();
-  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> c =
-      internal::BuildFitModelCache(**m);
-  ASSERT_TRUE(c.ok()) << c.status();
-  ASSERT_EQ((*c)->align.posed.size(), 2u);  // the bent pose, then rest
-  const Eigen::Matrix3d turn = Eigen::AngleAxisd(0.7, Eigen::Vector3d::UnitY()).toRotationMatrix();
+  std::shared_ptr<const internal::FitModelCache> c;
+  ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
+  ASSERT_EQ(c->align.posed.size(), 2u);  // the bent pose, then rest
   double sums[2] = {0, 0};
   for (int k = 0; k < 2; ++k) {
-    const Vertices scan =
-        ((*c)->align.posed[k].points * turn.transpose()).rowwise() + Eigen::RowVector3d(0.3, 0, -0.2);
-    internal::PointIndex index;
-    ASSERT_TRUE(index.Build(scan).ok());
-    internal::AlignInputs in;
-    in.scan = &scan;
-    in.scan_index = &index;
-    in.references = &(*c)->align;
+    TurnedScan scan;
+    ASSERT_NO_FATAL_FAILURE(MakeTurnedScan(*c, k, &scan));
+    const internal::AlignInputs& in = scan.in;
     absl::StatusOr<internal::AlignmentSearch> rest = internal::FindAlignment(in);
     ASSERT_TRUE(rest.ok()) << rest.status();
     absl::StatusOr<internal::RestCoverage> coverage =
