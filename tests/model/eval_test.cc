@@ -44,13 +44,13 @@ Dataset EmptyDataset(const BodyModel& model) {
   return d;
 }
 
-// A vertex off the midline (its mirror is another vertex), so moving it breaks the symmetry at
-// exactly two vertices.
 // The toy model the pose-fit tests generate their target meshes with (4 shape components, small
-// pose correctives); null, with a test failure, if it cannot be built.
-std::shared_ptr<const BodyModel> GeneratingToyModel() {
+// pose correctives, and `num_asym_components` antisymmetric ones); null, with a test failure, if
+// it cannot be built.
+std::shared_ptr<const BodyModel> GeneratingToyModel(int num_asym_components = 0) {
   testutil::ToyModelOptions to;
   to.num_shape_components = 4;
+  to.num_asym_components = num_asym_components;
   to.pose_coeff_scale = 0.01;
   to.seed = 3;
   auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
@@ -58,10 +58,45 @@ std::shared_ptr<const BodyModel> GeneratingToyModel() {
   return model_or.ok() ? *model_or : nullptr;
 }
 
+// A vertex off the midline (its mirror is another vertex), so moving it breaks the symmetry at
+// exactly two vertices.
 int OffMidlineVertex(const BodyTemplate& body) {
   for (int v = 0; v < body.num_vertices(); ++v)
     if (body.vertex_mirror[v] != v && body.vertices(v, 0) > 0.05) return v;
   return -1;
+}
+
+// A test mesh of a posed subject and the pose that made it.
+struct PosedMesh {
+  std::string pose_name;
+  Pose pose;
+  Vertices mesh;
+};
+
+// Adds subject 0 to `d`, held out: `rest_mesh` is its rest registration, its shape test body and
+// its first test mesh (pose "rest"); `posed` are its further test meshes.
+void AddHeldOutSubject(const Vertices& rest_mesh, const std::vector<PosedMesh>& posed, Dataset* d) {
+  const Pose rest = Pose::Rest(d->body.num_parts());
+  d->poses.subject_rest.Append(rest_mesh);
+  d->poses.test.Append(rest_mesh);
+  d->poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  for (const PosedMesh& p : posed) {
+    d->poses.test.Append(p.mesh);
+    d->poses.test_records.push_back({0, p.pose_name, "heldout_subject", p.pose});
+  }
+  d->shapes.test_sym.Append(rest_mesh);
+  d->shapes.test_raw.Append(rest_mesh);
+}
+
+// The pose experiment of the tests on the generating model: its 4 shape components for the
+// shape estimate and the shape curve, 30 LM iterations, one thread.
+EvalOptions PoseFitOptions() {
+  EvalOptions o;
+  o.components = {4};
+  o.pose_shape_components = 4;
+  o.pose_iterations = 30;
+  o.threads = 1;
+  return o;
 }
 
 // Meshes are stored as float32, so "exact" means to float precision of metre coordinates
@@ -159,13 +194,7 @@ TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
   // The stored translation is ignored by design (translation 0 in the dataset): shift the mesh
   // and expect the same numbers.
   posed.rowwise() += Eigen::RowVector3d(0.05, 0.0, -0.02);
-  d.poses.subject_rest.Append(rest_mesh);
-  d.poses.test.Append(rest_mesh);
-  d.poses.test.Append(posed);
-  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
-  d.poses.test_records.push_back({0, "p1", "heldout_subject", truth});
-  d.shapes.test_sym.Append(rest_mesh);
-  d.shapes.test_raw.Append(rest_mesh);
+  AddHeldOutSubject(rest_mesh, {{"p1", truth, posed}}, &d);
 
   EvalOptions o;
   o.components = {0};
@@ -224,23 +253,13 @@ TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
   Dataset d = EmptyDataset(model);
   const int np = model.num_parts();
   const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 21);
-  const Pose rest = Pose::Rest(np);
-  d.poses.subject_rest.Append(*model.Synthesize(shape, rest));
-  d.poses.test.Append(*model.Synthesize(shape, rest));
-  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  std::vector<PosedMesh> posed;
   for (int k = 0; k < 2; ++k) {
     const Pose p = testutil::RandomPose(np, 0.4, 0.0, 40 + k);
-    d.poses.test.Append(*model.Synthesize(shape, p));
-    d.poses.test_records.push_back({0, "p" + std::to_string(k), "heldout_subject", p});
+    posed.push_back({"p" + std::to_string(k), p, *model.Synthesize(shape, p)});
   }
-  d.shapes.test_sym.Append(*model.Synthesize(shape, rest));
-  d.shapes.test_raw.Append(*model.Synthesize(shape, rest));
-  EvalOptions o;
-  o.components = {4};
-  o.pose_shape_components = 4;
-  o.pose_iterations = 30;
-  o.threads = 1;
-  auto report = Evaluate(model, d, o, -1, nullptr);
+  AddHeldOutSubject(*model.Synthesize(shape, Pose::Rest(np)), posed, &d);
+  auto report = Evaluate(model, d, PoseFitOptions(), -1, nullptr);
   ASSERT_TRUE(report.ok()) << report.status();
   const nlohmann::json r = nlohmann::json::parse(*report);
   EXPECT_EQ(r["pose_meshes"].get<int>(), 2);
@@ -263,15 +282,9 @@ TEST(EvalTest, PoseExperimentEstimatesTheShapeWithEveryComponentByDefault) {
   Dataset d = EmptyDataset(model);
   const int np = model.num_parts();
   const ShapeParams shape = testutil::RandomShape(model.data(), model.num_shape_components(), 0, 23);
-  const Pose rest = Pose::Rest(np);
-  d.poses.subject_rest.Append(*model.Synthesize(shape, rest));
-  d.poses.test.Append(*model.Synthesize(shape, rest));
-  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
   const Pose p = testutil::RandomPose(np, 0.4, 0.0, 44);
-  d.poses.test.Append(*model.Synthesize(shape, p));
-  d.poses.test_records.push_back({0, "p0", "heldout_subject", p});
-  d.shapes.test_sym.Append(*model.Synthesize(shape, rest));
-  d.shapes.test_raw.Append(*model.Synthesize(shape, rest));
+  AddHeldOutSubject(*model.Synthesize(shape, Pose::Rest(np)),
+                    {{"p0", p, *model.Synthesize(shape, p)}}, &d);
   double source_mm[2] = {-1, -1};
   for (int run = 0; run < 2; ++run) {
     EvalOptions o;
@@ -309,22 +322,13 @@ TEST(EvalTest, SubjectShapeFarFromTheMeanIsEstimatedBeforeThePose) {
   const Vertices mean_mesh = *model.Synthesize(ShapeParams{}, rest);
   // The body really is far from the mean: centimetres on average.
   ASSERT_GT(1000.0 * (rest_mesh - mean_mesh).rowwise().norm().mean(), 10.0);
-  d.poses.subject_rest.Append(rest_mesh);
-  d.poses.test.Append(rest_mesh);
-  d.poses.test_records.push_back({0, "rest", "heldout_subject", rest});
+  std::vector<PosedMesh> posed;
   for (int k = 0; k < 2; ++k) {
     const Pose p = testutil::RandomPose(np, 0.4, 0.0, 60 + k);
-    d.poses.test.Append(*model.Synthesize(shape, p));
-    d.poses.test_records.push_back({0, "p" + std::to_string(k), "heldout_subject", p});
+    posed.push_back({"p" + std::to_string(k), p, *model.Synthesize(shape, p)});
   }
-  d.shapes.test_sym.Append(rest_mesh);
-  d.shapes.test_raw.Append(rest_mesh);
-  EvalOptions o;
-  o.components = {4};
-  o.pose_shape_components = 4;
-  o.pose_iterations = 30;
-  o.threads = 1;
-  auto report = Evaluate(model, d, o, -1, nullptr);
+  AddHeldOutSubject(rest_mesh, posed, &d);
+  auto report = Evaluate(model, d, PoseFitOptions(), -1, nullptr);
   ASSERT_TRUE(report.ok()) << report.status();
   const nlohmann::json r = nlohmann::json::parse(*report);
   ASSERT_TRUE(r["pose_subjects"].contains("0")) << r["pose_subjects"].dump();
@@ -349,14 +353,9 @@ TEST(EvalTest, SubjectShapeFarFromTheMeanIsEstimatedBeforeThePose) {
 // fitted with the antisymmetric coefficients negated (the mirror image's asymmetry is the
 // subject's mirrored); without them the asymmetry stays in the error.
 TEST(EvalTest, PoseAsymComponentsFitAsymmetricSubjectsAndTheirMirrorImages) {
-  testutil::ToyModelOptions to;
-  to.num_shape_components = 4;
-  to.num_asym_components = 2;
-  to.pose_coeff_scale = 0.01;
-  to.seed = 3;
-  auto model_or = BodyModel::Create(testutil::MakeToyModelData(to));
-  ASSERT_TRUE(model_or.ok()) << model_or.status();
-  const BodyModel& model = **model_or;
+  const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel(/*num_asym_components=*/2);
+  ASSERT_NE(model_ptr, nullptr);
+  const BodyModel& model = *model_ptr;
   Dataset d = EmptyDataset(model);
   const int np = model.num_parts(), nv = model.num_vertices();
   ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 24);
@@ -380,13 +379,9 @@ TEST(EvalTest, PoseAsymComponentsFitAsymmetricSubjectsAndTheirMirrorImages) {
   d.shapes.test_sym.Append(rest_mesh);
   d.shapes.test_raw.Append(rest_mesh);
   auto run = [&](int asym) {
-    EvalOptions o;
-    o.components = {4};
-    o.pose_shape_components = 4;
+    EvalOptions o = PoseFitOptions();
     o.pose_asym_components = asym;
-    o.pose_iterations = 30;
     o.pose_oracle = false;
-    o.threads = 1;
     auto report = Evaluate(model, d, o, -1, nullptr);
     EXPECT_TRUE(report.ok()) << report.status();
     return report.ok() ? nlohmann::json::parse(*report) : nlohmann::json::object();
