@@ -495,12 +495,18 @@ void StartAsyncFit(v1::BodyModelService::Stub* stub, const v1::FitRequest& reque
                      [call](grpc::Status s) { call->done.set_value(std::move(s)); });
 }
 
-TEST(SchedulingTest, FullQueueIsRefusedAtOnce) {
-  ControlledFit fit;
+// An in-process server with one worker and room for `queue_capacity` waiting calls, whose fits are
+// `fit`'s (the real symscape::Fit when empty).
+Harness StartOneWorker(FitFunction fit, int queue_capacity = TestOptions().queue_capacity) {
   ServerOptions options = TestOptions();
   options.workers = 1;
-  options.queue_capacity = 1;
-  Harness h = StartServer(options, fit.Function());
+  options.queue_capacity = queue_capacity;
+  return StartServer(options, std::move(fit));
+}
+
+TEST(SchedulingTest, FullQueueIsRefusedAtOnce) {
+  ControlledFit fit;
+  Harness h = StartOneWorker(fit.Function(), /*queue_capacity=*/1);
   ASSERT_NE(h.server, nullptr);
   const v1::FitRequest request = ToyFitRequest(500, 5);
   AsyncFit running, waiting;
@@ -532,10 +538,7 @@ TEST(SchedulingTest, FullQueueIsRefusedAtOnce) {
 
 TEST(SchedulingTest, CancellationMidFitFreesTheWorker) {
   ControlledFit fit;
-  ServerOptions options = TestOptions();
-  options.workers = 1;
-  options.queue_capacity = 0;
-  Harness h = StartServer(options, fit.Function());
+  Harness h = StartOneWorker(fit.Function(), /*queue_capacity=*/0);
   ASSERT_NE(h.server, nullptr);
   const v1::FitRequest request = ToyFitRequest(500, 5);
   AsyncFit call;
@@ -554,9 +557,7 @@ TEST(SchedulingTest, CancellationMidFitFreesTheWorker) {
 }
 
 TEST(SchedulingTest, RealFitStopsSoonAfterCancellation) {
-  ServerOptions options = TestOptions();
-  options.workers = 1;
-  Harness h = StartServer(options);  // the real symscape::Fit
+  Harness h = StartOneWorker(nullptr);  // the real symscape::Fit
   ASSERT_NE(h.server, nullptr);
   v1::FitRequest request = ToyFitRequest(20000, 8);
   request.mutable_options()->set_max_iterations(1000);
@@ -579,9 +580,7 @@ TEST(SchedulingTest, RealFitStopsSoonAfterCancellation) {
 
 TEST(SchedulingTest, FitStreamCancellationFreesTheWorker) {
   ControlledFit fit;
-  ServerOptions options = TestOptions();
-  options.workers = 1;
-  Harness h = StartServer(options, fit.Function());
+  Harness h = StartOneWorker(fit.Function());
   ASSERT_NE(h.server, nullptr);
   grpc::ClientContext context;
   auto reader = h.stub->FitStream(&context, ToyFitRequest(500, 5));
@@ -597,9 +596,7 @@ TEST(SchedulingTest, FitStreamCancellationFreesTheWorker) {
 
 TEST(SchedulingTest, DeadlineStopsTheFitAndBoundsItsBudget) {
   ControlledFit fit;
-  ServerOptions options = TestOptions();
-  options.workers = 1;
-  Harness h = StartServer(options, fit.Function());
+  Harness h = StartOneWorker(fit.Function());
   ASSERT_NE(h.server, nullptr);
   grpc::ClientContext context;
   SetDeadline(&context, std::chrono::milliseconds(300));
