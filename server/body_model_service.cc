@@ -72,6 +72,14 @@ void FinishUnary(grpc::CallbackServerContext* context, grpc::ServerUnaryReactor*
   reactor->Finish(ToGrpcStatus(status));
 }
 
+// The call's stage times, as its response reports them.
+void SetTiming(const CallLog& log, v1::ServerTiming* timing) {
+  timing->set_queue_ms(log.queue_ms);
+  timing->set_decode_ms(log.decode_ms);
+  timing->set_compute_ms(log.compute_ms);
+  timing->set_encode_ms(log.encode_ms);
+}
+
 }  // namespace
 
 // ----------------------------------------------------------------------------------------------
@@ -120,11 +128,7 @@ absl::Status BodyModelServiceImpl::RunFit(const StopCondition& stop, FitJob* job
   const Clock::time_point t1 = Clock::now();
   EncodeFitResult(*result, response);
   log->encode_ms = MillisecondsSince(t1);
-  v1::ServerTiming* timing = response->mutable_timing();
-  timing->set_queue_ms(log->queue_ms);
-  timing->set_decode_ms(log->decode_ms);
-  timing->set_compute_ms(log->compute_ms);
-  timing->set_encode_ms(log->encode_ms);
+  SetTiming(*log, response->mutable_timing());
   log->detail =
       absl::StrCat(log->detail, " termination=", TerminationName(result->summary.termination));
   return absl::OkStatus();
@@ -210,11 +214,7 @@ grpc::ServerUnaryReactor* BodyModelServiceImpl::Synthesize(grpc::CallbackServerC
         const Clock::time_point t1 = Clock::now();
         EncodeVertices(mesh, response->mutable_mesh());
         log->encode_ms = MillisecondsSince(t1);
-        v1::ServerTiming* timing = response->mutable_timing();
-        timing->set_queue_ms(log->queue_ms);
-        timing->set_decode_ms(log->decode_ms);
-        timing->set_compute_ms(log->compute_ms);
-        timing->set_encode_ms(log->encode_ms);
+        SetTiming(*log, response->mutable_timing());
         return absl::OkStatus();
       });
 }
