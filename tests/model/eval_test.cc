@@ -16,6 +16,7 @@
 #include "symscape/dataset.h"
 #include "symscape/eval.h"
 #include "symscape/train.h"
+#include "testutil/dataset.h"
 #include "testutil/toy_body.h"
 
 namespace symscape {
@@ -30,18 +31,6 @@ std::shared_ptr<const BodyModel> MeanOnlyModel() {
   auto model = BodyModel::Create(testutil::MakeToyModelData(o));
   EXPECT_TRUE(model.ok()) << model.status();
   return *model;
-}
-
-Dataset EmptyDataset(const BodyModel& model) {
-  Dataset d;
-  d.body = model.body();
-  d.manifest_digest = "test";
-  const int nv = model.num_vertices();
-  for (MeshSet* s : {&d.shapes.train_raw, &d.shapes.train_sym, &d.shapes.test_raw, &d.shapes.test_sym,
-                     &d.poses.train, &d.poses.test, &d.poses.subject_rest})
-    s->num_vertices = nv;
-  d.shapes.train_joints.num_vertices = d.shapes.test_joints.num_vertices = model.num_parts();
-  return d;
 }
 
 // The toy model the pose-fit tests generate their target meshes with (4 shape components, small
@@ -105,7 +94,7 @@ constexpr double kTolMm = 2e-4;
 
 TEST(EvalTest, ShapeMeasuresMatchHandComputedValues) {
   const auto model = MeanOnlyModel();
-  Dataset d = EmptyDataset(*model);
+  Dataset d = testutil::EmptyDataset(*model);
   const Vertices base = *model->Synthesize(ShapeParams{}, Pose::Rest(model->num_parts()));
   const int n = model->num_vertices();
   const int i = OffMidlineVertex(model->body());
@@ -155,7 +144,7 @@ TEST(EvalTest, ShapeMeasuresMatchHandComputedValues) {
 
 TEST(EvalTest, MaxTestBodiesBoundsTheShapeSet) {
   const auto model = MeanOnlyModel();
-  Dataset d = EmptyDataset(*model);
+  Dataset d = testutil::EmptyDataset(*model);
   const Vertices base = *model->Synthesize(ShapeParams{}, Pose::Rest(model->num_parts()));
   Vertices moved = base;
   moved.rowwise() += Eigen::RowVector3d(0.01, 0.0, 0.0);
@@ -183,7 +172,7 @@ TEST(EvalTest, MaxTestBodiesBoundsTheShapeSet) {
 // the same closed form as above; the fits starting from the truth can only do as well or better.
 TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
   const auto model = MeanOnlyModel();
-  Dataset d = EmptyDataset(*model);
+  Dataset d = testutil::EmptyDataset(*model);
   const int np = model->num_parts(), n = model->num_vertices();
   const Pose rest = Pose::Rest(np);
   Pose truth = testutil::RandomPose(np, 0.3, 0.0, 17);
@@ -250,7 +239,7 @@ TEST(EvalTest, PoseFitRecoversTheGeneratingModelsPoses) {
   const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
   ASSERT_NE(model_ptr, nullptr);
   const BodyModel& model = *model_ptr;
-  Dataset d = EmptyDataset(model);
+  Dataset d = testutil::EmptyDataset(model);
   const int np = model.num_parts();
   const ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 21);
   std::vector<PosedMesh> posed;
@@ -279,7 +268,7 @@ TEST(EvalTest, PoseExperimentEstimatesTheShapeWithEveryComponentByDefault) {
   ASSERT_NE(model_ptr, nullptr);
   const BodyModel& model = *model_ptr;
   ASSERT_LE(model.num_shape_components(), EvalOptions{}.pose_shape_components);
-  Dataset d = EmptyDataset(model);
+  Dataset d = testutil::EmptyDataset(model);
   const int np = model.num_parts();
   const ShapeParams shape = testutil::RandomShape(model.data(), model.num_shape_components(), 0, 23);
   const Pose p = testutil::RandomPose(np, 0.4, 0.0, 44);
@@ -312,7 +301,7 @@ TEST(EvalTest, SubjectShapeFarFromTheMeanIsEstimatedBeforeThePose) {
   const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel();
   ASSERT_NE(model_ptr, nullptr);
   const BodyModel& model = *model_ptr;
-  Dataset d = EmptyDataset(model);
+  Dataset d = testutil::EmptyDataset(model);
   const int np = model.num_parts();
   ShapeParams shape;
   shape.coefficients = 4.0 * model.data().shape_variances.head(4).cast<double>().cwiseSqrt();
@@ -356,7 +345,7 @@ TEST(EvalTest, PoseAsymComponentsFitAsymmetricSubjectsAndTheirMirrorImages) {
   const std::shared_ptr<const BodyModel> model_ptr = GeneratingToyModel(/*num_asym_components=*/2);
   ASSERT_NE(model_ptr, nullptr);
   const BodyModel& model = *model_ptr;
-  Dataset d = EmptyDataset(model);
+  Dataset d = testutil::EmptyDataset(model);
   const int np = model.num_parts(), nv = model.num_vertices();
   ShapeParams shape = testutil::RandomShape(model.data(), 4, 0, 24);
   shape.asym_coefficients = 3.0 * model.data().asym_variances.head(2).cast<double>().cwiseSqrt();
@@ -450,7 +439,7 @@ TEST(EvalTest, FitPoseWithFaceShapesRecoversTheGeneratingPose) {
 
 TEST(EvalTest, RejectsBadOptions) {
   const auto model = MeanOnlyModel();
-  const Dataset d = EmptyDataset(*model);
+  const Dataset d = testutil::EmptyDataset(*model);
   EvalOptions o;
   o.pose_iterations = 0;
   auto report = Evaluate(*model, d, o, -1, nullptr);

@@ -13,6 +13,7 @@
 #include "symscape/dataset.h"
 #include "symscape/eval.h"
 #include "symscape/train.h"
+#include "testutil/dataset.h"
 #include "testutil/toy_body.h"
 
 namespace symscape {
@@ -22,14 +23,7 @@ namespace {
 // component, sym = mirror average), and posed subjects (rest pose first) in train and test splits.
 Dataset MakeToyDataset(const BodyModel& truth, int shapes, int subjects, int poses, uint32_t seed,
                        bool augment_with_mirrors = false) {
-  Dataset d;
-  d.body = truth.body();
-  d.manifest_digest = "test";
-  const int nv = truth.num_vertices();
-  for (MeshSet* s : {&d.shapes.train_raw, &d.shapes.train_sym, &d.shapes.test_raw, &d.shapes.test_sym,
-                     &d.poses.train, &d.poses.test, &d.poses.subject_rest})
-    s->num_vertices = nv;
-  d.shapes.train_joints.num_vertices = d.shapes.test_joints.num_vertices = truth.num_parts();
+  Dataset d = testutil::EmptyDataset(truth);
   const Pose rest = Pose::Rest(truth.num_parts());
   for (int i = 0; i < shapes; ++i) {
     const ShapeParams sh = testutil::RandomShape(truth.data(), 4, 0, seed + i);
