@@ -22,6 +22,24 @@ void SetTimeout(grpc::ClientContext* context, double timeout_s) {
   }
 }
 
+namespace {
+
+// One unary call of `method` on `stub` under the timeout: the response, or the call's status.
+template <typename Stub, typename Request, typename Response>
+absl::StatusOr<Response> CallUnary(Stub& stub,
+                                   grpc::Status (Stub::*method)(grpc::ClientContext*,
+                                                                const Request&, Response*),
+                                   const Request& request, double timeout_s) {
+  grpc::ClientContext context;
+  SetTimeout(&context, timeout_s);
+  Response response;
+  const grpc::Status status = (stub.*method)(&context, request, &response);
+  if (!status.ok()) return FromGrpcStatus(status);
+  return response;
+}
+
+}  // namespace
+
 BodyModelClient::BodyModelClient(std::shared_ptr<grpc::Channel> channel)
     : channel_(std::move(channel)),
       stub_(v1::BodyModelService::NewStub(channel_)),
@@ -29,33 +47,22 @@ BodyModelClient::BodyModelClient(std::shared_ptr<grpc::Channel> channel)
 
 absl::StatusOr<grpc::health::v1::HealthCheckResponse::ServingStatus> BodyModelClient::Health(
     const std::string& service, double timeout_s) {
-  grpc::ClientContext context;
-  SetTimeout(&context, timeout_s);
   grpc::health::v1::HealthCheckRequest request;
   request.set_service(service);
-  grpc::health::v1::HealthCheckResponse response;
-  const grpc::Status status = health_->Check(&context, request, &response);
-  if (!status.ok()) return FromGrpcStatus(status);
-  return response.status();
+  const absl::StatusOr<grpc::health::v1::HealthCheckResponse> response =
+      CallUnary(*health_, &grpc::health::v1::Health::Stub::Check, request, timeout_s);
+  if (!response.ok()) return response.status();
+  return response->status();
 }
 
 absl::StatusOr<v1::GetModelInfoResponse> BodyModelClient::GetModelInfo(double timeout_s) {
-  grpc::ClientContext context;
-  SetTimeout(&context, timeout_s);
-  v1::GetModelInfoResponse response;
-  const grpc::Status status = stub_->GetModelInfo(&context, v1::GetModelInfoRequest(), &response);
-  if (!status.ok()) return FromGrpcStatus(status);
-  return response;
+  return CallUnary(*stub_, &v1::BodyModelService::Stub::GetModelInfo, v1::GetModelInfoRequest(),
+                   timeout_s);
 }
 
 absl::StatusOr<v1::FitResponse> BodyModelClient::Fit(const v1::FitRequest& request,
                                                      double timeout_s) {
-  grpc::ClientContext context;
-  SetTimeout(&context, timeout_s);
-  v1::FitResponse response;
-  const grpc::Status status = stub_->Fit(&context, request, &response);
-  if (!status.ok()) return FromGrpcStatus(status);
-  return response;
+  return CallUnary(*stub_, &v1::BodyModelService::Stub::Fit, request, timeout_s);
 }
 
 absl::StatusOr<v1::FitResponse> BodyModelClient::FitStream(
@@ -84,22 +91,12 @@ absl::StatusOr<v1::FitResponse> BodyModelClient::FitStream(
 
 absl::StatusOr<v1::SynthesizeResponse> BodyModelClient::Synthesize(
     const v1::SynthesizeRequest& request, double timeout_s) {
-  grpc::ClientContext context;
-  SetTimeout(&context, timeout_s);
-  v1::SynthesizeResponse response;
-  const grpc::Status status = stub_->Synthesize(&context, request, &response);
-  if (!status.ok()) return FromGrpcStatus(status);
-  return response;
+  return CallUnary(*stub_, &v1::BodyModelService::Stub::Synthesize, request, timeout_s);
 }
 
 absl::StatusOr<v1::BenchmarkResponse> BodyModelClient::Benchmark(
     const v1::BenchmarkRequest& request, double timeout_s) {
-  grpc::ClientContext context;
-  SetTimeout(&context, timeout_s);
-  v1::BenchmarkResponse response;
-  const grpc::Status status = stub_->Benchmark(&context, request, &response);
-  if (!status.ok()) return FromGrpcStatus(status);
-  return response;
+  return CallUnary(*stub_, &v1::BodyModelService::Stub::Benchmark, request, timeout_s);
 }
 
 void PackPoints(const Vertices& points, std::string* bytes) {
