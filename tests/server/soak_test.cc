@@ -15,7 +15,6 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
-#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -28,6 +27,7 @@
 #include <vector>
 
 #include "client/body_model_client.h"
+#include "client/stats.h"
 #include "server_process.h"
 #include "symscape/model_io.h"
 #include "symscape/v1/body_model_service.grpc.pb.h"
@@ -45,14 +45,6 @@ double EnvNumber(const char* name, double fallback) {
   char* end = nullptr;
   const double v = std::strtod(value, &end);
   return end != value && v > 0 ? v : fallback;
-}
-
-double Percentile(std::vector<double> values, double q) {
-  if (values.empty()) return 0;
-  std::sort(values.begin(), values.end());
-  // Nearest rank.
-  const size_t rank = static_cast<size_t>(std::ceil(q * static_cast<double>(values.size())));
-  return values[std::min(values.size() - 1, rank == 0 ? 0 : rank - 1)];
 }
 
 enum class Op { kFit, kFitStream, kSynthesize, kAnimate, kModelInfo };
@@ -394,12 +386,14 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
               UnderSanitizer() ? " (sanitizer build)" : "");
   int total_ok = 0;
   for (const Op op : {Op::kFit, Op::kFitStream, Op::kSynthesize, Op::kAnimate, Op::kModelInfo}) {
-    const std::vector<double>& ms = tally.ok_ms[op];
+    std::vector<double> ms = tally.ok_ms[op];
     total_ok += static_cast<int>(ms.size());
-    std::printf("[ measure  ] soak %-12s ok %5zu  queue-full %4d  ms p50 %8.1f  p90 %8.1f  "
-                "p99 %8.1f  max %8.1f\n",
-                OpName(op), ms.size(), tally.queue_full[op], Percentile(ms, 0.5),
-                Percentile(ms, 0.9), Percentile(ms, 0.99), Percentile(ms, 1.0));
+    const client::LatencyStats latency = client::Summarize(&ms);  // nearest-rank percentiles
+    std::printf(
+        "[ measure  ] soak %-12s ok %5zu  queue-full %4d  ms p50 %8.1f  p90 %8.1f  "
+        "p99 %8.1f  max %8.1f\n",
+        OpName(op), ms.size(), tally.queue_full[op], latency.p50, latency.p90, latency.p99,
+        latency.max);
   }
   std::printf("[ measure  ] soak server RSS: start %.1f MiB (after warm-up), end %.1f MiB, "
               "max %.1f MiB over %zu samples\n",
