@@ -28,6 +28,7 @@
 #include "server_process.h"
 #include "symscape/scan_io.h"
 #include "test_server.h"
+#include "testutil/files.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::client {
@@ -66,16 +67,12 @@ std::vector<std::string> TemporaryFiles(const fs::path& dir) {
   return found;
 }
 
-class BatchFitTest : public ::testing::Test {
+class BatchFitTest : public testutil::TempDirTest {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() /
-           ("symscape_batch_fit_test_" + std::to_string(::getpid()) + "_" +
-            ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_ / "scans");
+    TempDirTest::SetUp();
+    fs::create_directories(dir() / "scans");
   }
-  void TearDown() override { fs::remove_all(dir_); }
 
   // Scan `i`: the toy body in a mild pose of its own, sampled with seed i, in millimetres.
   void WriteScan(int i, const std::string& name) {
@@ -92,14 +89,14 @@ class BatchFitTest : public ::testing::Test {
     PointCloud cloud;
     cloud.points = 1000.0 * testutil::SampleSurface(*mesh, model->body().faces, 600, 0.001,
                                                     static_cast<uint32_t>(100 + i));
-    ASSERT_TRUE(WritePointCloud((dir_ / "scans" / name).string(), cloud).ok());
+    ASSERT_TRUE(WritePointCloud((dir() / "scans" / name).string(), cloud).ok());
   }
 
   // Small fits so that a batch takes seconds: few iterations, known units and axis.
   BatchFitCommand Command() const {
     BatchFitCommand c;
-    c.inputs = {(dir_ / "scans").string()};
-    c.out_dir = (dir_ / "out").string();
+    c.inputs = {(dir() / "scans").string()};
+    c.out_dir = (dir() / "out").string();
     c.fit.units = "mm";
     c.fit.up_axis = "y";
     c.fit.max_iterations = 1;
@@ -108,18 +105,16 @@ class BatchFitTest : public ::testing::Test {
     c.progress_interval_s = 0.05;
     return c;
   }
-
-  fs::path dir_;
 };
 
 TEST_F(BatchFitTest, CollectsScansFromDirectoriesListsAndFiles) {
-  fs::create_directories(dir_ / "scans" / "sub" / "deeper");
-  fs::create_directories(dir_ / "scans" / "out");
+  fs::create_directories(dir() / "scans" / "sub" / "deeper");
+  fs::create_directories(dir() / "scans" / "out");
   for (const char* name : {"b.ply", "a.PCD", "c.xyz", "notes.txt", "sub/d.obj", "sub/deeper/e.ply",
                            "out/old_fit.ply"}) {
-    WriteText(dir_ / "scans" / name, "x");
+    WriteText(dir() / "scans" / name, "x");
   }
-  const std::string scans = (dir_ / "scans").string();
+  const std::string scans = (dir() / "scans").string();
   absl::StatusOr<std::vector<ScanInput>> flat = CollectScans({scans}, {}, false);
   ASSERT_TRUE(flat.ok()) << flat.status();
   std::vector<std::string> stems;
@@ -128,48 +123,48 @@ TEST_F(BatchFitTest, CollectsScansFromDirectoriesListsAndFiles) {
   EXPECT_EQ(stems, (std::vector<std::string>{"a", "b", "c"}));
 
   absl::StatusOr<std::vector<ScanInput>> deep =
-      CollectScans({scans}, {}, true, (dir_ / "scans" / "out").string());
+      CollectScans({scans}, {}, true, (dir() / "scans" / "out").string());
   ASSERT_TRUE(deep.ok()) << deep.status();
   stems.clear();
   for (const ScanInput& s : *deep) stems.push_back(s.stem);
   // The output directory's meshes are never inputs.
   EXPECT_EQ(stems, (std::vector<std::string>{"a", "b", "c", "sub/d", "sub/deeper/e"}));
 
-  WriteText(dir_ / "list.txt", "# scans of day 1\n\n  " + scans + "/b.ply  \n" + scans +
+  WriteText(dir() / "list.txt", "# scans of day 1\n\n  " + scans + "/b.ply  \n" + scans +
                                    "/notes.txt\n" + scans + "/sub/d.obj\n#" + scans + "/c.xyz\n");
   absl::StatusOr<std::vector<ScanInput>> listed =
-      CollectScans({"@" + (dir_ / "list.txt").string(), scans + "/b.ply"}, {}, false);
+      CollectScans({"@" + (dir() / "list.txt").string(), scans + "/b.ply"}, {}, false);
   ASSERT_TRUE(listed.ok()) << listed.status();
   stems.clear();
   for (const ScanInput& s : *listed) stems.push_back(s.stem);
   EXPECT_EQ(stems, (std::vector<std::string>{"b", "notes", "d"}));  // b.ply named twice: once
 
-  WriteText(dir_ / "bad_list.txt", scans + "/b.ply\n" + scans + "/missing.ply\n");
+  WriteText(dir() / "bad_list.txt", scans + "/b.ply\n" + scans + "/missing.ply\n");
   absl::StatusOr<std::vector<ScanInput>> missing =
-      CollectScans({}, {(dir_ / "bad_list.txt").string()}, false);
+      CollectScans({}, {(dir() / "bad_list.txt").string()}, false);
   EXPECT_EQ(missing.status().code(), absl::StatusCode::kNotFound);
   EXPECT_THAT(missing.status().message(), HasSubstr("bad_list.txt:2: "));
   EXPECT_THAT(missing.status().message(), HasSubstr("missing.ply"));
 
   // b.ply and sub/b.pcd would both write b.ply/b.json.
-  WriteText(dir_ / "scans" / "sub" / "b.pcd", "x");
+  WriteText(dir() / "scans" / "sub" / "b.pcd", "x");
   absl::StatusOr<std::vector<ScanInput>> clash =
       CollectScans({scans, scans + "/sub/b.pcd"}, {}, false);
   EXPECT_EQ(clash.status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_THAT(clash.status().message(), HasSubstr("b.pcd"));
 
   EXPECT_EQ(
-      CollectScans({(dir_ / "scans" / "sub" / "deeper").string() + "/../deeper/none"}, {}, false)
+      CollectScans({(dir() / "scans" / "sub" / "deeper").string() + "/../deeper/none"}, {}, false)
           .status()
           .code(),
       absl::StatusCode::kNotFound);
   EXPECT_EQ(CollectScans({scans + "/notes.doc"}, {}, false).status().code(),
             absl::StatusCode::kNotFound);
-  WriteText(dir_ / "scans" / "notes.doc", "x");
+  WriteText(dir() / "scans" / "notes.doc", "x");
   EXPECT_EQ(CollectScans({scans + "/notes.doc"}, {}, false).status().code(),
             absl::StatusCode::kInvalidArgument);
-  fs::create_directories(dir_ / "empty");
-  EXPECT_EQ(CollectScans({(dir_ / "empty").string()}, {}, false).status().code(),
+  fs::create_directories(dir() / "empty");
+  EXPECT_EQ(CollectScans({(dir() / "empty").string()}, {}, false).status().code(),
             absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(CollectScans({scans}, {}, false, scans).status().code(),
             absl::StatusCode::kInvalidArgument);  // the output directory as an input
@@ -230,7 +225,7 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
   EXPECT_EQ(a->service().calls() + b->service().calls(), 6u);
   EXPECT_GE(a->service().calls(), 2u);
   EXPECT_GE(b->service().calls(), 2u);
-  const fs::path out_dir = dir_ / "out";
+  const fs::path out_dir = dir() / "out";
   for (int i = 0; i < 5; ++i) {
     const std::string stem = "scan_" + std::to_string(i);
     absl::StatusOr<TriangleMesh> mesh = ReadMesh((out_dir / (stem + ".ply")).string());
@@ -241,9 +236,9 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
     EXPECT_EQ(j["summary"]["units_used"], "UNITS_MILLIMETRES");
     EXPECT_EQ(j["batch"]["outputs"][0]["file"], stem + ".ply");
     EXPECT_EQ(j["batch"]["outputs"][0]["bytes"], fs::file_size(out_dir / (stem + ".ply")));
-    EXPECT_EQ(j["batch"]["input"]["bytes"], fs::file_size(dir_ / "scans" / (stem + ".ply")));
+    EXPECT_EQ(j["batch"]["input"]["bytes"], fs::file_size(dir() / "scans" / (stem + ".ply")));
   }
-  EXPECT_THAT(TemporaryFiles(dir_), ::testing::IsEmpty());
+  EXPECT_THAT(TemporaryFiles(dir()), ::testing::IsEmpty());
   const std::vector<std::string> lines =
       absl::StrSplit(ReadText(out_dir / "summary.csv"), '\n', absl::SkipEmpty());
   ASSERT_EQ(lines.size(), 6u);
@@ -280,16 +275,16 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
   // Other fit options make earlier outputs stale; --force refits regardless.
   command.fit.max_iterations = 2;
   command.in_flight = 2;
-  command.summary = (dir_ / "summary.tsv").string();
-  command.inputs = {(dir_ / "scans" / "scan_0.ply").string(),
-                    (dir_ / "scans" / "scan_3.ply").string()};
+  command.summary = (dir() / "summary.tsv").string();
+  command.inputs = {(dir() / "scans" / "scan_0.ply").string(),
+                    (dir() / "scans" / "scan_3.ply").string()};
   report = RunBatchFit(client, command, out, progress);
   ASSERT_TRUE(report.ok()) << report.status();
   EXPECT_EQ(report->ok, 2);
   EXPECT_EQ(report->in_flight, 2);
-  EXPECT_THAT(ReadText(dir_ / "summary.tsv"), HasSubstr("scan\tstem\tstatus"));
+  EXPECT_THAT(ReadText(dir() / "summary.tsv"), HasSubstr("scan\tstem\tstatus"));
   command.force = true;
-  command.inputs = {(dir_ / "scans" / "scan_0.ply").string()};
+  command.inputs = {(dir() / "scans" / "scan_0.ply").string()};
   report = RunBatchFit(client, command, out, progress);
   ASSERT_TRUE(report.ok()) << report.status();
   EXPECT_EQ(report->ok, 1);
@@ -302,7 +297,7 @@ TEST_F(BatchFitTest, ACorruptScanIsRecordedAsFailedAndTheOthersAreFitted) {
   BodyModelClient client = ConnectClient(address);
   WriteScan(0, "a.ply");
   WriteScan(1, "c.ply");
-  WriteText(dir_ / "scans" / "b.ply", "ply\nformat binary_little_endian 1.0\nelement vertex 9\n");
+  WriteText(dir() / "scans" / "b.ply", "ply\nformat binary_little_endian 1.0\nelement vertex 9\n");
   BatchFitCommand command = Command();
   command.server = address;
   std::ostringstream out, progress;
@@ -310,12 +305,12 @@ TEST_F(BatchFitTest, ACorruptScanIsRecordedAsFailedAndTheOthersAreFitted) {
   EXPECT_EQ(status.code(), absl::StatusCode::kInvalidArgument) << status;
   EXPECT_THAT(status.message(), HasSubstr("1 of 3 scans failed"));
   EXPECT_THAT(status.message(), HasSubstr("b.ply"));
-  const std::string summary = ReadText(dir_ / "out" / "summary.csv");
+  const std::string summary = ReadText(dir() / "out" / "summary.csv");
   EXPECT_THAT(summary, HasSubstr(",a,ok,"));
   EXPECT_THAT(summary, HasSubstr(",b,failed,INVALID_ARGUMENT,"));
   EXPECT_THAT(summary, HasSubstr(",c,ok,"));
-  EXPECT_FALSE(fs::exists(dir_ / "out" / "b.json"));
-  EXPECT_FALSE(fs::exists(dir_ / "out" / "b.ply"));
+  EXPECT_FALSE(fs::exists(dir() / "out" / "b.json"));
+  EXPECT_FALSE(fs::exists(dir() / "out" / "b.ply"));
   EXPECT_THAT(out.str(), HasSubstr("failed   "));
 
   // A failed scan is tried again by the next run; the fitted ones are not.
@@ -332,8 +327,8 @@ TEST_F(BatchFitTest, RefusesOutputsOverInputsAndBadFlags) {
   WriteScan(0, "a.ply");
   std::ostringstream out, progress;
   BatchFitCommand command = Command();
-  command.inputs = {(dir_ / "scans" / "a.ply").string()};
-  command.out_dir = (dir_ / "scans").string();  // a.ply's mesh would replace a.ply
+  command.inputs = {(dir() / "scans" / "a.ply").string()};
+  command.out_dir = (dir() / "scans").string();  // a.ply's mesh would replace a.ply
   absl::Status status = RunFitCommand(client, command, out, progress);
   EXPECT_EQ(status.code(), absl::StatusCode::kInvalidArgument);
   EXPECT_THAT(status.message(), HasSubstr("would overwrite the scan"));
@@ -345,19 +340,19 @@ TEST_F(BatchFitTest, RefusesOutputsOverInputsAndBadFlags) {
   command.fit.units = "inch";
   EXPECT_THAT(RunFitCommand(client, command, out, progress).message(), HasSubstr("--units"));
   command = Command();
-  command.summary = (dir_ / "summary.txt").string();
+  command.summary = (dir() / "summary.txt").string();
   EXPECT_THAT(RunFitCommand(client, command, out, progress).message(), HasSubstr("--summary"));
-  EXPECT_FALSE(fs::exists(dir_ / "out" / "a.ply"));
+  EXPECT_FALSE(fs::exists(dir() / "out" / "a.ply"));
 
   // One scan without --out-dir is the single-scan command.
   command = Command();
-  command.inputs = {(dir_ / "scans" / "a.ply").string()};
+  command.inputs = {(dir() / "scans" / "a.ply").string()};
   command.out_dir.clear();
   EXPECT_FALSE(IsBatch(command));
-  command.fit.out_mesh = (dir_ / "single.ply").string();
+  command.fit.out_mesh = (dir() / "single.ply").string();
   status = RunFitCommand(client, command, out, progress);
   ASSERT_TRUE(status.ok()) << status;
-  EXPECT_TRUE(fs::exists(dir_ / "single.ply"));
+  EXPECT_TRUE(fs::exists(dir() / "single.ply"));
   command.inputs.push_back(command.inputs[0]);
   EXPECT_TRUE(IsBatch(command));
 }
@@ -404,12 +399,12 @@ TEST_F(BatchFitTest, AWriteErrorStopsTheBatchAndLeavesNoFinalNamedPartialFile) {
   std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   for (int i = 0; i < 3; ++i) WriteScan(i, "scan_" + std::to_string(i) + ".ply");
-  const fs::path out_dir = dir_ / "out";
+  const fs::path out_dir = dir() / "out";
   const std::vector<std::string> args = {client_binary,
                                          "--server",
                                          "127.0.0.1:" + std::to_string(s->port()),
                                          "fit",
-                                         (dir_ / "scans").string(),
+                                         (dir() / "scans").string(),
                                          "--out-dir",
                                          out_dir.string(),
                                          "--in-flight",
@@ -421,7 +416,7 @@ TEST_F(BatchFitTest, AWriteErrorStopsTheBatchAndLeavesNoFinalNamedPartialFile) {
                                          "--max-iterations",
                                          "1"};
   // A toy mesh is several hundred KiB; 64 KiB stops its PLY, not the small summary.
-  ChildResult r = RunWithFileSizeLimit(args, 64 << 10, dir_ / "client.log");
+  ChildResult r = RunWithFileSizeLimit(args, 64 << 10, dir() / "client.log");
   EXPECT_EQ(r.exit_code, 1) << r.output;
   EXPECT_THAT(r.output, HasSubstr((out_dir / "scan_0.ply").string()));
   EXPECT_THAT(r.output, HasSubstr("File too large"));
@@ -438,7 +433,7 @@ TEST_F(BatchFitTest, AWriteErrorStopsTheBatchAndLeavesNoFinalNamedPartialFile) {
   EXPECT_THAT(summary, HasSubstr(",scan_2,not-run,ABORTED,"));
 
   // Without the limit the same command resumes and completes the batch.
-  r = RunWithFileSizeLimit(args, RLIM_INFINITY, dir_ / "client2.log");
+  r = RunWithFileSizeLimit(args, RLIM_INFINITY, dir() / "client2.log");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, Not(HasSubstr("failed:")));
   for (int i = 0; i < 3; ++i) {

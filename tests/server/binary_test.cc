@@ -18,6 +18,7 @@
 #include "symscape/body_model.h"
 #include "symscape/model_io.h"
 #include "server_process.h"
+#include "testutil/files.h"
 #include "testutil/toy_body.h"
 
 
@@ -26,31 +27,26 @@ namespace {
 
 using ::testing::HasSubstr;
 
-class BinaryTest : public ::testing::Test {
+class BinaryTest : public testutil::TempDirTest {
  protected:
   void SetUp() override {
-    dir_ = std::filesystem::temp_directory_path() /
-           ("symscape_binary_test_" + std::to_string(::getpid()));
-    std::filesystem::create_directories(dir_);
+    TempDirTest::SetUp();
     server_ = BinDir() + "/symscape-server";
     client_ = BinDir() + "/symscape-client";
     ASSERT_TRUE(std::filesystem::exists(server_)) << server_;
     ASSERT_TRUE(std::filesystem::exists(client_)) << client_;
   }
-  void TearDown() override { std::filesystem::remove_all(dir_); }
-
-  std::filesystem::path dir_;
   std::string server_, client_;
 };
 
 TEST_F(BinaryTest, MissingOrCorruptModelExitsNonZeroWithTheLoadersMessage) {
-  const std::string missing = (dir_ / "missing.ssm").string();
+  const std::string missing = (dir() / "missing.ssm").string();
   CommandResult r = RunShellCommand(server_ + " --model " + missing + " --listen 127.0.0.1:0");
   EXPECT_NE(r.exit_code, 0);
   EXPECT_THAT(r.output, HasSubstr("cannot load model"));
   EXPECT_THAT(r.output, HasSubstr(missing));
 
-  const std::string corrupt = (dir_ / "corrupt.ssm").string();
+  const std::string corrupt = (dir() / "corrupt.ssm").string();
   std::ofstream(corrupt) << "SYMSCAPE but not really a model";
   r = RunShellCommand(server_ + " --model " + corrupt + " --listen 127.0.0.1:0");
   EXPECT_NE(r.exit_code, 0);
@@ -61,10 +57,10 @@ TEST_F(BinaryTest, MissingOrCorruptModelExitsNonZeroWithTheLoadersMessage) {
 }
 
 TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
-  const std::string model = (dir_ / "toy.ssm").string();
+  const std::string model = (dir() / "toy.ssm").string();
   ASSERT_TRUE(SaveModel(testutil::MakeToyModelData(4, 3), model).ok());
   const std::string address = "127.0.0.1:" + std::to_string(FreeLoopbackPort());
-  const std::string log = (dir_ / "server.log").string();
+  const std::string log = (dir() / "server.log").string();
 
   // The grace window must outlast the in-flight fit below, which a sanitizer slows down.
   const int grace_s = static_cast<int>(5 * SanitizerSlowdown());
@@ -98,7 +94,7 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   r = RunShellCommand(client_ + " --server " + address + " info");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("pelvis"));
-  const std::string json = (dir_ / "animate.json").string();
+  const std::string json = (dir() / "animate.json").string();
   r = RunShellCommand(client_ + " --server " + address + " animate --frames 300 --encoding i16 --json " +
                  json);
   EXPECT_EQ(r.exit_code, 0) << r.output;

@@ -24,6 +24,7 @@
 #include "symscape/model_io.h"
 #include "symscape/v1/body_model_service.grpc.pb.h"
 #include "test_server.h"
+#include "testutil/files.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::server {
@@ -32,21 +33,14 @@ namespace {
 using ::testing::HasSubstr;
 using Clock = std::chrono::steady_clock;
 
-class FaultTest : public ::testing::Test {
+class FaultTest : public testutil::TempDirTest {
  protected:
   void SetUp() override {
-    dir_ = std::filesystem::temp_directory_path() /
-           ("symscape_fault_test_" + std::to_string(::getpid()));
-    std::filesystem::create_directories(dir_);
-    model_path_ = (dir_ / "toy.ssm").string();
+    TempDirTest::SetUp();
+    model_path_ = (dir() / "toy.ssm").string();
     data_ = testutil::MakeToyModelData(4, 3);
     ASSERT_TRUE(SaveModel(data_, model_path_).ok());
   }
-  void TearDown() override { std::filesystem::remove_all(dir_); }
-
-  std::string Path(const std::string& name) const { return (dir_ / name).string(); }
-
-  std::filesystem::path dir_;
   std::string model_path_;
   ModelData data_;
 };
@@ -112,7 +106,7 @@ TEST_F(FaultTest, TruncatedOrCorruptedModelFileExitsNonZeroNamingTheProblem) {
   }
   // A directory where the file should be.
   const CommandResult r = RunShellCommand("timeout 60 " + BinDir() + "/symscape-server --model " +
-                                          dir_.string() + " --listen 127.0.0.1:0");
+                                          dir().string() + " --listen 127.0.0.1:0");
   EXPECT_NE(r.exit_code, 0) << r.output;
   EXPECT_NE(r.exit_code, 124);
   EXPECT_THAT(r.output, HasSubstr("cannot load model"));
