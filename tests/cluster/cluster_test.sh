@@ -30,14 +30,10 @@ CONCURRENCY=4
 # its health change). Raise these only to investigate a regression.
 KILL_LOSS_BOUND="${SYMSCAPE_KILL_LOSS_BOUND:-0}"
 DRAIN_LOSS_BOUND="${SYMSCAPE_DRAIN_LOSS_BOUND:-0}"
-# Sanitizer builds run several times slower (SYMSCAPE_SLOW_FACTOR from tests/CMakeLists.txt):
-# the load runs, their request counts and the time bounds are stretched by that factor, and the
-# tiny model is trained without its pose-refit rounds (minutes under ASan, and the balancing and
-# failover checked here do not depend on it). What is checked is the same.
-SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
-[[ "$SLOW" =~ ^[1-9][0-9]*$ ]] || { printf 'SYMSCAPE_SLOW_FACTOR=%s: not a positive integer\n' "$SLOW" >&2; exit 1; }
-TRAIN_ARGS=()
-if [ "$SLOW" -gt 1 ]; then TRAIN_ARGS=(--pose-refits 0); fi
+# Sanitizer builds run several times slower (SLOW, from real_model.sh): the load runs, their
+# request counts and the time bounds are stretched by that factor, and the tiny model is trained
+# without its pose-refit rounds (TRAIN_ARGS; the balancing and failover checked here do not
+# depend on them). What is checked is the same.
 
 say() { printf '[cluster_test] %s\n' "$*" >&2; }
 fail() {
@@ -82,7 +78,7 @@ skip_without_makehuman
 
 # ---- 1. a tiny model -------------------------------------------------------------------------
 t0=$SECONDS
-tiny_model "$WORK" "${TRAIN_ARGS[@]}"
+tiny_model "$WORK"
 say "tiny model prepared and trained in $((SECONDS - t0)) s${TRAIN_ARGS[*]:+ (${TRAIN_ARGS[*]})}"
 
 # ---- 2. three replicas ----------------------------------------------------------------------

@@ -28,18 +28,13 @@ S2M_MEDIAN_BOUND_MM=30
 # The RPC fit runs the same fitter with the same options as the in-process one, on the same
 # points rounded to float32 (the PLY file and the wire format): measured 0.18 mm apart.
 S2M_MATCH_MM=0.5
-# Sanitizer builds run several times slower (SYMSCAPE_SLOW_FACTOR from tests/CMakeLists.txt):
-# the fits get proportionally longer time limits so that they still end converged.
-SLOW="${SYMSCAPE_SLOW_FACTOR:-1}"
+# Sanitizer builds run several times slower (SLOW, from real_model.sh): the fits get
+# proportionally longer time limits so that they still end converged, and the tiny model is
+# trained without its pose-refit rounds (TRAIN_ARGS). Everything checked below is the same.
 # The server accepts time limits up to 600 s (options.time_limit_s); the in-process fit, which
 # has no such cap, gets the same limit so that both fits stay the same.
 FIT_TIME_LIMIT_S=$((120 * SLOW))
 [ "$FIT_TIME_LIMIT_S" -le 600 ] || FIT_TIME_LIMIT_S=600
-# The tiny model's pose-refit rounds (train --pose-refits, default 2) take minutes under ASan
-# for what it adds to this test (a model closer to its training poses); sanitizer builds train
-# without it. Everything checked below is the same.
-TRAIN_ARGS=()
-if [ "$SLOW" -gt 1 ]; then TRAIN_ARGS=(--pose-refits 0); fi
 
 say() { printf '[e2e_test] %s\n' "$*" >&2; }
 fail() {
@@ -72,7 +67,7 @@ json() { node -e 'const r = require(process.argv[1]); console.log(eval(process.a
 
 # ---- 1. a tiny real model ----------------------------------------------------------------
 t0=$SECONDS
-tiny_model "$WORK" "${TRAIN_ARGS[@]}"
+tiny_model "$WORK"
 say "reduced dataset prepared and model trained in $((SECONDS - t0)) s${TRAIN_ARGS[*]:+ (${TRAIN_ARGS[*]})}"
 
 # ---- 2. a scan of a held-out body, and its in-process fit ----------------------------------
