@@ -16,6 +16,7 @@
 #include "server/server.h"
 #include "symscape/scan_io.h"
 #include "test_server.h"
+#include "testutil/files.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::client {
@@ -29,15 +30,10 @@ using server::ToyModel;
 using server::WaitFor;
 using ::testing::HasSubstr;
 
-
-std::filesystem::path TempDir(const std::string& name) {
-  const std::filesystem::path dir =
-      std::filesystem::temp_directory_path() /
-      ("symscape_client_test_" + name + "_" + std::to_string(::getpid()));
-  std::filesystem::remove_all(dir);
-  std::filesystem::create_directories(dir);
-  return dir;
-}
+// The suites whose tests write files: each test gets a fresh directory, removed afterwards.
+using AnimateClientTest = testutil::TempDirTest;
+using AnimateCommandTest = testutil::TempDirTest;
+using FitCommandTest = testutil::TempDirTest;
 
 TEST(ChannelTest, AddressListsBecomeRoundRobinTargets) {
   EXPECT_EQ(*ResolveTarget("127.0.0.1:50051"), "127.0.0.1:50051");
@@ -127,7 +123,7 @@ TEST(HealthCommandTest, ReportsServing) {
   EXPECT_THAT(info.str(), HasSubstr("thigh.L"));
 }
 
-TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
+TEST_F(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
   std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
@@ -173,31 +169,30 @@ TEST(AnimateClientTest, BuiltInPosesAreSmoothAndAnimate) {
   }
 }
 
-TEST(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
+TEST_F(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
   std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   const int parts = ToyModel()->num_parts();
-  const std::filesystem::path dir = TempDir("poses");
   {
-    std::ofstream f(dir / "poses.txt");
+    std::ofstream f(dir() / "poses.txt");
     f << "# two frames\n";
     for (int frame = 0; frame < 2; ++frame) {
       for (int i = 0; i < 3 * parts; ++i) f << (i == 18 ? 0.3 * (frame + 1) : 0.0) << " ";
       f << "0 0 " << frame << "\n\n";
     }
   }
-  absl::StatusOr<PoseSource> poses = PoseFile((dir / "poses.txt").string(), parts);
+  absl::StatusOr<PoseSource> poses = PoseFile((dir() / "poses.txt").string(), parts);
   ASSERT_TRUE(poses.ok()) << poses.status();
   v1::Pose pose;
   (*poses)(3, &pose);  // cycles: frame 3 is the file's second line
   EXPECT_DOUBLE_EQ(pose.rotations(18), 0.6);
   EXPECT_DOUBLE_EQ(pose.translation().z(), 1.0);
   {
-    std::ofstream f(dir / "bad.txt");
+    std::ofstream f(dir() / "bad.txt");
     f << "0 1 2\n";
   }
-  absl::StatusOr<PoseSource> bad = PoseFile((dir / "bad.txt").string(), parts);
+  absl::StatusOr<PoseSource> bad = PoseFile((dir() / "bad.txt").string(), parts);
   EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_THAT(std::string(bad.status().message()), HasSubstr(":1:"));
 
@@ -210,24 +205,22 @@ TEST(AnimateClientTest, PoseFileIsReadAndCheckedAndSinkErrorsStopTheStream) {
       });
   EXPECT_EQ(report.status().code(), absl::StatusCode::kDataLoss);
   EXPECT_TRUE(server::WaitFor([&] { return s->service().open_streams() == 0; }));
-  std::filesystem::remove_all(dir);
 }
 
-TEST(AnimateCommandTest, WritesFramesAndJson) {
+TEST_F(AnimateCommandTest, WritesFramesAndJson) {
   std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
-  const std::filesystem::path dir = TempDir("animate");
   AnimateCommand command;
   command.frames = 5;
   command.fps = 200;
-  command.out_dir = (dir / "frames").string();
-  command.json = (dir / "animate.json").string();
+  command.out_dir = (dir() / "frames").string();
+  command.json = (dir() / "animate.json").string();
   std::ostringstream out;
   const absl::Status status = RunAnimateCommand(client, command, out);
   ASSERT_TRUE(status.ok()) << status;
   EXPECT_THAT(out.str(), HasSubstr("frames/s"));
-  absl::StatusOr<TriangleMesh> frame = ReadMesh((dir / "frames" / "frame_000004.ply").string());
+  absl::StatusOr<TriangleMesh> frame = ReadMesh((dir() / "frames" / "frame_000004.ply").string());
   ASSERT_TRUE(frame.ok()) << frame.status();
   EXPECT_EQ(frame->vertices.rows(), ToyModel()->num_vertices());
   std::ifstream json_file(command.json);
@@ -236,24 +229,22 @@ TEST(AnimateCommandTest, WritesFramesAndJson) {
   for (const char* key : {"fps", "p50_ms", "p99_ms"}) EXPECT_TRUE(j.contains(key)) << key;
   // 5 frames at 200 fps take at least 4 intervals of 5 ms.
   EXPECT_GE(j["seconds"].get<double>(), 0.019);
-  std::filesystem::remove_all(dir);
 }
 
-TEST(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
+TEST_F(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
   std::unique_ptr<Server> s = StartLoopbackServer();
   ASSERT_TRUE(s);
   BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
-  const std::filesystem::path dir = TempDir("fit");
   const std::shared_ptr<const BodyModel> model = ToyModel();
   PointCloud cloud;
   // In millimetres, as many scanners write: the client sends the declared units.
   cloud.points =
       1000.0 * testutil::SampleSurface(model->body().vertices, model->body().faces, 3000, 0.001, 4);
-  ASSERT_TRUE(WritePointCloud((dir / "scan.ply").string(), cloud).ok());
+  ASSERT_TRUE(WritePointCloud((dir() / "scan.ply").string(), cloud).ok());
   FitCommand command;
-  command.scan = (dir / "scan.ply").string();
-  command.out_mesh = (dir / "fit.ply").string();
-  command.report_json = (dir / "report.json").string();
+  command.scan = (dir() / "scan.ply").string();
+  command.out_mesh = (dir() / "fit.ply").string();
+  command.report_json = (dir() / "report.json").string();
   command.units = "mm";
   command.up_axis = "y";
   command.progress = true;
@@ -273,9 +264,8 @@ TEST(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
   EXPECT_EQ(j["summary"]["units_used"], "UNITS_MILLIMETRES");
   EXPECT_TRUE(j["shape"]["coefficients"].is_array());
 
-  command.scan = (dir / "missing.ply").string();
+  command.scan = (dir() / "missing.ply").string();
   EXPECT_EQ(RunFit(client, command, out, progress).code(), absl::StatusCode::kNotFound);
-  std::filesystem::remove_all(dir);
 }
 
 TEST(BenchTest, MixedLoadReportsThroughputAndErrorsByCode) {
