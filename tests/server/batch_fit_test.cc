@@ -211,6 +211,14 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
   const std::string servers =
       "127.0.0.1:" + std::to_string(a->port()) + ",127.0.0.1:" + std::to_string(b->port());
   BodyModelClient client = ConnectClient(servers);
+  // round_robin picks only among the replicas it has connected to: on a loaded machine the
+  // second connection can come up after the batch has sent every fit to the first. Calls until
+  // both replicas have answered one put both in the rotation (bounded, so a replica that never
+  // connects fails the test below instead of hanging it).
+  for (int i = 0; i < 200 && (a->service().calls() == 0 || b->service().calls() == 0); ++i) {
+    ASSERT_TRUE(client.GetModelInfo(10.0).ok());
+  }
+  const uint64_t warm_a = a->service().calls(), warm_b = b->service().calls();
   for (int i = 0; i < 5; ++i) WriteScan(i, "scan_" + std::to_string(i) + ".ply");
   BatchFitCommand command = Command();
   command.server = servers;  // in flight: 2 servers x (2 workers + 1)
@@ -222,9 +230,10 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
   EXPECT_EQ(report->ok, 5) << out.str();
   EXPECT_EQ(report->failed + report->skipped + report->not_run, 0);
   // One GetModelInfo and five fits, spread over both replicas.
-  EXPECT_EQ(a->service().calls() + b->service().calls(), 6u);
-  EXPECT_GE(a->service().calls(), 2u);
-  EXPECT_GE(b->service().calls(), 2u);
+  const uint64_t warm = warm_a + warm_b;
+  EXPECT_EQ(a->service().calls() + b->service().calls(), warm + 6u);
+  EXPECT_GE(a->service().calls() - warm_a, 2u);
+  EXPECT_GE(b->service().calls() - warm_b, 2u);
   const fs::path out_dir = dir() / "out";
   for (int i = 0; i < 5; ++i) {
     const std::string stem = "scan_" + std::to_string(i);
@@ -252,7 +261,7 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
   ASSERT_TRUE(report.ok()) << report.status();
   EXPECT_EQ(report->skipped, 5);
   EXPECT_EQ(report->ok, 0);
-  EXPECT_EQ(a->service().calls() + b->service().calls(), 7u);
+  EXPECT_EQ(a->service().calls() + b->service().calls(), warm + 7u);
   // Skipped scans keep their metrics in the summary.
   EXPECT_THAT(ReadText(out_dir / "summary.csv"), HasSubstr(",scan_3,skipped,,,600,0,"));
   EXPECT_TRUE(RunFitCommand(client, command, out, progress).ok());
