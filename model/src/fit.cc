@@ -336,6 +336,11 @@ class Fitter {
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
   // `chains`: the two-part chain search (LimbSearchInputs::chains).
   void SearchLimbs(bool chains = false);
+  // Gives every limb chain the library pose's (or the rest pose's) joint rotations that score best
+  // (internal::TransplantLimbs).
+  void TransplantLimbs();
+  // Left-multiplies every part's world rotation by its delta; the root stays where it is.
+  void ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta);
   // For the current start (a library pose, `*coarse_iterations` iterations into the schedule):
   // fits the same pose turned 180° about the up axis for as many iterations (at least
   // kFlipIterations, the current start is advanced to match) and keeps whichever scores better.
@@ -885,7 +890,6 @@ Vertices Fitter::CurrentPivots() const {
 
 void Fitter::SearchLimbs(bool chains) {
   const PartTree& tree = body_.parts;
-  const int nb = tree.size();
   const Vertices pivots = CurrentPivots();
   internal::LimbSearchInputs in;
   in.tree = &tree;
@@ -898,8 +902,46 @@ void Fitter::SearchLimbs(bool chains) {
   in.chains = chains;
   const internal::LimbSearchResult found = internal::SearchLimbs(in);
   if (found.parts_moved == 0) return;
+  ApplyWorldDeltas(found.world_delta);
+}
+
+void Fitter::TransplantLimbs() {
+  const PartTree& tree = body_.parts;
+  const int nb = tree.size();
+  const Vertices pivots = CurrentPivots();
+  internal::LimbSearchInputs in;
+  in.tree = &tree;
+  in.vertex_part = &layout_.vertex_part;
+  in.mesh = &mesh_;
+  in.pivots = &pivots;
+  in.scan = &scan_;
+  in.scan_order = &scan_order_;
+  in.partial = options_.partial;
+  const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
+  // The library's limbs and the rest pose's.
+  std::vector<std::vector<Eigen::Matrix3d>> locals;
+  locals.reserve(library_.size() + 1);
+  const Pose rest = Pose::Rest(nb);
+  for (size_t k = 0; k <= library_.size(); ++k) {
+    const Pose& p = k < library_.size() ? library_[k] : rest;
+    std::vector<Eigen::Matrix3d> local(nb);
+    for (int b = 0; b < nb; ++b) local[b] = AxisAngleToMatrix(p.rotations[b]);
+    locals.push_back(std::move(local));
+  }
+  internal::LimbTransplantInputs t;
+  t.search = &in;
+  t.world = &world;
+  t.locals = &locals;
+  const internal::LimbSearchResult found = internal::TransplantLimbs(t);
+  if (found.parts_moved == 0) return;
+  ApplyWorldDeltas(found.world_delta);
+}
+
+void Fitter::ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta) {
+  const PartTree& tree = body_.parts;
+  const int nb = tree.size();
   std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
-  for (int b = 0; b < nb; ++b) world[b] = found.world_delta[b] * world[b];
+  for (int b = 0; b < nb; ++b) world[b] = world_delta[b] * world[b];
   Pose next = pose_;
   for (int b = 0; b < nb; ++b) {
     const int a = tree.parent[b];
@@ -1010,20 +1052,31 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
     // The body state to go back to (the scan and its index do not change here).
     BodyState saved;
     ForEachBodyMember(&saved, [](const auto& member, auto& slot) { slot = member; });
-    // Two searches from the same body, each refitted: every part swung whole, and the two-part
+    // Three searches from the same body, each refitted: every part swung whole; the two-part
     // chains with their bends scored on the points the rest of the body leaves (it lays a folded
     // arm onto a straight one, but on its own it lost the legs of a seated scan that the first
-    // finds). The better-scoring refit goes on.
-    BodyState first;
+    // finds); and every arm and leg given the joint rotations it has in a library pose
+    // (TransplantLimbs): bent as bodies bend, where the free searches bend a limb towards the
+    // nearest points (with it the seated #25 of the posed bench went from 45.2 to 17.7 mm M_abs
+    // and #112 from 131.3 to 15.1; the scans it does not win are unchanged). The best-scoring
+    // refit goes on.
+    enum class Search { kSwing, kChains, kTransplant };
+    BodyState first;  // the best refit so far
     double score = std::numeric_limits<double>::infinity(), first_unexplained = 0;
-    for (const bool chains : {false, true}) {
+    for (const Search search : {Search::kSwing, Search::kChains, Search::kTransplant}) {
       if (stopper_.Check()) break;
-      if (chains) {
-        ForEachBodyMember(&first, [](const auto& member, auto& slot) { slot = member; });
+      if (search != Search::kSwing) {
         ForEachBodyMember(&saved, [](auto& member, const auto& slot) { member = slot; });
       }
-      SearchLimbs(chains);
-      Snapshot(chains ? "chain-search" : "limb-search");
+      const char* name = search == Search::kSwing    ? "limb"
+                         : search == Search::kChains ? "chain"
+                                                     : "transplant";
+      if (search == Search::kTransplant) {
+        TransplantLimbs();
+      } else {
+        SearchLimbs(search == Search::kChains);
+      }
+      Snapshot(absl::StrCat(name, "-search").c_str());
       // The limbs are where the search put them: the joint prior must not pull them back.
       prior_pose_ = pose_;
       // The first articulated iterations' wide gate and loss again, so that the moved limbs are
@@ -1033,15 +1086,18 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
         SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(kRigidIterations + k, dead_zone_m, &mean, &moved));
         ++*iterations;
       }
-      Snapshot(chains ? "chain-refit" : "limb-refit");
+      Snapshot(absl::StrCat(name, "-refit").c_str());
       double refit_unexplained = 0;
       SYMSCAPE_ASSIGN_OR_RETURN(const double refit, Score(&refit_unexplained));
-      if (!chains || refit < score) {
+      if (search == Search::kSwing || refit < score) {
         score = refit;
         first_unexplained = refit_unexplained;
-      } else {
-        ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
+        ForEachBodyMember(&first, [](const auto& member, auto& slot) { slot = member; });
       }
+    }
+    // The best refit goes on (none when the time ran out before the first).
+    if (score < std::numeric_limits<double>::infinity()) {
+      ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
     }
     unexplained = first_unexplained;
     if (score < kRescueMinGain * best_score) {

@@ -354,11 +354,12 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
     EXPECT_TRUE(s.mesh.allFinite()) << s.stage;
   }
   // The rescue runs on this scan (RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained): one round
-  // at least, each with both searches and their refits.
-  ASSERT_GE(stages.size(), 9u);
-  EXPECT_EQ(std::vector<std::string>(stages.begin(), stages.begin() + 7),
+  // at least, each with all three searches and their refits.
+  ASSERT_GE(stages.size(), 11u);
+  EXPECT_EQ(std::vector<std::string>(stages.begin(), stages.begin() + 9),
             (std::vector<std::string>{"align", "start", "coarse", "limb-search", "limb-refit",
-                                      "chain-search", "chain-refit"}));
+                                      "chain-search", "chain-refit", "transplant-search",
+                                      "transplant-refit"}));
   EXPECT_EQ(stages[stages.size() - 2], "rescue");
   EXPECT_EQ(stages.back(), "final");
   // The final snapshot is the result, in the scan's frame.
@@ -891,6 +892,91 @@ TEST(LimbSearchTest, ChainSearchLaysAFoldedArmOntoAStraightOne) {
         (found.world_delta[b] * start_world[b] * u).dot(truth_world[b] * u);
     EXPECT_GT(cos_angle, std::cos(20 * M_PI / 180)) << body.parts.names[b];
   }
+}
+
+TEST(LimbSearchTest, TransplantTopsAreTheArmsAndLegs) {
+  const PartTree tree = DefaultPartTree();
+  std::vector<std::string> names;
+  for (int b : internal::LimbChainTops(tree)) names.push_back(tree.names[b]);
+  EXPECT_EQ(names, (std::vector<std::string>{"upperarm.L", "upperarm.R", "thigh.L", "thigh.R"}));
+}
+
+// The scan's left arm and left leg are both bent, each as in a different candidate pose (whose
+// other limbs are wrong): each limb takes its own candidate's joint rotations, the limbs that are
+// in place stay there. A free swing of the parts does not bend the limbs this way.
+TEST(LimbSearchTest, TransplantGivesEachLimbTheCandidateThatFitsIt) {
+  const ModelData data = testutil::MakeToyModelData(2, 5);
+  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
+  ASSERT_TRUE(model.ok()) << model.status();
+  const BodyTemplate& body = (*model)->body();
+  const int nb = body.num_parts();
+  const int arm = 5, forearm = 6, thigh = 11, shin = 12;
+  ASSERT_EQ(body.parts.names[forearm], "forearm.L");
+  ASSERT_EQ(body.parts.names[shin], "shin.L");
+  Pose posed = Pose::Rest(nb);
+  posed.rotations[arm] = Eigen::Vector3d(0, 0.3, 1.2);
+  posed.rotations[forearm] = Eigen::Vector3d(0, -1.5, 0);
+  posed.rotations[thigh] = Eigen::Vector3d(-1.4, 0, 0.1);
+  posed.rotations[shin] = Eigen::Vector3d(1.5, 0, 0);
+  // Candidates: the arm's candidate has the left leg and right arm wrong, the leg's the left arm
+  // and right leg; a third is wrong everywhere.
+  Pose arm_pose = Pose::Rest(nb), leg_pose = Pose::Rest(nb), wrong = Pose::Rest(nb);
+  arm_pose.rotations[arm] = posed.rotations[arm];
+  arm_pose.rotations[forearm] = posed.rotations[forearm];
+  arm_pose.rotations[thigh] = Eigen::Vector3d(0.8, 0, 0);
+  arm_pose.rotations[8] = Eigen::Vector3d(0, 0, 1.0);  // upperarm.R
+  leg_pose.rotations[thigh] = posed.rotations[thigh];
+  leg_pose.rotations[shin] = posed.rotations[shin];
+  leg_pose.rotations[arm] = Eigen::Vector3d(0, 0, -1.0);
+  leg_pose.rotations[14] = Eigen::Vector3d(-1.0, 0, 0);  // thigh.R
+  wrong.rotations[arm] = Eigen::Vector3d(0, 1.2, 0);
+  wrong.rotations[thigh] = Eigen::Vector3d(0, 0, 0.9);
+  std::vector<std::vector<Eigen::Matrix3d>> locals;
+  for (const Pose* p : {&wrong, &arm_pose, &leg_pose}) {
+    std::vector<Eigen::Matrix3d> local(nb);
+    for (int b = 0; b < nb; ++b) local[b] = AxisAngleToMatrix(p->rotations[b]);
+    locals.push_back(local);
+  }
+  absl::StatusOr<Vertices> rest = (*model)->Synthesize(ShapeParams{}, Pose::Rest(nb));
+  absl::StatusOr<Vertices> target = (*model)->Synthesize(ShapeParams{}, posed);
+  ASSERT_TRUE(rest.ok() && target.ok());
+  const Vertices scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
+  std::vector<int> order(scan.rows());
+  std::iota(order.begin(), order.end(), 0);
+  std::shuffle(order.begin(), order.end(), std::mt19937(4));
+  const internal::PartLayout layout = internal::MakePartLayout(body);
+  const Vertices pivots = internal::PartPivots(layout, *rest, body.joints);
+  const std::vector<Eigen::Matrix3d> world = WorldRotations(body.parts, Pose::Rest(nb));
+
+  internal::LimbSearchInputs in;
+  in.tree = &body.parts;
+  in.vertex_part = &layout.vertex_part;
+  in.mesh = &*rest;
+  in.pivots = &pivots;
+  in.scan = &scan;
+  in.scan_order = &order;
+  internal::LimbTransplantInputs t;
+  t.search = &in;
+  t.world = &world;
+  t.locals = &locals;
+  const internal::LimbSearchResult found = internal::TransplantLimbs(t);
+  EXPECT_EQ(found.parts_moved, 6);  // the left arm's and the left leg's three parts
+  EXPECT_GT(found.candidates, 4 * 3);  // at least staying and the three candidates, per limb
+  const std::vector<Eigen::Matrix3d> truth = WorldRotations(body.parts, posed);
+  for (const int b : {arm, forearm, arm + 2, thigh, shin, thigh + 2}) {
+    EXPECT_LT(MatrixToAxisAngle(truth[b].transpose() * found.world_delta[b]).norm(), 1e-9)
+        << body.parts.names[b];
+  }
+  for (const char* name : {"upperarm.R", "hand.R", "thigh.R", "foot.R", "head", "chest"}) {
+    const int b = body.parts.Find(name);
+    ASSERT_GE(b, 0) << name;
+    EXPECT_TRUE(found.world_delta[b].isIdentity(0)) << name;
+  }
+
+  // Scored against a scan in the rest pose, nothing moves.
+  const Vertices rest_scan = testutil::SampleSurface(*rest, body.faces, 4000, 0.002, 3);
+  in.scan = &rest_scan;
+  EXPECT_EQ(internal::TransplantLimbs(t).parts_moved, 0);
 }
 
 TEST(FitMeshTest, ClosestPointOnTriangleRegions) {

@@ -1,8 +1,10 @@
 #include "internal/fit_limb_search.h"
 
 #include <algorithm>
+#include <iterator>
 #include <cmath>
 #include <limits>
+#include <numeric>
 #include <vector>
 
 #include <Eigen/Geometry>
@@ -32,6 +34,21 @@ constexpr int kBendDirections = 10;
 // millimetre or two by snapping to the nearest candidate, which the articulated fit gives back
 // (and a twist it may lose); a limb in the wrong place gains centimetres.
 constexpr double kMinGainM = 0.003;
+// A transplanted limb is tried swung about its top joint to these angles from the library's
+// direction, kRingDirections around each (the library's nearest poses are 20-30° off a posed
+// scan's; without the rings no library limb scored better than fight01's lost arm), then the
+// best on the finer ring.
+constexpr double kRingAnglesRad[] = {15 * M_PI / 180, 30 * M_PI / 180};
+constexpr double kTransplantRefineRad[] = {7 * M_PI / 180};
+constexpr int kRingDirections = 8;
+// The first pass over every transplant placement scores this many moving vertices against this
+// many scan points (about a fifteenth of the full count's cost); this many of its best are
+// scored on all of them.
+constexpr int kCoarseMovingVertices = 80;
+constexpr int kCoarseLocalScanPoints = 300;
+constexpr size_t kTransplantFinalists = 8;
+// Library limbs whose parts' local rotations are all this close are one candidate.
+constexpr double kSameLimbRad = 10 * M_PI / 180;
 
 std::vector<std::vector<int>> Children(const PartTree& tree) {
   std::vector<std::vector<int>> children(tree.size());
@@ -121,6 +138,25 @@ class PlacementScorer {
 
 Eigen::Matrix3d Swing(const Eigen::Vector3d& from, const Eigen::Vector3d& to) {
   return Eigen::Quaterniond::FromTwoVectors(from, to).toRotationMatrix();
+}
+
+// Truncated distance of every row of `local` to the rows `fixed` of `work` (thinned); false when
+// there is nothing to measure against.
+bool FixedDistances(const Vertices& work, const std::vector<int>& fixed,
+                    const Eigen::MatrixXd& local, std::vector<double>* distance) {
+  const std::vector<int> fixed_rows = Thin(fixed, kMaxFixedVertices);
+  Vertices fixed_points(fixed_rows.size(), 3);
+  for (size_t k = 0; k < fixed_rows.size(); ++k) fixed_points.row(k) = work.row(fixed_rows[k]);
+  PointIndex fixed_index;
+  if (!fixed_index.Build(fixed_points).ok()) return false;
+  std::vector<int> nearest;
+  std::vector<double> d2;
+  fixed_index.Nearest(local, nullptr, 1, &nearest, &d2);
+  distance->assign(local.rows(), kTruncationM);
+  for (Eigen::Index k = 0; k < local.rows(); ++k) {
+    if (nearest[k] >= 0) (*distance)[k] = std::min(kTruncationM, std::sqrt(d2[k]));
+  }
+  return true;
 }
 
 }  // namespace
@@ -227,18 +263,8 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
     for (size_t k = 0; k < near.size(); ++k) local.row(k) = scan.row(near[k]);
 
     // Distance of each scan point to the rest of the body, which the candidates leave in place.
-    const std::vector<int> fixed_rows = Thin(fixed, kMaxFixedVertices);
-    Vertices fixed_points(fixed_rows.size(), 3);
-    for (size_t k = 0; k < fixed_rows.size(); ++k) fixed_points.row(k) = work.row(fixed_rows[k]);
-    PointIndex fixed_index;
-    if (!fixed_index.Build(fixed_points).ok()) continue;
-    std::vector<int> nearest;
-    std::vector<double> d2;
-    fixed_index.Nearest(local, nullptr, 1, &nearest, &d2);
-    std::vector<double> fixed_distance(near.size(), kTruncationM);
-    for (size_t k = 0; k < near.size(); ++k) {
-      if (nearest[k] >= 0) fixed_distance[k] = std::min(kTruncationM, std::sqrt(d2[k]));
-    }
+    std::vector<double> fixed_distance;
+    if (!FixedDistances(work, fixed, local, &fixed_distance)) continue;
 
     // Moving rows relative to the top joint: the top part's first, then the lower group's.
     std::vector<int> moving_rows = Thin(moving, kMaxMovingVertices);
@@ -335,6 +361,254 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
       if (c != b) pivots.row(c) = place(c, pivots.row(c).transpose()).transpose();
     }
     for (int i : moving) work.row(i) = place(vertex_part[i], work.row(i).transpose()).transpose();
+  }
+  return result;
+}
+
+std::vector<int> LimbChainTops(const PartTree& tree) {
+  const std::vector<std::vector<int>> children = Children(tree);
+  std::vector<int> tops;
+  for (const int b : LimbSearchOrder(tree)) {
+    // The first part of its chain with a grandchild: a limb of three parts or more.
+    const int parent = tree.parent[b];
+    const bool first = parent >= 0 && children[parent].size() != 1;
+    const int child = children[b][0];
+    if (first && children[child].size() == 1) tops.push_back(b);
+  }
+  return tops;
+}
+
+LimbSearchResult TransplantLimbs(const LimbTransplantInputs& t) {
+  const LimbSearchInputs& in = *t.search;
+  const PartTree& tree = *in.tree;
+  const Vertices& scan = *in.scan;
+  const std::vector<int>& vertex_part = *in.vertex_part;
+  const int nb = tree.size();
+  const int nv = static_cast<int>(in.mesh->rows());
+  LimbSearchResult result;
+  result.world_delta.assign(nb, Eigen::Matrix3d::Identity());
+  const std::vector<std::vector<int>> children = Children(tree);
+  const std::vector<std::vector<Eigen::Matrix3d>>& locals = *t.locals;
+
+  Vertices work = *in.mesh;
+  Vertices pivots = *in.pivots;
+  std::vector<Eigen::Matrix3d> world = *t.world;
+  const int ns = std::min<int>(kScoreScanPoints, static_cast<int>(in.scan_order->size()));
+  const double m2s_weight = in.partial ? 0.5 : 1.0;
+
+  for (const auto& candidate : locals) {
+    if (static_cast<int>(candidate.size()) != nb) return result;
+  }
+  for (const int top : LimbChainTops(tree)) {
+    // The limb's parts, from the top down (each but the last has exactly one child).
+    std::vector<int> chain;
+    for (int c = top;; c = children[c][0]) {
+      chain.push_back(c);
+      if (children[c].size() != 1) break;
+    }
+    std::vector<int> slot(nb, -1);  // position of a part in `chain`
+    for (size_t k = 0; k < chain.size(); ++k) slot[chain[k]] = static_cast<int>(k);
+    if (children[chain.back()].size() > 1) continue;  // not a chain to its end
+    std::vector<int> moving, fixed;
+    for (int i = 0; i < nv; ++i) {
+      const int part = vertex_part[i];
+      (part >= 0 && part < nb && slot[part] >= 0 ? moving : fixed).push_back(i);
+    }
+    if (moving.empty() || fixed.empty()) continue;
+    // However the limb bends, a vertex is no farther from the top joint than the joints' lengths
+    // down to its part plus its distance from its part's joint.
+    std::vector<double> along(chain.size(), 0.0);
+    for (size_t k = 1; k < chain.size(); ++k) {
+      along[k] = along[k - 1] + (pivots.row(chain[k]) - pivots.row(chain[k - 1])).norm();
+    }
+    double reach = 0;
+    for (int i : moving) {
+      const int k = slot[vertex_part[i]];
+      reach = std::max(reach, along[k] + (work.row(i) - pivots.row(chain[k])).norm());
+    }
+    const Eigen::Vector3d p = pivots.row(top).transpose();
+    std::vector<int> near;
+    for (int k = 0; k < ns; ++k) {
+      const int row = (*in.scan_order)[k];
+      if ((scan.row(row).transpose() - p).norm() < reach + kReachMarginM) near.push_back(row);
+      if (static_cast<int>(near.size()) >= kMaxLocalScanPoints) break;
+    }
+    if (static_cast<int>(near.size()) < kMinLocalScanPoints) continue;
+    Eigen::MatrixXd local(near.size(), 3);
+    for (size_t k = 0; k < near.size(); ++k) local.row(k) = scan.row(near[k]);
+    std::vector<double> fixed_distance;
+    if (!FixedDistances(work, fixed, local, &fixed_distance)) continue;
+
+    // Moving rows relative to their own part's joint; a thinner set of them, and of the scan
+    // points, for the first pass over every candidate.
+    const std::vector<int> moving_rows = Thin(moving, kMaxMovingVertices);
+    Eigen::MatrixXd rel(moving_rows.size(), 3);
+    std::vector<int> row_slot(moving_rows.size());
+    for (size_t k = 0; k < moving_rows.size(); ++k) {
+      row_slot[k] = slot[vertex_part[moving_rows[k]]];
+      rel.row(k) = work.row(moving_rows[k]) - pivots.row(chain[row_slot[k]]);
+    }
+    std::vector<int> all_moving(moving_rows.size()), all_local(near.size());
+    std::iota(all_moving.begin(), all_moving.end(), 0);
+    std::iota(all_local.begin(), all_local.end(), 0);
+    const std::vector<int> coarse_moving = Thin(all_moving, kCoarseMovingVertices);
+    const std::vector<int> coarse_local = Thin(all_local, kCoarseLocalScanPoints);
+    Eigen::MatrixXd coarse_local_points(coarse_local.size(), 3);
+    std::vector<double> coarse_fixed(coarse_local.size());
+    for (size_t k = 0; k < coarse_local.size(); ++k) {
+      coarse_local_points.row(k) = local.row(coarse_local[k]);
+      coarse_fixed[k] = fixed_distance[coarse_local[k]];
+    }
+    Eigen::MatrixXd coarse_rel(coarse_moving.size(), 3);
+    std::vector<int> coarse_slot(coarse_moving.size());
+    for (size_t k = 0; k < coarse_moving.size(); ++k) {
+      coarse_rel.row(k) = rel.row(coarse_moving[k]);
+      coarse_slot[k] = row_slot[coarse_moving[k]];
+    }
+    PlacementScorer scorer(std::move(local), std::move(fixed_distance),
+                           Eigen::MatrixXd(rel.rows(), 3), p, m2s_weight, /*free_only=*/true);
+    PlacementScorer coarse_scorer(std::move(coarse_local_points), std::move(coarse_fixed),
+                                  Eigen::MatrixXd(coarse_rel.rows(), 3), p, m2s_weight,
+                                  /*free_only=*/true);
+
+    // A candidate's world rotation change and joint of every limb part: the top joint stays on
+    // the parent, each further joint moves with the part above it.
+    const int parent = tree.parent[top];
+    std::vector<Eigen::Matrix3d> delta(chain.size());
+    std::vector<Eigen::Vector3d> joint(chain.size());
+    const auto place = [&](const std::vector<Eigen::Matrix3d>& candidate) {
+      Eigen::Matrix3d above = world[parent];
+      for (size_t k = 0; k < chain.size(); ++k) {
+        const Eigen::Matrix3d w = above * candidate[chain[k]];
+        delta[k] = w * world[chain[k]].transpose();
+        joint[k] = k == 0 ? p
+                          : Eigen::Vector3d(joint[k - 1] +
+                                            delta[k - 1] * (pivots.row(chain[k]) -
+                                                            pivots.row(chain[k - 1])).transpose());
+        above = w;
+      }
+    };
+    Eigen::MatrixXd moved(rel.rows(), 3), coarse_moved(coarse_rel.rows(), 3);
+    const auto score = [&](bool coarse) {
+      const Eigen::MatrixXd& r = coarse ? coarse_rel : rel;
+      const std::vector<int>& rs = coarse ? coarse_slot : row_slot;
+      Eigen::MatrixXd& m = coarse ? coarse_moved : moved;
+      for (Eigen::Index k = 0; k < r.rows(); ++k) {
+        const int s = rs[k];
+        m.row(k) = (joint[s] + delta[s] * r.row(k).transpose()).transpose();
+      }
+      ++result.candidates;
+      return (coarse ? coarse_scorer : scorer).ScorePlaced(m);
+    };
+    // The whole limb as placed, swung rigidly about the top joint by S.
+    const auto swing = [&](const Eigen::Matrix3d& S) {
+      for (size_t k = 0; k < chain.size(); ++k) {
+        delta[k] = S * delta[k];
+        joint[k] = p + S * (joint[k] - p);
+      }
+    };
+    std::fill(delta.begin(), delta.end(), Eigen::Matrix3d::Identity());
+    for (size_t k = 0; k < chain.size(); ++k) joint[k] = pivots.row(chain[k]).transpose();
+    const double stay = score(/*coarse=*/false);
+    // The top part's direction (its joint to the next), now.
+    Eigen::Vector3d u = (pivots.row(chain[1]) - pivots.row(chain[0])).transpose();
+    if (!(u.norm() > 1e-6)) continue;
+    u.normalize();
+    // A placement: a candidate, swung by S about the top joint.
+    struct Placement {
+      double score;
+      int candidate;
+      Eigen::Matrix3d S;
+    };
+    // Every candidate as it is and swung about the top joint to the directions of rings around
+    // its own (a library limb is bent right but seldom points quite where the scan's does).
+    const auto rings = [&](int c, const Eigen::Matrix3d& base, const double* angles, int num_angles,
+                           bool with_centre, bool coarse, std::vector<Placement>* out) {
+      place(locals[c]);
+      swing(base);
+      const Eigen::Vector3d centre = delta[0] * u;
+      const Eigen::Vector3d e1 = centre.unitOrthogonal(), e2 = centre.cross(e1);
+      const std::vector<Eigen::Matrix3d> placed_delta = delta;
+      const std::vector<Eigen::Vector3d> placed_joint = joint;
+      for (int a = with_centre ? -1 : 0; a < num_angles; ++a) {
+        for (int k = 0; k < (a < 0 ? 1 : kRingDirections); ++k) {
+          Eigen::Matrix3d S = Eigen::Matrix3d::Identity();
+          if (a >= 0) {
+            const double phi = 2 * M_PI * k / kRingDirections;
+            S = Swing(centre, std::cos(angles[a]) * centre +
+                                  std::sin(angles[a]) * (std::cos(phi) * e1 + std::sin(phi) * e2));
+          }
+          delta = placed_delta;
+          joint = placed_joint;
+          swing(S);
+          out->push_back({score(coarse), c, S * base});
+        }
+      }
+    };
+    // Candidates whose limb is bent and turned like an earlier one's add nothing.
+    std::vector<int> distinct;
+    for (size_t c = 0; c < locals.size(); ++c) {
+      bool same = false;
+      for (const int d : distinct) {
+        bool close = true;
+        for (const int part : chain) {
+          close = close && Eigen::AngleAxisd(locals[c][part].transpose() * locals[d][part]).angle() <
+                               kSameLimbRad;
+        }
+        same = same || close;
+      }
+      if (!same) distinct.push_back(static_cast<int>(c));
+    }
+    std::vector<Placement> first;
+    for (const int c : distinct) {
+      rings(c, Eigen::Matrix3d::Identity(), kRingAnglesRad,
+            static_cast<int>(std::size(kRingAnglesRad)), /*with_centre=*/true, /*coarse=*/true,
+            &first);
+    }
+    const auto by_score = [](const Placement& a, const Placement& b) { return a.score < b.score; };
+    std::stable_sort(first.begin(), first.end(), by_score);
+    first.resize(std::min<size_t>(first.size(), kTransplantFinalists));
+    // The finalists scored on all the points, the best refined on the finest ring.
+    double best = stay;
+    int best_candidate = -1;
+    Eigen::Matrix3d best_swing = Eigen::Matrix3d::Identity();
+    for (const Placement& f : first) {
+      place(locals[f.candidate]);
+      swing(f.S);
+      const double sc = score(/*coarse=*/false);
+      if (sc < best) {
+        best = sc;
+        best_candidate = f.candidate;
+        best_swing = f.S;
+      }
+    }
+    if (best_candidate >= 0) {
+      std::vector<Placement> refined;
+      rings(best_candidate, best_swing, kTransplantRefineRad,
+            static_cast<int>(std::size(kTransplantRefineRad)), /*with_centre=*/false,
+            /*coarse=*/false, &refined);
+      for (const Placement& r : refined) {
+        if (r.score < best) {
+          best = r.score;
+          best_swing = r.S;
+        }
+      }
+    }
+    if (best_candidate < 0 || !(best < stay - kMinGainM)) continue;
+
+    place(locals[best_candidate]);
+    swing(best_swing);
+    result.parts_moved += static_cast<int>(chain.size());
+    for (int i : moving) {
+      const int s = slot[vertex_part[i]];
+      work.row(i) = (joint[s] + delta[s] * (work.row(i) - pivots.row(chain[s])).transpose()).transpose();
+    }
+    for (size_t k = 0; k < chain.size(); ++k) {
+      const int c = chain[k];
+      result.world_delta[c] = delta[k] * result.world_delta[c];
+      world[c] = delta[k] * world[c];
+      pivots.row(c) = joint[k].transpose();
+    }
   }
   return result;
 }

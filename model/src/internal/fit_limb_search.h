@@ -49,6 +49,31 @@ struct LimbSearchResult {
 // Deterministic; never fails (a part without points to score stays put).
 LimbSearchResult SearchLimbs(const LimbSearchInputs& in);
 
+// Limb transplant: every limb chain of three or more parts hanging off a branching part (arm:
+// upper arm, forearm, hand; leg: thigh, shin, foot) is given, in turn, the joint rotations it has
+// in each of a set of whole-body poses (the pose library), relative to where its parent part is
+// now, also swung whole about its top joint to rings of directions around the one it then
+// points in, and is placed at the best-scoring of these. A free swing of each part finds directions, but a
+// bent limb placed part by part ends with its parts pointing at the nearest points (a seated
+// scan's shin laid along its thigh); the library's limbs are bent as bodies bend. Scored like
+// the chain search: a moved limb's mesh-to-scan term counts only the scan points the rest of the
+// body leaves unexplained.
+struct LimbTransplantInputs {
+  // tree, vertex_part, mesh, pivots, scan, scan_order, partial (chains is not read).
+  const LimbSearchInputs* search = nullptr;
+  const std::vector<Eigen::Matrix3d>* world = nullptr;  // world rotation of every part on *mesh
+  // Candidate configurations: per candidate, the local rotation (relative to the parent) of every
+  // part; only the limb chains' rows are read.
+  const std::vector<std::vector<Eigen::Matrix3d>>* locals = nullptr;
+};
+
+// Top parts of the chains TransplantLimbs moves, in tree order.
+std::vector<int> LimbChainTops(const PartTree& tree);
+
+// Deterministic; never fails (a limb without points to score stays put). parts_moved counts the
+// parts of the limbs that moved.
+LimbSearchResult TransplantLimbs(const LimbTransplantInputs& in);
+
 // Unit directions spread evenly over the sphere (Fibonacci lattice), for the candidates.
 std::vector<Eigen::Vector3d> SphereDirections(int n);
 
