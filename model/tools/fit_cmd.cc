@@ -43,6 +43,7 @@ struct FitArgs {
   double time_limit_s = FitOptions().time_limit_s;
   int threads = 1;
   double shape_prior = FitOptions().shape_prior_weight;
+  double loss_scale_m = FitOptions().robust_loss_scale_m;
   bool search_limbs = false;
 };
 
@@ -102,7 +103,8 @@ nlohmann::json Report(const FitArgs& args, const BodyModel& model, const PointCl
         {"partial", args.partial},
         {"max_iterations", args.max_iterations},
         {"time_limit_s", args.time_limit_s},
-        {"threads", args.threads}}},
+        {"threads", args.threads},
+        {"loss_scale_m", args.loss_scale_m}}},
   };
 }
 
@@ -133,6 +135,7 @@ int RunFit(FitArgs args) {
   options.time_limit_s = args.time_limit_s;
   options.num_threads = args.threads;
   options.shape_prior_weight = args.shape_prior;
+  options.robust_loss_scale_m = args.loss_scale_m;
   options.search_limbs = args.search_limbs;
   options.return_registration = !args.out_registration.empty();
   options.max_points = std::max(options.max_points, scan->size());
@@ -191,6 +194,8 @@ struct BenchArgs {
   int threads = 1;
   uint32_t seed = 1;
   double shape_prior = FitOptions().shape_prior_weight;
+  double loss_scale_m = FitOptions().robust_loss_scale_m;
+  int max_iterations = FitOptions().max_iterations;
   int only = -1;  // a single test mesh of the set
   // Only the scan at this position of the selected set (from 0), synthesised exactly as in the
   // whole set's run (same seed, units, rotation and view), so that one scan of a set's run can be
@@ -431,6 +436,8 @@ int RunBench(BenchArgs args) {
     o.partial = args.partial;
     o.num_threads = args.threads;
     o.shape_prior_weight = args.shape_prior;
+    o.robust_loss_scale_m = args.loss_scale_m;
+    o.max_iterations = args.max_iterations;
     o.time_limit_s = args.time_limit_s;
     o.search_limbs = args.search_limbs;
     o.pose_hypotheses = !args.no_pose_hypotheses;
@@ -632,6 +639,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   cmd->add_option("--shape-prior", args->shape_prior, "weight of the Gaussian shape prior, >= 0")
       ->capture_default_str();
+  cmd->add_option("--loss-scale", args->loss_scale_m,
+                  "robust (Cauchy) loss scale of the point residuals in metres, > 0")
+      ->capture_default_str();
   cmd->add_flag("--search-limbs", args->search_limbs,
                 "search every limb's direction before the articulated fit");
   cmd->callback([args, exit_code] { *exit_code = RunFit(*args); });
@@ -653,6 +663,11 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
+  bench->add_option("--loss-scale", b->loss_scale_m,
+                    "robust (Cauchy) loss scale of the point residuals in metres, > 0")
+      ->capture_default_str();
+  bench->add_option("--max-iterations", b->max_iterations, "alternation iterations per fit, >= 1")
+      ->capture_default_str();
   bench->add_option("--only", b->only, "fit only this test mesh of each set");
   bench->add_option("--pick", b->pick,
                     "fit only the scan at this position of the selected set (from 0), the same "
