@@ -116,6 +116,18 @@ constexpr double kRestScanUnexplained = 0.15;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
+// The coarse stage has converged when its mean match distance changed by less than
+// kCoarseConvergedRelative and the mesh moved by less than kCoarseConvergedMovedM (RMS over the
+// vertices) in one iteration. At 0.5 mm the stage stopped while the limbs and the shape were still
+// settling; at 0.2 mm (fit-bench, 8 scans per set, against 0.5): from the true pose mean 8.59 ->
+// 8.14 mm (7 of 8 better), posed sets 11.81 -> 11.65 and 9.29 -> 8.40 median (every fitted scan
+// but one better, by up to 2.2 mm), held-out shapes 4.41 -> 4.09 (worst 6.27 -> 4.65, every scan
+// better), single view 6.00 -> 5.75 (worst 7.62 -> 8.03), for about 4 more iterations on a rest
+// scan (CPU per fit 1.15 -> 1.49 s median on a loaded machine). 0.3 mm was in between (posed
+// 11.76 and 8.82, shapes 4.26), 0.1 mm no better than 0.2 from the true pose, and a 1% relative
+// test changed nothing.
+constexpr double kCoarseConvergedRelative = 0.02;
+constexpr double kCoarseConvergedMovedM = 0.0002;
 constexpr int kMaxFineIterations = 12;
 // Limb rescue after the coarse stage: scan points this far from the model are unexplained; the
 // rescue runs when more than this fraction of the scan is (3% are the benchmark's outliers).
@@ -1384,7 +1396,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     Progress("coarse", coarse_done, mean);
     // Converged when the matches stopped improving and the mesh barely moved (RMS over vertices).
     if (coarse_iterations > kFewComponentIterations && loss_scale_m_ <= scale && last_mean > 0 &&
-        std::abs(last_mean - mean) < 0.02 * last_mean && moved < 0.0005) {
+        std::abs(last_mean - mean) < kCoarseConvergedRelative * last_mean &&
+        moved < kCoarseConvergedMovedM) {
       coarse_converged = true;
     }
     last_mean = mean;

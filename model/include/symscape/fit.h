@@ -53,7 +53,11 @@ struct FitOptions {
   Units units = Units::kAuto;
   UpAxis up_axis = UpAxis::kAuto;
   bool partial = false;              // single-view scan: scan->model terms only
-  int max_iterations = 30;           // alternation iterations over all stages, >= 1
+  // Alternation iterations over all stages, >= 1. 45: the coarse stage may take the whole budget
+  // (posed scans) and the fine stage gets what is left; with 30 the posed scans whose coarse
+  // stage ran to the cap got no fine stage (fit-bench: posed #125 7.50 -> 6.35 mm, second posed
+  // set #62 7.13 -> 5.91, single view #125 5.19 -> 4.33 with 45; fits that converge are unchanged).
+  int max_iterations = 45;
   double time_limit_s = 30.0;        // wall-clock budget, > 0
   double robust_loss_scale_m = 0.02; // Cauchy/Huber scale for point residuals, > 0
   bool return_registration = false;  // also compute the free-form registration V
