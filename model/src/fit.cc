@@ -75,10 +75,14 @@ constexpr int kCoarseScanPoints = 1500;
 constexpr int kCoarseModelPoints = 1500;
 constexpr int kFineScanPoints = 6000;
 constexpr int kFineModelPoints = 6000;
-// Point terms of the fine stage's θ step (beside V's edges): as many as the coarse stage's, 6000
-// were no better from the true pose (10.9 mm median either way) and cost more.
-constexpr int kFinePoseScanPoints = 1500;
-constexpr int kFinePoseModelPoints = 1500;
+// Point terms of the fine stage's θ step (beside V's edges). 6000 were no better than 1500 from
+// the true pose (10.9 mm median either way, before the points-based β step) and cost more. 3000
+// against 1500 (fit-bench, with kCoarseConvergedMovedM and a budget of 45 iterations): from the
+// true pose mean 8.00 -> 7.93 mm, posed sets median 11.65 -> 11.52 and 8.40 -> 8.38, held-out shapes
+// 4.09 -> 4.02 (worst 4.65 -> 4.60), single view 5.75 -> 5.69 (worst 8.03 -> 7.94), within
+// 0.15 mm of each other per scan, at about the same CPU time per rest scan.
+constexpr int kFinePoseScanPoints = 3000;
+constexpr int kFinePoseModelPoints = 3000;
 // Model-to-scan targets. A scan point is isolated (a scanner's stray point; the benchmark's uniform
 // outliers) when its kIsolationNeighbours-th nearest scan point is farther than kIsolationFactor
 // times the median of that distance over kIsolationSample points of the scan (the scan's own
