@@ -463,6 +463,13 @@ Pose FitPoseWithFaceShapes(const BodyModel& model,
   return PoseFitter(model, face_shapes, target).Fit(start, iterations, nullptr);
 }
 
+double FitShapeAndPoseToMesh(const BodyModel& model, const Vertices& target, int k, int ka,
+                             int iterations, ShapeParams* shape, Pose* pose) {
+  double error_mm = std::numeric_limits<double>::infinity();
+  FitShapeAndPose(model, target, k, ka, iterations, shape, pose, &error_mm);
+  return error_mm;
+}
+
 absl::Status EvalOptions::Validate() const {
   for (int k : components)
     if (k < 0) return absl::InvalidArgumentError("components: must be >= 0");

@@ -10,6 +10,8 @@
 //                 sparse stitching solve with point terms, θ by a Ceres solve of the stitching
 //                 energy against V plus point terms on the model mesh, β by a linear solve against
 //                 those point terms (a single view: against V's edges)
+//   refit         a last V step, then θ fitted to V's vertices vertex to vertex, β held (full
+//                 scans only)
 //   registration  a last V step against the final model (only when asked for V)
 #include "symscape/fit.h"
 
@@ -41,6 +43,7 @@
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
 #include "internal/point_to_surface_cost.h"
+#include "symscape/eval.h"
 #include "symscape/status_macros.h"
 
 namespace symscape {
@@ -133,6 +136,10 @@ constexpr int kCeresIterations = 10;
 constexpr double kCoarseConvergedRelative = 0.02;
 constexpr double kCoarseConvergedMovedM = 0.0002;
 constexpr int kMaxFineIterations = 12;
+// Levenberg-Marquardt iterations of the final pose refit to the registration V (each about 0.1 s:
+// 3 stitches per part for its Jacobian). From the true pose 2 iterations kept all but 0.01-0.04 mm
+// of the gain of 15 (8.16 against 8.15 mm median) at 0.2-0.3 s instead of 0.4-0.8.
+constexpr int kRefitPoseIterations = 2;
 // Limb rescue after the coarse stage: scan points this far from the model are unexplained; the
 // rescue runs when more than this fraction of the scan is (3% are the benchmark's outliers).
 constexpr double kUnexplainedM = 0.05;
@@ -1463,6 +1470,32 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     if (std::sqrt((mesh_ - before).rowwise().squaredNorm().mean()) < 0.0003) fine_converged = true;
   }
   summary.stages.push_back({"fine", fine_iterations, Now() - t0});
+
+  // --- refit
+  // θ refitted to V's vertices, vertex to vertex, with β held, from the fit's own pose, after V is
+  // stepped once more against the final model. V is closer to the truth than the model mesh (from
+  // the true pose: median 7.60 mm against 8.20, every posed scan by 0.4-1.7 mm), but its vertices
+  // slide along the surface: β and θ fitted to them from V's own Procrustes pose were worse on
+  // every scan (median 8.63 mm), while θ alone from the fit's pose gained on every scan (8.20 ->
+  // 8.16 mm median, 0.04-0.72 mm each). Only after a fine stage (V is the model mesh before it),
+  // only for full scans (a single view's V is the model's prior on the unseen side), and not for
+  // rest scans: on the held-out shapes it moved M_abs by -0.09 to +0.08 mm (median 4.41 either
+  // way) for 0.3 s more per fit, a quarter of a rest fit's time.
+  if (!options_.partial && !rest_scan && fine_iterations > 0) {
+    t0 = Now();
+    int refit_iterations = 0;
+    if (!stopper_.Check()) {
+      Matches matches;
+      SYMSCAPE_RETURN_IF_ERROR(
+          Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
+      SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+      pose_ = FitPoseWithFaceShapes(model_, S_, V, pose_, kRefitPoseIterations);
+      UpdatePose();
+      Synthesize();
+      refit_iterations = 1;
+    }
+    summary.stages.push_back({"refit", refit_iterations, Now() - t0});
+  }
 
   // --- registration
   if (options_.return_registration) {

@@ -21,6 +21,7 @@
 #include "symscape/array_file.h"
 #include "symscape/body_template.h"
 #include "symscape/dataset.h"
+#include "symscape/eval.h"
 #include "symscape/fit.h"
 #include "symscape/model_io.h"
 #include "symscape/pose.h"
@@ -219,6 +220,10 @@ struct BenchArgs {
   bool start_from_library = false;
   // Diagnostic: print the error of the body as each stage of the fit leaves it (FitSnapshot).
   bool stages = false;
+  // Diagnostic: also return the fit's free-form registration V and print its M_abs beside the
+  // model mesh's (how far the nearest-point correspondences alone take the surface).
+  bool registration = false;
+  bool refit_registration = false;  // with it: shape and pose refitted to V vertex to vertex
 };
 
 // CPU time of the calling thread: on a shared machine wall time measures the neighbours too.
@@ -408,7 +413,7 @@ int RunBench(BenchArgs args) {
 
   std::mt19937 rng(args.seed);
   std::uniform_real_distribution<double> uni(0, 2 * M_PI);
-  std::vector<double> m_abs, seconds, cpu, sym;
+  std::vector<double> m_abs, seconds, cpu, sym, reg_m_abs, refit_m_abs;
   int oriented = 0;
   nlohmann::json rows = nlohmann::json::array();
   for (size_t i = 0; i < truths.size(); ++i) {
@@ -444,6 +449,7 @@ int RunBench(BenchArgs args) {
     o.rescue_limbs = !args.no_limb_rescue;
     o.front_back_check = !args.no_front_back;
     o.max_points = std::max(o.max_points, scan->cloud.size());
+    o.return_registration = args.registration;
     // The fit's own starts: the model's library and what the fit adds to it.
     absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
         internal::GetFitModelCache(**model);
@@ -539,6 +545,29 @@ int RunBench(BenchArgs args) {
         std::printf("  %s %.1f mm", body.parts.names[parts[k].second].c_str(), parts[k].first);
       }
       std::printf("  | body rotation to truth %.1f deg\n", RotationDeg(r->mesh, truth_scan));
+      if (args.registration && r->registration.rows() == truth_scan.rows()) {
+        const double reg_mm =
+            1000.0 * (r->registration - truth_scan).rowwise().norm().mean() / so.units_per_metre;
+        reg_m_abs.push_back(reg_mm);
+        std::printf("    registration V  M_abs %7.2f mm (model mesh %.2f mm)\n", reg_mm, err_mm);
+        if (args.refit_registration) {
+          // Shape and pose fitted to V vertex to vertex (metres; the scan's rotation goes into
+          // the root): how close the model gets when V's vertices are its correspondences.
+          const double rc0 = ThreadCpuSeconds();
+          ShapeParams rs;
+          Pose rp;
+          const Vertices v_metric = r->registration / so.units_per_metre;
+          FitShapeAndPoseToMesh(**model, v_metric, args.components,
+                                static_cast<int>(r->shape.asym_coefficients.size()), 15, &rs, &rp);
+          absl::StatusOr<Vertices> refit = (*model)->Synthesize(rs, rp);
+          if (!refit.ok()) return fail(truths[i].first, refit.status());
+          const double refit_mm =
+              1000.0 * (*refit - truth_scan / so.units_per_metre).rowwise().norm().mean();
+          refit_m_abs.push_back(refit_mm);
+          std::printf("    refit to V      M_abs %7.2f mm  (cpu %.3f s)\n", refit_mm,
+                      ThreadCpuSeconds() - rc0);
+        }
+      }
       if (args.stages) {
         ShapeParams mean_shape;
         mean_shape.coefficients = Eigen::VectorXd::Zero(args.components);
@@ -566,6 +595,12 @@ int RunBench(BenchArgs args) {
               "median neutral symmetry error %.4f mm\n",
               m_abs.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, m_abs.size(),
               Median(sym));
+  if (!reg_m_abs.empty()) {
+    std::printf("registration V  median M_abs %.2f mm\n", Median(reg_m_abs));
+    if (!refit_m_abs.empty()) {
+      std::printf("refit to V      median M_abs %.2f mm\n", Median(refit_m_abs));
+    }
+  }
   if (!args.report.empty()) {
     const nlohmann::json report = {{"scans", rows},
                                    {"median_m_abs_mm", Median(m_abs)},
@@ -693,6 +728,10 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_flag("--start-from-library", b->start_from_library,
                   "diagnostic: start from the true placement and the library pose nearest the "
                   "truth's joints");
+  bench->add_flag("--registration", b->registration,
+                  "diagnostic: also print the M_abs of the fit's free-form registration V");
+  bench->add_flag("--refit-registration", b->refit_registration,
+                  "diagnostic (with --registration): refit shape and pose to V vertex to vertex");
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 

@@ -1200,6 +1200,35 @@ TEST_F(FitTest, CoarseStageUsesTheBudgetUntilItConverges) {
   EXPECT_GT(iterations(*full, "fine"), 0);
 }
 
+// The final pose refit to the registration V runs after a fine stage on a full scan, not on a
+// single view (whose V is the prior on the unseen side), and keeps the body on the scan. (Rest
+// scans, which skip it too, are told by the pose library, which the toy model has not.)
+TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
+  const auto iterations = [](const FitResult& f, const std::string& name) {
+    for (const StageTiming& st : f.summary.stages) {
+      if (st.stage == name) return st.iterations;
+    }
+    return -1;
+  };
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  FitOptions o = Options();
+  o.start = GivenStart(c, model(), c.pose);
+  o.rescue_limbs = false;
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_GT(iterations(*r, "fine"), 0);
+  EXPECT_EQ(iterations(*r, "refit"), 1);
+  EXPECT_TRUE(r->mesh.allFinite());
+  EXPECT_LT(MeanVertexDistance(r->mesh, c.scan.truth_scan), 0.02);
+
+  FitOptions single = o;
+  single.partial = true;
+  absl::StatusOr<FitResult> p = Fit(*c.model, c.scan.scan.cloud, single);
+  ASSERT_TRUE(p.ok()) << p.status();
+  EXPECT_EQ(iterations(*p, "refit"), -1);
+}
+
 // The k nearest points come nearest first and agree with a brute-force search; past the indexed
 // points' count the entries stay empty (index -1, infinite distance).
 TEST(CorrespondenceTest, KNearestMatchesBruteForce) {

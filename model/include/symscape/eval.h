@@ -61,6 +61,13 @@ Pose FitPoseWithFaceShapes(const BodyModel& model,
                            const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
                            const Vertices& target, const Pose& start, int iterations);
 
+// Shape (k symmetric and ka antisymmetric components, linear least squares) and pose (the
+// Levenberg-Marquardt fit above, `iterations` per round) of `target`, a mesh of the model's
+// topology in metres, vertex to vertex, alternated from the target's Procrustes pose as the pose
+// experiments fit them. Returns the mean vertex error (mm) of the (shape, pose) kept.
+double FitShapeAndPoseToMesh(const BodyModel& model, const Vertices& target, int k, int ka,
+                             int iterations, ShapeParams* shape, Pose* pose);
+
 // SVG charts: M_abs against components for one or more eval reports (JSON texts), and a
 // per-vertex error heat map of a mesh (front view, colour scale 0..max_mm).
 std::string ShapeCurveSvg(const std::vector<std::string>& reports_json);

@@ -30,7 +30,7 @@ absl::StatusOr<UpAxis> ParseUpAxis(const std::string& s);
 
 // Progress report passed to FitOptions::progress between iterations.
 struct FitProgress {
-  std::string stage;       // "align", "coarse", "fine", "registration"
+  std::string stage;       // "align", "coarse", "limbs", "fine", "refit", "registration"
   int iteration = 0;       // within the stage
   double scan_to_model_mm = -1;  // current mean distance
 };
