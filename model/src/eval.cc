@@ -466,6 +466,11 @@ Pose FitPoseWithFaceShapes(const BodyModel& model,
 double FitShapeAndPoseToMesh(const BodyModel& model, const Vertices& target, int k, int ka,
                              int iterations, ShapeParams* shape, Pose* pose) {
   double error_mm = std::numeric_limits<double>::infinity();
+  if (model.variant() == Variant::kVertex || target.rows() != model.num_vertices() || k < 0 ||
+      k > model.num_shape_components() || ka < 0 || ka > model.num_asym_components() ||
+      iterations < 0 || shape == nullptr || pose == nullptr) {
+    return error_mm;
+  }
   FitShapeAndPose(model, target, k, ka, iterations, shape, pose, &error_mm);
   return error_mm;
 }

@@ -11,7 +11,8 @@
 //                 energy against V plus point terms on the model mesh, β by a linear solve against
 //                 those point terms (a single view: against V's edges)
 //   refit         a last V step, then θ fitted to V's vertices vertex to vertex, β held (full
-//                 scans only)
+//                 scans after a fine stage, but not scans the rest-coverage test found to be rest
+//                 scans)
 //   registration  a last V step against the final model (only when asked for V)
 #include "symscape/fit.h"
 
@@ -955,6 +956,7 @@ void Fitter::TransplantLimbs() {
   t.search = &in;
   t.world = &world;
   t.locals = &locals;
+  t.should_stop = [this] { return stopper_.Check(); };
   const internal::LimbSearchResult found = internal::TransplantLimbs(t);
   if (found.parts_moved == 0) return;
   ApplyWorldDeltas(found.world_delta);
@@ -1081,7 +1083,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
     // finds); and every arm and leg given the joint rotations it has in a library pose
     // (TransplantLimbs): bent as bodies bend, where the free searches bend a limb towards the
     // nearest points (with it the seated #25 of the posed bench went from 45.2 to 17.7 mm M_abs
-    // and #112 from 131.3 to 15.1; the scans it does not win are unchanged). The best-scoring
+    // and #112 from 131.3 to 15.3; the scans it does not win are unchanged). The best-scoring
     // refit goes on.
     enum class Search { kSwing, kChains, kTransplant };
     BodyState first;  // the best refit so far
@@ -1470,6 +1472,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     if (std::sqrt((mesh_ - before).rowwise().squaredNorm().mean()) < 0.0003) fine_converged = true;
   }
   summary.stages.push_back({"fine", fine_iterations, Now() - t0});
+  Snapshot("fine");
 
   // --- refit
   // θ refitted to V's vertices, vertex to vertex, with β held, from the fit's own pose, after V is
@@ -1480,7 +1483,10 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // 8.16 mm median, 0.04-0.72 mm each). Only after a fine stage (V is the model mesh before it),
   // only for full scans (a single view's V is the model's prior on the unseen side), and not for
   // rest scans: on the held-out shapes it moved M_abs by -0.09 to +0.08 mm (median 4.41 either
-  // way) for 0.3 s more per fit, a quarter of a rest fit's time.
+  // way) for 0.3 s more per fit, a quarter of a rest fit's time. (Rest scans are told apart only
+  // where the rest-coverage test runs: with pose hypotheses, no given start and a pose library;
+  // otherwise every full scan with a fine stage gets the refit.) The time limit and cancellation
+  // are checked before each of its two steps (the LM's 2 iterations take 0.2-0.4 s).
   if (!options_.partial && !rest_scan && fine_iterations > 0) {
     t0 = Now();
     int refit_iterations = 0;
@@ -1489,10 +1495,13 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       SYMSCAPE_RETURN_IF_ERROR(
           Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
       SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
-      pose_ = FitPoseWithFaceShapes(model_, S_, V, pose_, kRefitPoseIterations);
-      UpdatePose();
-      Synthesize();
-      refit_iterations = 1;
+      if (!stopper_.Check()) {
+        pose_ = FitPoseWithFaceShapes(model_, S_, V, pose_, kRefitPoseIterations);
+        UpdatePose();
+        Synthesize();
+        refit_iterations = 1;
+        Progress("refit", 1, matches.mean_distance_m);
+      }
     }
     summary.stages.push_back({"refit", refit_iterations, Now() - t0});
   }

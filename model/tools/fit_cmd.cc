@@ -608,7 +608,10 @@ int RunBench(BenchArgs args) {
                                    {"median_cpu_seconds", Median(cpu)},
                                    {"oriented", oriented},
                                    {"partial", args.partial},
-                                   {"points", args.points}};
+                                   {"points", args.points},
+                                   {"max_iterations", args.max_iterations},
+                                   {"loss_scale_m", args.loss_scale_m},
+                                   {"registration", args.registration}};
     if (absl::Status s = WriteFileAtomically(args.report, report.dump(2) + "\n"); !s.ok()) {
       return fail("--report", s);
     }
@@ -675,7 +678,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--shape-prior", args->shape_prior, "weight of the Gaussian shape prior, >= 0")
       ->capture_default_str();
   cmd->add_option("--loss-scale", args->loss_scale_m,
-                  "robust (Cauchy) loss scale of the point residuals in metres, > 0")
+                  "robust (Cauchy) loss scale of the point residuals in metres, in (0, 1]")
       ->capture_default_str();
   cmd->add_flag("--search-limbs", args->search_limbs,
                 "search every limb's direction before the articulated fit");
@@ -699,7 +702,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
   bench->add_option("--loss-scale", b->loss_scale_m,
-                    "robust (Cauchy) loss scale of the point residuals in metres, > 0")
+                    "robust (Cauchy) loss scale of the point residuals in metres, in (0, 1]")
       ->capture_default_str();
   bench->add_option("--max-iterations", b->max_iterations, "alternation iterations per fit, >= 1")
       ->capture_default_str();
@@ -728,10 +731,12 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_flag("--start-from-library", b->start_from_library,
                   "diagnostic: start from the true placement and the library pose nearest the "
                   "truth's joints");
-  bench->add_flag("--registration", b->registration,
-                  "diagnostic: also print the M_abs of the fit's free-form registration V");
+  CLI::Option* registration =
+      bench->add_flag("--registration", b->registration,
+                      "diagnostic: also print the M_abs of the fit's free-form registration V");
   bench->add_flag("--refit-registration", b->refit_registration,
-                  "diagnostic (with --registration): refit shape and pose to V vertex to vertex");
+                  "diagnostic (with --registration): refit shape and pose to V vertex to vertex")
+      ->needs(registration);
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });
 

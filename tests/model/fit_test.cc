@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstdio>
 #include <limits>
 #include <memory>
 #include <numeric>
@@ -360,7 +361,8 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
             (std::vector<std::string>{"align", "start", "coarse", "limb-search", "limb-refit",
                                       "chain-search", "chain-refit", "transplant-search",
                                       "transplant-refit"}));
-  EXPECT_EQ(stages[stages.size() - 2], "rescue");
+  EXPECT_EQ(stages[stages.size() - 3], "rescue");
+  EXPECT_EQ(stages[stages.size() - 2], "fine");
   EXPECT_EQ(stages.back(), "final");
   // The final snapshot is the result, in the scan's frame.
   EXPECT_EQ(snaps.back().mesh, b->mesh);
@@ -924,6 +926,8 @@ TEST(LimbSearchTest, TransplantGivesEachLimbTheCandidateThatFitsIt) {
   arm_pose.rotations[arm] = posed.rotations[arm];
   arm_pose.rotations[forearm] = posed.rotations[forearm];
   arm_pose.rotations[thigh] = Eigen::Vector3d(0.8, 0, 0);
+  ASSERT_EQ(body.parts.names[8], "upperarm.R");
+  ASSERT_EQ(body.parts.names[14], "thigh.R");
   arm_pose.rotations[8] = Eigen::Vector3d(0, 0, 1.0);  // upperarm.R
   leg_pose.rotations[thigh] = posed.rotations[thigh];
   leg_pose.rotations[shin] = posed.rotations[shin];
@@ -1215,12 +1219,25 @@ TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
   FitOptions o = Options();
   o.start = GivenStart(c, model(), c.pose);
   o.rescue_limbs = false;
+  // A given start skips the rest-coverage test, so this full scan counts as posed. The body after
+  // the fine stage, to compare the refit's result with.
+  Vertices after_fine;
+  o.snapshot = [&after_fine](const FitSnapshot& s) {
+    if (s.stage == "fine") after_fine = s.mesh;
+  };
   absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
   ASSERT_TRUE(r.ok()) << r.status();
   ASSERT_GT(iterations(*r, "fine"), 0);
   EXPECT_EQ(iterations(*r, "refit"), 1);
   EXPECT_TRUE(r->mesh.allFinite());
-  EXPECT_LT(MeanVertexDistance(r->mesh, c.scan.truth_scan), 0.02);
+  ASSERT_EQ(after_fine.rows(), r->mesh.rows());
+  const double fine_m = MeanVertexDistance(after_fine, c.scan.truth_scan);
+  const double refit_m = MeanVertexDistance(r->mesh, c.scan.truth_scan);
+  std::printf("after the fine stage %.2f mm, after the refit %.2f mm\n", 1000 * fine_m,
+              1000 * refit_m);
+  EXPECT_NE(r->mesh, after_fine);  // the refit moved the body
+  EXPECT_LT(refit_m, fine_m + 0.0005);
+  EXPECT_LT(refit_m, 0.005);  // 2.45 mm here, 3.77 after the fine stage
 
   FitOptions single = o;
   single.partial = true;

@@ -64,7 +64,9 @@ Pose FitPoseWithFaceShapes(const BodyModel& model,
 // Shape (k symmetric and ka antisymmetric components, linear least squares) and pose (the
 // Levenberg-Marquardt fit above, `iterations` per round) of `target`, a mesh of the model's
 // topology in metres, vertex to vertex, alternated from the target's Procrustes pose as the pose
-// experiments fit them. Returns the mean vertex error (mm) of the (shape, pose) kept.
+// experiments fit them. Returns the mean vertex error (mm) of the (shape, pose) kept; +infinity,
+// with *shape and *pose untouched, for a kVertex model, a target without the model's vertex count,
+// k outside 0..num_shape_components(), ka outside 0..num_asym_components() or iterations < 0.
 double FitShapeAndPoseToMesh(const BodyModel& model, const Vertices& target, int k, int ka,
                              int iterations, ShapeParams* shape, Pose* pose);
 

@@ -30,7 +30,7 @@ absl::StatusOr<UpAxis> ParseUpAxis(const std::string& s);
 
 // Progress report passed to FitOptions::progress between iterations.
 struct FitProgress {
-  std::string stage;       // "align", "coarse", "limbs", "fine", "refit", "registration"
+  std::string stage;       // "coarse", "fine", "refit", "registration"
   int iteration = 0;       // within the stage
   double scan_to_model_mm = -1;  // current mean distance
 };
@@ -39,9 +39,11 @@ struct FitProgress {
 struct FitSnapshot {
   // "align": the chosen start as placed, before any articulated iteration; "start": after the
   // start trials and the front/back check; "coarse": after the coarse stage; "limb-search" and
-  // "chain-search": right after each limb search of a rescue round (whole parts, two-part
-  // chains), "limb-refit" and "chain-refit": after their refits; "rescue": after the limb rescue
-  // (kept or not); "final": the result.
+  // "chain-search" and "transplant-search": right after each limb search of a rescue round (whole
+  // parts, two-part chains, library limbs), "limb-refit", "chain-refit" and "transplant-refit":
+  // after their refits; "rescue": after the limb rescue
+  // (kept or not); "fine": after the fine stage; "final": the result (after the refit, when it
+  // runs).
   std::string stage;
   Vertices mesh;  // T(β, θ) in the scan's frame and units
 };

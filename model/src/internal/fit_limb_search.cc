@@ -399,7 +399,9 @@ LimbSearchResult TransplantLimbs(const LimbTransplantInputs& t) {
   for (const auto& candidate : locals) {
     if (static_cast<int>(candidate.size()) != nb) return result;
   }
+  const auto stopped = [&t] { return t.should_stop && t.should_stop(); };
   for (const int top : LimbChainTops(tree)) {
+    if (stopped()) break;
     // The limb's parts, from the top down (each but the last has exactly one child).
     std::vector<int> chain;
     for (int c = top;; c = children[c][0]) {
@@ -561,10 +563,12 @@ LimbSearchResult TransplantLimbs(const LimbTransplantInputs& t) {
     }
     std::vector<Placement> first;
     for (const int c : distinct) {
+      if (stopped()) break;
       rings(c, Eigen::Matrix3d::Identity(), kRingAnglesRad,
             static_cast<int>(std::size(kRingAnglesRad)), /*with_centre=*/true, /*coarse=*/true,
             &first);
     }
+    if (stopped()) break;
     const auto by_score = [](const Placement& a, const Placement& b) { return a.score < b.score; };
     std::stable_sort(first.begin(), first.end(), by_score);
     first.resize(std::min<size_t>(first.size(), kTransplantFinalists));

@@ -7,6 +7,7 @@
 #ifndef SYMSCAPE_INTERNAL_FIT_LIMB_SEARCH_H_
 #define SYMSCAPE_INTERNAL_FIT_LIMB_SEARCH_H_
 
+#include <functional>
 #include <vector>
 
 #include <Eigen/Core>
@@ -65,6 +66,10 @@ struct LimbTransplantInputs {
   // Candidate configurations: per candidate, the local rotation (relative to the parent) of every
   // part; only the limb chains' rows are read.
   const std::vector<std::vector<Eigen::Matrix3d>>* locals = nullptr;
+  // Checked before each limb and between candidates; once it returns true the search stops and
+  // returns the limbs it has moved so far (a limb whose search was cut short stays put). May be
+  // empty.
+  std::function<bool()> should_stop;
 };
 
 // Top parts of the chains TransplantLimbs moves, in tree order.
