@@ -360,6 +360,9 @@ class Fitter {
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
   // `chains`: the two-part chain search (LimbSearchInputs::chains).
   void SearchLimbs(bool chains = false);
+  // The limb searches' inputs over the current body and scan, with the given part pivots (which
+  // must outlive the result).
+  internal::LimbSearchInputs LimbInputs(const Vertices& pivots) const;
   // Gives every limb chain the library pose's (or the rest pose's) joint rotations that score best
   // (internal::TransplantLimbs).
   void TransplantLimbs();
@@ -912,17 +915,21 @@ Vertices Fitter::CurrentPivots() const {
   return internal::PartPivots(layout_, mesh_, fallback);
 }
 
-void Fitter::SearchLimbs(bool chains) {
-  const PartTree& tree = body_.parts;
-  const Vertices pivots = CurrentPivots();
+internal::LimbSearchInputs Fitter::LimbInputs(const Vertices& pivots) const {
   internal::LimbSearchInputs in;
-  in.tree = &tree;
+  in.tree = &body_.parts;
   in.vertex_part = &layout_.vertex_part;
   in.mesh = &mesh_;
   in.pivots = &pivots;
   in.scan = &scan_;
   in.scan_order = &scan_order_;
   in.partial = options_.partial;
+  return in;
+}
+
+void Fitter::SearchLimbs(bool chains) {
+  const Vertices pivots = CurrentPivots();
+  internal::LimbSearchInputs in = LimbInputs(pivots);
   in.chains = chains;
   const internal::LimbSearchResult found = internal::SearchLimbs(in);
   if (found.parts_moved == 0) return;
@@ -933,14 +940,7 @@ void Fitter::TransplantLimbs() {
   const PartTree& tree = body_.parts;
   const int nb = tree.size();
   const Vertices pivots = CurrentPivots();
-  internal::LimbSearchInputs in;
-  in.tree = &tree;
-  in.vertex_part = &layout_.vertex_part;
-  in.mesh = &mesh_;
-  in.pivots = &pivots;
-  in.scan = &scan_;
-  in.scan_order = &scan_order_;
-  in.partial = options_.partial;
+  const internal::LimbSearchInputs in = LimbInputs(pivots);
   const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, pose_);
   // The library's limbs and the rest pose's.
   std::vector<std::vector<Eigen::Matrix3d>> locals;

@@ -1172,18 +1172,20 @@ TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
                                 << 1000 * final_error << " mm";
 }
 
+// Iterations of the summary's stage `name`; -1 when the fit has no such stage.
+int StageIterations(const FitResult& f, const std::string& name) {
+  for (const StageTiming& st : f.summary.stages) {
+    if (st.stage == name) return st.iterations;
+  }
+  return -1;
+}
+
 // The coarse stage runs until it converges, within the whole iteration budget (it used to stop at
 // 3/5 of it, still gaining on bodies far from the mean); the fine stage gets what is left. Its
 // loss scale reaches the option's only after 9 iterations, so with a budget of 8 it cannot
 // converge and takes all of it; with the default budget a near-rest fit converges early and the
 // fine stage runs.
 TEST_F(FitTest, CoarseStageUsesTheBudgetUntilItConverges) {
-  const auto iterations = [](const FitResult& f, const std::string& name) {
-    for (const StageTiming& st : f.summary.stages) {
-      if (st.stage == name) return st.iterations;
-    }
-    return -1;
-  };
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);
   FitOptions o = Options();
@@ -1192,28 +1194,22 @@ TEST_F(FitTest, CoarseStageUsesTheBudgetUntilItConverges) {
   o.max_iterations = 8;
   absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
   ASSERT_TRUE(r.ok()) << r.status();
-  EXPECT_EQ(iterations(*r, "coarse"), 8);
-  EXPECT_EQ(iterations(*r, "fine"), 0);
+  EXPECT_EQ(StageIterations(*r, "coarse"), 8);
+  EXPECT_EQ(StageIterations(*r, "fine"), 0);
   EXPECT_EQ(r->summary.termination, FitSummary::Termination::kIterationLimit);
   EXPECT_TRUE(r->mesh.allFinite());
 
   o.max_iterations = FitOptions().max_iterations;
   absl::StatusOr<FitResult> full = Fit(*c.model, c.scan.scan.cloud, o);
   ASSERT_TRUE(full.ok()) << full.status();
-  EXPECT_LT(iterations(*full, "coarse"), o.max_iterations);
-  EXPECT_GT(iterations(*full, "fine"), 0);
+  EXPECT_LT(StageIterations(*full, "coarse"), o.max_iterations);
+  EXPECT_GT(StageIterations(*full, "fine"), 0);
 }
 
 // The final pose refit to the registration V runs after a fine stage on a full scan, not on a
 // single view (whose V is the prior on the unseen side), and keeps the body on the scan. (Rest
 // scans, which skip it too, are told by the pose library, which the toy model has not.)
 TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
-  const auto iterations = [](const FitResult& f, const std::string& name) {
-    for (const StageTiming& st : f.summary.stages) {
-      if (st.stage == name) return st.iterations;
-    }
-    return -1;
-  };
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);
   FitOptions o = Options();
@@ -1227,8 +1223,8 @@ TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
   };
   absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
   ASSERT_TRUE(r.ok()) << r.status();
-  ASSERT_GT(iterations(*r, "fine"), 0);
-  EXPECT_EQ(iterations(*r, "refit"), 1);
+  ASSERT_GT(StageIterations(*r, "fine"), 0);
+  EXPECT_EQ(StageIterations(*r, "refit"), 1);
   EXPECT_TRUE(r->mesh.allFinite());
   ASSERT_EQ(after_fine.rows(), r->mesh.rows());
   const double fine_m = MeanVertexDistance(after_fine, c.scan.truth_scan);
@@ -1243,7 +1239,7 @@ TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
   single.partial = true;
   absl::StatusOr<FitResult> p = Fit(*c.model, c.scan.scan.cloud, single);
   ASSERT_TRUE(p.ok()) << p.status();
-  EXPECT_EQ(iterations(*p, "refit"), -1);
+  EXPECT_EQ(StageIterations(*p, "refit"), -1);
 }
 
 // The k nearest points come nearest first and agree with a brute-force search; past the indexed

@@ -159,6 +159,22 @@ bool FixedDistances(const Vertices& work, const std::vector<int>& fixed,
   return true;
 }
 
+// The scan points within `reach` (plus the margin) of the joint `p`, taken in the scan's shuffled
+// order, at most kMaxLocalScanPoints of them; no rows when fewer than kMinLocalScanPoints are.
+Eigen::MatrixXd ScanPointsNear(const Vertices& scan, const std::vector<int>& scan_order, int ns,
+                               const Eigen::Vector3d& p, double reach) {
+  std::vector<int> near;
+  for (int k = 0; k < ns; ++k) {
+    const int row = scan_order[k];
+    if ((scan.row(row).transpose() - p).norm() < reach + kReachMarginM) near.push_back(row);
+    if (static_cast<int>(near.size()) >= kMaxLocalScanPoints) break;
+  }
+  if (static_cast<int>(near.size()) < kMinLocalScanPoints) return Eigen::MatrixXd(0, 3);
+  Eigen::MatrixXd local(near.size(), 3);
+  for (size_t k = 0; k < near.size(); ++k) local.row(k) = scan.row(near[k]);
+  return local;
+}
+
 }  // namespace
 
 std::vector<Eigen::Vector3d> SphereDirections(int n) {
@@ -252,15 +268,8 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
     // A folded chain reaches as far as it would straightened.
     if (bends) reach = std::max(reach, e.norm() + lower_reach);
 
-    std::vector<int> near;
-    for (int k = 0; k < ns; ++k) {
-      const int row = (*in.scan_order)[k];
-      if ((scan.row(row).transpose() - p).norm() < reach + kReachMarginM) near.push_back(row);
-      if (static_cast<int>(near.size()) >= kMaxLocalScanPoints) break;
-    }
-    if (static_cast<int>(near.size()) < kMinLocalScanPoints) continue;
-    Eigen::MatrixXd local(near.size(), 3);
-    for (size_t k = 0; k < near.size(); ++k) local.row(k) = scan.row(near[k]);
+    const Eigen::MatrixXd local = ScanPointsNear(scan, *in.scan_order, ns, p, reach);
+    if (local.rows() == 0) continue;
 
     // Distance of each scan point to the rest of the body, which the candidates leave in place.
     std::vector<double> fixed_distance;
@@ -429,15 +438,8 @@ LimbSearchResult TransplantLimbs(const LimbTransplantInputs& t) {
       reach = std::max(reach, along[k] + (work.row(i) - pivots.row(chain[k])).norm());
     }
     const Eigen::Vector3d p = pivots.row(top).transpose();
-    std::vector<int> near;
-    for (int k = 0; k < ns; ++k) {
-      const int row = (*in.scan_order)[k];
-      if ((scan.row(row).transpose() - p).norm() < reach + kReachMarginM) near.push_back(row);
-      if (static_cast<int>(near.size()) >= kMaxLocalScanPoints) break;
-    }
-    if (static_cast<int>(near.size()) < kMinLocalScanPoints) continue;
-    Eigen::MatrixXd local(near.size(), 3);
-    for (size_t k = 0; k < near.size(); ++k) local.row(k) = scan.row(near[k]);
+    const Eigen::MatrixXd local = ScanPointsNear(scan, *in.scan_order, ns, p, reach);
+    if (local.rows() == 0) continue;
     std::vector<double> fixed_distance;
     if (!FixedDistances(work, fixed, local, &fixed_distance)) continue;
 
@@ -450,7 +452,7 @@ LimbSearchResult TransplantLimbs(const LimbTransplantInputs& t) {
       row_slot[k] = slot[vertex_part[moving_rows[k]]];
       rel.row(k) = work.row(moving_rows[k]) - pivots.row(chain[row_slot[k]]);
     }
-    std::vector<int> all_moving(moving_rows.size()), all_local(near.size());
+    std::vector<int> all_moving(moving_rows.size()), all_local(local.rows());
     std::iota(all_moving.begin(), all_moving.end(), 0);
     std::iota(all_local.begin(), all_local.end(), 0);
     const std::vector<int> coarse_moving = Thin(all_moving, kCoarseMovingVertices);
