@@ -134,8 +134,13 @@ constexpr int kCeresIterations = 10;
 // scan (CPU per fit 1.15 -> 1.49 s median on a loaded machine). 0.3 mm was in between (posed
 // 11.76 and 8.82, shapes 4.26), 0.1 mm no better than 0.2 from the true pose, and a 1% relative
 // test changed nothing.
+// Scans the rest-coverage test finds to be rest scans keep 0.5 mm: their 4 more iterations took
+// the rest-scan median CPU per fit from 1.05 to 1.24-1.27 s on a quiet machine, and on the same
+// machine half an hour later from 1.31-1.44 to 1.64-1.71 s, over the 1.5 s goal, for a gain
+// (shapes 4.41 -> 4.02 mm median) on a set already 2x under its 8 mm goal.
 constexpr double kCoarseConvergedRelative = 0.02;
 constexpr double kCoarseConvergedMovedM = 0.0002;
+constexpr double kRestScanConvergedMovedM = 0.0005;
 constexpr int kMaxFineIterations = 12;
 // Levenberg-Marquardt iterations of the final pose refit to the registration V (each about 0.1 s:
 // 3 stitches per part for its Jacobian). From the true pose 2 iterations kept all but 0.01-0.04 mm
@@ -1410,7 +1415,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     // Converged when the matches stopped improving and the mesh barely moved (RMS over vertices).
     if (coarse_iterations > kFewComponentIterations && loss_scale_m_ <= scale && last_mean > 0 &&
         std::abs(last_mean - mean) < kCoarseConvergedRelative * last_mean &&
-        moved < kCoarseConvergedMovedM) {
+        moved < (rest_scan ? kRestScanConvergedMovedM : kCoarseConvergedMovedM)) {
       coarse_converged = true;
     }
     last_mean = mean;
