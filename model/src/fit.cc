@@ -303,6 +303,9 @@ class Fitter {
   absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
                           const Eigen::VectorXd& Jtr);
   absl::Status VertexStep(const Matches& matches, Vertices* V);
+  // One step of the registration V, as the fine stage takes it: V's fine correspondences with the
+  // scan (into *matches) and VertexStep by them.
+  absl::Status StepRegistration(double dead_zone_m, Vertices* V, Matches* matches);
   std::vector<Component> Components(int num_sym, bool with_asym) const;
   void Progress(const char* stage, int iteration, double mean_m) const;
   void PlaceOnto(const Vertices& target);
@@ -910,6 +913,12 @@ absl::Status Fitter::VertexStep(const Matches& matches, Vertices* V) {
   return absl::OkStatus();
 }
 
+absl::Status Fitter::StepRegistration(double dead_zone_m, Vertices* V, Matches* matches) {
+  SYMSCAPE_RETURN_IF_ERROR(Correspond(*V, kFineScanPoints, kFineModelPoints,
+                                      5 * options_.robust_loss_scale_m, dead_zone_m, matches));
+  return VertexStep(*matches, V);
+}
+
 Vertices Fitter::CurrentPivots() const {
   const int nb = body_.parts.size();
   const std::vector<Eigen::Isometry3d> part_motion = PartTransforms(body_.parts, body_.joints, pose_);
@@ -1443,10 +1452,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   const int fine_cap = std::min(kMaxFineIterations, options_.max_iterations - used);
   const std::vector<Component> all = Components(options_.shape_components, /*with_asym=*/true);
   while (!fine_converged && fine_iterations < fine_cap && !stopper_.Check()) {
-    Matches matches;
-    SYMSCAPE_RETURN_IF_ERROR(Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
     const Vertices before = mesh_;
-    SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+    Matches matches;
+    SYMSCAPE_RETURN_IF_ERROR(StepRegistration(dead_zone_m, &V, &matches));
     // θ against V's edges alone drifts: the stitching energy sees every part's shape but not where
     // a chain of parts ends up, and V slides along the surface. From the true pose the fine stage
     // made 7 of 8 posed scans worse that way (the coarse stage's 7.7 mm to 12.1 on one, hands and
@@ -1497,9 +1505,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     int refit_iterations = 0;
     if (!stopper_.Check()) {
       Matches matches;
-      SYMSCAPE_RETURN_IF_ERROR(
-          Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
-      SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+      SYMSCAPE_RETURN_IF_ERROR(StepRegistration(dead_zone_m, &V, &matches));
       if (!stopper_.Check()) {
         pose_ = FitPoseWithFaceShapes(model_, S_, V, pose_, kRefitPoseIterations);
         UpdatePose();
@@ -1517,9 +1523,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     int reg_iterations = 0;
     if (!stopper_.stopped()) {
       Matches matches;
-      SYMSCAPE_RETURN_IF_ERROR(
-          Correspond(V, kFineScanPoints, kFineModelPoints, 5 * scale, dead_zone_m, &matches));
-      SYMSCAPE_RETURN_IF_ERROR(VertexStep(matches, &V));
+      SYMSCAPE_RETURN_IF_ERROR(StepRegistration(dead_zone_m, &V, &matches));
       reg_iterations = 1;
       Progress("registration", 1, matches.mean_distance_m);
     }
