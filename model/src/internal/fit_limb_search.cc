@@ -175,6 +175,43 @@ Eigen::MatrixXd ScanPointsNear(const Vertices& scan, const std::vector<int>& sca
   return local;
 }
 
+// What both searches work on: the inputs' tree, scan and vertex parts, the parts' children, the
+// size of the scored scan sample, the mesh-to-scan weight, and the result with working copies of
+// the mesh and the pivots, which a search updates as it moves each limb (a later limb is scored
+// against the body as the earlier ones left it).
+struct LimbSearchState {
+  explicit LimbSearchState(const LimbSearchInputs& inputs)
+      : in(inputs),
+        tree(*in.tree),
+        scan(*in.scan),
+        vertex_part(*in.vertex_part),
+        nb(tree.size()),
+        nv(static_cast<int>(in.mesh->rows())),
+        children(Children(tree)),
+        ns(std::min<int>(kScoreScanPoints, static_cast<int>(in.scan_order->size()))),
+        m2s_weight(in.partial ? 0.5 : 1.0),
+        work(*in.mesh),
+        pivots(*in.pivots) {
+    result.world_delta.assign(nb, Eigen::Matrix3d::Identity());
+  }
+
+  LimbSearchResult Search();                                  // SearchLimbs
+  LimbSearchResult Transplant(const LimbTransplantInputs& t);  // TransplantLimbs
+
+  const LimbSearchInputs& in;
+  const PartTree& tree;
+  const Vertices& scan;
+  const std::vector<int>& vertex_part;
+  const int nb;
+  const int nv;
+  const std::vector<std::vector<int>> children;
+  const int ns;
+  const double m2s_weight;
+  LimbSearchResult result;
+  Vertices work;
+  Vertices pivots;
+};
+
 }  // namespace
 
 std::vector<Eigen::Vector3d> SphereDirections(int n) {
@@ -208,21 +245,10 @@ std::vector<int> LimbSearchOrder(const PartTree& tree) {
   return order;
 }
 
-LimbSearchResult SearchLimbs(const LimbSearchInputs& in) {
-  const PartTree& tree = *in.tree;
-  const Vertices& scan = *in.scan;
-  const std::vector<int>& vertex_part = *in.vertex_part;
-  const int nb = tree.size();
-  const int nv = static_cast<int>(in.mesh->rows());
-  LimbSearchResult result;
-  result.world_delta.assign(nb, Eigen::Matrix3d::Identity());
-  const std::vector<std::vector<int>> children = Children(tree);
+LimbSearchResult SearchLimbs(const LimbSearchInputs& in) { return LimbSearchState(in).Search(); }
 
-  Vertices work = *in.mesh;
-  Vertices pivots = *in.pivots;
-  const int ns = std::min<int>(kScoreScanPoints, static_cast<int>(in.scan_order->size()));
+LimbSearchResult LimbSearchState::Search() {
   const std::vector<Eigen::Vector3d> sphere = SphereDirections(kSphereCandidates);
-  const double m2s_weight = in.partial ? 0.5 : 1.0;
 
   for (const int b : LimbSearchOrder(tree)) {
     // The part and everything below it move together.
@@ -388,22 +414,12 @@ std::vector<int> LimbChainTops(const PartTree& tree) {
 }
 
 LimbSearchResult TransplantLimbs(const LimbTransplantInputs& t) {
-  const LimbSearchInputs& in = *t.search;
-  const PartTree& tree = *in.tree;
-  const Vertices& scan = *in.scan;
-  const std::vector<int>& vertex_part = *in.vertex_part;
-  const int nb = tree.size();
-  const int nv = static_cast<int>(in.mesh->rows());
-  LimbSearchResult result;
-  result.world_delta.assign(nb, Eigen::Matrix3d::Identity());
-  const std::vector<std::vector<int>> children = Children(tree);
-  const std::vector<std::vector<Eigen::Matrix3d>>& locals = *t.locals;
+  return LimbSearchState(*t.search).Transplant(t);
+}
 
-  Vertices work = *in.mesh;
-  Vertices pivots = *in.pivots;
+LimbSearchResult LimbSearchState::Transplant(const LimbTransplantInputs& t) {
+  const std::vector<std::vector<Eigen::Matrix3d>>& locals = *t.locals;
   std::vector<Eigen::Matrix3d> world = *t.world;
-  const int ns = std::min<int>(kScoreScanPoints, static_cast<int>(in.scan_order->size()));
-  const double m2s_weight = in.partial ? 0.5 : 1.0;
 
   for (const auto& candidate : locals) {
     if (static_cast<int>(candidate.size()) != nb) return result;
