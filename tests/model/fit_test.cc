@@ -773,6 +773,51 @@ TEST(FitOptionsTest, NamesAndParsersRoundTrip) {
 
 // --- Internal pieces.
 
+// The toy model as the limb-search tests give it to the searches: the body in a start pose (its
+// mesh, its part layout and the pivots on the mesh, the rest joints where a part has no pivot
+// ring), a scan sampled from it in a target pose (4000 points, 2 mm noise) with its rows in a
+// fixed shuffled order, and the search inputs over these. The inputs point into the scene, so it
+// is neither copied nor moved.
+struct LimbScene {
+  LimbScene() = default;
+  LimbScene(const LimbScene&) = delete;
+  LimbScene& operator=(const LimbScene&) = delete;
+
+  void MakeModel() {
+    absl::StatusOr<std::shared_ptr<const BodyModel>> made =
+        BodyModel::Create(testutil::MakeToyModelData(2, 5));
+    ASSERT_TRUE(made.ok()) << made.status();
+    model = *std::move(made);
+  }
+  // After MakeModel.
+  void Place(const Pose& start_pose, const Pose& target_pose) {
+    const BodyTemplate& body = model->body();
+    absl::StatusOr<Vertices> start_mesh = model->Synthesize(ShapeParams{}, start_pose);
+    absl::StatusOr<Vertices> target = model->Synthesize(ShapeParams{}, target_pose);
+    ASSERT_TRUE(start_mesh.ok() && target.ok());
+    start = *std::move(start_mesh);
+    scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
+    order.resize(scan.rows());
+    std::iota(order.begin(), order.end(), 0);
+    std::shuffle(order.begin(), order.end(), std::mt19937(4));
+    layout = internal::MakePartLayout(body);
+    pivots = internal::PartPivots(layout, start, body.joints);
+    in.tree = &body.parts;
+    in.vertex_part = &layout.vertex_part;
+    in.mesh = &start;
+    in.pivots = &pivots;
+    in.scan = &scan;
+    in.scan_order = &order;
+  }
+
+  std::shared_ptr<const BodyModel> model;
+  Vertices start, scan;
+  std::vector<int> order;
+  internal::PartLayout layout;
+  Vertices pivots;
+  internal::LimbSearchInputs in;
+};
+
 TEST(LimbSearchTest, OrderFollowsEveryChainFromTheTorsoOutwards) {
   const PartTree tree = DefaultPartTree();
   std::vector<std::string> names;
@@ -800,10 +845,9 @@ TEST(LimbSearchTest, SphereDirectionsAreUnitAndSpread) {
 }
 
 TEST(LimbSearchTest, SwingsARaisedArmAndABentLegIntoPlace) {
-  const ModelData data = testutil::MakeToyModelData(2, 5);
-  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
-  ASSERT_TRUE(model.ok()) << model.status();
-  const BodyTemplate& body = (*model)->body();
+  LimbScene scene;
+  ASSERT_NO_FATAL_FAILURE(scene.MakeModel());
+  const BodyTemplate& body = scene.model->body();
   const int nb = body.num_parts();
   const int arm = 5, thigh = 11;  // upperarm.L, thigh.L
   ASSERT_EQ(body.parts.names[arm], "upperarm.L");
@@ -811,24 +855,9 @@ TEST(LimbSearchTest, SwingsARaisedArmAndABentLegIntoPlace) {
   Pose posed = Pose::Rest(nb);
   posed.rotations[arm] = Eigen::Vector3d(0, 0.3, 1.4);
   posed.rotations[thigh] = Eigen::Vector3d(-1.3, 0, 0.2);
-  absl::StatusOr<Vertices> rest = (*model)->Synthesize(ShapeParams{}, Pose::Rest(nb));
-  absl::StatusOr<Vertices> target = (*model)->Synthesize(ShapeParams{}, posed);
-  ASSERT_TRUE(rest.ok() && target.ok());
-  const Vertices scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
-  std::vector<int> order(scan.rows());
-  std::iota(order.begin(), order.end(), 0);
-  std::shuffle(order.begin(), order.end(), std::mt19937(4));
-  const internal::PartLayout layout = internal::MakePartLayout(body);
-  const Vertices pivots = internal::PartPivots(layout, *rest, body.joints);
-
-  internal::LimbSearchInputs in;
-  in.tree = &body.parts;
-  in.vertex_part = &layout.vertex_part;
-  in.mesh = &*rest;
-  in.pivots = &pivots;
-  in.scan = &scan;
-  in.scan_order = &order;
-  const internal::LimbSearchResult found = internal::SearchLimbs(in);
+  ASSERT_NO_FATAL_FAILURE(scene.Place(Pose::Rest(nb), posed));
+  const Vertices& pivots = scene.pivots;
+  const internal::LimbSearchResult found = internal::SearchLimbs(scene.in);
   EXPECT_GE(found.parts_moved, 2);
   EXPECT_GT(found.candidates, 9 * 48);
   const std::vector<Eigen::Matrix3d> truth = WorldRotations(body.parts, posed);
@@ -848,10 +877,9 @@ TEST(LimbSearchTest, SwingsARaisedArmAndABentLegIntoPlace) {
 }
 
 TEST(LimbSearchTest, ChainSearchLaysAFoldedArmOntoAStraightOne) {
-  const ModelData data = testutil::MakeToyModelData(2, 5);
-  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
-  ASSERT_TRUE(model.ok()) << model.status();
-  const BodyTemplate& body = (*model)->body();
+  LimbScene scene;
+  ASSERT_NO_FATAL_FAILURE(scene.MakeModel());
+  const BodyTemplate& body = scene.model->body();
   const int nb = body.num_parts();
   const int arm = 5, forearm = 6, hand = 7;
   ASSERT_EQ(body.parts.names[forearm], "forearm.L");
@@ -861,31 +889,17 @@ TEST(LimbSearchTest, ChainSearchLaysAFoldedArmOntoAStraightOne) {
   folded.rotations[forearm] = Eigen::Vector3d(0, 0, 2.6);
   Pose straight = Pose::Rest(nb);
   straight.rotations[arm] = Eigen::Vector3d(0, 0.3, 1.4);
-  absl::StatusOr<Vertices> start = (*model)->Synthesize(ShapeParams{}, folded);
-  absl::StatusOr<Vertices> target = (*model)->Synthesize(ShapeParams{}, straight);
-  ASSERT_TRUE(start.ok() && target.ok());
-  const Vertices scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
-  std::vector<int> order(scan.rows());
-  std::iota(order.begin(), order.end(), 0);
-  std::shuffle(order.begin(), order.end(), std::mt19937(4));
-  const internal::PartLayout layout = internal::MakePartLayout(body);
+  ASSERT_NO_FATAL_FAILURE(scene.Place(folded, straight));
+  // The pivots of parts without a pivot ring at the folded pose's joints, as the fit takes them.
   const std::vector<Eigen::Isometry3d> motion = PartTransforms(body.parts, body.joints, folded);
   Vertices fallback(nb, 3);
   for (int b = 0; b < nb; ++b) fallback.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
-  const Vertices pivots = internal::PartPivots(layout, *start, fallback);
-
-  internal::LimbSearchInputs in;
-  in.tree = &body.parts;
-  in.vertex_part = &layout.vertex_part;
-  in.mesh = &*start;
-  in.pivots = &pivots;
-  in.scan = &scan;
-  in.scan_order = &order;
-  in.chains = true;
-  const internal::LimbSearchResult found = internal::SearchLimbs(in);
+  scene.pivots = internal::PartPivots(scene.layout, scene.start, fallback);
+  scene.in.chains = true;
+  const internal::LimbSearchResult found = internal::SearchLimbs(scene.in);
   // Directions from each joint to the next, in the rest frame, carried by the world rotations.
   const Vertices rest_pivots = internal::PartPivots(
-      layout, *(*model)->Synthesize(ShapeParams{}, Pose::Rest(nb)), body.joints);
+      scene.layout, *scene.model->Synthesize(ShapeParams{}, Pose::Rest(nb)), body.joints);
   const std::vector<Eigen::Matrix3d> start_world = WorldRotations(body.parts, folded);
   const std::vector<Eigen::Matrix3d> truth_world = WorldRotations(body.parts, straight);
   for (const auto& [b, child] : {std::pair{arm, forearm}, std::pair{forearm, hand}}) {
@@ -907,10 +921,9 @@ TEST(LimbSearchTest, TransplantTopsAreTheArmsAndLegs) {
 // other limbs are wrong): each limb takes its own candidate's joint rotations, the limbs that are
 // in place stay there. A free swing of the parts does not bend the limbs this way.
 TEST(LimbSearchTest, TransplantGivesEachLimbTheCandidateThatFitsIt) {
-  const ModelData data = testutil::MakeToyModelData(2, 5);
-  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
-  ASSERT_TRUE(model.ok()) << model.status();
-  const BodyTemplate& body = (*model)->body();
+  LimbScene scene;
+  ASSERT_NO_FATAL_FAILURE(scene.MakeModel());
+  const BodyTemplate& body = scene.model->body();
   const int nb = body.num_parts();
   const int arm = 5, forearm = 6, thigh = 11, shin = 12;
   ASSERT_EQ(body.parts.names[forearm], "forearm.L");
@@ -941,26 +954,11 @@ TEST(LimbSearchTest, TransplantGivesEachLimbTheCandidateThatFitsIt) {
     for (int b = 0; b < nb; ++b) local[b] = AxisAngleToMatrix(p->rotations[b]);
     locals.push_back(local);
   }
-  absl::StatusOr<Vertices> rest = (*model)->Synthesize(ShapeParams{}, Pose::Rest(nb));
-  absl::StatusOr<Vertices> target = (*model)->Synthesize(ShapeParams{}, posed);
-  ASSERT_TRUE(rest.ok() && target.ok());
-  const Vertices scan = testutil::SampleSurface(*target, body.faces, 4000, 0.002, 3);
-  std::vector<int> order(scan.rows());
-  std::iota(order.begin(), order.end(), 0);
-  std::shuffle(order.begin(), order.end(), std::mt19937(4));
-  const internal::PartLayout layout = internal::MakePartLayout(body);
-  const Vertices pivots = internal::PartPivots(layout, *rest, body.joints);
+  ASSERT_NO_FATAL_FAILURE(scene.Place(Pose::Rest(nb), posed));
   const std::vector<Eigen::Matrix3d> world = WorldRotations(body.parts, Pose::Rest(nb));
 
-  internal::LimbSearchInputs in;
-  in.tree = &body.parts;
-  in.vertex_part = &layout.vertex_part;
-  in.mesh = &*rest;
-  in.pivots = &pivots;
-  in.scan = &scan;
-  in.scan_order = &order;
   internal::LimbTransplantInputs t;
-  t.search = &in;
+  t.search = &scene.in;
   t.world = &world;
   t.locals = &locals;
   const internal::LimbSearchResult found = internal::TransplantLimbs(t);
@@ -978,8 +976,8 @@ TEST(LimbSearchTest, TransplantGivesEachLimbTheCandidateThatFitsIt) {
   }
 
   // Scored against a scan in the rest pose, nothing moves.
-  const Vertices rest_scan = testutil::SampleSurface(*rest, body.faces, 4000, 0.002, 3);
-  in.scan = &rest_scan;
+  const Vertices rest_scan = testutil::SampleSurface(scene.start, body.faces, 4000, 0.002, 3);
+  scene.in.scan = &rest_scan;
   EXPECT_EQ(internal::TransplantLimbs(t).parts_moved, 0);
 }
 
