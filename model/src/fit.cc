@@ -108,6 +108,11 @@ constexpr int kTrialIterations = 10;       // at most, articulated fit per close
 // still moving into place), and is only better by the end of the trial.
 constexpr double kTrialPruneRatio = 1.6;
 constexpr size_t kMaxOrientationTrials = 4;
+// Start trials of a posed full scan (not a rest scan, not a single view). fight01 (posed #50) was
+// lost from every one of the 4 best-scoring starts (108 mm); from the 8 best it starts from rest
+// and ends at 15.6 mm, with every other posed benchmark scan's start unchanged, for 1.5-3 s more
+// per posed fit.
+constexpr size_t kMaxPosedOrientationTrials = 8;
 constexpr int kPosedReferences = 10;       // library poses given an orientation search
 constexpr int kPosedFinalists = 6;         // their best orientations given the longer ICP
 // A scan is clearly posed when the best library pose's rigid score is below this fraction of the
@@ -1039,10 +1044,21 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   if (a.reference == kGivenStart && options_.start.has_value()) {
     pose_ = options_.start->pose;
   } else {
-    pose_ = posed ? library_[a.reference] : Pose::Rest(model_.num_parts());
+    // The search placed the scan on the library pose as skinned; the fit starts from the same row
+    // as the model fits it (ModelData::pose_library_fitted), which is also where the joint prior
+    // pulls. Procrustes rows put the forearms' twist and the hands 20-55 degrees from where the
+    // model fits a registration best; from the truth's Procrustes pose the hands of posed #0 and
+    // #150 ended 25 mm off (5 mm for the model's own fit of the truth).
+    pose_ = posed ? cache_->start_library[a.reference] : Pose::Rest(model_.num_parts());
+
   }
   prior_pose_ = pose_;
   shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
+  if (a.reference == kGivenStart && options_.start.has_value()) {
+    const Eigen::VectorXd& given = options_.start->shape;
+    const int n = std::min<int>(given.size(), options_.shape_components);
+    shape_.coefficients.head(n) = given.head(n);
+  }
   shape_.asym_coefficients = Eigen::VectorXd::Zero(
       options_.symmetry == SymmetryMode::kSymmetric ? 0 : model_.num_asym_components());
   // S first, then the pose terms and the edges from both (UpdateShape would combine the new S
@@ -1293,8 +1309,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // (facing forwards or backwards can differ by little more than the feet); the winner's fit
   // goes on from where its trial stopped.
   std::vector<internal::Alignment> trials;
+  // Posed full scans get more trials: their rigid scores rank the starts only roughly.
+  const size_t max_trials =
+      rest_scan || options_.partial ? kMaxOrientationTrials : kMaxPosedOrientationTrials;
   for (const internal::Alignment& a : search.finalists) {
-    if (trials.size() < kMaxOrientationTrials &&
+    if (trials.size() < max_trials &&
         a.score_m <= kTrialScoreRatio * search.finalists.front().score_m) {
       trials.push_back(a);
     }

@@ -19,6 +19,8 @@
 // (0 to kJointsPerFace), face joints faces x s and pose coefficients faces x 9 (1 + 9 s) (Q⁰,
 // then slot by slot, as in memory); reading widens them with empty slots as for versions 1-2.
 // Three slots save 81 floats per face (8.7 MB on the default template) against version 3.
+// Version 5 adds, after the pose library, the fitted pose library in the same layout (0 rows, or
+// as many as the pose library). Version 2-4 files end before it and load with it empty.
 // Skinning weights are CSR (i32 count per vertex, i32 parts, f64 weights); the joint regressor
 // is three parallel arrays (i32 part, i32 vertex, f32 weight).
 //
@@ -607,6 +609,7 @@ void VisitPayload(Io* io, Data* d, uint32_t version) {
   io->String(&d->manifest_digest, "manifest digest");
   io->String(&d->training_info, "training info");
   if (version >= 2) io->Matrix(&d->pose_library, "pose library");
+  if (version >= 5) io->Matrix(&d->pose_library_fitted, "fitted pose library");
 }
 
 int64_t NumSkinInfluences(const BodyTemplate& body) {
@@ -688,6 +691,17 @@ std::string CountMismatch(const Header& h, const ModelData& d) {
   expect_cols("pose library", d.pose_library.rows(), d.pose_library.cols(), "3 x parts", 3 * np);
   if (first.empty() && !d.pose_library.allFinite()) {
     first = "pose library has a non-finite rotation";
+  }
+  if (d.pose_library_fitted.size() > 0) {
+    expect_cols("fitted pose library", d.pose_library_fitted.rows(), d.pose_library_fitted.cols(),
+                "3 x parts", 3 * np);
+    if (first.empty() && d.pose_library_fitted.rows() != d.pose_library.rows()) {
+      first = absl::StrCat("fitted pose library has ", d.pose_library_fitted.rows(),
+                           " rows, the pose library ", d.pose_library.rows());
+    }
+    if (first.empty() && !d.pose_library_fitted.allFinite()) {
+      first = "fitted pose library has a non-finite rotation";
+    }
   }
   return first;
 }

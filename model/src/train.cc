@@ -1458,11 +1458,20 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   info["pose_samples"] = n_samples;
   info["shape_components"] = o.variant == Variant::kVertex ? m.vertex_basis.rows() : m.shape_basis.rows();
   info["asym_components"] = m.asym_basis.rows();
+  // Training poses the fit may start a posed scan from (internal/fit_pose_library.h), and the
+  // same rows as the trained model fits them (the fit starts from those).
+  m.pose_library = internal::BuildPoseLibrary(body, data.poses);
+  if (o.variant != Variant::kVertex && m.pose_library.rows() > 0) {
+    const double library_start = elapsed();
+    absl::StatusOr<std::shared_ptr<const BodyModel>> trained = BodyModel::Create(m);
+    if (!trained.ok()) return trained.status();
+    m.pose_library_fitted = internal::RefitPoseLibrary(body, data.poses, **trained, threads);
+    say(absl::StrFormat("pose library: %d poses refitted with the model in %.1f s",
+                        static_cast<int>(m.pose_library.rows()), elapsed() - library_start));
+  }
+  info["pose_library"] = m.pose_library.rows();
   info["seconds"] = elapsed();
   info["threads"] = threads;
-  // Training poses the fit may start a posed scan from (internal/fit_pose_library.h).
-  m.pose_library = internal::BuildPoseLibrary(body, data.poses);
-  info["pose_library"] = m.pose_library.rows();
   m.training_info = info.dump();
   say("training done");
   return m;

@@ -183,6 +183,10 @@ int RunFit(FitArgs args) {
 }
 
 
+// Levenberg-Marquardt iterations per round of --start-from-known's fit to the truth (as many as
+// fit-bench --refit-registration's).
+constexpr int kKnownStartIterations = 15;
+
 struct BenchArgs {
   std::string model, dataset, report;
   std::string set = "both";  // shapes | poses | both
@@ -218,6 +222,10 @@ struct BenchArgs {
   // Procrustes pose (NearestLibraryPose) with the truth's root rotation: how far the articulated
   // stages get from the best start the library has.
   bool start_from_library = false;
+  // Diagnostic: start from the shape and pose that the model fits to the truth vertex to vertex
+  // (FitShapeAndPoseToMesh): how far the fit's own objective takes the body from the best the
+  // model can do.
+  bool start_from_known = false;
   // Diagnostic: print the error of the body as each stage of the fit leaves it (FitSnapshot).
   bool stages = false;
   // Diagnostic: also return the fit's free-form registration V and print its M_abs beside the
@@ -285,13 +293,14 @@ std::string StageLine(const BodyTemplate& body, const std::vector<int>& main_par
   char line[512];
   std::snprintf(line, sizeof(line),
                 "    stage %-11s M_abs %7.1f  core %5.1f deg %6.1f mm  arm.L %6.1f  arm.R %6.1f  "
-                "leg.L %6.1f  leg.R %6.1f  head %6.1f mm",
+                "leg.L %6.1f  leg.R %6.1f  head %6.1f  hands %6.1f mm",
                 snap.stage.c_str(), d.mean(), RotationToDeg(snap.mesh, truth_scan, core),
                 chain_error({"pelvis", "abdomen", "chest"}),
                 chain_error({"upperarm.L", "forearm.L", "hand.L"}),
                 chain_error({"upperarm.R", "forearm.R", "hand.R"}),
                 chain_error({"thigh.L", "shin.L", "foot.L"}),
-                chain_error({"thigh.R", "shin.R", "foot.R"}), chain_error({"neck", "head"}));
+                chain_error({"thigh.R", "shin.R", "foot.R"}), chain_error({"neck", "head"}),
+                chain_error({"hand.L", "hand.R"}));
   return line;
 }
 
@@ -459,7 +468,18 @@ int RunBench(BenchArgs args) {
     double nearest_deg = 0;
     const int nearest =
         NearestLibraryPose((*model)->body().parts, library, truth_pose, &nearest_deg);
-    if (args.start_from_truth || (args.start_from_library && nearest >= 0)) {
+    if (args.start_from_known) {
+      // The shape and pose the model reaches on the truth with known correspondences (vertex to
+      // vertex, in the truth's metric frame, which is the model frame of the start).
+      FitOptions::Start start;
+      start.rotation = scan->rotation.transpose();
+      start.translation = -start.rotation * scan->translation / so.units_per_metre;
+      ShapeParams ks;
+      FitShapeAndPoseToMesh(**model, truths[i].second, args.components, 0, kKnownStartIterations,
+                            &ks, &start.pose);
+      start.shape = ks.coefficients;
+      o.start = start;
+    } else if (args.start_from_truth || (args.start_from_library && nearest >= 0)) {
       // The scan is R_s x_truth * u + t_s (u: scan units per metre), so in metres the model frame
       // is x = R_s^T (x_metric - t_s / u). The pose is placed where the truth's centroid is.
       FitOptions::Start start;
@@ -621,6 +641,7 @@ int RunBench(BenchArgs args) {
 
 struct LibraryArgs {
   std::string model, dataset, out;
+  int threads = 0;
 };
 
 // Adds (or replaces) the pose library of a trained model from the dataset it was trained on, so
@@ -645,6 +666,18 @@ int RunPoseLibrary(const LibraryArgs& args) {
                                  "the model was trained on another dataset (manifest digests differ)"));
   }
   data->pose_library = internal::BuildPoseLibrary(dataset->body, dataset->poses);
+  data->pose_library_fitted.resize(0, 0);
+  if (data->variant != Variant::kVertex && data->pose_library.rows() > 0) {
+    // The rows as the model itself fits them: the model is built from a copy (its library is not
+    // used), and the data is written back below with both libraries.
+    absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(*data);
+    if (!model.ok()) return fail("--model", model.status());
+    const auto start = std::chrono::steady_clock::now();
+    data->pose_library_fitted =
+        internal::RefitPoseLibrary(dataset->body, dataset->poses, **model, args.threads);
+    std::printf("pose library refitted with the model in %.1f s\n",
+                std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count());
+  }
   if (absl::Status s = SaveModel(*data, args.out); !s.ok()) return fail("--out", s);
   std::printf("pose library: %d poses (training poses of one subject and their mirror images)\n",
               static_cast<int>(data->pose_library.rows()));
@@ -728,6 +761,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "diagnostic: start from the true placement and Procrustes pose (no search)");
   bench->add_flag("--stages", b->stages,
                   "diagnostic: the error (core rotation, limb chains) after every stage of each fit");
+  bench->add_flag("--start-from-known", b->start_from_known,
+                  "diagnostic: start from the shape and pose fitted to the truth with known "
+                  "correspondences (the eval's vertex-to-vertex fit; no search)");
   bench->add_flag("--start-from-library", b->start_from_library,
                   "diagnostic: start from the true placement and the library pose nearest the "
                   "truth's joints");
@@ -746,6 +782,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   library->add_option("--model", l->model, "model file (.ssm)")->required();
   library->add_option("--dataset", l->dataset, "the dataset the model was trained on")->required();
   library->add_option("--out", l->out, "model file to write (may be --model)")->required();
+  library->add_option("--threads", l->threads, "threads refitting the poses (0: all cores)")
+      ->capture_default_str();
   library->callback([l, exit_code] { *exit_code = RunPoseLibrary(*l); });
 }
 

@@ -523,6 +523,25 @@ TEST_F(FitTest, PoseLibraryKeepsDistinctTrainingPosesAndTheirMirrors) {
   EXPECT_LT(nearest(MirrorPose(tree, leg_forward)), 0.2);
   EXPECT_GT(nearest(test_pose), 0.8);
   EXPECT_GT(nearest(Pose::Rest(parts())), internal::kLibraryMinDifferenceRad);
+
+  // The same rows as the model fits their meshes: the meshes are the model's own, so the refit
+  // finds their poses, closer than Procrustes, and a mirrored row takes its original's refit.
+  d.pose_library_fitted = internal::RefitPoseLibrary(model().body(), poses, model(), 2);
+  ASSERT_EQ(d.pose_library_fitted.rows(), library.rows());
+  const std::vector<Pose> fitted = internal::LibraryPoses(d, /*fitted=*/true);
+  ASSERT_EQ(fitted.size(), kept.size());
+  const Pose truths[] = {arm_up, MirrorPose(tree, arm_up), leg_forward, MirrorPose(tree, leg_forward)};
+  for (size_t k = 0; k < kept.size(); ++k) {
+    const Pose* truth = &truths[0];
+    for (const Pose& t : truths) {
+      if (internal::PoseDifference(tree, kept[k], t) < internal::PoseDifference(tree, kept[k], *truth)) truth = &t;
+    }
+    const double procrustes_rad = internal::PoseDifference(tree, kept[k], *truth);
+    const double fitted_rad = internal::PoseDifference(tree, fitted[k], *truth);
+    EXPECT_LT(fitted_rad, procrustes_rad) << "row " << k;
+    EXPECT_LT(fitted_rad, 0.05) << "row " << k;
+  }
+  EXPECT_LT(internal::PoseDifference(tree, fitted[1], MirrorPose(tree, fitted[0])), 1e-9);
 }
 
 TEST_F(FitTest, AlignsARotatedMillimetreScanAndReturnsTheMeshInItsFrame) {

@@ -172,6 +172,7 @@ void ExpectBitExact(const ModelData& a, const ModelData& b) {
   EXPECT_EQ(a.manifest_digest, b.manifest_digest);
   EXPECT_EQ(a.training_info, b.training_info);
   ExpectSameBits(a.pose_library, b.pose_library, "pose_library");
+  ExpectSameBits(a.pose_library_fitted, b.pose_library_fitted, "pose_library_fitted");
 }
 
 std::string Message(const absl::Status& s) { return std::string(s.message()); }
@@ -260,7 +261,7 @@ TEST_F(ModelIoTest, OtherVersionIsRejected) {
   for (const absl::Status& s :
        {ReadModelData(Path("m.ssm")).status(), ReadModelFileInfo(Path("m.ssm")).status()}) {
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 4)"));
+    EXPECT_THAT(Message(s), HasSubstr("unsupported format version 99 (this build reads 1 to 5)"));
   }
 }
 
@@ -293,11 +294,18 @@ void ReplacePayloadBytes(std::string* bytes, const std::string& from, const std:
 using FaceJoints = Eigen::Matrix<int, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 using PoseCoeffs = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
+// The fitted pose library is the last field (version 5): a version 4 payload is the current one
+// without it. `current_bytes` is a current file of `d`; the result is not resealed.
+std::string WithoutFittedLibrary(const ModelData& d, const std::string& current_bytes) {
+  const size_t fitted_bytes = 16 + sizeof(double) * static_cast<size_t>(d.pose_library_fitted.size());
+  return current_bytes.substr(0, current_bytes.size() - fitted_bytes);
+}
+
 // A version 2 file of `d` (two joint slots) from the current file's bytes. The current version
 // stores only the slots in use, so the face joints and pose coefficients are already at version
-// 2's widths (2 and 171 columns): only the version differs.
+// 2's widths (2 and 171 columns): apart from the fitted pose library, only the version differs.
 std::string AsVersion2(const ModelData& d, const std::string& current_bytes) {
-  std::string bytes = current_bytes;
+  std::string bytes = WithoutFittedLibrary(d, current_bytes);
   const FaceJoints joints = d.face_joints.leftCols(2);
   const PoseCoeffs coeffs = d.pose_coeffs.leftCols(171);
   EXPECT_NE(bytes.find(MatrixBytes(joints), kHeaderBytes), std::string::npos);
@@ -322,7 +330,8 @@ TEST_F(ModelIoTest, Version2FilesLoadWithTheExtraJointSlotsEmpty) {
   const ModelData data = MakeTwoSlotSampleData(3);
   ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
   const std::string v2 = AsVersion2(data, ReadFileBytes(Path("m.ssm")));
-  ASSERT_EQ(v2.size(), ReadFileBytes(Path("m.ssm")).size());  // two slots: the same layout
+  // Two slots: the same layout, without the (empty) fitted pose library.
+  ASSERT_EQ(v2.size(), WithoutFittedLibrary(data, ReadFileBytes(Path("m.ssm"))).size());
   WriteFileBytes(Path("v2.ssm"), v2);
   const absl::StatusOr<ModelData> read = ReadModelData(Path("v2.ssm"));
   ASSERT_TRUE(read.ok()) << read.status();
@@ -357,7 +366,7 @@ TEST_F(ModelIoTest, OnlyTheUsedJointSlotsAreStoredAndVersion3FilesStillLoad) {
   ASSERT_TRUE(read.ok()) << read.status();
   ExpectBitExact(data, *read);
   // The same model as version 3 wrote it.
-  std::string v3 = current;
+  std::string v3 = WithoutFittedLibrary(data, current);
   const FaceJoints joints3 = data.face_joints.leftCols(3);
   const PoseCoeffs coeffs3 = data.pose_coeffs.leftCols(9 * (1 + 3 * kFeaturesPerJoint));
   ReplacePayloadBytes(&v3, MatrixBytes(joints3), MatrixBytes(data.face_joints));
@@ -365,7 +374,8 @@ TEST_F(ModelIoTest, OnlyTheUsedJointSlotsAreStoredAndVersion3FilesStillLoad) {
   Poke<uint32_t>(&v3, kVersionOffset, 3);
   ResealPayload(&v3);
   const size_t nf = static_cast<size_t>(data.face_joints.rows());
-  EXPECT_EQ(v3.size() - current.size(), nf * (sizeof(int) + sizeof(float) * 9 * kFeaturesPerJoint));
+  EXPECT_EQ(v3.size() - WithoutFittedLibrary(data, current).size(),
+            nf * (sizeof(int) + sizeof(float) * 9 * kFeaturesPerJoint));
   WriteFileBytes(Path("v3.ssm"), v3);
   const absl::StatusOr<ModelData> read3 = ReadModelData(Path("v3.ssm"));
   ASSERT_TRUE(read3.ok()) << read3.status();
@@ -433,7 +443,8 @@ TEST_F(ModelIoTest, CorruptPoseLibraryIsDataLoss) {
   const ModelData data = MakeSampleData(4);
   ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
   const std::string full = ReadFileBytes(Path("m.ssm"));
-  const size_t library = full.size() - 16 - sizeof(double) * data.pose_library.size();
+  const size_t library =
+      WithoutFittedLibrary(data, full).size() - 16 - sizeof(double) * data.pose_library.size();
   const auto read = [&](const std::string& bytes) {
     WriteFileBytes(Path("bad.ssm"), bytes);
     return ReadModelData(Path("bad.ssm")).status();
@@ -481,6 +492,48 @@ TEST_F(ModelIoTest, CorruptPoseLibraryIsDataLoss) {
   wrong.pose_library.setZero();
   const absl::Status s = SaveModel(wrong, Path("wrong.ssm"));
   EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_FALSE(std::filesystem::exists(Path("wrong.ssm")));
+}
+
+// Version 5 adds the pose library as the model fits it (one row per library row); version 4
+// files load with it empty, which the fit reads as "start from the library's own rows".
+TEST_F(ModelIoTest, FittedPoseLibraryRoundTripsAndVersion4FilesLoadWithoutIt) {
+  ModelData data = MakeSampleData(9);
+  std::mt19937 rng(19);
+  data.pose_library_fitted.resize(data.pose_library.rows(), data.pose_library.cols());
+  FillRandom(&data.pose_library_fitted, &rng);
+  ASSERT_TRUE(SaveModel(data, Path("m.ssm")).ok());
+  const std::string current = ReadFileBytes(Path("m.ssm"));
+  const absl::StatusOr<ModelData> read = ReadModelData(Path("m.ssm"));
+  ASSERT_TRUE(read.ok()) << read.status();
+  ExpectBitExact(data, *read);
+
+  std::string v4 = WithoutFittedLibrary(data, current);
+  Poke<uint32_t>(&v4, kVersionOffset, 4);
+  ResealPayload(&v4);
+  WriteFileBytes(Path("v4.ssm"), v4);
+  const absl::StatusOr<ModelData> read4 = ReadModelData(Path("v4.ssm"));
+  ASSERT_TRUE(read4.ok()) << read4.status();
+  ModelData expected = data;
+  expected.pose_library_fitted.resize(0, 0);
+  ExpectBitExact(expected, *read4);
+
+  {  // A non-finite fitted rotation, with a valid checksum.
+    std::string bytes = current;
+    const size_t fitted = current.size() - 16 - sizeof(double) * data.pose_library_fitted.size();
+    Poke<double>(&bytes, fitted + 16 + 8, std::numeric_limits<double>::quiet_NaN());
+    ResealPayload(&bytes);
+    WriteFileBytes(Path("nan.ssm"), bytes);
+    const absl::Status s = ReadModelData(Path("nan.ssm")).status();
+    EXPECT_TRUE(absl::IsDataLoss(s)) << s;
+    EXPECT_THAT(Message(s), HasSubstr("fitted pose library has a non-finite rotation"));
+  }
+  // Saving refuses a fitted library with other rows than the library, and writes nothing.
+  ModelData wrong = data;
+  wrong.pose_library_fitted.conservativeResize(1, Eigen::NoChange);
+  const absl::Status s = SaveModel(wrong, Path("wrong.ssm"));
+  EXPECT_TRUE(absl::IsInvalidArgument(s)) << s;
+  EXPECT_THAT(Message(s), HasSubstr("fitted pose library has 1 rows, the pose library 2"));
   EXPECT_FALSE(std::filesystem::exists(Path("wrong.ssm")));
 }
 

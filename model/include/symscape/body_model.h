@@ -88,6 +88,10 @@ struct ModelData {
   // 3|B| axis-angle numbers (Pose::ToVector() without the translation). Fitting a scan far from
   // the rest pose starts from the best-matching of these; test poses never go in.
   Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> pose_library;
+  // The same rows as the model itself fits their training registrations (empty, or as many rows
+  // as pose_library): the search places a scan on the library's Procrustes poses skinned onto the
+  // mean body, and the articulated fit then starts from, and is pulled towards, these.
+  Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> pose_library_fitted;
 
   // --- Provenance.
   std::string manifest_digest;  // digest of the training data manifest

@@ -59,7 +59,10 @@ struct FitOptions {
   // (posed scans) and the fine stage gets what is left; with 30 the posed scans whose coarse
   // stage ran to the cap got no fine stage (fit-bench: posed #125 7.50 -> 6.35 mm, second posed
   // set #62 7.13 -> 5.91, single view #125 5.19 -> 4.33 with 45; fits that converge are unchanged).
-  int max_iterations = 45;
+  // 70: posed #75 (standing02) still ran its coarse stage to the cap of 45 (8.76 mm, no fine
+  // stage); it converges after 54 coarse iterations at 7.59 mm. Rest scans and single views
+  // converge well before either cap.
+  int max_iterations = 70;
   double time_limit_s = 30.0;        // wall-clock budget, > 0
   double robust_loss_scale_m = 0.02; // Cauchy/Huber scale for point residuals, > 0
   bool return_registration = false;  // also compute the free-form registration V
@@ -92,6 +95,8 @@ struct FitOptions {
     Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
     Eigen::Vector3d translation = Eigen::Vector3d::Zero();
     Pose pose;  // model frame; its translation places the root part's centroid
+    // Shape to start from (the mean shape when empty); resized to the fit's shape components.
+    Eigen::VectorXd shape;
   };
   std::optional<Start> start;
   // Polled between iterations; returning true stops the fit (termination kCancelled).

@@ -54,6 +54,7 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
   }
 
   c->library = LibraryPoses(model.data());
+  c->start_library = LibraryPoses(model.data(), /*fitted=*/true);
   std::vector<Vertices> posed_refs;
   if (!c->library.empty()) {
     // Fixed points spread over the surface by area, like a scan's: the references' radial
@@ -85,7 +86,10 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
       for (const Pose& p : c->library) {
         near = near || PoseDifference(body.parts, p, *arms_out) < kLibraryMinDifferenceRad;
       }
-      if (!near) c->library.push_back(*arms_out);
+      if (!near) {
+        c->library.push_back(*arms_out);
+        c->start_library.push_back(*arms_out);
+      }
     }
     std::vector<Pose> poses = c->library;
     posed_refs.reserve(poses.size() + 1);

@@ -35,6 +35,9 @@ struct FitModelCache {
   // arms-out pose (ArmsOutPose) unless a row is near it; empty without a library. A fit's
   // FitSummary::start_pose indexes these rows, so a start past the model's rows is the arms-out pose.
   std::vector<Pose> library;
+  // The same rows as the articulated fit starts from them: ModelData::pose_library_fitted where
+  // the model has it (the library's own rows otherwise), then the arms-out pose if `library` has it.
+  std::vector<Pose> start_library;
   // Fixed surface samples (face, barycentric weights) drawn by area on the mean body.
   std::vector<int> sample_faces;
   std::vector<Eigen::Vector3d> sample_bary;

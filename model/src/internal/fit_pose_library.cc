@@ -3,10 +3,14 @@
 #include <algorithm>
 #include <cmath>
 #include <limits>
+#include <optional>
 #include <string>
+#include <vector>
 
 #include <Eigen/Geometry>
 
+#include "internal/parallel.h"
+#include "symscape/eval.h"
 #include "symscape/train.h"
 
 namespace symscape::internal {
@@ -20,36 +24,92 @@ double PoseDifference(const PartTree& tree, const Pose& a, const Pose& b) {
   return worst;
 }
 
-PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses) {
+namespace {
+
+// A library row: its Procrustes pose, the training mesh it came from and whether it is that
+// mesh's mirror image.
+struct LibraryRow {
+  Pose pose;
+  int mesh = 0;
+  bool mirrored = false;
+};
+
+std::vector<LibraryRow> SelectLibraryRows(const BodyTemplate& body, const DatasetPoses& poses) {
   const PartTree& tree = body.parts;
-  const int nb = tree.size();
   int subject = std::numeric_limits<int>::max();
   for (const PoseRecord& r : poses.train_records) subject = std::min(subject, r.subject);
-  std::vector<Pose> kept;
-  const Pose rest = Pose::Rest(nb);
-  const auto consider = [&](const Pose& p) {
+  std::vector<LibraryRow> kept;
+  const Pose rest = Pose::Rest(tree.size());
+  const auto consider = [&](const Pose& p, int mesh, bool mirrored) {
     for (const Eigen::Vector3d& w : p.rotations) {
       if (!w.allFinite()) return;
     }
     if (PoseDifference(tree, p, rest) < kLibraryMinDifferenceRad) return;
-    for (const Pose& k : kept) {
-      if (PoseDifference(tree, p, k) < kLibraryMinDifferenceRad) return;
+    for (const LibraryRow& k : kept) {
+      if (PoseDifference(tree, p, k.pose) < kLibraryMinDifferenceRad) return;
     }
-    kept.push_back(p);
+    kept.push_back({p, mesh, mirrored});
   };
   const int n = std::min<int>(poses.train.num_meshes, static_cast<int>(poses.train_records.size()));
   for (int i = 0; i < n; ++i) {
     if (poses.train_records[i].subject != subject) continue;
     Pose p = EstimatePose(body, poses.train.Mesh(i));
     p.translation.setZero();
-    consider(p);
-    consider(MirrorPose(tree, p));
+    consider(p, i, false);
+    consider(MirrorPose(tree, p), i, true);
   }
-  PoseLibrary out(static_cast<Eigen::Index>(kept.size()), 3 * nb);
-  for (size_t k = 0; k < kept.size(); ++k) {
-    for (int b = 0; b < nb; ++b) out.block<1, 3>(static_cast<Eigen::Index>(k), 3 * b) = kept[k].rotations[b].transpose();
+  return kept;
+}
+
+PoseLibrary ToRows(const std::vector<Pose>& poses, int nb) {
+  PoseLibrary out(static_cast<Eigen::Index>(poses.size()), 3 * nb);
+  for (size_t k = 0; k < poses.size(); ++k) {
+    for (int b = 0; b < nb; ++b) {
+      out.block<1, 3>(static_cast<Eigen::Index>(k), 3 * b) = poses[k].rotations[b].transpose();
+    }
   }
   return out;
+}
+
+}  // namespace
+
+PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses) {
+  std::vector<Pose> rows;
+  for (LibraryRow& r : SelectLibraryRows(body, poses)) rows.push_back(std::move(r.pose));
+  return ToRows(rows, body.parts.size());
+}
+
+PoseLibrary RefitPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses,
+                             const BodyModel& model, int threads) {
+  const std::vector<LibraryRow> selected = SelectLibraryRows(body, poses);
+  std::vector<int> meshes;
+  for (const LibraryRow& r : selected) meshes.push_back(r.mesh);
+  std::sort(meshes.begin(), meshes.end());
+  meshes.erase(std::unique(meshes.begin(), meshes.end()), meshes.end());
+  std::vector<std::optional<Pose>> refitted(meshes.size());
+  const int components = std::min(kLibraryRefitComponents, model.num_shape_components());
+  ParallelFor(static_cast<int>(meshes.size()), ResolveThreads(threads), [&](int j) {
+    ShapeParams shape;
+    Pose pose;
+    const double mm = FitShapeAndPoseToMesh(model, poses.train.Mesh(meshes[j]), components, 0,
+                                            kLibraryRefitIterations, &shape, &pose);
+    bool finite = std::isfinite(mm);
+    for (const Eigen::Vector3d& w : pose.rotations) finite = finite && w.allFinite();
+    if (finite) {
+      pose.translation.setZero();
+      refitted[j] = std::move(pose);
+    }
+  });
+  std::vector<Pose> rows;
+  for (const LibraryRow& r : selected) {
+    const size_t j = std::lower_bound(meshes.begin(), meshes.end(), r.mesh) - meshes.begin();
+    if (!refitted[j].has_value()) {
+      rows.push_back(r.pose);
+    } else {
+      rows.push_back(r.mirrored ? MirrorPose(body.parts, *refitted[j]) : *refitted[j]);
+    }
+  }
+  return ToRows(rows, body.parts.size());
 }
 
 std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints) {
@@ -74,14 +134,18 @@ std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints) {
   return p;
 }
 
-std::vector<Pose> LibraryPoses(const ModelData& data) {
+std::vector<Pose> LibraryPoses(const ModelData& data, bool fitted) {
   const int nb = data.body.num_parts();
   std::vector<Pose> out;
   if (data.pose_library.cols() != 3 * nb) return out;
+  const bool use_fitted = fitted && data.pose_library_fitted.rows() == data.pose_library.rows() &&
+                          data.pose_library_fitted.cols() == 3 * nb;
   for (Eigen::Index k = 0; k < data.pose_library.rows(); ++k) {
     if (!data.pose_library.row(k).allFinite()) continue;
+    const bool row_fitted = use_fitted && data.pose_library_fitted.row(k).allFinite();
+    const auto& rows = row_fitted ? data.pose_library_fitted : data.pose_library;
     Pose p = Pose::Rest(nb);
-    for (int b = 0; b < nb; ++b) p.rotations[b] = data.pose_library.block<1, 3>(k, 3 * b).transpose();
+    for (int b = 0; b < nb; ++b) p.rotations[b] = rows.block<1, 3>(k, 3 * b).transpose();
     out.push_back(std::move(p));
   }
   return out;

@@ -22,12 +22,27 @@ using PoseLibrary = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen:
 // add nothing the articulated fit would not reach from the kept one.
 inline constexpr double kLibraryMinDifferenceRad = 20.0 * M_PI / 180.0;
 
+// The refit of a library pose with the model: shape components (as many as a fit uses by
+// default) and Levenberg-Marquardt iterations per round.
+inline constexpr int kLibraryRefitComponents = 20;
+inline constexpr int kLibraryRefitIterations = 5;
+
 // The distinct training poses of one subject (the lowest-numbered one with training records:
 // every subject was posed with the same poses) and their mirror images, estimated per part by
 // Procrustes from the training registrations (root rotation included), each kept only if it
 // differs by kLibraryMinDifferenceRad from the rest pose and from every pose kept before it.
 // Only `poses.train` is read: test poses never reach the library. Rows: 3|B| axis-angle numbers.
 PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses);
+
+// The same rows as BuildPoseLibrary, each pose refitted with `model` itself: shape and pose
+// against its training registration vertex to vertex (FitShapeAndPoseToMesh, from the Procrustes
+// pose; a mirrored row takes the mirror image of its original's refit). The model was trained at
+// such refitted poses, and Procrustes puts the forearms' twist and the hands 20-55 degrees from
+// where the model fits them best (ModelData::pose_library_fitted). A row whose refit fails keeps
+// its Procrustes pose. `threads` (0: all cores) fit the meshes in parallel; the result does not
+// depend on it.
+PoseLibrary RefitPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses,
+                             const BodyModel& model, int threads);
 
 // Largest angle (radians) between the world rotations of any part in `a` and `b`.
 double PoseDifference(const PartTree& tree, const Pose& a, const Pose& b);
@@ -42,8 +57,10 @@ double PoseDifference(const PartTree& tree, const Pose& a, const Pose& b);
 std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints);
 
 // The library of `data` as poses (translation zero); rows that are not 3|B| finite numbers are
-// skipped (the model file's reader already refuses them).
-std::vector<Pose> LibraryPoses(const ModelData& data);
+// skipped (the model file's reader already refuses them). With `fitted`, each row is taken from
+// ModelData::pose_library_fitted when that holds one finite row per library row (the same rows
+// either way, so indices agree).
+std::vector<Pose> LibraryPoses(const ModelData& data, bool fitted = false);
 
 }  // namespace symscape::internal
 
