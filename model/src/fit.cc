@@ -40,6 +40,7 @@
 #include "internal/fit_mesh.h"
 #include "internal/fit_model_cache.h"
 #include "internal/fit_pose_library.h"
+#include "internal/fit_trials.h"
 #include "internal/fit_vertex_solve.h"
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
@@ -102,11 +103,6 @@ constexpr int kFewComponents = 5;          // coarse iterations before all compo
 constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
 constexpr double kInitialGateM = 0.5;
-constexpr int kTrialIterations = 10;       // at most, articulated fit per close orientation
-// A trial this much worse than the best is dropped. Loose on purpose: after a few iterations a
-// library start that matches the scan can still score worse than the rest start (its limbs are
-// still moving into place), and is only better by the end of the trial.
-constexpr double kTrialPruneRatio = 1.6;
 constexpr size_t kMaxOrientationTrials = 4;
 // Start trials of a posed full scan (not a rest scan, not a single view). fight01 (posed #50) was
 // lost from every one of the 4 best-scoring starts (108 mm); from the 8 best it starts from rest
@@ -1320,6 +1316,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   }
   int align_iterations = search.iterations;
   int coarse_iterations = 0;
+  // The winning trial's iterations past internal::kTrialIterations (posed full scans, see
+  // internal::kPosedTrialIterations) are the coarse stage's first and count against the stages'
+  // budget, so that the winner's fit runs as many iterations in all as before: with them on top,
+  // posed #25 of the 8-scan set (the same start winning) went from 11.21 to 15.64 mm M_abs.
+  int late_trial_iterations = 0;
   internal::Alignment alignment = trials.front();
   if (trials.size() > 1) {
     // Trials advance in rounds of two iterations; one that falls clearly behind is dropped.
@@ -1328,13 +1329,22 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       BodyState state;  // while the trial is not running
       bool started = false;
       double score = std::numeric_limits<double>::infinity();
+      double previous_score = std::numeric_limits<double>::infinity();  // a round before
       bool alive = true;
     };
     std::vector<Trial> states(trials.size());
     for (size_t k = 0; k < trials.size(); ++k) states[k].alignment = trials[k];
+    // Posed full scans: trials still settling after internal::kTrialIterations go on.
+    const int extra_iterations = !options_.partial && !rest_scan
+                                     ? internal::PosedTrialExtraIterations(options_.max_iterations)
+                                     : 0;
+    const auto progress = [&states] {
+      std::vector<internal::TrialProgress> p;
+      for (const Trial& t : states) p.push_back({t.score, t.previous_score, t.alive});
+      return p;
+    };
     int done = 0;
-    for (int alive = static_cast<int>(states.size()); alive > 1 && done < kTrialIterations;
-         done += 2) {
+    while (internal::TrialsGoOn(progress(), done, extra_iterations)) {
       for (Trial& t : states) {
         if (!t.alive || stopper_.Check()) continue;
         if (t.started) {
@@ -1348,16 +1358,15 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
           SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
           ++align_iterations;
         }
+        t.previous_score = t.score;
         SYMSCAPE_ASSIGN_OR_RETURN(t.score, Score());
         SwapState(&t.state);
       }
       if (stopper_.stopped()) break;
       double best = std::numeric_limits<double>::infinity();
       for (const Trial& t : states) best = t.alive ? std::min(best, t.score) : best;
-      alive = 0;
       for (Trial& t : states) {
-        t.alive = t.alive && t.score <= kTrialPruneRatio * best;
-        alive += t.alive;
+        t.alive = t.alive && t.score <= internal::TrialPruneRatio(done + 2) * best;
       }
       // Two trials of one start pose in about the same orientation (the rest pose placed by the
       // rest search and by the posed search's rest reference) are one hypothesis placed twice:
@@ -1372,12 +1381,10 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
               !SameStart(t.alignment, u.alignment)) {
             continue;
           }
-          if (u.score < t.score || (u.score == t.score && &u < &t)) {
-            t.alive = false;
-            --alive;
-          }
+          if (u.score < t.score || (u.score == t.score && &u < &t)) t.alive = false;
         }
       }
+      done += 2;
     }
     Trial* winner = &states.front();
     for (Trial& t : states) {
@@ -1387,6 +1394,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     if (winner->started && done > 0) {
       SwapState(&winner->state);
       coarse_iterations = done;  // the schedule goes on after the trial's iterations
+      late_trial_iterations = std::max(0, done - internal::kTrialIterations);
     } else {
       SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
     }
@@ -1419,11 +1427,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
   summary.start_pose = IsLibraryStart(alignment.reference) ? alignment.reference : -1;
   summary.start_hypotheses = static_cast<int>(trials.size());
-  summary.stages.push_back({"align", align_iterations, Now() - t0});
+  summary.stages.push_back({"align", align_iterations - late_trial_iterations, Now() - t0});
 
   // --- coarse
   t0 = Now();
-  int used = 0;
+  int used = late_trial_iterations;
   // The coarse stage may use the whole iteration budget until it converges; the fine stage gets
   // what is left. It used to stop at 3/5 of the budget: a small body (0.55x the mean body's volume)
   // started from its true pose was then still gaining 1.5 mm per iteration (40 mm at the cap,
@@ -1432,14 +1440,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   bool coarse_converged = false;
   double last_mean = -1;
   const double scale = options_.robust_loss_scale_m;
-  int coarse_done = 0;
+  int coarse_done = late_trial_iterations;
   while (!coarse_converged && coarse_done < coarse_cap && !stopper_.Check()) {
     double mean = 0, moved = 0;
     SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(coarse_iterations, dead_zone_m, &mean, &moved));
     ++coarse_iterations;
     ++coarse_done;
     ++used;
-    Progress("coarse", coarse_done, mean);
+    // Numbered from this loop's first iteration: the winning trial's late iterations ran before
+    // the stage's progress reports began.
+    Progress("coarse", coarse_done - late_trial_iterations, mean);
     // Converged when the matches stopped improving and the mesh barely moved (RMS over vertices).
     if (coarse_iterations > kFewComponentIterations && loss_scale_m_ <= scale && last_mean > 0 &&
         std::abs(last_mean - mean) < kCoarseConvergedRelative * last_mean &&

@@ -1,6 +1,8 @@
 // The fit's start search: the arms-out start that joins the pose library (fit_pose_library.h,
-// fit_model_cache.h).
+// fit_model_cache.h), the orientation search (fit_align.h) and when the start trials stop
+// (fit_trials.h).
 #include <cmath>
+#include <limits>
 #include <memory>
 #include <optional>
 #include <string>
@@ -13,6 +15,7 @@
 #include "internal/fit_align.h"
 #include "internal/fit_model_cache.h"
 #include "internal/fit_pose_library.h"
+#include "internal/fit_trials.h"
 #include "symscape/body_model.h"
 #include "symscape/body_template.h"
 #include "symscape/pose.h"
@@ -260,6 +263,46 @@ TEST(FitSearchTest, RestCoverageTellsARestScanFromAPosedOne) {
   }
   EXPECT_LT(sums[1], 0.02);
   EXPECT_GT(sums[0], 0.2);
+}
+
+// Start trials stop after 10 iterations unless the fit allows them more (posed full scans) and a
+// trial is still settling; then they go on for at most that many more, never more than the
+// stages' budget. The scores are those of the rest pose (right orientation, catching up) and a
+// library pose (wrong orientation, ahead at 10 iterations) on a benchmark scan.
+TEST(FitSearchTest, StartTrialsGoOnWhileAPosedScanIsStillSettling) {
+  using internal::TrialProgress;
+  using internal::TrialsGoOn;
+  const int ten = internal::kTrialIterations;
+  const int posed = internal::PosedTrialExtraIterations(45);
+  EXPECT_EQ(posed, internal::kPosedTrialIterations - ten);
+  EXPECT_EQ(internal::PosedTrialExtraIterations(2), 2);
+  const std::vector<TrialProgress> settling = {{0.0426, 0.0455, true}, {0.0385, 0.0411, true}};
+  const std::vector<TrialProgress> settled = {{0.0312, 0.0318, true}, {0.0347, 0.0350, true}};
+  // Before 10 iterations every scan's trials go on, settled or not.
+  EXPECT_TRUE(TrialsGoOn(settled, 8, 0));
+  EXPECT_TRUE(TrialsGoOn(settled, 8, posed));
+  // At 10 only trials allowed more go on, and only while one of them is settling.
+  EXPECT_FALSE(TrialsGoOn(settling, ten, 0));
+  EXPECT_TRUE(TrialsGoOn(settling, ten, posed));
+  EXPECT_FALSE(TrialsGoOn(settled, ten, posed));
+  // One settling trial is enough, but a dropped one does not count.
+  std::vector<TrialProgress> one = {settled[0], settling[1]};
+  EXPECT_TRUE(TrialsGoOn(one, 14, posed));
+  one.push_back(settled[1]);
+  one[1].alive = false;
+  EXPECT_FALSE(TrialsGoOn(one, 14, posed));
+  // Never past the allowed iterations, and never with one trial left.
+  EXPECT_FALSE(TrialsGoOn(settling, internal::kPosedTrialIterations, posed));
+  EXPECT_TRUE(TrialsGoOn(settling, ten, internal::PosedTrialExtraIterations(2)));
+  EXPECT_FALSE(TrialsGoOn(settling, ten + 2, internal::PosedTrialExtraIterations(2)));
+  EXPECT_FALSE(TrialsGoOn({settling[0]}, 0, posed));
+  EXPECT_FALSE(TrialsGoOn({settling[0], {0.05, 0.06, false}}, 4, posed));
+  // Before their first round the trials have no scores: they start.
+  const double inf = std::numeric_limits<double>::infinity();
+  EXPECT_TRUE(TrialsGoOn({{inf, inf, true}, {inf, inf, true}}, 0, 0));
+  // The extra rounds prune harder: a trial 1.4x behind survives up to 10 iterations, not after.
+  EXPECT_LE(1.4, internal::TrialPruneRatio(ten));
+  EXPECT_GT(1.4, internal::TrialPruneRatio(ten + 2));
 }
 
 }  // namespace

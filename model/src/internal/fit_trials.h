@@ -1,0 +1,67 @@
+// When the fit's start trials (short articulated fits from the best orientations, in rounds of two
+// coarse iterations) stop, and which trials a round drops.
+#ifndef SYMSCAPE_INTERNAL_FIT_TRIALS_H_
+#define SYMSCAPE_INTERNAL_FIT_TRIALS_H_
+
+#include <algorithm>
+#include <vector>
+
+namespace symscape::internal {
+
+// Trials run at least this many iterations (while more than one is alive).
+inline constexpr int kTrialIterations = 10;
+// On a posed full scan the trials go on after kTrialIterations, in the same rounds, up to
+// kPosedTrialIterations, while an alive trial's score still fell by more than kTrialSettlingGain
+// in its last round. A start whose limbs have far to move (the rest pose on a strongly posed scan)
+// can trail a wrong orientation of a library pose at 10 iterations and overtake it later: posed
+// #66 of the 3-scan benchmark set, the rest pose in the right orientation scored 0.0426 against
+// 0.0385 for library pose #25 turned 168° at 10 iterations (both still falling 6% a round), 0.0348
+// against 0.0354 at 16 and 0.0312 against 0.0347 at 20; fitted on from the 10-iteration winner
+// the scan ended at 625 mm M_abs.
+inline constexpr int kPosedTrialIterations = 20;
+inline constexpr double kTrialSettlingGain = 0.03;
+// A trial this much worse than the best is dropped. Loose on purpose: after a few iterations a
+// library start that matches the scan can still score worse than the rest start (its limbs are
+// still moving into place), and is only better by the end of the trial. After kTrialIterations
+// the limbs have mostly moved and a trial this far behind does not catch up.
+inline constexpr double kTrialPruneRatio = 1.6;
+inline constexpr double kLateTrialPruneRatio = 1.25;
+
+// One trial's scores after its last round (infinity before it ran) and whether it is alive.
+struct TrialProgress {
+  double score = 0;
+  double previous_score = 0;
+  bool alive = true;
+};
+
+// Whether the trials take another round after `done` iterations: while more than one is alive,
+// up to kTrialIterations, then up to `extra_iterations` more while one of the alive trials is still
+// settling (see kTrialSettlingGain; the fit allows them on posed full scans, see
+// PosedTrialExtraIterations).
+inline bool TrialsGoOn(const std::vector<TrialProgress>& trials, int done, int extra_iterations) {
+  int alive = 0;
+  bool settling = false;
+  for (const TrialProgress& t : trials) {
+    alive += t.alive;
+    settling = settling || (t.alive && t.score < (1 - kTrialSettlingGain) * t.previous_score);
+  }
+  if (alive < 2) return false;
+  if (done < kTrialIterations) return true;
+  return done < kTrialIterations + extra_iterations && settling;
+}
+
+// The iterations a posed full scan's trials may take past kTrialIterations: the winner's count
+// against the stages' budget of `max_iterations` (its fit then runs as many iterations in all as
+// without them), so never more than that budget.
+inline int PosedTrialExtraIterations(int max_iterations) {
+  return std::clamp(max_iterations, 0, kPosedTrialIterations - kTrialIterations);
+}
+
+// The prune ratio of the round that ends after `done` iterations.
+inline double TrialPruneRatio(int done) {
+  return done <= kTrialIterations ? kTrialPruneRatio : kLateTrialPruneRatio;
+}
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_FIT_TRIALS_H_
