@@ -183,6 +183,9 @@ int RunFit(FitArgs args) {
 }
 
 
+// A fit is oriented when its body's best rigid rotation onto the truth is below this.
+constexpr double kOrientedMaxDeg = 30;
+
 // Levenberg-Marquardt iterations per round of --start-from-known's fit to the truth (as many as
 // fit-bench --refit-registration's).
 constexpr int kKnownStartIterations = 15;
@@ -519,9 +522,11 @@ int RunBench(BenchArgs args) {
     if (!r.ok()) return fail(truths[i].first, r.status());
     const double err_mm =
         1000.0 * (r->mesh - truth_scan).rowwise().norm().mean() / so.units_per_metre;
-    // Right orientation: the alignment undoes the synthetic rotation up to a small residual.
-    const Eigen::Matrix3d undo = r->summary.rotation * scan->rotation;
-    const bool ok = undo(1, 1) > 0.9 && undo(2, 2) > 0.7;
+    // Right orientation: the fitted body's best rigid rotation onto the truth is small. (Not the
+    // start's alignment alone: the articulated fit turns the root, and a rest-pose start on a
+    // crouched, turned stance is placed 45 degrees or more off and ends on the truth, e.g. posed
+    // #50 at 13 mm M_abs and 0.2 degrees; a wrong facing or up axis ends 90 degrees or more off.)
+    const bool ok = RotationDeg(r->mesh, truth_scan) < kOrientedMaxDeg;
     oriented += ok;
     const double sym_mm = 1000.0 * SymmetryError(r->neutral, (*model)->body().vertex_mirror);
     m_abs.push_back(err_mm);
