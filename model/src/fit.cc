@@ -106,8 +106,8 @@ constexpr double kInitialGateM = 0.5;
 constexpr size_t kMaxOrientationTrials = 4;
 // Start trials of a posed full scan (not a rest scan, not a single view). fight01 (posed #50) was
 // lost from every one of the 4 best-scoring starts (108 mm); from the 8 best it starts from rest
-// and ends at 15.6 mm, with every other posed benchmark scan's start unchanged, for 1.5-3 s more
-// per posed fit.
+// and ends at 13.2 mm (with the fitted library rows), with every other posed benchmark scan's start
+// unchanged, for 1.5-3 s more per posed fit. Only scans the rest-coverage test finds posed.
 constexpr size_t kMaxPosedOrientationTrials = 8;
 constexpr int kPosedReferences = 10;       // library poses given an orientation search
 constexpr int kPosedFinalists = 6;         // their best orientations given the longer ICP
@@ -1252,12 +1252,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // Single views see half of the body, so every sample the view misses would count as uncovered:
   // they keep the whole search.
   bool rest_scan = false;
+  // A full scan the rest-coverage test found posed: it gets the longer start trials. (Without the
+  // test, i.e. without a library or pose hypotheses, the trials stay as for rest scans.)
+  bool posed_scan = false;
   if (options_.pose_hypotheses && !options_.start.has_value() && !options_.partial &&
       !cache_->align.posed.empty()) {
     SYMSCAPE_ASSIGN_OR_RETURN(const internal::RestCoverage coverage,
                               internal::MeasureRestCoverage(align_in, search.finalists));
     search.iterations += coverage.iterations;
     rest_scan = coverage.scan_far + coverage.body_far < kRestScanUnexplained;
+    posed_scan = !rest_scan;
     if (rest_scan) {
       const int rest_reference = static_cast<int>(cache_->align.posed.size()) - 1;
       SYMSCAPE_ASSIGN_OR_RETURN(
@@ -1306,8 +1310,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // goes on from where its trial stopped.
   std::vector<internal::Alignment> trials;
   // Posed full scans get more trials: their rigid scores rank the starts only roughly.
-  const size_t max_trials =
-      rest_scan || options_.partial ? kMaxOrientationTrials : kMaxPosedOrientationTrials;
+  const size_t max_trials = posed_scan ? kMaxPosedOrientationTrials : kMaxOrientationTrials;
   for (const internal::Alignment& a : search.finalists) {
     if (trials.size() < max_trials &&
         a.score_m <= kTrialScoreRatio * search.finalists.front().score_m) {
@@ -1335,7 +1338,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     std::vector<Trial> states(trials.size());
     for (size_t k = 0; k < trials.size(); ++k) states[k].alignment = trials[k];
     // Posed full scans: trials still settling after internal::kTrialIterations go on.
-    const int extra_iterations = !options_.partial && !rest_scan
+    const int extra_iterations = posed_scan
                                      ? internal::PosedTrialExtraIterations(options_.max_iterations)
                                      : 0;
     const auto progress = [&states] {

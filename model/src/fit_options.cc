@@ -141,6 +141,9 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
                   start->pose.translation.allFinite();
     for (const Eigen::Vector3d& r : start->pose.rotations) finite = finite && r.allFinite();
     if (!finite) return absl::InvalidArgumentError("start has a non-finite value");
+    if (!start->shape.allFinite()) {
+      return absl::InvalidArgumentError("start.shape has a non-finite value");
+    }
     const double orthogonality =
         (start->rotation.transpose() * start->rotation - Eigen::Matrix3d::Identity()).norm();
     if (orthogonality > 1e-6 || start->rotation.determinant() < 0) {

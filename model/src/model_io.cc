@@ -692,7 +692,7 @@ std::string CountMismatch(const Header& h, const ModelData& d) {
   if (first.empty() && !d.pose_library.allFinite()) {
     first = "pose library has a non-finite rotation";
   }
-  if (d.pose_library_fitted.size() > 0) {
+  if (d.pose_library_fitted.rows() > 0 || d.pose_library_fitted.cols() > 0) {
     expect_cols("fitted pose library", d.pose_library_fitted.rows(), d.pose_library_fitted.cols(),
                 "3 x parts", 3 * np);
     if (first.empty() && d.pose_library_fitted.rows() != d.pose_library.rows()) {

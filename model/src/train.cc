@@ -1464,10 +1464,17 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   if (o.variant != Variant::kVertex && m.pose_library.rows() > 0) {
     const double library_start = elapsed();
     absl::StatusOr<std::shared_ptr<const BodyModel>> trained = BodyModel::Create(m);
-    if (!trained.ok()) return trained.status();
-    m.pose_library_fitted = internal::RefitPoseLibrary(body, data.poses, **trained, threads);
-    say(absl::StrFormat("pose library: %d poses refitted with the model in %.1f s",
-                        static_cast<int>(m.pose_library.rows()), elapsed() - library_start));
+    if (!trained.ok()) {
+      return absl::Status(trained.status().code(),
+                          absl::StrCat("refitting the pose library: the trained model: ",
+                                       trained.status().message()));
+    }
+    int refitted = 0;
+    m.pose_library_fitted =
+        internal::RefitPoseLibrary(body, data.poses, **trained, threads, &refitted);
+    say(absl::StrFormat("pose library: %d poses, %d refitted with the model in %.1f s",
+                        static_cast<int>(m.pose_library.rows()), refitted,
+                        elapsed() - library_start));
   }
   info["pose_library"] = m.pose_library.rows();
   info["seconds"] = elapsed();

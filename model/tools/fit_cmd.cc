@@ -478,8 +478,14 @@ int RunBench(BenchArgs args) {
       start.rotation = scan->rotation.transpose();
       start.translation = -start.rotation * scan->translation / so.units_per_metre;
       ShapeParams ks;
-      FitShapeAndPoseToMesh(**model, truths[i].second, args.components, 0, kKnownStartIterations,
-                            &ks, &start.pose);
+      const double known_mm = FitShapeAndPoseToMesh(**model, truths[i].second, args.components, 0,
+                                                    kKnownStartIterations, &ks, &start.pose);
+      if (!std::isfinite(known_mm)) {
+        return fail(truths[i].first,
+                    absl::InvalidArgumentError("--start-from-known: the model cannot fit the truth "
+                                               "vertex to vertex (a vertex model, or --components "
+                                               "beyond the model's)"));
+      }
       start.shape = ks.coefficients;
       o.start = start;
     } else if (args.start_from_truth || (args.start_from_library && nearest >= 0)) {
@@ -678,9 +684,11 @@ int RunPoseLibrary(const LibraryArgs& args) {
     absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(*data);
     if (!model.ok()) return fail("--model", model.status());
     const auto start = std::chrono::steady_clock::now();
-    data->pose_library_fitted =
-        internal::RefitPoseLibrary(dataset->body, dataset->poses, **model, args.threads);
-    std::printf("pose library refitted with the model in %.1f s\n",
+    int refitted = 0;
+    data->pose_library_fitted = internal::RefitPoseLibrary(dataset->body, dataset->poses, **model,
+                                                           args.threads, &refitted);
+    std::printf("pose library: %d of %d rows refitted with the model in %.1f s\n", refitted,
+                static_cast<int>(data->pose_library.rows()),
                 std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count());
   }
   if (absl::Status s = SaveModel(*data, args.out); !s.ok()) return fail("--out", s);

@@ -175,10 +175,17 @@ TEST(FitSearchTest, CacheAddsTheArmsOutPoseForABodyWithItsArmsDown) {
   Pose bent = Pose::Rest(nb);
   bent.rotations[Part(tree, "thigh.L")] = Eigen::Vector3d(1.0, 0, 0);
   data.pose_library = bent.ToVector().head(3 * nb).transpose();
+  // The row as the model fits it: the fit starts from it; the arms-out start has no other form.
+  Pose fitted = bent;
+  fitted.rotations[Part(tree, "thigh.L")] = Eigen::Vector3d(0.9, 0, 0.1);
+  data.pose_library_fitted = fitted.ToVector().head(3 * nb).transpose();
   std::shared_ptr<const internal::FitModelCache> c;
   ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
   ASSERT_EQ(c->library.size(), 2u);
   EXPECT_LT(internal::PoseDifference(tree, c->library[0], bent), 1e-12);
+  ASSERT_EQ(c->start_library.size(), c->library.size());
+  EXPECT_LT(internal::PoseDifference(tree, c->start_library[0], fitted), 1e-12);
+  EXPECT_LT(internal::PoseDifference(tree, c->start_library[1], c->library[1]), 1e-12);
   EXPECT_EQ(c->align.posed.size(), 3u);  // both rows, then the rest pose
   const Pose& out = c->library[1];
   const std::vector<Eigen::Matrix3d> world = WorldRotations(tree, out);
@@ -276,6 +283,9 @@ TEST(FitSearchTest, StartTrialsGoOnWhileAPosedScanIsStillSettling) {
   const int posed = internal::PosedTrialExtraIterations(45);
   EXPECT_EQ(posed, internal::kPosedTrialIterations - ten);
   EXPECT_EQ(internal::PosedTrialExtraIterations(2), 2);
+  // Whole rounds of two, within the budget.
+  EXPECT_EQ(internal::PosedTrialExtraIterations(3), 2);
+  EXPECT_EQ(internal::PosedTrialExtraIterations(1), 0);
   const std::vector<TrialProgress> settling = {{0.0426, 0.0455, true}, {0.0385, 0.0411, true}};
   const std::vector<TrialProgress> settled = {{0.0312, 0.0318, true}, {0.0347, 0.0350, true}};
   // Before 10 iterations every scan's trials go on, settled or not.

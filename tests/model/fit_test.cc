@@ -526,8 +526,10 @@ TEST_F(FitTest, PoseLibraryKeepsDistinctTrainingPosesAndTheirMirrors) {
 
   // The same rows as the model fits their meshes: the meshes are the model's own, so the refit
   // finds their poses, closer than Procrustes, and a mirrored row takes its original's refit.
-  d.pose_library_fitted = internal::RefitPoseLibrary(model().body(), poses, model(), 2);
+  int refitted = -1;
+  d.pose_library_fitted = internal::RefitPoseLibrary(model().body(), poses, model(), 2, &refitted);
   ASSERT_EQ(d.pose_library_fitted.rows(), library.rows());
+  EXPECT_EQ(refitted, library.rows());
   const std::vector<Pose> fitted = internal::LibraryPoses(d, /*fitted=*/true);
   ASSERT_EQ(fitted.size(), kept.size());
   const Pose truths[] = {arm_up, MirrorPose(tree, arm_up), leg_forward, MirrorPose(tree, leg_forward)};

@@ -76,7 +76,8 @@ struct FitOptions {
   bool search_limbs = false;
   // Also start from the model's pose library (ModelData::pose_library): each training pose is
   // tried as a start, with its own orientation search, and the short articulated fits of the best
-  // starts decide. Without a library (older model files) the fit starts from the rest pose only.
+  // starts decide; the fits start from the row as the model fits it (pose_library_fitted) where
+  // the file has it. Without a library (older model files) the fit starts from the rest pose only.
   bool pose_hypotheses = true;
   // After the coarse stage, when more than 4% of the scan points are over 5 cm from the model
   // (a limb the model does not cover), search the limbs' directions again and refit; the result is

@@ -80,7 +80,7 @@ PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
 }
 
 PoseLibrary RefitPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses,
-                             const BodyModel& model, int threads) {
+                             const BodyModel& model, int threads, int* refitted_rows) {
   const std::vector<LibraryRow> selected = SelectLibraryRows(body, poses);
   std::vector<int> meshes;
   for (const LibraryRow& r : selected) meshes.push_back(r.mesh);
@@ -101,14 +101,17 @@ PoseLibrary RefitPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
     }
   });
   std::vector<Pose> rows;
+  int replaced = 0;
   for (const LibraryRow& r : selected) {
     const size_t j = std::lower_bound(meshes.begin(), meshes.end(), r.mesh) - meshes.begin();
     if (!refitted[j].has_value()) {
       rows.push_back(r.pose);
     } else {
       rows.push_back(r.mirrored ? MirrorPose(body.parts, *refitted[j]) : *refitted[j]);
+      ++replaced;
     }
   }
+  if (refitted_rows != nullptr) *refitted_rows = replaced;
   return ToRows(rows, body.parts.size());
 }
 

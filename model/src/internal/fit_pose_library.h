@@ -40,9 +40,9 @@ PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
 // such refitted poses, and Procrustes puts the forearms' twist and the hands 20-55 degrees from
 // where the model fits them best (ModelData::pose_library_fitted). A row whose refit fails keeps
 // its Procrustes pose. `threads` (0: all cores) fit the meshes in parallel; the result does not
-// depend on it.
+// depend on it. `refitted_rows` (may be null) gets how many rows the refit replaced.
 PoseLibrary RefitPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses,
-                             const BodyModel& model, int threads);
+                             const BodyModel& model, int threads, int* refitted_rows = nullptr);
 
 // Largest angle (radians) between the world rotations of any part in `a` and `b`.
 double PoseDifference(const PartTree& tree, const Pose& a, const Pose& b);

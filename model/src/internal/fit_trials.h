@@ -52,9 +52,9 @@ inline bool TrialsGoOn(const std::vector<TrialProgress>& trials, int done, int e
 
 // The iterations a posed full scan's trials may take past kTrialIterations: the winner's count
 // against the stages' budget of `max_iterations` (its fit then runs as many iterations in all as
-// without them), so never more than that budget.
+// without them), so never more than that budget: whole rounds of two within it.
 inline int PosedTrialExtraIterations(int max_iterations) {
-  return std::clamp(max_iterations, 0, kPosedTrialIterations - kTrialIterations);
+  return std::clamp(max_iterations / 2 * 2, 0, kPosedTrialIterations - kTrialIterations);
 }
 
 // The prune ratio of the round that ends after `done` iterations.
