@@ -125,6 +125,13 @@ TEST(TrainTest, RecoversToyModelAndTiesMirrorFaces) {
   ASSERT_TRUE(model.ok()) << model.status();
   EXPECT_GE((*model)->num_shape_components(), 4);
   EXPECT_EQ((*model)->num_asym_components(), 2);
+  // The pose library, and the same rows as the trained model fits them (the fit starts from
+  // those): one finite row each, moved from the Procrustes rows by the refit.
+  ASSERT_GT(m.pose_library.rows(), 0);
+  ASSERT_EQ(m.pose_library_fitted.rows(), m.pose_library.rows());
+  ASSERT_EQ(m.pose_library_fitted.cols(), m.pose_library.cols());
+  EXPECT_TRUE(m.pose_library_fitted.allFinite());
+  EXPECT_GT((m.pose_library_fitted - m.pose_library).norm(), 1e-6);
 
   // The trained model reproduces held-out bodies and poses of the generating model.
   EvalOptions eo;
