@@ -1037,7 +1037,8 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   if (scan_index_ == nullptr) scan_index_ = std::make_unique<PointIndex>();
   SYMSCAPE_RETURN_IF_ERROR(scan_index_->Build(scan_));
   const bool posed = IsLibraryStart(a.reference);
-  if (a.reference == kGivenStart && options_.start.has_value()) {
+  const bool given = a.reference == kGivenStart && options_.start.has_value();
+  if (given) {
     pose_ = options_.start->pose;
   } else {
     // The search placed the scan on the library pose as skinned; the fit starts from the same row
@@ -1046,14 +1047,13 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
     // model fits a registration best; from the truth's Procrustes pose the hands of posed #0 and
     // #150 ended 25 mm off (5 mm for the model's own fit of the truth).
     pose_ = posed ? cache_->start_library[a.reference] : Pose::Rest(model_.num_parts());
-
   }
   prior_pose_ = pose_;
   shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
-  if (a.reference == kGivenStart && options_.start.has_value()) {
-    const Eigen::VectorXd& given = options_.start->shape;
-    const int n = std::min<int>(given.size(), options_.shape_components);
-    shape_.coefficients.head(n) = given.head(n);
+  if (given) {
+    const Eigen::VectorXd& start_shape = options_.start->shape;
+    const int n = std::min<int>(start_shape.size(), options_.shape_components);
+    shape_.coefficients.head(n) = start_shape.head(n);
   }
   shape_.asym_coefficients = Eigen::VectorXd::Zero(
       options_.symmetry == SymmetryMode::kSymmetric ? 0 : model_.num_asym_components());

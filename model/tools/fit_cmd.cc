@@ -471,12 +471,18 @@ int RunBench(BenchArgs args) {
     double nearest_deg = 0;
     const int nearest =
         NearestLibraryPose((*model)->body().parts, library, truth_pose, &nearest_deg);
-    if (args.start_from_known) {
-      // The shape and pose the model reaches on the truth with known correspondences (vertex to
-      // vertex, in the truth's metric frame, which is the model frame of the start).
+    // The true placement: the scan is R_s x_truth * u + t_s (u: scan units per metre), so in
+    // metres the model frame is x = R_s^T (x_metric - t_s / u).
+    const auto true_placement = [&] {
       FitOptions::Start start;
       start.rotation = scan->rotation.transpose();
       start.translation = -start.rotation * scan->translation / so.units_per_metre;
+      return start;
+    };
+    if (args.start_from_known) {
+      // The shape and pose the model reaches on the truth with known correspondences (vertex to
+      // vertex, in the truth's metric frame, which is the model frame of the start).
+      FitOptions::Start start = true_placement();
       ShapeParams ks;
       const double known_mm = FitShapeAndPoseToMesh(**model, truths[i].second, args.components, 0,
                                                     kKnownStartIterations, &ks, &start.pose);
@@ -489,11 +495,8 @@ int RunBench(BenchArgs args) {
       start.shape = ks.coefficients;
       o.start = start;
     } else if (args.start_from_truth || (args.start_from_library && nearest >= 0)) {
-      // The scan is R_s x_truth * u + t_s (u: scan units per metre), so in metres the model frame
-      // is x = R_s^T (x_metric - t_s / u). The pose is placed where the truth's centroid is.
-      FitOptions::Start start;
-      start.rotation = scan->rotation.transpose();
-      start.translation = -start.rotation * scan->translation / so.units_per_metre;
+      // The pose is placed where the truth's centroid is.
+      FitOptions::Start start = true_placement();
       start.pose = truth_pose;
       if (!args.start_from_truth) {
         // The truth's root rotation: the placement stays the truth's, only the joints change.
@@ -532,7 +535,8 @@ int RunBench(BenchArgs args) {
     // start's alignment alone: the articulated fit turns the root, and a rest-pose start on a
     // crouched, turned stance is placed 45 degrees or more off and ends on the truth, e.g. posed
     // #50 at 13 mm M_abs and 0.2 degrees; a wrong facing or up axis ends 90 degrees or more off.)
-    const bool ok = RotationDeg(r->mesh, truth_scan) < kOrientedMaxDeg;
+    const double body_rotation_deg = RotationDeg(r->mesh, truth_scan);
+    const bool ok = body_rotation_deg < kOrientedMaxDeg;
     oriented += ok;
     const double sym_mm = 1000.0 * SymmetryError(r->neutral, (*model)->body().vertex_mirror);
     m_abs.push_back(err_mm);
@@ -575,7 +579,7 @@ int RunBench(BenchArgs args) {
       for (size_t k = 0; k < std::min<size_t>(3, parts.size()); ++k) {
         std::printf("  %s %.1f mm", body.parts.names[parts[k].second].c_str(), parts[k].first);
       }
-      std::printf("  | body rotation to truth %.1f deg\n", RotationDeg(r->mesh, truth_scan));
+      std::printf("  | body rotation to truth %.1f deg\n", body_rotation_deg);
       if (args.registration && r->registration.rows() == truth_scan.rows()) {
         const double reg_mm =
             1000.0 * (r->registration - truth_scan).rowwise().norm().mean() / so.units_per_metre;
