@@ -765,6 +765,42 @@ Vertices BodyModel::Stitch(const FaceEdges& edges, const Eigen::Vector3d& root_c
   return Place(scratch.xyz, impl_->root_vertices, root_centroid);
 }
 
+std::vector<Vertices> BodyModel::StitchDisplacements(
+    int sets, const std::function<void(int f, double* e)>& fill) const {
+  std::vector<Vertices> out;
+  if (sets <= 0) return out;
+  const int nv = num_vertices();
+  const int nf = num_faces();
+  // All sets in one solve: its passes over the factor cost about as much for 20 sets as for 3
+  // (20 sets of the fit's β step: 22 ms against 45-86 ms for 20 single solves, interleaved).
+  const size_t w = 3 * static_cast<size_t>(sets);
+  Scratch& scratch = ThreadScratch();
+  scratch.rhs.assign(w * nv, 0.0);
+  std::vector<double> e(6 * static_cast<size_t>(sets));
+  for (int f = 0; f < nf; ++f) {
+    fill(f, e.data());
+    impl_->stitcher.AddFaceEdgesWide(f, e.data(), sets, scratch.rhs.data());
+  }
+  scratch.xyz.resize(w * nv);
+  impl_->stitcher.SolveRhsWide(scratch.rhs.data(), sets, scratch.xyz.data());
+  const double* xyz = scratch.xyz.data();
+  const std::vector<int>& root = impl_->root_vertices;
+  out.reserve(sets);
+  for (int i = 0; i < sets; ++i) {
+    // Place() with the root centroid at the origin, summed in the same order.
+    Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
+    for (int v : root) centroid += Eigen::Map<const Eigen::Vector3d>(xyz + w * v + 3 * i);
+    centroid /= static_cast<double>(root.size());
+    const Eigen::Vector3d shift = Eigen::Vector3d::Zero() - centroid;
+    Vertices& m = out.emplace_back(nv, 3);
+    for (int c = 0; c < 3; ++c) {
+      double* col = m.col(c).data();
+      for (int v = 0; v < nv; ++v) col[v] = xyz[w * v + 3 * i + c] + shift[c];
+    }
+  }
+  return out;
+}
+
 namespace {
 
 // LBS of `rest` (|V| x 3) with the template weights: v'_i = Σ_b w_ib M_b v_i.

@@ -281,6 +281,8 @@ class Fitter {
   void Synthesize() { mesh_ = Stitched(edges_, model_.RootCentroid(pose_)); }
   // d(edges)/d(coefficient) for the current pose: R_f S^c_f Q_f ē_fk.
   EdgeMatrix ComponentEdges(const Component& c) const;
+  // Face f's row of ComponentEdges(c) (6 numbers) into `e`.
+  void ComponentFaceEdges(const Component& c, int f, double* e) const;
 
   // --- Steps.
   // `dead_zone_m` > 0 shortens model-to-scan pairs by that much and drops shorter ones.
@@ -452,19 +454,23 @@ absl::Status Fitter::UpdateShape() {
   return absl::OkStatus();
 }
 
-EdgeMatrix Fitter::ComponentEdges(const Component& c) const {
+void Fitter::ComponentFaceEdges(const Component& c, int f, double* e) const {
   const ModelData& d = model_.data();
-  const float* basis = c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data();
+  const float* basis = (c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data()) +
+                       9 * static_cast<size_t>(f);
+  RowMatrix3d Sc;
+  for (int i = 0; i < 9; ++i) Sc(i / 3, i % 3) = basis[i];
+  const Eigen::Map<const RowMatrix3d> R(R_.row(f).data());
+  const RowMatrix3d RS = R * Sc;
+  Eigen::Map<Eigen::RowVector3d> e2(e), e3(e + 3);
+  e2 = (RS * qe_.block<1, 3>(f, 0).transpose()).transpose();
+  e3 = (RS * qe_.block<1, 3>(f, 3).transpose()).transpose();
+}
+
+EdgeMatrix Fitter::ComponentEdges(const Component& c) const {
   const int nf = model_.num_faces();
   EdgeMatrix out(nf, 6);
-  for (int f = 0; f < nf; ++f) {
-    RowMatrix3d Sc;
-    for (int i = 0; i < 9; ++i) Sc(i / 3, i % 3) = basis[9 * f + i];
-    const Eigen::Map<const RowMatrix3d> R(R_.row(f).data());
-    const RowMatrix3d RS = R * Sc;
-    out.block<1, 3>(f, 0) = (RS * qe_.block<1, 3>(f, 0).transpose()).transpose();
-    out.block<1, 3>(f, 3) = (RS * qe_.block<1, 3>(f, 3).transpose()).transpose();
-  }
+  for (int f = 0; f < nf; ++f) ComponentFaceEdges(c, f, out.row(f).data());
   return out;
 }
 
@@ -805,8 +811,9 @@ void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Componen
                               Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
   const int n = static_cast<int>(comps.size());
   // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
-  std::vector<Vertices> basis(n);
-  for (int i = 0; i < n; ++i) basis[i] = Stitched(ComponentEdges(comps[i]), Eigen::Vector3d::Zero());
+  const std::vector<Vertices> basis = model_.StitchDisplacements(n, [&](int f, double* e) {
+    for (int i = 0; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
+  });
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);
 

@@ -167,6 +167,33 @@ TEST_F(ToyModelTest, StitchingKnownEdgesReproducesTheMesh) {
   EXPECT_EQ(symmetric().Stitch(FaceEdges(3, 6), centroid).rows(), 0);
 }
 
+TEST_F(ToyModelTest, StitchingManySetsAtOnceMatchesOneAtATime) {
+  // StitchDisplacements solves all sets in one pass over the factor; each set must come out as
+  // Stitch() of its own edges with the root centroid at the origin, to the last bit.
+  const int nf = symmetric().num_faces();
+  constexpr int kSets = 5;
+  std::mt19937 rng(11);
+  std::normal_distribution<double> normal;
+  std::vector<FaceEdges> sets(kSets, FaceEdges(nf, 6));
+  for (FaceEdges& e : sets) {
+    for (int64_t i = 0; i < e.size(); ++i) e.data()[i] = normal(rng);
+  }
+  const std::vector<Vertices> together = symmetric().StitchDisplacements(kSets, [&](int f, double* e) {
+    for (int i = 0; i < kSets; ++i) std::copy(sets[i].row(f).data(), sets[i].row(f).data() + 6, e + 6 * i);
+  });
+  ASSERT_EQ(together.size(), static_cast<size_t>(kSets));
+  for (int i = 0; i < kSets; ++i) {
+    const Vertices alone = symmetric().Stitch(sets[i], Eigen::Vector3d::Zero());
+    ASSERT_EQ(together[i].rows(), alone.rows());
+    EXPECT_EQ(MaxDistance(together[i], alone), 0.0) << "set " << i;
+    // Sets are not mixed up: each differs from its neighbour.
+    if (i > 0) {
+      EXPECT_GT(MaxDistance(together[i], together[i - 1]), 1e-3);
+    }
+  }
+  EXPECT_TRUE(symmetric().StitchDisplacements(0, [](int, double*) {}).empty());
+}
+
 TEST_F(ToyModelTest, StitcherMatchesADirectSparseSolve) {
   const BodyTemplate& body = symmetric().body();
   const int nv = body.num_vertices(), nf = body.num_faces();

@@ -150,6 +150,12 @@ class BodyModel {
   // centroid is at `root_centroid`. Uses the factor computed in Create().
   Vertices Stitch(const Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>& edges,
                   const Eigen::Vector3d& root_centroid) const;
+  // Stitch() for `sets` edge sets at once, each placed with the root part's centroid at the
+  // origin: the vertex displacements of edge changes (the stitching is linear). `fill(f, e)`
+  // writes face f's numbers of every set, e_2 then e_3 of set i at e[6i]. One pass over the
+  // factor serves every set; each result is the same as Stitch(set i's edges, 0).
+  std::vector<Vertices> StitchDisplacements(
+      int sets, const std::function<void(int f, double* e)>& fill) const;
   // Where the root part's centroid goes under `pose` (rigid transform of the template's).
   Eigen::Vector3d RootCentroid(const Pose& pose) const;
 

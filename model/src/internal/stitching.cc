@@ -2,6 +2,7 @@
 
 #include <Eigen/SparseCholesky>
 #include <Eigen/SparseCore>
+#include <algorithm>
 #include <numeric>
 #include <utility>
 #include <vector>
@@ -160,6 +161,44 @@ void Stitcher::SolveRhs(double* Y, double* xyz) const {
     xyz[3 * i] = src[0];
     xyz[3 * i + 1] = src[1];
     xyz[3 * i + 2] = src[2];
+  }
+}
+
+void Stitcher::SolveRhsWide(double* Y, int sets, double* xyz) const {
+  const int n = n_;
+  const size_t w = 3 * static_cast<size_t>(sets);
+  const int* cs = col_start_.data();
+  const int* ri = row_index_.data();
+  const double* lv = values_.data();
+  // Row j is read while rows below it are updated (and the other way round going back): a copy
+  // keeps the inner loops free of aliasing, so that they vectorise.
+  std::vector<double> row(w);
+  double* __restrict y = row.data();
+  for (int j = 0; j < n; ++j) {
+    std::copy(Y + w * j, Y + w * (j + 1), y);
+    for (int p = cs[j]; p < cs[j + 1]; ++p) {
+      double* __restrict t = Y + w * ri[p];
+      const double l = lv[p];
+      for (size_t k = 0; k < w; ++k) t[k] -= l * y[k];
+    }
+  }
+  for (int j = 0; j < n; ++j) {
+    const double s = inv_diag_[j];
+    double* r = Y + w * j;
+    for (size_t k = 0; k < w; ++k) r[k] *= s;
+  }
+  for (int j = n - 1; j >= 0; --j) {
+    std::copy(Y + w * j, Y + w * (j + 1), y);
+    for (int p = cs[j]; p < cs[j + 1]; ++p) {
+      const double* __restrict t = Y + w * ri[p];
+      const double l = lv[p];
+      for (size_t k = 0; k < w; ++k) y[k] -= l * t[k];
+    }
+    std::copy(y, y + w, Y + w * j);
+  }
+  for (int i = 0; i < n; ++i) {
+    const double* src = Y + w * perm_[i];
+    std::copy(src, src + w, xyz + w * i);
   }
 }
 

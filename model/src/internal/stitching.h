@@ -45,6 +45,29 @@ class Stitcher {
   // Solves L x = rhs in place (`rhs` is overwritten) and writes the vertices to `xyz`.
   void SolveRhs(double* rhs, double* xyz) const;
 
+  // The same for `sets` edge sets at once, one pass over the factor for all of them: `rhs` holds
+  // |V| rows of 3·sets numbers (set i's xyz at 3i), zeroed, then AddFaceEdgesWide() for every face
+  // with `e` holding 6·sets numbers (set i's e_2 and e_3 at 6i), then SolveRhsWide(). Each set's
+  // arithmetic is that of SolveRhs, in the same order (the results are identical).
+  void AddFaceEdgesWide(int f, const double* e, int sets, double* rhs) const {
+    const size_t w = 3 * static_cast<size_t>(sets);
+    double* ra = rhs + w * faces_(f, 0);
+    double* rb = rhs + w * faces_(f, 1);
+    double* rc = rhs + w * faces_(f, 2);
+    for (int i = 0; i < sets; ++i) {
+      const double* e2 = e + 6 * i;
+      const double* e3 = e2 + 3;
+      for (int c = 0; c < 3; ++c) {
+        rb[3 * i + c] += e2[c];
+        rc[3 * i + c] += e3[c];
+        ra[3 * i + c] -= e2[c] + e3[c];
+      }
+    }
+  }
+  // Solves in place; `xyz` receives |V| rows of 3·sets numbers (set i's vertex at 3i), vertex 0
+  // of every set at the origin.
+  void SolveRhsWide(double* rhs, int sets, double* xyz) const;
+
   // Number of non-zeros of the factor (for reports).
   int factor_nonzeros() const { return static_cast<int>(values_.size()); }
 
