@@ -456,15 +456,9 @@ absl::Status Fitter::UpdateShape() {
 
 void Fitter::ComponentFaceEdges(const Component& c, int f, double* e) const {
   const ModelData& d = model_.data();
-  const float* basis = (c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data()) +
-                       9 * static_cast<size_t>(f);
-  RowMatrix3d Sc;
-  for (int i = 0; i < 9; ++i) Sc(i / 3, i % 3) = basis[i];
-  const Eigen::Map<const RowMatrix3d> R(R_.row(f).data());
-  const RowMatrix3d RS = R * Sc;
-  Eigen::Map<Eigen::RowVector3d> e2(e), e3(e + 3);
-  e2 = (RS * qe_.block<1, 3>(f, 0).transpose()).transpose();
-  e3 = (RS * qe_.block<1, 3>(f, 3).transpose()).transpose();
+  const float* basis = c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data();
+  internal::ComponentFaceEdges(R_.row(f).data(), basis + 9 * static_cast<size_t>(f),
+                               qe_.row(f).data(), e);
 }
 
 EdgeMatrix Fitter::ComponentEdges(const Component& c) const {
@@ -811,8 +805,18 @@ void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Componen
                               Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
   const int n = static_cast<int>(comps.size());
   // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
+  // Components 0, 1, ... from the face-major copy of the basis, the rest one by one.
+  int by_face = 0;
+  while (by_face < n && by_face < cache_->shape_basis_by_face_components &&
+         !comps[by_face].asym && comps[by_face].index == by_face) {
+    ++by_face;
+  }
   const std::vector<Vertices> basis = model_.StitchDisplacements(n, [&](int f, double* e) {
-    for (int i = 0; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
+    const int m = cache_->shape_basis_by_face_components;
+    internal::ComponentFaceEdgesEntryMajor(R_.row(f).data(),
+                                           cache_->shape_basis_by_face.data() + 9 * static_cast<size_t>(f) * m,
+                                           m, by_face, qe_.row(f).data(), e);
+    for (int i = by_face; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
   });
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);

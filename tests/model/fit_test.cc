@@ -84,6 +84,59 @@ class FitTest : public ::testing::Test {
 ModelData* FitTest::data_ = nullptr;
 std::shared_ptr<const BodyModel>* FitTest::model_ = nullptr;
 
+TEST(FitMeshTest, ComponentEdgesEntryMajorMatchTheOneByOneProductToTheBit) {
+  // The β step takes its first components from the entry-major copy; the fit's results stay
+  // those of the one-by-one product only if every sum is formed in the same order. 70 matrices:
+  // more than one block of the kernel's loop.
+  constexpr int kCount = 70, kStride = 73, kFaces = 50;
+  std::mt19937 rng(21);
+  std::normal_distribution<double> normal;
+  for (int f = 0; f < kFaces; ++f) {
+    double R[9], qe[6];
+    for (double& x : R) x = normal(rng);
+    for (double& x : qe) x = normal(rng);
+    std::vector<float> one_by_one(9 * kCount), entry_major(9 * kStride, 0.0f);
+    for (int c = 0; c < kCount; ++c) {
+      for (int i = 0; i < 9; ++i) {
+        one_by_one[9 * c + i] = static_cast<float>(normal(rng));
+        entry_major[i * kStride + c] = one_by_one[9 * c + i];
+      }
+    }
+    std::vector<double> want(6 * kCount), got(6 * kCount, std::nan(""));
+    for (int c = 0; c < kCount; ++c) {
+      internal::ComponentFaceEdges(R, one_by_one.data() + 9 * c, qe, want.data() + 6 * c);
+    }
+    internal::ComponentFaceEdgesEntryMajor(R, entry_major.data(), kStride, kCount, qe, got.data());
+    for (int k = 0; k < 6 * kCount; ++k) {
+      ASSERT_EQ(got[k], want[k]) << "face " << f << " component " << k / 6 << " entry " << k % 6;
+    }
+  }
+  // And the product itself: R S ē against a plain evaluation.
+  double R[9] = {0, -1, 0, 1, 0, 0, 0, 0, 1};  // 90° about z
+  const float S[9] = {2, 0, 0, 0, 3, 0, 0, 0, 4};
+  const double qe[6] = {1, 0, 0, 0, 1, 1};
+  double e[6];
+  internal::ComponentFaceEdges(R, S, qe, e);
+  const double expect[6] = {0, 2, 0, -3, 0, 4};
+  for (int k = 0; k < 6; ++k) EXPECT_DOUBLE_EQ(e[k], expect[k]) << k;
+}
+
+TEST_F(FitTest, CacheHoldsTheFirstShapeComponentsEntryMajor) {
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
+      internal::GetFitModelCache(model());
+  ASSERT_TRUE(cache.ok()) << cache.status();
+  const int m = (*cache)->shape_basis_by_face_components;
+  const auto& basis = data_->shape_basis;
+  ASSERT_EQ(m, std::min<int>(20, static_cast<int>(basis.rows())));
+  ASSERT_GT(m, 0);
+  ASSERT_EQ((*cache)->shape_basis_by_face.size(), static_cast<size_t>(basis.cols()) * m);
+  for (int c = 0; c < m; ++c) {
+    for (Eigen::Index i = 0; i < basis.cols(); ++i) {
+      ASSERT_EQ((*cache)->shape_basis_by_face[i * m + c], basis(c, i)) << c << " " << i;
+    }
+  }
+}
+
 TEST_F(FitTest, RecoversShapeAndPoseFromACleanScan) {
   const testutil::ScanFixture s = Scan(3, 0.3, Synth(4000, 3));
   absl::StatusOr<FitResult> r = Fit(model(), s.scan.cloud, Options());

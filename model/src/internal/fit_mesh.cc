@@ -196,4 +196,49 @@ void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMat
   }
 }
 
+void ComponentFaceEdges(const double* R, const float* S, const double* qe, double* e) {
+  using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+  RowMatrix3d Sc;
+  for (int i = 0; i < 9; ++i) Sc(i / 3, i % 3) = S[i];
+  const RowMatrix3d RS = Eigen::Map<const RowMatrix3d>(R) * Sc;
+  Eigen::Map<Eigen::RowVector3d> e2(e), e3(e + 3);
+  e2 = (RS * Eigen::Map<const Eigen::RowVector3d>(qe).transpose()).transpose();
+  e3 = (RS * Eigen::Map<const Eigen::RowVector3d>(qe + 3).transpose()).transpose();
+}
+
+void ComponentFaceEdgesEntryMajor(const double* R, const float* S, int stride, int count,
+                                  const double* qe, double* e) {
+  constexpr int kBlock = 64;
+  for (int first = 0; first < count; first += kBlock) {
+    const int n = std::min(kBlock, count - first);
+    // RS = R S^c as Eigen's fixed-size product in ComponentFaceEdges sums it: columns 0 and 1
+    // (a0 + a1) + a2, column 2 a0 + (a1 + a2) (FitMeshTest checks the bits); then RS ē.
+    double rs[9][kBlock];
+    for (int i = 0; i < 3; ++i) {
+      const double r0 = R[3 * i], r1 = R[3 * i + 1], r2 = R[3 * i + 2];
+      for (int j = 0; j < 3; ++j) {
+        const float* s0 = S + j * stride + first;
+        const float* s1 = S + (3 + j) * stride + first;
+        const float* s2 = S + (6 + j) * stride + first;
+        double* o = rs[3 * i + j];
+        if (j < 2) {
+          for (int c = 0; c < n; ++c) o[c] = (r0 * s0[c] + r1 * s1[c]) + r2 * s2[c];
+        } else {
+          for (int c = 0; c < n; ++c) o[c] = r0 * s0[c] + (r1 * s1[c] + r2 * s2[c]);
+        }
+      }
+    }
+    for (int k = 0; k < 2; ++k) {
+      const double q0 = qe[3 * k], q1 = qe[3 * k + 1], q2 = qe[3 * k + 2];
+      for (int i = 0; i < 3; ++i) {
+        const double* a = rs[3 * i];
+        const double* b = rs[3 * i + 1];
+        const double* d = rs[3 * i + 2];
+        double* out = e + 6 * first + 3 * k + i;
+        for (int c = 0; c < n; ++c) out[6 * c] = (a[c] * q0 + b[c] * q1) + d[c] * q2;
+      }
+    }
+  }
+}
+
 }  // namespace symscape::internal

@@ -1,5 +1,6 @@
 #include "internal/fit_model_cache.h"
 
+#include <algorithm>
 #include <optional>
 #include <random>
 #include <utility>
@@ -43,6 +44,20 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
     const Eigen::RowVector3d v1 = body.vertices.row(body.faces(f, 0));
     c->template_edges.block<1, 3>(f, 0) = body.vertices.row(body.faces(f, 1)) - v1;
     c->template_edges.block<1, 3>(f, 3) = body.vertices.row(body.faces(f, 2)) - v1;
+  }
+  // The fit's default number of components (FitOptions::shape_components): 19 MB for the default
+  // model; further components are read from the model's own rows.
+  constexpr int kByFaceComponents = 20;
+  const auto& basis = model.data().shape_basis;
+  // (Only a per-face shape space: a vertex model's rows are per vertex, and it is not fitted.)
+  const int m = basis.cols() == 9 * static_cast<Eigen::Index>(nf)
+                    ? std::min<int>(kByFaceComponents, static_cast<int>(basis.rows()))
+                    : 0;
+  c->shape_basis_by_face_components = m;
+  c->shape_basis_by_face.resize(9 * static_cast<size_t>(nf) * m);
+  for (int k = 0; k < m; ++k) {
+    const float* row = basis.row(k).data();
+    for (size_t i = 0; i < 9 * static_cast<size_t>(nf); ++i) c->shape_basis_by_face[i * m + k] = row[i];
   }
   SYMSCAPE_ASSIGN_OR_RETURN(c->mean_rest, MeanRestBody(model, c->template_edges));
   const Vertices& mesh = c->mean_rest;

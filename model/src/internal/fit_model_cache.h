@@ -28,6 +28,11 @@ struct FitModelCache {
   MeshTopology topology;
   PartLayout layout;
   EdgeMatrix template_edges;  // ē: per face v2 − v1, v3 − v1 of the template
+  // The first shape_basis_by_face_components rows of ModelData::shape_basis face by face: entry
+  // i of face f's S^c at [(9 f + i) · shape_basis_by_face_components + c], so that the β step
+  // reads every component of a face from one place (and its loops over c vectorise).
+  std::vector<float> shape_basis_by_face;
+  int shape_basis_by_face_components = 0;
   Vertices mean_rest;         // T(0, rest): the mean body in the rest pose
   double mean_area_m2 = 0;    // its surface area
 
