@@ -1,7 +1,10 @@
 // Every Ceres cost functor of the fit: a hand-computed residual and a gradient check.
 #include <ceres/ceres.h>
 #include <ceres/gradient_checker.h>
+#include <ceres/rotation.h>
 
+#include <algorithm>
+#include <cmath>
 #include <memory>
 #include <random>
 #include <vector>
@@ -62,6 +65,109 @@ TEST(PointToSurfaceCostTest, JacobiansMatchFiniteDifferences) {
   EXPECT_TRUE(Probe(*cost, {omega, t}, &log)) << log;
   const double zero[3] = {0, 0, 0};
   EXPECT_TRUE(Probe(*cost, {zero, t}, &log)) << log;  // axis-angle at the identity
+}
+
+// The point cost's residual as before, but rotating through Ceres's unit quaternion: its dual
+// numbers are accurate to rounding at every angle, where AngleAxisRotatePoint (the templated
+// residual's rotation) is first order below θ² = ε and loses about ε/θ in its derivatives above.
+struct QuaternionPointResidual {
+  Eigen::Vector3d a, na, c, z;
+  double plane_weight, point_weight;
+  template <typename T>
+  bool operator()(const T* const rotation, const T* const translation, T* residual) const {
+    T q[4];
+    ceres::AngleAxisToQuaternion(rotation, q);
+    const T av[3] = {T(a.x()), T(a.y()), T(a.z())};
+    const T nv[3] = {T(na.x()), T(na.y()), T(na.z())};
+    T x[3], n[3];
+    ceres::UnitQuaternionRotatePoint(q, av, x);
+    ceres::UnitQuaternionRotatePoint(q, nv, n);
+    T d[3];
+    for (int i = 0; i < 3; ++i) d[i] = x[i] + T(c[i]) + translation[i] - T(z[i]);
+    residual[0] = T(plane_weight) * (n[0] * d[0] + n[1] * d[1] + n[2] * d[2]);
+    for (int i = 0; i < 3; ++i) residual[1 + i] = T(point_weight) * d[i];
+    return true;
+  }
+};
+
+// Largest |a − b| over n numbers, relative to the largest |b| (or 1 when b is smaller).
+double RelativeDifference(const double* a, const double* b, int n) {
+  double diff = 0, scale = 1;
+  for (int i = 0; i < n; ++i) {
+    diff = std::max(diff, std::abs(a[i] - b[i]));
+    scale = std::max(scale, std::abs(b[i]));
+  }
+  return diff / scale;
+}
+
+// Residuals and both Jacobians of `cost` against `reference`, the worst relative difference.
+double CompareWithReference(const ceres::CostFunction& cost, const ceres::CostFunction& reference,
+                            const double* omega, const double* t) {
+  const double* parameters[2] = {omega, t};
+  double r[4] = {}, jw[12] = {}, jt[12] = {}, r_ref[4] = {}, jw_ref[12] = {}, jt_ref[12] = {};
+  double* jacobians[2] = {jw, jt};
+  double* jacobians_ref[2] = {jw_ref, jt_ref};
+  EXPECT_TRUE(cost.Evaluate(parameters, r, jacobians));
+  EXPECT_TRUE(reference.Evaluate(parameters, r_ref, jacobians_ref));
+  return std::max({RelativeDifference(r, r_ref, 4), RelativeDifference(jw, jw_ref, 12),
+                   RelativeDifference(jt, jt_ref, 12)});
+}
+
+TEST(PointToSurfaceCostTest, AnalyticJacobiansMatchAutomaticDifferentiation) {
+  std::mt19937 rng(17);
+  std::uniform_real_distribution<double> uni(-1, 1);
+  const auto random_vector = [&](double scale) -> Eigen::Vector3d {
+    return Eigen::Vector3d(uni(rng), uni(rng), uni(rng)) * scale;
+  };
+  // Rotation angles from exactly zero through the series/closed-form switch at 0.01 to π.
+  const double kAngles[] = {0.0, 1e-12, 1e-9, 1e-7, 1e-5, 1e-3, 0.0099999, 0.0100001,
+                            0.3, 1.0, 2.5, M_PI - 1e-6, M_PI};
+  constexpr double kTolerance = 1e-12;
+  for (int trial = 0; trial < 20; ++trial) {
+    const Eigen::Vector3d a = random_vector(0.3), na = random_vector(1).normalized();
+    const Eigen::Vector3d c = random_vector(1), z = c + random_vector(0.3);
+    const double plane_weight = 1 + 10 * std::abs(uni(rng)), point_weight = std::abs(uni(rng));
+    std::unique_ptr<ceres::CostFunction> cost(
+        PointToSurfaceCost::Create(a, na, c, z, plane_weight, point_weight));
+    std::unique_ptr<ceres::CostFunction> templated(
+        PointToSurfaceResidual::CreateAutoDiff(a, na, c, z, plane_weight, point_weight));
+    ceres::AutoDiffCostFunction<QuaternionPointResidual, 4, 3, 3> quaternion(
+        new QuaternionPointResidual{a, na, c, z, plane_weight, point_weight});
+    const Eigen::Vector3d t = random_vector(0.05);
+    for (double angle : kAngles) {
+      const Eigen::Vector3d omega = random_vector(1).normalized() * angle;
+      SCOPED_TRACE(::testing::Message() << "trial " << trial << ", θ = " << angle);
+      EXPECT_LT(CompareWithReference(*cost, quaternion, omega.data(), t.data()), kTolerance);
+      // The templated residual's derivatives are exact at zero and good to ~ε/θ elsewhere.
+      if (angle == 0 || angle >= 0.01) {
+        EXPECT_LT(CompareWithReference(*cost, *templated, omega.data(), t.data()), kTolerance);
+      }
+    }
+  }
+}
+
+TEST(PointToSurfaceCostTest, EvaluatesOnlyTheRequestedJacobians) {
+  std::unique_ptr<ceres::CostFunction> cost(PointToSurfaceCost::Create(
+      Eigen::Vector3d(0.05, -0.2, 0.1), Eigen::Vector3d(0, 0.6, 0.8), Eigen::Vector3d(0.1, 1, 0),
+      Eigen::Vector3d(0.2, 0.8, 0.1), 3.0, 1.0));
+  const double omega[3] = {0.3, -0.2, 0.1};
+  const double t[3] = {0.01, -0.02, 0.03};
+  const double* parameters[2] = {omega, t};
+  double r_all[4], jw_all[12], jt_all[12];
+  double* all[2] = {jw_all, jt_all};
+  ASSERT_TRUE(cost->Evaluate(parameters, r_all, all));
+  for (int which = 0; which < 2; ++which) {
+    double r[4], j[12];
+    std::fill(j, j + 12, -7.0);
+    double* one[2] = {nullptr, nullptr};
+    one[which] = j;
+    ASSERT_TRUE(cost->Evaluate(parameters, r, one));
+    for (int i = 0; i < 4; ++i) EXPECT_EQ(r[i], r_all[i]);
+    for (int i = 0; i < 12; ++i) EXPECT_EQ(j[i], all[which][i]);
+  }
+  double r[4];
+  ASSERT_TRUE(cost->Evaluate(parameters, r, nullptr));
+  for (int i = 0; i < 4; ++i) EXPECT_EQ(r[i], r_all[i]);
 }
 
 TEST(JointConnectionCostTest, ZeroWhenPartsMoveTogether) {

@@ -5,8 +5,12 @@
 
 #include <ceres/autodiff_cost_function.h>
 #include <ceres/rotation.h>
+#include <ceres/sized_cost_function.h>
+
+#include <cmath>
 
 #include <Eigen/Core>
+#include <Eigen/Geometry>  // cross
 
 namespace symscape::internal {
 
@@ -17,13 +21,17 @@ namespace symscape::internal {
 //   r = [ w_plane n·(x − z),  w_point (x − z) ]
 // point-to-plane (so the surface can slide) plus a smaller point-to-point part (well posed when
 // the normal is unreliable).
-class PointToSurfaceCost {
+//
+// The templated form of the residual, for automatic differentiation. The fit uses
+// PointToSurfaceCost below, which evaluates the same residual with hand-derived Jacobians; this
+// one is the reference it is tested against.
+class PointToSurfaceResidual {
  public:
   static constexpr int kNumResiduals = 4;
 
-  PointToSurfaceCost(const Eigen::Vector3d& offset, const Eigen::Vector3d& normal,
-                     const Eigen::Vector3d& pivot, const Eigen::Vector3d& target,
-                     double plane_weight, double point_weight)
+  PointToSurfaceResidual(const Eigen::Vector3d& offset, const Eigen::Vector3d& normal,
+                         const Eigen::Vector3d& pivot, const Eigen::Vector3d& target,
+                         double plane_weight, double point_weight)
       : offset_(offset),
         normal_(normal),
         pivot_(pivot),
@@ -48,15 +56,122 @@ class PointToSurfaceCost {
   }
 
   // Ceres takes ownership.
-  static ceres::CostFunction* Create(const Eigen::Vector3d& offset, const Eigen::Vector3d& normal,
-                                     const Eigen::Vector3d& pivot, const Eigen::Vector3d& target,
-                                     double plane_weight, double point_weight) {
-    return new ceres::AutoDiffCostFunction<PointToSurfaceCost, kNumResiduals, 3, 3>(
-        new PointToSurfaceCost(offset, normal, pivot, target, plane_weight, point_weight));
+  static ceres::CostFunction* CreateAutoDiff(const Eigen::Vector3d& offset,
+                                             const Eigen::Vector3d& normal,
+                                             const Eigen::Vector3d& pivot,
+                                             const Eigen::Vector3d& target, double plane_weight,
+                                             double point_weight) {
+    return new ceres::AutoDiffCostFunction<PointToSurfaceResidual, kNumResiduals, 3, 3>(
+        new PointToSurfaceResidual(offset, normal, pivot, target, plane_weight, point_weight));
   }
 
  private:
   Eigen::Vector3d offset_, normal_, pivot_, target_;
+  double plane_weight_, point_weight_;
+};
+
+// The residual above with analytic Jacobians: the pose step evaluates thousands of these blocks
+// per Ceres iteration, and with dual numbers every block rotated two points with 6 derivatives
+// each and computed the rotation twice. With R = R(ω), θ = |ω| and the right Jacobian of SO(3)
+//   J_r(ω) = I − (1 − cos θ)/θ² [ω]× + (θ − sin θ)/θ³ [ω]×²,
+// R(ω + δ) ≈ R Exp(J_r δ), so ∂(R v)/∂ω = −R [v]× J_r. Since R [v]× = [R v]× R and
+// R J_r = J_rᵀ = J_l (R commutes with [ω]×), this is −[R v]× J_l with
+//   J_l(ω) = I + (1 − cos θ)/θ² [ω]× + (θ − sin θ)/θ³ [ω]×²,
+// which needs no product with R. With x_r = R a, n = R n_a and d = x − z:
+//   ∂d/∂ω = −[x_r]× J_l,  ∂d/∂t = I,
+//   ∂(n·d)/∂ω = −(dᵀ [n]× + nᵀ [x_r]×) J_l = −(n × (x_r − d))ᵀ J_l,  ∂(n·d)/∂t = nᵀ.
+class PointToSurfaceCost
+    : public ceres::SizedCostFunction<PointToSurfaceResidual::kNumResiduals, 3, 3> {
+ public:
+  static constexpr int kNumResiduals = PointToSurfaceResidual::kNumResiduals;
+
+  PointToSurfaceCost(const Eigen::Vector3d& offset, const Eigen::Vector3d& normal,
+                     const Eigen::Vector3d& pivot, const Eigen::Vector3d& target,
+                     double plane_weight, double point_weight)
+      : offset_(offset),
+        normal_(normal),
+        pivot_minus_target_(pivot - target),
+        plane_weight_(plane_weight),
+        point_weight_(point_weight) {}
+
+  bool Evaluate(double const* const* parameters, double* residuals,
+                double** jacobians) const override {
+    const Eigen::Map<const Eigen::Vector3d> omega(parameters[0]);
+    const Eigen::Map<const Eigen::Vector3d> t(parameters[1]);
+    // sin θ/θ, (1 − cos θ)/θ² and (θ − sin θ)/θ³, finite at θ = 0.
+    double s1, c2, s3;
+    Coefficients(omega.squaredNorm(), &s1, &c2, &s3);
+    const Eigen::Matrix3d W = Skew(omega);
+    const Eigen::Matrix3d W2 = W * W;
+    // Rodrigues: R = I + sin θ/θ [ω]× + (1 − cos θ)/θ² [ω]×².
+    const Eigen::Matrix3d R = Eigen::Matrix3d::Identity() + s1 * W + c2 * W2;
+    const Eigen::Vector3d xr = R * offset_;
+    const Eigen::Vector3d n = R * normal_;
+    const Eigen::Vector3d d = xr + pivot_minus_target_ + t;
+    residuals[0] = plane_weight_ * n.dot(d);
+    for (int i = 0; i < 3; ++i) residuals[1 + i] = point_weight_ * d[i];
+    if (jacobians == nullptr) return true;
+
+    // Ceres stores each Jacobian row-major, kNumResiduals × 3.
+    using Jacobian = Eigen::Matrix<double, kNumResiduals, 3, Eigen::RowMajor>;
+    if (jacobians[0] != nullptr) {
+      const Eigen::Matrix3d Jl = Eigen::Matrix3d::Identity() + c2 * W + s3 * W2;
+      const Eigen::Vector3d g = n.cross(xr - d);
+      Eigen::Map<Jacobian> J(jacobians[0]);
+      J.row(0) = -plane_weight_ * (Jl.transpose() * g).transpose();
+      // −[x_r]× J_l column by column: −x_r × (J_l e_k) = (J_l e_k) × x_r.
+      for (int k = 0; k < 3; ++k) {
+        J.block<3, 1>(1, k) = point_weight_ * Jl.col(k).cross(xr);
+      }
+    }
+    if (jacobians[1] != nullptr) {
+      Eigen::Map<Jacobian> J(jacobians[1]);
+      J.row(0) = plane_weight_ * n.transpose();
+      J.bottomRows<3>() = point_weight_ * Eigen::Matrix3d::Identity();
+    }
+    return true;
+  }
+
+  // Ceres takes ownership.
+  static ceres::CostFunction* Create(const Eigen::Vector3d& offset, const Eigen::Vector3d& normal,
+                                     const Eigen::Vector3d& pivot, const Eigen::Vector3d& target,
+                                     double plane_weight, double point_weight) {
+    return new PointToSurfaceCost(offset, normal, pivot, target, plane_weight, point_weight);
+  }
+
+  // sin θ/θ, (1 − cos θ)/θ² and (θ − sin θ)/θ³ from θ², with one sincos of θ/2 = h:
+  // sin θ = 2 sin h cos h, and (1 − cos θ)/θ² = ½ (sin h/h)², which does not cancel. θ − sin θ
+  // does: its rounding error of about ε θ makes (θ − sin θ)/θ³ wrong by ε/θ², but it multiplies
+  // [ω]×² (of size θ²), so J_l is still good to about ε. At θ = 0 the closed forms divide by zero,
+  // so below θ = 0.01 the series through θ⁴ is used: its first dropped terms are θ⁶/5040,
+  // θ⁶/40320 and θ⁶/362880, at most 2e-16 there.
+  static void Coefficients(double theta2, double* s1, double* c2, double* s3) {
+    constexpr double kSeriesTheta2 = 1e-4;  // θ = 0.01
+    if (theta2 < kSeriesTheta2) {
+      *s1 = 1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0);
+      *c2 = 0.5 - theta2 / 24.0 * (1.0 - theta2 / 30.0);
+      *s3 = 1.0 / 6.0 - theta2 / 120.0 * (1.0 - theta2 / 42.0);
+      return;
+    }
+    const double theta = std::sqrt(theta2);
+    const double h = 0.5 * theta;
+    const double sin_h = std::sin(h), cos_h = std::cos(h);
+    const double sin_theta = 2.0 * sin_h * cos_h;
+    const double sinc_h = sin_h / h;
+    *s1 = sin_theta / theta;
+    *c2 = 0.5 * sinc_h * sinc_h;
+    *s3 = (theta - sin_theta) / (theta2 * theta);
+  }
+
+ private:
+  static Eigen::Matrix3d Skew(const Eigen::Vector3d& v) {
+    Eigen::Matrix3d m;
+    m << 0, -v.z(), v.y(), v.z(), 0, -v.x(), -v.y(), v.x(), 0;
+    return m;
+  }
+
+  Eigen::Vector3d offset_, normal_;
+  Eigen::Vector3d pivot_minus_target_;  // c − z, the constant part of d
   double plane_weight_, point_weight_;
 };
 
