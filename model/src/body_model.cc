@@ -493,6 +493,13 @@ absl::StatusOr<std::shared_ptr<const BodyModel>> BodyModel::Create(ModelData dat
   return std::shared_ptr<const BodyModel>(std::move(model));
 }
 
+ModelData BodyModel::ReleaseData(std::shared_ptr<const BodyModel> model) {
+  if (model == nullptr) return ModelData{};
+  if (model.use_count() > 1) return model->data_;
+  // Every BodyModel is created non-const (Create), so its only owner may move from it.
+  return std::move(const_cast<BodyModel&>(*model).data_);
+}
+
 absl::Status BodyModel::Prepare() {
   const BodyTemplate& body = data_.body;
   // The stitching factor depends on the faces alone and checks their indices itself, so it is

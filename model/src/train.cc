@@ -1463,15 +1463,18 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   m.pose_library = internal::BuildPoseLibrary(body, data.poses);
   if (o.variant != Variant::kVertex && m.pose_library.rows() > 0) {
     const double library_start = elapsed();
-    absl::StatusOr<std::shared_ptr<const BodyModel>> trained = BodyModel::Create(m);
+    // The model takes the data for the refit and gives it back (held once: 370 MB by default).
+    absl::StatusOr<std::shared_ptr<const BodyModel>> trained = BodyModel::Create(std::move(m));
     if (!trained.ok()) {
       return absl::Status(trained.status().code(),
                           absl::StrCat("refitting the pose library: the trained model: ",
                                        trained.status().message()));
     }
     int refitted = 0;
-    m.pose_library_fitted =
+    internal::PoseLibrary fitted =
         internal::RefitPoseLibrary(body, data.poses, **trained, threads, &refitted);
+    m = BodyModel::ReleaseData(*std::move(trained));
+    m.pose_library_fitted = std::move(fitted);
     say(absl::StrFormat("pose library: %d poses, %d refitted with the model in %.1f s",
                         static_cast<int>(m.pose_library.rows()), refitted,
                         elapsed() - library_start));

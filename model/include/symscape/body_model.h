@@ -122,6 +122,10 @@ class BodyModel {
   static absl::StatusOr<std::shared_ptr<const BodyModel>> Create(ModelData data);
 
   const ModelData& data() const { return data_; }
+  // The data back out of `model`: moved when `model` is the only owner (the model is destroyed),
+  // copied otherwise. For a caller that builds a model from its data only to compute more of that
+  // data (the fitted pose library), so that the data is held once, not twice.
+  static ModelData ReleaseData(std::shared_ptr<const BodyModel> model);
   const BodyTemplate& body() const { return data_.body; }
   Variant variant() const { return data_.variant; }
   int num_vertices() const { return data_.body.num_vertices(); }
