@@ -493,11 +493,14 @@ absl::StatusOr<std::shared_ptr<const BodyModel>> BodyModel::Create(ModelData dat
   return std::shared_ptr<const BodyModel>(std::move(model));
 }
 
-ModelData BodyModel::ReleaseData(std::shared_ptr<const BodyModel> model) {
-  if (model == nullptr) return ModelData{};
-  if (model.use_count() > 1) return model->data_;
-  // Every BodyModel is created non-const (Create), so its only owner may move from it.
-  return std::move(const_cast<BodyModel&>(*model).data_);
+absl::StatusOr<ModelData> BodyModel::WithModel(
+    ModelData data, const std::function<void(const BodyModel&)>& use) {
+  // Owned here alone: `use` sees a reference and the object is not const, so its data may be
+  // moved out when `use` returns.
+  std::unique_ptr<BodyModel> model(new BodyModel(std::move(data)));
+  SYMSCAPE_RETURN_IF_ERROR(model->Prepare());
+  use(*model);
+  return std::move(model->data_);
 }
 
 absl::Status BodyModel::Prepare() {
@@ -778,19 +781,19 @@ std::vector<Vertices> BodyModel::StitchDisplacements(
   if (sets <= 0) return out;
   const int nv = num_vertices();
   const int nf = num_faces();
-  // All sets in one solve: its passes over the factor cost about as much for 20 sets as for 3
-  // (20 sets of the fit's β step: 22 ms against 45-86 ms for 20 single solves, interleaved).
+  // All sets in one solve: one pass over the factor serves them all. The buffers are this call's
+  // own (13 MB for 20 sets on the default body): the thread's scratch would keep them for the
+  // thread's life, and `fill` may use the model.
   const size_t w = 3 * static_cast<size_t>(sets);
-  Scratch& scratch = ThreadScratch();
-  scratch.rhs.assign(w * nv, 0.0);
+  std::vector<double> rhs(w * nv, 0.0);
   std::vector<double> e(6 * static_cast<size_t>(sets));
   for (int f = 0; f < nf; ++f) {
     fill(f, e.data());
-    impl_->stitcher.AddFaceEdgesWide(f, e.data(), sets, scratch.rhs.data());
+    impl_->stitcher.AddFaceEdgesWide(f, e.data(), sets, rhs.data());
   }
-  scratch.xyz.resize(w * nv);
-  impl_->stitcher.SolveRhsWide(scratch.rhs.data(), sets, scratch.xyz.data());
-  const double* xyz = scratch.xyz.data();
+  std::vector<double> solved(w * nv);
+  impl_->stitcher.SolveRhsWide(rhs.data(), sets, solved.data());
+  const double* xyz = solved.data();
   const std::vector<int>& root = impl_->root_vertices;
   out.reserve(sets);
   for (int i = 0; i < sets; ++i) {

@@ -805,18 +805,19 @@ void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Componen
                               Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
   const int n = static_cast<int>(comps.size());
   // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
-  // Components 0, 1, ... from the face-major copy of the basis, the rest one by one.
-  int by_face = 0;
-  while (by_face < n && by_face < cache_->shape_basis_by_face_components &&
-         !comps[by_face].asym && comps[by_face].index == by_face) {
-    ++by_face;
+  // Components 0, 1, ... from the cache's entry-major copy of the basis, the rest one by one.
+  const int stride = cache_->shape_basis_entry_major_components;
+  int entry_major_count = 0;
+  while (entry_major_count < n && entry_major_count < stride && !comps[entry_major_count].asym &&
+         comps[entry_major_count].index == entry_major_count) {
+    ++entry_major_count;
   }
+  const float* entry_major = cache_->shape_basis_entry_major.data();
   const std::vector<Vertices> basis = model_.StitchDisplacements(n, [&](int f, double* e) {
-    const int m = cache_->shape_basis_by_face_components;
     internal::ComponentFaceEdgesEntryMajor(R_.row(f).data(),
-                                           cache_->shape_basis_by_face.data() + 9 * static_cast<size_t>(f) * m,
-                                           m, by_face, qe_.row(f).data(), e);
-    for (int i = by_face; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
+                                           entry_major + 9 * static_cast<size_t>(f) * stride, stride,
+                                           entry_major_count, qe_.row(f).data(), e);
+    for (int i = entry_major_count; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
   });
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);

@@ -1464,16 +1464,18 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   if (o.variant != Variant::kVertex && m.pose_library.rows() > 0) {
     const double library_start = elapsed();
     // The model takes the data for the refit and gives it back (held once: 370 MB by default).
-    absl::StatusOr<std::shared_ptr<const BodyModel>> trained = BodyModel::Create(std::move(m));
-    if (!trained.ok()) {
-      return absl::Status(trained.status().code(),
-                          absl::StrCat("refitting the pose library: the trained model: ",
-                                       trained.status().message()));
-    }
     int refitted = 0;
-    internal::PoseLibrary fitted =
-        internal::RefitPoseLibrary(body, data.poses, **trained, threads, &refitted);
-    m = BodyModel::ReleaseData(*std::move(trained));
+    internal::PoseLibrary fitted;
+    absl::StatusOr<ModelData> back =
+        BodyModel::WithModel(std::move(m), [&](const BodyModel& trained) {
+          fitted = internal::RefitPoseLibrary(body, data.poses, trained, threads, &refitted);
+        });
+    if (!back.ok()) {
+      return absl::Status(back.status().code(),
+                          absl::StrCat("refitting the pose library: the trained model: ",
+                                       back.status().message()));
+    }
+    m = *std::move(back);
     m.pose_library_fitted = std::move(fitted);
     say(absl::StrFormat("pose library: %d poses, %d refitted with the model in %.1f s",
                         static_cast<int>(m.pose_library.rows()), refitted,

@@ -685,13 +685,14 @@ int RunPoseLibrary(const LibraryArgs& args) {
   if (data->variant != Variant::kVertex && data->pose_library.rows() > 0) {
     // The rows as the model itself fits them: the model takes the data for the refit (its library
     // is not used) and gives it back, and the data is written below with both libraries.
-    absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(*std::move(data));
-    if (!model.ok()) return fail("--model", model.status());
     const auto start = std::chrono::steady_clock::now();
     int refitted = 0;
-    internal::PoseLibrary fitted = internal::RefitPoseLibrary(dataset->body, dataset->poses, **model,
-                                                              args.threads, &refitted);
-    *data = BodyModel::ReleaseData(*std::move(model));
+    internal::PoseLibrary fitted;
+    data = BodyModel::WithModel(*std::move(data), [&](const BodyModel& model) {
+      fitted = internal::RefitPoseLibrary(dataset->body, dataset->poses, model, args.threads,
+                                          &refitted);
+    });
+    if (!data.ok()) return fail("--model", data.status());
     data->pose_library_fitted = std::move(fitted);
     std::printf("pose library: %d of %d rows refitted with the model in %.1f s\n", refitted,
                 static_cast<int>(data->pose_library.rows()),

@@ -167,30 +167,32 @@ TEST_F(ToyModelTest, StitchingKnownEdgesReproducesTheMesh) {
   EXPECT_EQ(symmetric().Stitch(FaceEdges(3, 6), centroid).rows(), 0);
 }
 
-TEST(BodyModelTest, ReleaseDataMovesFromTheOnlyOwnerAndCopiesFromASharedModel) {
+TEST(BodyModelTest, WithModelRunsOnTheDataAndGivesItBackMoved) {
   testutil::ToyModelOptions o;
   o.num_shape_components = 3;
   const ModelData original = testutil::MakeToyModelData(o);
-  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(original);
-  ASSERT_TRUE(m.ok()) << m.status();
-  // Shared: the other owner's model keeps its data.
-  std::shared_ptr<const BodyModel> other = *m;
-  const ModelData copied = BodyModel::ReleaseData(*m);
-  EXPECT_EQ(copied.shape_basis, original.shape_basis);
-  EXPECT_EQ(copied.body.vertices, original.body.vertices);
-  EXPECT_EQ(other->data().shape_basis, original.shape_basis);
-  EXPECT_EQ(other->data().body.vertices, original.body.vertices);
-  EXPECT_NE(copied.shape_basis.data(), other->data().shape_basis.data());
-  // Only owner: the same data comes back whole, in the model's own buffers (moved, not copied).
-  m->reset();
-  const float* buffer = other->data().shape_basis.data();
-  const ModelData moved = BodyModel::ReleaseData(std::move(other));
-  EXPECT_EQ(moved.shape_basis.data(), buffer);
-  EXPECT_EQ(moved.shape_basis, original.shape_basis);
-  EXPECT_EQ(moved.body.faces, original.body.faces);
-  EXPECT_EQ(moved.pose_coeffs, original.pose_coeffs);
-  EXPECT_TRUE(BodyModel::Create(moved).ok()) << "the data still makes a valid model";
-  EXPECT_EQ(BodyModel::ReleaseData(nullptr).body.num_vertices(), 0);
+  ModelData data = original;
+  const float* buffer = data.shape_basis.data();
+  int vertices = 0;
+  absl::StatusOr<ModelData> back = BodyModel::WithModel(std::move(data), [&](const BodyModel& m) {
+    vertices = m.num_vertices();
+    EXPECT_EQ(m.data().shape_basis.data(), buffer) << "the model holds the caller's buffers";
+  });
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(vertices, original.body.num_vertices());
+  EXPECT_EQ(back->shape_basis.data(), buffer) << "moved back, not copied";
+  EXPECT_EQ(back->shape_basis, original.shape_basis);
+  EXPECT_EQ(back->body.faces, original.body.faces);
+  EXPECT_EQ(back->pose_coeffs, original.pose_coeffs);
+  EXPECT_TRUE(BodyModel::Create(*back).ok()) << "the data still makes a valid model";
+  // Invalid data: Create's error, and `use` is not run.
+  ModelData bad = original;
+  bad.body.faces(0, 0) = -1;
+  bool ran = false;
+  const absl::StatusOr<ModelData> failed =
+      BodyModel::WithModel(std::move(bad), [&](const BodyModel&) { ran = true; });
+  EXPECT_EQ(failed.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_FALSE(ran);
 }
 
 TEST_F(ToyModelTest, StitchingManySetsAtOnceMatchesOneAtATime) {

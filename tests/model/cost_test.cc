@@ -67,9 +67,9 @@ TEST(PointToSurfaceCostTest, JacobiansMatchFiniteDifferences) {
   EXPECT_TRUE(Probe(*cost, {zero, t}, &log)) << log;  // axis-angle at the identity
 }
 
-// The point cost's residual as before, but rotating through Ceres's unit quaternion: its dual
-// numbers are accurate to rounding at every angle, where AngleAxisRotatePoint (the templated
-// residual's rotation) is first order below θ² = ε and loses about ε/θ in its derivatives above.
+// PointToSurfaceResidual rotating through Ceres's unit quaternion: its dual numbers are accurate
+// to rounding at every angle, where AngleAxisRotatePoint (the templated residual's rotation) is
+// first order below θ² = ε and loses about ε/θ in its derivatives above.
 struct QuaternionPointResidual {
   Eigen::Vector3d a, na, c, z;
   double plane_weight, point_weight;

@@ -121,18 +121,56 @@ TEST(FitMeshTest, ComponentEdgesEntryMajorMatchTheOneByOneProductToTheBit) {
   for (int k = 0; k < 6; ++k) EXPECT_DOUBLE_EQ(e[k], expect[k]) << k;
 }
 
+TEST(FitComponentsTest, RecoversAComponentPastTheEntryMajorOnes) {
+  // The β step takes components 0 .. kEntryMajorComponents − 1 from the cache's entry-major copy
+  // and the rest (and, in learned mode, the antisymmetric ones) one by one from the model's rows.
+  // A body made of one component past the copy must come back in that component.
+  testutil::ToyModelOptions o;
+  o.num_shape_components = internal::kEntryMajorComponents + 4;
+  o.num_asym_components = 2;
+  o.seed = 5;
+  ModelData data = testutil::MakeToyModelData(o);
+  // Component k becomes the toy's first (its uniform scale, which every point observes) and the
+  // first takes k's random field: a scaled body must be explained by component k.
+  const int k = internal::kEntryMajorComponents + 2;
+  const Eigen::RowVectorXf first = data.shape_basis.row(0);
+  data.shape_basis.row(0) = data.shape_basis.row(k);
+  data.shape_basis.row(k) = first;
+  std::swap(data.shape_variances[0], data.shape_variances[k]);
+  absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
+  ASSERT_TRUE(model.ok()) << model.status();
+  ShapeParams shape;
+  shape.coefficients = Eigen::VectorXd::Zero(o.num_shape_components);
+  shape.coefficients[k] = 2.0 * std::sqrt(data.shape_variances[k]);
+  ScanSynthOptions synth;
+  synth.num_points = 4000;
+  synth.noise_sigma_m = 0.001;
+  synth.seed = 9;
+  absl::StatusOr<testutil::ScanFixture> s =
+      testutil::MakeScan(**model, shape, Pose::Rest((*model)->num_parts()), synth);
+  ASSERT_TRUE(s.ok()) << s.status();
+  FitOptions options;
+  options.shape_components = o.num_shape_components;
+  options.symmetry = SymmetryMode::kLearned;
+  absl::StatusOr<FitResult> r = Fit(**model, s->scan.cloud, options);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_EQ(r->shape.coefficients.size(), o.num_shape_components);
+  EXPECT_NEAR(r->shape.coefficients[k], shape.coefficients[k], 0.25 * shape.coefficients[k]);
+  EXPECT_LT(MeanVertexDistance(r->mesh, s->truth_scan), 0.006) << r->summary.message;
+}
+
 TEST_F(FitTest, CacheHoldsTheFirstShapeComponentsEntryMajor) {
   absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
       internal::GetFitModelCache(model());
   ASSERT_TRUE(cache.ok()) << cache.status();
-  const int m = (*cache)->shape_basis_by_face_components;
+  const int m = (*cache)->shape_basis_entry_major_components;
   const auto& basis = data_->shape_basis;
-  ASSERT_EQ(m, std::min<int>(20, static_cast<int>(basis.rows())));
+  ASSERT_EQ(m, std::min<int>(internal::kEntryMajorComponents, static_cast<int>(basis.rows())));
   ASSERT_GT(m, 0);
-  ASSERT_EQ((*cache)->shape_basis_by_face.size(), static_cast<size_t>(basis.cols()) * m);
+  ASSERT_EQ((*cache)->shape_basis_entry_major.size(), static_cast<size_t>(basis.cols()) * m);
   for (int c = 0; c < m; ++c) {
     for (Eigen::Index i = 0; i < basis.cols(); ++i) {
-      ASSERT_EQ((*cache)->shape_basis_by_face[i * m + c], basis(c, i)) << c << " " << i;
+      ASSERT_EQ((*cache)->shape_basis_entry_major[i * m + c], basis(c, i)) << c << " " << i;
     }
   }
 }

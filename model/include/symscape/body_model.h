@@ -122,10 +122,12 @@ class BodyModel {
   static absl::StatusOr<std::shared_ptr<const BodyModel>> Create(ModelData data);
 
   const ModelData& data() const { return data_; }
-  // The data back out of `model`: moved when `model` is the only owner (the model is destroyed),
-  // copied otherwise. For a caller that builds a model from its data only to compute more of that
-  // data (the fitted pose library), so that the data is held once, not twice.
-  static ModelData ReleaseData(std::shared_ptr<const BodyModel> model);
+  // Builds a model from `data` (as Create, with its errors; the data is then gone), runs `use` on
+  // it and gives the data back, moved, never copied: for a caller that builds a model only to
+  // compute more of its own data (the fitted pose library), so that the data is held once.
+  // `use` must not keep a pointer to the model.
+  static absl::StatusOr<ModelData> WithModel(ModelData data,
+                                             const std::function<void(const BodyModel&)>& use);
   const BodyTemplate& body() const { return data_.body; }
   Variant variant() const { return data_.variant; }
   int num_vertices() const { return data_.body.num_vertices(); }
@@ -157,7 +159,7 @@ class BodyModel {
   // Stitch() for `sets` edge sets at once, each placed with the root part's centroid at the
   // origin: the vertex displacements of edge changes (the stitching is linear). `fill(f, e)`
   // writes face f's numbers of every set, e_2 then e_3 of set i at e[6i]. One pass over the
-  // factor serves every set; each result is the same as Stitch(set i's edges, 0).
+  // factor serves every set; each result is the same as Stitch(set i's edges, 0), bit for bit.
   std::vector<Vertices> StitchDisplacements(
       int sets, const std::function<void(int f, double* e)>& fill) const;
   // Where the root part's centroid goes under `pose` (rigid transform of the template's).

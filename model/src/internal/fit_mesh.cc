@@ -197,13 +197,20 @@ void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMat
 }
 
 void ComponentFaceEdges(const double* R, const float* S, const double* qe, double* e) {
-  using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
-  RowMatrix3d Sc;
-  for (int i = 0; i < 9; ++i) Sc(i / 3, i % 3) = S[i];
-  const RowMatrix3d RS = Eigen::Map<const RowMatrix3d>(R) * Sc;
-  Eigen::Map<Eigen::RowVector3d> e2(e), e3(e + 3);
-  e2 = (RS * Eigen::Map<const Eigen::RowVector3d>(qe).transpose()).transpose();
-  e3 = (RS * Eigen::Map<const Eigen::RowVector3d>(qe + 3).transpose()).transpose();
+  // The sums in the fixed order both kernels use (see ComponentFaceEdgesEntryMajor).
+  double rs[9];
+  for (int i = 0; i < 3; ++i) {
+    const double r0 = R[3 * i], r1 = R[3 * i + 1], r2 = R[3 * i + 2];
+    rs[3 * i] = (r0 * S[0] + r1 * S[3]) + r2 * S[6];
+    rs[3 * i + 1] = (r0 * S[1] + r1 * S[4]) + r2 * S[7];
+    rs[3 * i + 2] = r0 * S[2] + (r1 * S[5] + r2 * S[8]);
+  }
+  for (int k = 0; k < 2; ++k) {
+    const double q0 = qe[3 * k], q1 = qe[3 * k + 1], q2 = qe[3 * k + 2];
+    for (int i = 0; i < 3; ++i) {
+      e[3 * k + i] = (rs[3 * i] * q0 + rs[3 * i + 1] * q1) + rs[3 * i + 2] * q2;
+    }
+  }
 }
 
 void ComponentFaceEdgesEntryMajor(const double* R, const float* S, int stride, int count,
@@ -211,8 +218,9 @@ void ComponentFaceEdgesEntryMajor(const double* R, const float* S, int stride, i
   constexpr int kBlock = 64;
   for (int first = 0; first < count; first += kBlock) {
     const int n = std::min(kBlock, count - first);
-    // RS = R S^c as Eigen's fixed-size product in ComponentFaceEdges sums it: columns 0 and 1
-    // (a0 + a1) + a2, column 2 a0 + (a1 + a2) (FitMeshTest checks the bits); then RS ē.
+    // RS = R S^c with columns 0 and 1 summed (a0 + a1) + a2 and column 2 a0 + (a1 + a2), then
+    // RS ē: the order of Eigen's 3x3 product on x86-64 (SSE2), which the fit used before these
+    // kernels, written out so that both kernels and every build give the same bits (FitMeshTest).
     double rs[9][kBlock];
     for (int i = 0; i < 3; ++i) {
       const double r0 = R[3 * i], r1 = R[3 * i + 1], r2 = R[3 * i + 2];

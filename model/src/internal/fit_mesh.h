@@ -25,8 +25,8 @@ using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
 void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges, EdgeMatrix* qe);
 void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
                          EdgeMatrix* edges);
-// One face's R_f S_f (Q_f ē_fk) for a single shape matrix `S` (row-major 9, as float: a row of a
-// basis) into e[0 .. 5]: a shape component's edges (the β step's d(edges)/dβ_c).
+// One face's R_f S_f (Q_f ē_fk) for a single shape matrix `S` (row-major 9 floats: face f's
+// entries of a basis row) into e[0 .. 5]: a shape component's edges (the β step's d(edges)/dβ_c).
 void ComponentFaceEdges(const double* R, const float* S, const double* qe, double* e);
 // The same for `count` shape matrices stored entry-major (entry i of matrix c at S[i · stride + c])
 // into e[6c .. 6c + 5], bit for bit the results of ComponentFaceEdges (same sums, same order),

@@ -45,19 +45,18 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
     c->template_edges.block<1, 3>(f, 0) = body.vertices.row(body.faces(f, 1)) - v1;
     c->template_edges.block<1, 3>(f, 3) = body.vertices.row(body.faces(f, 2)) - v1;
   }
-  // The fit's default number of components (FitOptions::shape_components): 19 MB for the default
-  // model; further components are read from the model's own rows.
-  constexpr int kByFaceComponents = 20;
+  // (A vertex model has no shape_basis rows: validation requires that, and it is not fitted.)
   const auto& basis = model.data().shape_basis;
-  // (Only a per-face shape space: a vertex model's rows are per vertex, and it is not fitted.)
   const int m = basis.cols() == 9 * static_cast<Eigen::Index>(nf)
-                    ? std::min<int>(kByFaceComponents, static_cast<int>(basis.rows()))
+                    ? std::min<int>(kEntryMajorComponents, static_cast<int>(basis.rows()))
                     : 0;
-  c->shape_basis_by_face_components = m;
-  c->shape_basis_by_face.resize(9 * static_cast<size_t>(nf) * m);
+  c->shape_basis_entry_major_components = m;
+  c->shape_basis_entry_major.resize(9 * static_cast<size_t>(nf) * m);
   for (int k = 0; k < m; ++k) {
     const float* row = basis.row(k).data();
-    for (size_t i = 0; i < 9 * static_cast<size_t>(nf); ++i) c->shape_basis_by_face[i * m + k] = row[i];
+    for (size_t i = 0; i < 9 * static_cast<size_t>(nf); ++i) {
+      c->shape_basis_entry_major[i * m + k] = row[i];
+    }
   }
   SYMSCAPE_ASSIGN_OR_RETURN(c->mean_rest, MeanRestBody(model, c->template_edges));
   const Vertices& mesh = c->mean_rest;

@@ -1,7 +1,7 @@
 // What the fit needs that depends on the model alone (issue 4): the template's mesh topology and
-// part layout, the template edges, the mean body at rest, the pose library skinned onto the mean
-// body at fixed surface samples, and the orientation search's prepared references (points,
-// KD-trees, principal axes, descriptors). Built once per model, on the first fit or by
+// part layout, the template edges, the first shape components entry-major, the mean body at rest,
+// the pose library skinned onto the mean body at fixed surface samples, and the orientation
+// search's prepared references (points, KD-trees, principal axes, descriptors). Built once per model, on the first fit or by
 // WarmFitCache(), and kept with the model (BodyModel::DerivedData): every fit against the model
 // shares it read-only, from any number of threads.
 #ifndef SYMSCAPE_INTERNAL_FIT_MODEL_CACHE_H_
@@ -22,17 +22,23 @@
 
 namespace symscape::internal {
 
+// The β step's components held entry-major (FitModelCache::shape_basis_entry_major): the fit's
+// default number of shape components (FitOptions::shape_components), 19 MB on the default model.
+// Components past it are read from the model's own rows.
+inline constexpr int kEntryMajorComponents = 20;
+
 struct FitModelCache {
   explicit FitModelCache(const BodyModel& model);  // topology and layout only
 
   MeshTopology topology;
   PartLayout layout;
   EdgeMatrix template_edges;  // ē: per face v2 − v1, v3 − v1 of the template
-  // The first shape_basis_by_face_components rows of ModelData::shape_basis face by face: entry
-  // i of face f's S^c at [(9 f + i) · shape_basis_by_face_components + c], so that the β step
-  // reads every component of a face from one place (and its loops over c vectorise).
-  std::vector<float> shape_basis_by_face;
-  int shape_basis_by_face_components = 0;
+  // The first shape_basis_entry_major_components (kEntryMajorComponents, or fewer when the model
+  // has fewer) rows of ModelData::shape_basis entry-major: entry i of face f's S^c at
+  // [(9 f + i) · shape_basis_entry_major_components + c], so that the β step reads every component
+  // of a face from one place (and its loops over c vectorise).
+  std::vector<float> shape_basis_entry_major;
+  int shape_basis_entry_major_components = 0;
   Vertices mean_rest;         // T(0, rest): the mean body in the rest pose
   double mean_area_m2 = 0;    // its surface area
 

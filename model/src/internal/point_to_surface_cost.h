@@ -71,8 +71,8 @@ class PointToSurfaceResidual {
 };
 
 // The residual above with analytic Jacobians: the pose step evaluates thousands of these blocks
-// per Ceres iteration, and with dual numbers every block rotated two points with 6 derivatives
-// each and computed the rotation twice. With R = R(ω), θ = |ω| and the right Jacobian of SO(3)
+// per Ceres iteration, and dual numbers would rotate two points with 6 derivatives each and build
+// the rotation twice per block. With R = R(ω), θ = |ω| and the right Jacobian of SO(3)
 //   J_r(ω) = I − (1 − cos θ)/θ² [ω]× + (θ − sin θ)/θ³ [ω]×²,
 // R(ω + δ) ≈ R Exp(J_r δ), so ∂(R v)/∂ω = −R [v]× J_r. Since R [v]× = [R v]× R and
 // R J_r = J_rᵀ = J_l (R commutes with [ω]×), this is −[R v]× J_l with
