@@ -165,6 +165,9 @@ constexpr int kFlipIterations = 6;
 // searches keep finalists at least this far apart).
 constexpr double kSameStartRad = M_PI / 6;
 
+// The front/back check's turn: 180° about the model's up axis (+y).
+Eigen::Matrix3d HalfTurnAboutUp() { return Eigen::Vector3d(-1, 1, -1).asDiagonal(); }
+
 // Adds a further orientation search's counts and finalists to `into`, keeping its finalists best
 // first (a stable sort: among equal scores the earlier search's finalist stays ahead).
 void MergeSearch(const internal::AlignmentSearch& from, internal::AlignmentSearch* into) {
@@ -1192,7 +1195,7 @@ absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zon
   // The scan turned about the vertical line through its centroid in the model frame (model up is
   // +y): the body then meets it from the other side.
   internal::Alignment flipped = *alignment;
-  const Eigen::Matrix3d turn = Eigen::Vector3d(-1, 1, -1).asDiagonal();
+  const Eigen::Matrix3d turn = HalfTurnAboutUp();
   const Eigen::Vector3d centre = scan_.colwise().mean().transpose();
   flipped.rotation = turn * alignment->rotation;
   flipped.translation = turn * (alignment->translation - centre) + centre;
@@ -1337,6 +1340,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // posed #25 of the 8-scan set (the same start winning) went from 11.21 to 15.64 mm M_abs.
   int late_trial_iterations = 0;
   internal::Alignment alignment = trials.front();
+  // Whether a start trial already fitted the winner's pose turned 180° about the up axis and lost:
+  // the front/back check would fit that start again.
+  bool flip_tried = false;
   if (trials.size() > 1) {
     // Trials advance in rounds of two iterations; one that falls clearly behind is dropped.
     struct Trial {
@@ -1406,6 +1412,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       if (t.alive && t.score < winner->score) winner = &t;
     }
     alignment = winner->alignment;
+    internal::Alignment turned = alignment;
+    turned.rotation = HalfTurnAboutUp() * alignment.rotation;
+    for (const Trial& t : states) {
+      flip_tried = flip_tried || (&t != winner && t.started && SameStart(t.alignment, turned));
+    }
     if (winner->started && done > 0) {
       SwapState(&winner->state);
       coarse_iterations = done;  // the schedule goes on after the trial's iterations
@@ -1416,9 +1427,12 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   } else {
     SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
   }
-  if (options_.front_back_check && IsLibraryStart(alignment.reference) && !stopper_.Check()) {
+  if (options_.front_back_check && IsLibraryStart(alignment.reference) && !flip_tried &&
+      !stopper_.Check()) {
     // Only library starts: a rest-pose start is the scan's own pose, and the rest body's front and
-    // back are told apart by the rigid search.
+    // back are told apart by the rigid search. Not when a trial fitted the turned start and lost
+    // (5 of the 16 posed benchmark scans: pruned after 2-6 iterations at 2-4x the winner's score;
+    // the check fitted them again for 0.3-0.65 s, and none won).
     SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,
                                             &coarse_iterations, &align_iterations));
   }
