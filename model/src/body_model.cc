@@ -748,19 +748,18 @@ Eigen::Vector3d BodyModel::RootCentroid(const Pose& pose) const {
 
 namespace {
 
-// Placement (body_model.h): translate the stitched vertices (row-major xyz, vertex 0 at the
-// origin) so that the root part's vertex centroid lands on `root_centroid`.
-Vertices Place(const std::vector<double>& xyz, const std::vector<int>& root_vertices,
+// Placement (body_model.h): translate the stitched vertices (vertex i's xyz at xyz[stride · i],
+// vertex 0 at the origin) so that the root part's vertex centroid lands on `root_centroid`.
+Vertices Place(const double* xyz, size_t stride, int nv, const std::vector<int>& root_vertices,
                const Eigen::Vector3d& root_centroid) {
-  const int nv = static_cast<int>(xyz.size() / 3);
   Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
-  for (int i : root_vertices) centroid += Eigen::Map<const Eigen::Vector3d>(&xyz[3 * i]);
+  for (int i : root_vertices) centroid += Eigen::Map<const Eigen::Vector3d>(xyz + stride * i);
   centroid /= static_cast<double>(root_vertices.size());
   const Eigen::Vector3d shift = root_centroid - centroid;
   Vertices out(nv, 3);
   for (int c = 0; c < 3; ++c) {
     double* col = out.col(c).data();
-    for (int i = 0; i < nv; ++i) col[i] = xyz[3 * static_cast<size_t>(i) + c] + shift[c];
+    for (int i = 0; i < nv; ++i) col[i] = xyz[stride * i + c] + shift[c];
   }
   return out;
 }
@@ -772,7 +771,7 @@ Vertices BodyModel::Stitch(const FaceEdges& edges, const Eigen::Vector3d& root_c
   Scratch& scratch = ThreadScratch();
   scratch.xyz.resize(3 * static_cast<size_t>(num_vertices()));
   impl_->stitcher.Solve(edges.data(), scratch.xyz.data(), &scratch.rhs);
-  return Place(scratch.xyz, impl_->root_vertices, root_centroid);
+  return Place(scratch.xyz.data(), 3, num_vertices(), impl_->root_vertices, root_centroid);
 }
 
 std::vector<Vertices> BodyModel::StitchDisplacements(
@@ -793,20 +792,10 @@ std::vector<Vertices> BodyModel::StitchDisplacements(
   }
   std::vector<double> solved(w * nv);
   impl_->stitcher.SolveRhsWide(rhs.data(), sets, solved.data());
-  const double* xyz = solved.data();
-  const std::vector<int>& root = impl_->root_vertices;
   out.reserve(sets);
   for (int i = 0; i < sets; ++i) {
-    // Place() with the root centroid at the origin, summed in the same order.
-    Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
-    for (int v : root) centroid += Eigen::Map<const Eigen::Vector3d>(xyz + w * v + 3 * i);
-    centroid /= static_cast<double>(root.size());
-    const Eigen::Vector3d shift = Eigen::Vector3d::Zero() - centroid;
-    Vertices& m = out.emplace_back(nv, 3);
-    for (int c = 0; c < 3; ++c) {
-      double* col = m.col(c).data();
-      for (int v = 0; v < nv; ++v) col[v] = xyz[w * v + 3 * i + c] + shift[c];
-    }
+    out.push_back(
+        Place(solved.data() + 3 * i, w, nv, impl_->root_vertices, Eigen::Vector3d::Zero()));
   }
   return out;
 }
@@ -912,7 +901,7 @@ absl::StatusOr<Vertices> BodyModel::Synthesize(const ShapeParams& shape, const P
   }
   scratch.xyz.resize(3 * static_cast<size_t>(nv));
   stitcher.SolveRhs(rhs, scratch.xyz.data());
-  return Place(scratch.xyz, impl_->root_vertices, RootCentroid(pose));
+  return Place(scratch.xyz.data(), 3, num_vertices(), impl_->root_vertices, RootCentroid(pose));
 }
 
 absl::StatusOr<SkinningRig> BodyModel::MakeRig(const ShapeParams& shape) const {

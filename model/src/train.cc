@@ -1460,25 +1460,16 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   info["asym_components"] = m.asym_basis.rows();
   // Training poses the fit may start a posed scan from (internal/fit_pose_library.h), and the
   // same rows as the trained model fits them (the fit starts from those).
-  m.pose_library = internal::BuildPoseLibrary(body, data.poses);
-  if (o.variant != Variant::kVertex && m.pose_library.rows() > 0) {
-    const double library_start = elapsed();
-    // The model takes the data for the refit and gives it back (held once: 370 MB by default).
-    int refitted = 0;
-    internal::PoseLibrary fitted;
-    absl::StatusOr<ModelData> back =
-        BodyModel::WithModel(std::move(m), [&](const BodyModel& trained) {
-          fitted = internal::RefitPoseLibrary(body, data.poses, trained, threads, &refitted);
-        });
-    if (!back.ok()) {
-      return absl::Status(back.status().code(),
-                          absl::StrCat("refitting the pose library: the trained model: ",
-                                       back.status().message()));
-    }
-    m = *std::move(back);
-    m.pose_library_fitted = std::move(fitted);
+  const double library_start = elapsed();
+  absl::StatusOr<int> refitted = internal::AddPoseLibrary(body, data.poses, threads, &m);
+  if (!refitted.ok()) {
+    return absl::Status(refitted.status().code(),
+                        absl::StrCat("refitting the pose library: the trained model: ",
+                                     refitted.status().message()));
+  }
+  if (m.pose_library_fitted.rows() > 0) {
     say(absl::StrFormat("pose library: %d poses, %d refitted with the model in %.1f s",
-                        static_cast<int>(m.pose_library.rows()), refitted,
+                        static_cast<int>(m.pose_library.rows()), *refitted,
                         elapsed() - library_start));
   }
   info["pose_library"] = m.pose_library.rows();

@@ -680,21 +680,13 @@ int RunPoseLibrary(const LibraryArgs& args) {
     return fail("--dataset", absl::InvalidArgumentError(
                                  "the model was trained on another dataset (manifest digests differ)"));
   }
-  data->pose_library = internal::BuildPoseLibrary(dataset->body, dataset->poses);
-  data->pose_library_fitted.resize(0, 0);
-  if (data->variant != Variant::kVertex && data->pose_library.rows() > 0) {
-    // The rows as the model itself fits them: the model takes the data for the refit (its library
-    // is not used) and gives it back, and the data is written below with both libraries.
-    const auto start = std::chrono::steady_clock::now();
-    int refitted = 0;
-    internal::PoseLibrary fitted;
-    data = BodyModel::WithModel(*std::move(data), [&](const BodyModel& model) {
-      fitted = internal::RefitPoseLibrary(dataset->body, dataset->poses, model, args.threads,
-                                          &refitted);
-    });
-    if (!data.ok()) return fail("--model", data.status());
-    data->pose_library_fitted = std::move(fitted);
-    std::printf("pose library: %d of %d rows refitted with the model in %.1f s\n", refitted,
+  // The rows as the model itself fits them too; the data is written below with both libraries.
+  const auto start = std::chrono::steady_clock::now();
+  absl::StatusOr<int> refitted =
+      internal::AddPoseLibrary(dataset->body, dataset->poses, args.threads, &*data);
+  if (!refitted.ok()) return fail("--model", refitted.status());
+  if (data->pose_library_fitted.rows() > 0) {
+    std::printf("pose library: %d of %d rows refitted with the model in %.1f s\n", *refitted,
                 static_cast<int>(data->pose_library.rows()),
                 std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count());
   }

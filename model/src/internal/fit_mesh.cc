@@ -197,20 +197,8 @@ void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMat
 }
 
 void ComponentFaceEdges(const double* R, const float* S, const double* qe, double* e) {
-  // The sums in the fixed order both kernels use (see ComponentFaceEdgesEntryMajor).
-  double rs[9];
-  for (int i = 0; i < 3; ++i) {
-    const double r0 = R[3 * i], r1 = R[3 * i + 1], r2 = R[3 * i + 2];
-    rs[3 * i] = (r0 * S[0] + r1 * S[3]) + r2 * S[6];
-    rs[3 * i + 1] = (r0 * S[1] + r1 * S[4]) + r2 * S[7];
-    rs[3 * i + 2] = r0 * S[2] + (r1 * S[5] + r2 * S[8]);
-  }
-  for (int k = 0; k < 2; ++k) {
-    const double q0 = qe[3 * k], q1 = qe[3 * k + 1], q2 = qe[3 * k + 2];
-    for (int i = 0; i < 3; ++i) {
-      e[3 * k + i] = (rs[3 * i] * q0 + rs[3 * i + 1] * q1) + rs[3 * i + 2] * q2;
-    }
-  }
+  // One row-major matrix is entry-major with stride 1: the same sums as for many.
+  ComponentFaceEdgesEntryMajor(R, S, 1, 1, qe, e);
 }
 
 void ComponentFaceEdgesEntryMajor(const double* R, const float* S, int stride, int count,

@@ -5,6 +5,7 @@
 #include <limits>
 #include <optional>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <Eigen/Geometry>
@@ -77,6 +78,23 @@ PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses
   std::vector<Pose> rows;
   for (LibraryRow& r : SelectLibraryRows(body, poses)) rows.push_back(std::move(r.pose));
   return ToRows(rows, body.parts.size());
+}
+
+absl::StatusOr<int> AddPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses, int threads,
+                                   ModelData* data) {
+  data->pose_library = BuildPoseLibrary(body, poses);
+  data->pose_library_fitted.resize(0, 0);
+  if (data->variant == Variant::kVertex || data->pose_library.rows() == 0) return 0;
+  int refitted = 0;
+  PoseLibrary fitted;
+  absl::StatusOr<ModelData> back =
+      BodyModel::WithModel(std::move(*data), [&](const BodyModel& model) {
+        fitted = RefitPoseLibrary(body, poses, model, threads, &refitted);
+      });
+  if (!back.ok()) return back.status();
+  *data = *std::move(back);
+  data->pose_library_fitted = std::move(fitted);
+  return refitted;
 }
 
 PoseLibrary RefitPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses,

@@ -9,6 +9,7 @@
 
 #include <Eigen/Core>
 
+#include "absl/status/statusor.h"
 #include "symscape/body_model.h"
 #include "symscape/body_template.h"
 #include "symscape/dataset.h"
@@ -33,6 +34,13 @@ inline constexpr int kLibraryRefitIterations = 5;
 // differs by kLibraryMinDifferenceRad from the rest pose and from every pose kept before it.
 // Only `poses.train` is read: test poses never reach the library. Rows: 3|B| axis-angle numbers.
 PoseLibrary BuildPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses);
+
+// Sets data->pose_library (BuildPoseLibrary) and, for a model the fit can use (not kVertex) with a
+// non-empty library, data->pose_library_fitted (RefitPoseLibrary with the model of *data, built by
+// BodyModel::WithModel so that the data is held once; empty otherwise). Returns the number of
+// refitted rows. On an error (the data does not make a model) *data is gone.
+absl::StatusOr<int> AddPoseLibrary(const BodyTemplate& body, const DatasetPoses& poses, int threads,
+                                   ModelData* data);
 
 // The same rows as BuildPoseLibrary, each pose refitted with `model` itself: shape and pose
 // against its training registration vertex to vertex (FitShapeAndPoseToMesh, from the Procrustes
