@@ -800,6 +800,21 @@ std::vector<Vertices> BodyModel::StitchDisplacements(
   return out;
 }
 
+Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> BodyModel::StitchEdgeGradients(
+    const Vertices& forces) const {
+  const int nv = num_vertices();
+  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> g(num_faces(), 6);
+  if (forces.rows() != nv) return g.setZero();  // precondition: one row per vertex
+  // Place() moves every vertex by minus the root vertices' mean: its transpose takes the total
+  // force off the root vertices, shared evenly.
+  Eigen::Matrix<double, Eigen::Dynamic, 3, Eigen::RowMajor> f = forces;
+  const Eigen::RowVector3d share =
+      forces.colwise().sum() / static_cast<double>(impl_->root_vertices.size());
+  for (int i : impl_->root_vertices) f.row(i) -= share;
+  impl_->stitcher.EdgeGradients(f.data(), g.data());
+  return g;
+}
+
 namespace {
 
 // LBS of `rest` (|V| x 3) with the template weights: v'_i = Σ_b w_ib M_b v_i.

@@ -125,6 +125,8 @@ constexpr double kRestScanUnexplained = 0.15;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
+// CoarseShapeStep computes the components' displacements again after this many steps used them.
+constexpr int kShapeDisplacementsAge = 4;
 // The coarse stage has converged when its mean match distance changed by less than
 // kCoarseConvergedRelative and the mesh moved by less than kCoarseConvergedMovedM (RMS over the
 // vertices) in one iteration. At 0.5 mm the stage stopped while the limbs and the shape were still
@@ -304,6 +306,60 @@ class Fitter {
   // The normal equations of the two β steps (J^T J and J^T r over `comps`).
   void PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
                         Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
+  // The vertex displacements of the components for the current pose (one stitch per component).
+  std::vector<Vertices> ShapeDisplacements(const std::vector<Component>& comps) const;
+  // PointShapeSystem over the first n of the given displacements, with the mesh's normals given
+  // (Jtr may be null).
+  void PointShapeSystemFrom(const Matches& matches, const Normals& face_normals,
+                            const Normals& vertex_normals, const std::vector<Vertices>& basis,
+                            int n, Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) const;
+  // The coarse stage's β step against the points. The components' vertex displacements (a stitch
+  // per component: the bulk of a coarse iteration) are computed when the components change, after
+  // a limb jump or a new start, and when kShapeDisplacementsAge steps have used them; every other
+  // step builds J^T J from the held displacements at the current matches, takes the exact gradient
+  // J^T r (one stitch, by the stitching's transpose) and goes to the minimum of the β objective
+  // along that direction (one stitch more). So every step lowers the objective, and β's fixed
+  // point is the exact step's.
+  // Only the first `active` of `comps` move (the first coarse iterations use few components); the
+  // held J^T J is over all of them.
+  absl::Status CoarseShapeStep(const Matches& matches, const std::vector<Component>& comps,
+                               int active);
+  // J^T r of PointShapeSystem, by the stitching's transpose.
+  void PointShapeGradient(const Matches& matches, const Normals& face_normals,
+                          const Normals& vertex_normals, const std::vector<Component>& comps,
+                          Eigen::VectorXd* Jtr);
+  // ‖J δ‖² of PointShapeSystem's J for coefficient changes δ of `comps` (the mesh synthesised
+  // again: T is linear in β).
+  absl::StatusOr<double> PointShapeQuadratic(const Matches& matches, const Normals& face_normals,
+                                             const Normals& vertex_normals,
+                                             const std::vector<Component>& comps,
+                                             const Eigen::VectorXd& delta);
+  // Calls fn(p, normal, z, w, vertices, bary, count) for each point term of the β steps: the mesh
+  // point p (Σ bary_j mesh(vertices_j) over `count` vertices), its unit normal (from the mesh's
+  // normals given), its scan target z and its weight w (the Cauchy weight's square root times the
+  // direction's normalisation).
+  template <typename Fn>
+  void ForEachShapeTerm(const Matches& matches, const Normals& face_normals,
+                        const Normals& vertex_normals, Fn fn) const;
+  // How many of `comps` lead as 0, 1, ... within the cache's entry-major copy of the basis.
+  int EntryMajorCount(const std::vector<Component>& comps) const;
+  // The Gauss-Newton step of a β system with the shape prior: the coefficients of `comps` now,
+  // the step, the prior's precisions and the right-hand side b (the step solves A δ = b).
+  struct ShapeNewton {
+    Eigen::VectorXd current, delta, precision, b;
+  };
+  ShapeNewton NewtonShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
+                          const Eigen::VectorXd& Jtr) const;
+  // The current shape with the coefficients of `comps` set to `values` (the vectors grown as
+  // needed).
+  ShapeParams WithCoefficients(const std::vector<Component>& comps,
+                               const Eigen::VectorXd& values) const;
+  // Sets them, and S and the edges.
+  absl::Status SetShapeCoefficients(const std::vector<Component>& comps,
+                                    const Eigen::VectorXd& values) {
+    shape_ = WithCoefficients(comps, values);
+    return UpdateShape();
+  }
   void EdgeShapeSystem(const Vertices& target, const std::vector<Component>& comps,
                        Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
   absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
@@ -328,6 +384,8 @@ class Fitter {
     FaceMatrix S, Q, R;
     EdgeMatrix qe, edges;
     Vertices mesh;
+    std::vector<Vertices> shape_displacements;
+    int shape_displacements_age = 0;
   };
   // Calls fn(member, saved) for every body member of the fitter and its slot in *s (all of
   // BodyState but the scan and its index).
@@ -342,6 +400,8 @@ class Fitter {
     fn(qe_, s->qe);
     fn(edges_, s->edges);
     fn(mesh_, s->mesh);
+    fn(shape_displacements_, s->shape_displacements);
+    fn(shape_displacements_age_, s->shape_displacements_age);
   }
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
@@ -437,6 +497,10 @@ class Fitter {
   FaceMatrix S_, Q_, R_;
   EdgeMatrix qe_, edges_;
   Vertices mesh_;
+  // CoarseShapeStep's held vertex displacements per component (empty when none) and the steps
+  // that have used them.
+  std::vector<Vertices> shape_displacements_;
+  int shape_displacements_age_ = 0;
   std::unique_ptr<internal::VertexSolver> vertex_solver_;
   // Robust loss scale of the point terms: annealed from large to the option's during the coarse
   // stage, so that far-off parts are pulled in before they are treated as outliers.
@@ -758,17 +822,20 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   return absl::OkStatus();
 }
 
-absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
-                                const Eigen::VectorXd& Jtr) {
+Fitter::ShapeNewton Fitter::NewtonShape(const std::vector<Component>& comps,
+                                        const Eigen::MatrixXd& JtJ,
+                                        const Eigen::VectorXd& Jtr) const {
   const int n = static_cast<int>(comps.size());
   const ModelData& d = model_.data();
+  ShapeNewton out;
   Eigen::MatrixXd A = JtJ;
-  Eigen::VectorXd b = -Jtr;
-  Eigen::VectorXd current(n);
+  out.b = -Jtr;
+  out.current.resize(n);
+  out.precision.resize(n);
   for (int i = 0; i < n; ++i) {
     const Component& c = comps[i];
     const Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
-    current[i] = c.index < coeffs.size() ? coeffs[c.index] : 0.0;
+    out.current[i] = c.index < coeffs.size() ? coeffs[c.index] : 0.0;
     const double variance =
         std::max(1e-20, static_cast<double>(c.asym ? d.asym_variances[c.index]
                                                    : d.shape_variances[c.index]));
@@ -776,24 +843,37 @@ absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen
     if (c.asym) {
       precision *= options_.symmetry == SymmetryMode::kFree ? kFreeAsymPrior : kLearnedAsymPrior;
     }
+    out.precision[i] = precision;
     A(i, i) += precision;
-    b[i] -= precision * current[i];
+    out.b[i] -= precision * out.current[i];
   }
   // A tiny ridge keeps the system definite when the prior is off and a component is unseen.
   A.diagonal().array() += 1e-9 * std::max(1.0, A.diagonal().maxCoeff());
-  const Eigen::VectorXd delta = A.ldlt().solve(b);
-  if (!delta.allFinite()) return absl::OkStatus();
-  for (int i = 0; i < n; ++i) {
+  out.delta = A.ldlt().solve(out.b);
+  return out;
+}
+
+ShapeParams Fitter::WithCoefficients(const std::vector<Component>& comps,
+                                     const Eigen::VectorXd& values) const {
+  ShapeParams out = shape_;
+  for (size_t i = 0; i < comps.size(); ++i) {
     const Component& c = comps[i];
-    Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
+    Eigen::VectorXd& coeffs = c.asym ? out.asym_coefficients : out.coefficients;
     if (coeffs.size() <= c.index) {
       const int old = static_cast<int>(coeffs.size());
       coeffs.conservativeResize(c.index + 1);
       coeffs.segment(old, c.index + 1 - old).setZero();
     }
-    coeffs[c.index] = current[i] + delta[i];
+    coeffs[c.index] = values[static_cast<Eigen::Index>(i)];
   }
-  return UpdateShape();
+  return out;
+}
+
+absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
+                                const Eigen::VectorXd& Jtr) {
+  const ShapeNewton step = NewtonShape(comps, JtJ, Jtr);
+  if (!step.delta.allFinite()) return absl::OkStatus();
+  return SetShapeCoefficients(comps, step.current + step.delta);
 }
 
 absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps) {
@@ -804,70 +884,193 @@ absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<C
   return SolveShape(comps, JtJ, Jtr);
 }
 
-void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
-                              Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
-  const int n = static_cast<int>(comps.size());
-  // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
-  // Components 0, 1, ... from the cache's entry-major copy of the basis, the rest one by one.
-  const int stride = cache_->shape_basis_entry_major_components;
-  int entry_major_count = 0;
-  while (entry_major_count < n && entry_major_count < stride && !comps[entry_major_count].asym &&
-         comps[entry_major_count].index == entry_major_count) {
-    ++entry_major_count;
-  }
-  const float* entry_major = cache_->shape_basis_entry_major.data();
-  const std::vector<Vertices> basis = model_.StitchDisplacements(n, [&](int f, double* e) {
-    internal::ComponentFaceEdgesEntryMajor(R_.row(f).data(),
-                                           entry_major + 9 * static_cast<size_t>(f) * stride, stride,
-                                           entry_major_count, qe_.row(f).data(), e);
-    for (int i = entry_major_count; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
-  });
-  Normals face_normals, vertex_normals;
-  topology_.Normals(mesh_, &face_normals, &vertex_normals);
-
-  const int rows = 4 * static_cast<int>(matches.scan_to_model.size() + matches.model_to_scan.size());
-  Eigen::MatrixXd J(rows, n);
-  Eigen::VectorXd r(rows);
-  int row = 0;
+template <typename Fn>
+void Fitter::ForEachShapeTerm(const Matches& matches, const Normals& face_normals,
+                              const Normals& vertex_normals, Fn fn) const {
   const double scale = loss_scale_m_;
-  const auto add = [&](const Eigen::Vector3d& p, const Eigen::Vector3d& normal,
-                       const Eigen::Vector3d& z, double f, const auto& basis_at) {
-    const Eigen::Vector3d e = p - z;
-    const double w = std::sqrt(Cauchy(e.norm(), scale)) * f;
-    for (int i = 0; i < n; ++i) {
-      const Eigen::Vector3d g = basis_at(i);
-      J(row, i) = w * kPlaneWeight * normal.dot(g);
-      for (int k = 0; k < 3; ++k) J(row + 1 + k, i) = w * kPointWeight * g[k];
-    }
-    r[row] = w * kPlaneWeight * normal.dot(e);
-    for (int k = 0; k < 3; ++k) r[row + 1 + k] = w * kPointWeight * e[k];
-    row += 4;
-  };
   if (!matches.scan_to_model.empty()) {
     const double f = std::sqrt(kEffectivePoints / matches.scan_to_model.size()) / kPointSigmaM;
     for (const ScanMatch& m : matches.scan_to_model) {
       const int fc = m.surface.face;
-      const Eigen::Vector3d& bc = m.surface.bary;
-      const int v0 = body_.faces(fc, 0), v1 = body_.faces(fc, 1), v2 = body_.faces(fc, 2);
-      const Eigen::Vector3d p = bc[0] * mesh_.row(v0).transpose() +
-                                bc[1] * mesh_.row(v1).transpose() + bc[2] * mesh_.row(v2).transpose();
-      add(p, face_normals.row(fc).transpose(), scan_.row(m.scan).transpose(), f, [&](int i) {
-        return Eigen::Vector3d(bc[0] * basis[i].row(v0).transpose() +
-                               bc[1] * basis[i].row(v1).transpose() +
-                               bc[2] * basis[i].row(v2).transpose());
-      });
+      const double bary[3] = {m.surface.bary[0], m.surface.bary[1], m.surface.bary[2]};
+      const int v[3] = {body_.faces(fc, 0), body_.faces(fc, 1), body_.faces(fc, 2)};
+      const Eigen::Vector3d p = bary[0] * mesh_.row(v[0]).transpose() +
+                                bary[1] * mesh_.row(v[1]).transpose() +
+                                bary[2] * mesh_.row(v[2]).transpose();
+      const Eigen::Vector3d z = scan_.row(m.scan).transpose();
+      const double w = std::sqrt(Cauchy((p - z).norm(), scale)) * f;
+      fn(p, Eigen::Vector3d(face_normals.row(fc).transpose()), z, w, v, bary, 3);
     }
   }
   if (!matches.model_to_scan.empty()) {
     const double f = std::sqrt(kEffectivePoints / matches.model_to_scan.size()) / kPointSigmaM;
     for (const ModelMatch& m : matches.model_to_scan) {
-      add(mesh_.row(m.vertex).transpose(), vertex_normals.row(m.vertex).transpose(),
-          m.target, f,
-          [&](int i) { return Eigen::Vector3d(basis[i].row(m.vertex).transpose()); });
+      const double bary[1] = {1.0};
+      const int v[1] = {m.vertex};
+      const Eigen::Vector3d p = mesh_.row(m.vertex).transpose();
+      const double w = std::sqrt(Cauchy((p - m.target).norm(), scale)) * f;
+      fn(p, Eigen::Vector3d(vertex_normals.row(m.vertex).transpose()), m.target, w, v, bary, 1);
     }
   }
+}
+
+int Fitter::EntryMajorCount(const std::vector<Component>& comps) const {
+  const int n = static_cast<int>(comps.size());
+  const int stride = cache_->shape_basis_entry_major_components;
+  int count = 0;
+  while (count < n && count < stride && !comps[count].asym && comps[count].index == count) {
+    ++count;
+  }
+  return count;
+}
+
+std::vector<Vertices> Fitter::ShapeDisplacements(const std::vector<Component>& comps) const {
+  const int n = static_cast<int>(comps.size());
+  // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
+  // Components 0, 1, ... from the cache's entry-major copy of the basis, the rest one by one.
+  const int stride = cache_->shape_basis_entry_major_components;
+  const int entry_major_count = EntryMajorCount(comps);
+  const float* entry_major = cache_->shape_basis_entry_major.data();
+  return model_.StitchDisplacements(n, [&](int f, double* e) {
+    internal::ComponentFaceEdgesEntryMajor(R_.row(f).data(),
+                                           entry_major + 9 * static_cast<size_t>(f) * stride, stride,
+                                           entry_major_count, qe_.row(f).data(), e);
+    for (int i = entry_major_count; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
+  });
+}
+
+void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
+                              Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
+  const std::vector<Vertices> basis = ShapeDisplacements(comps);
+  Normals face_normals, vertex_normals;
+  topology_.Normals(mesh_, &face_normals, &vertex_normals);
+  PointShapeSystemFrom(matches, face_normals, vertex_normals, basis, static_cast<int>(comps.size()),
+                       JtJ, Jtr);
+}
+
+void Fitter::PointShapeSystemFrom(const Matches& matches, const Normals& face_normals,
+                                  const Normals& vertex_normals, const std::vector<Vertices>& basis,
+                                  int n, Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) const {
+  const int rows = 4 * static_cast<int>(matches.scan_to_model.size() + matches.model_to_scan.size());
+  Eigen::MatrixXd J(rows, n);
+  Eigen::VectorXd r(rows);
+  int row = 0;
+  ForEachShapeTerm(
+      matches, face_normals, vertex_normals,
+      [&](const Eigen::Vector3d& p, const Eigen::Vector3d& normal, const Eigen::Vector3d& z,
+          double w, const int* v, const double* bary, int count) {
+        const Eigen::Vector3d e = p - z;
+        for (int i = 0; i < n; ++i) {
+          Eigen::Vector3d g = bary[0] * basis[i].row(v[0]).transpose();
+          for (int j = 1; j < count; ++j) g += bary[j] * basis[i].row(v[j]).transpose();
+          J(row, i) = w * kPlaneWeight * normal.dot(g);
+          for (int k = 0; k < 3; ++k) J(row + 1 + k, i) = w * kPointWeight * g[k];
+        }
+        r[row] = w * kPlaneWeight * normal.dot(e);
+        for (int k = 0; k < 3; ++k) r[row + 1 + k] = w * kPointWeight * e[k];
+        row += 4;
+      });
   *JtJ = J.transpose() * J;
-  *Jtr = J.transpose() * r;
+  if (Jtr != nullptr) *Jtr = J.transpose() * r;
+}
+
+void Fitter::PointShapeGradient(const Matches& matches, const Normals& face_normals,
+                                const Normals& vertex_normals, const std::vector<Component>& comps,
+                                Eigen::VectorXd* Jtr) {
+  const int n = static_cast<int>(comps.size());
+  // Σ_rows J r = Σ_terms g · F with g the term's displacement per coefficient and F its force
+  // (internal::PointTermForce), spread on its vertices; the stitching's transpose carries the
+  // forces to the edges, and the components' edges carry those to the coefficients.
+  Vertices forces = Vertices::Zero(model_.num_vertices(), 3);
+  ForEachShapeTerm(
+      matches, face_normals, vertex_normals,
+      [&](const Eigen::Vector3d& p, const Eigen::Vector3d& normal, const Eigen::Vector3d& z,
+          double w, const int* v, const double* bary, int count) {
+        const Eigen::Vector3d force =
+            internal::PointTermForce(normal, p - z, w, kPlaneWeight, kPointWeight);
+        for (int j = 0; j < count; ++j) forces.row(v[j]) += bary[j] * force.transpose();
+      });
+  const auto g = model_.StitchEdgeGradients(forces);
+  const int stride = cache_->shape_basis_entry_major_components;
+  const int entry_major_count = EntryMajorCount(comps);
+  const float* entry_major = cache_->shape_basis_entry_major.data();
+  Jtr->setZero(n);
+  const int nf = model_.num_faces();
+  double e[6];
+  for (int f = 0; f < nf; ++f) {
+    internal::ComponentEdgeDotsEntryMajor(
+        R_.row(f).data(), entry_major + 9 * static_cast<size_t>(f) * stride, stride,
+        entry_major_count, qe_.row(f).data(), g.row(f).data(), Jtr->data());
+    for (int i = entry_major_count; i < n; ++i) {
+      ComponentFaceEdges(comps[i], f, e);
+      double sum = 0;
+      for (int k = 0; k < 6; ++k) sum += e[k] * g(f, k);
+      (*Jtr)[i] += sum;
+    }
+  }
+}
+
+absl::StatusOr<double> Fitter::PointShapeQuadratic(const Matches& matches,
+                                                   const Normals& face_normals,
+                                                   const Normals& vertex_normals,
+                                                   const std::vector<Component>& comps,
+                                                   const Eigen::VectorXd& delta) {
+  Eigen::VectorXd moved(comps.size());
+  for (size_t i = 0; i < comps.size(); ++i) {
+    const Component& c = comps[i];
+    const Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
+    moved[i] = (c.index < coeffs.size() ? coeffs[c.index] : 0.0) + delta[i];
+  }
+  SYMSCAPE_ASSIGN_OR_RETURN(const FaceMatrix S, model_.FaceShapes(WithCoefficients(comps, moved)));
+  EdgeMatrix edges;
+  internal::ShapeAndRotateEdges(R_, S, qe_, &edges);
+  const Vertices d = Stitched(edges, model_.RootCentroid(pose_)) - mesh_;
+  double sum = 0;
+  ForEachShapeTerm(
+      matches, face_normals, vertex_normals,
+      [&](const Eigen::Vector3d&, const Eigen::Vector3d& normal, const Eigen::Vector3d&, double w,
+          const int* v, const double* bary, int count) {
+        Eigen::Vector3d g = bary[0] * d.row(v[0]).transpose();
+        for (int j = 1; j < count; ++j) g += bary[j] * d.row(v[j]).transpose();
+        sum += internal::PointTermCurvature(normal, g, w, kPlaneWeight, kPointWeight);
+      });
+  return sum;
+}
+
+absl::Status Fitter::CoarseShapeStep(const Matches& matches, const std::vector<Component>& comps,
+                                     int active) {
+  const int n = std::min<int>(active, static_cast<int>(comps.size()));
+  if (n <= 0) return absl::OkStatus();
+  const std::vector<Component> moving(comps.begin(), comps.begin() + n);
+  Eigen::MatrixXd JtJ;
+  Eigen::VectorXd Jtr;
+  Normals face_normals, vertex_normals;
+  topology_.Normals(mesh_, &face_normals, &vertex_normals);
+  if (shape_displacements_.size() != comps.size() ||
+      shape_displacements_age_ >= kShapeDisplacementsAge) {
+    shape_displacements_ = ShapeDisplacements(comps);
+    shape_displacements_age_ = 1;
+    PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
+                         &Jtr);
+    return SolveShape(moving, JtJ, Jtr);
+  }
+  ++shape_displacements_age_;
+  PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
+                       nullptr);
+  PointShapeGradient(matches, face_normals, vertex_normals, moving, &Jtr);
+  const ShapeNewton step = NewtonShape(moving, JtJ, Jtr);
+  if (!step.delta.allFinite()) return absl::OkStatus();
+  // The β objective along δ is the quadratic ‖r + α J δ‖² + Σ_i p_i (β_i + α δ_i)² (T is linear
+  // in β): its minimum is at α = δ·b / (‖J δ‖² + Σ_i p_i δ_i²), b = −J^T r − p β.
+  SYMSCAPE_ASSIGN_OR_RETURN(
+      const double along,
+      PointShapeQuadratic(matches, face_normals, vertex_normals, moving, step.delta));
+  const double curvature = along + step.delta.cwiseAbs2().dot(step.precision);
+  const double slope = step.delta.dot(step.b);
+  if (!(curvature > 0) || !(slope > 0)) return absl::OkStatus();
+  const double alpha = slope / curvature;
+  if (!std::isfinite(alpha)) return absl::OkStatus();
+  return SetShapeCoefficients(moving, step.current + alpha * step.delta);
 }
 
 absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps) {
@@ -1008,6 +1211,7 @@ void Fitter::ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta) {
   pose_ = next;
   UpdatePose();
   Synthesize();
+  shape_displacements_.clear();  // the limbs jumped: CoarseShapeStep's are another body's
 }
 
 void Fitter::PlaceOnto(const Vertices& target) {
@@ -1039,7 +1243,8 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
   if (!stopper_.stopped()) {
     const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
                                               : options_.shape_components;
-    SYMSCAPE_RETURN_IF_ERROR(ShapeStepPoints(matches, Components(n, /*with_asym=*/false)));
+    SYMSCAPE_RETURN_IF_ERROR(
+        CoarseShapeStep(matches, Components(options_.shape_components, /*with_asym=*/false), n));
     Synthesize();
   }
   *mean_distance_m = matches.mean_distance_m;
@@ -1064,6 +1269,8 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
     pose_ = posed ? cache_->start_library[a.reference] : Pose::Rest(model_.num_parts());
   }
   prior_pose_ = pose_;
+  shape_displacements_.clear();
+  shape_displacements_age_ = 0;
   shape_.coefficients = Eigen::VectorXd::Zero(options_.shape_components);
   if (given) {
     const Eigen::VectorXd& start_shape = options_.start->shape;

@@ -222,6 +222,40 @@ TEST_F(ToyModelTest, StitchingManySetsAtOnceMatchesOneAtATime) {
   EXPECT_TRUE(symmetric().StitchDisplacements(0, [](int, double*) {}).empty());
 }
 
+TEST_F(ToyModelTest, StitchEdgeGradientsAreTheTransposeOfTheDisplacements) {
+  // For every edge set e and forces F: Σ_v F_v · D(e)_v = Σ_f g_f · e_f, D(e) = Stitch(e, 0).
+  const int nv = symmetric().num_vertices(), nf = symmetric().num_faces();
+  std::mt19937 rng(17);
+  std::normal_distribution<double> normal;
+  Vertices forces(nv, 3);
+  for (int64_t i = 0; i < forces.size(); ++i) forces.data()[i] = normal(rng);
+  const FaceEdges g = symmetric().StitchEdgeGradients(forces);
+  ASSERT_EQ(g.rows(), nf);
+  for (int trial = 0; trial < 3; ++trial) {
+    FaceEdges e(nf, 6);
+    for (int64_t i = 0; i < e.size(); ++i) e.data()[i] = normal(rng);
+    const Vertices d = symmetric().Stitch(e, Eigen::Vector3d::Zero());
+    const double lhs = (forces.array() * d.array()).sum();
+    const double rhs = (g.array() * e.array()).sum();
+    EXPECT_NEAR(lhs, rhs, 1e-9 * std::max(1.0, std::abs(lhs))) << "set " << trial;
+    EXPECT_GT(std::abs(lhs), 1e-3);  // not a vacuous zero
+  }
+  // The same force on every vertex of the root part, and none elsewhere, pulls on a centroid that
+  // Place() holds at the origin: no edge change moves it.
+  Vertices on_root = Vertices::Zero(nv, 3);
+  const BodyTemplate& body = symmetric().body();
+  int root_count = 0;
+  for (int f = 0; f < nf; ++f) {
+    if (body.face_part[f] != 0) continue;  // the root part's vertices: those of its faces
+    for (int k = 0; k < 3; ++k) on_root.row(body.faces(f, k)) = Eigen::RowVector3d(1, -2, 0.5);
+  }
+  for (int v = 0; v < nv; ++v) root_count += on_root(v, 0) != 0;
+  ASSERT_GT(root_count, 0);
+  EXPECT_LT(symmetric().StitchEdgeGradients(on_root).cwiseAbs().maxCoeff(), 1e-9);
+  // The wrong row count gives zeros, not a read past the end.
+  EXPECT_EQ(symmetric().StitchEdgeGradients(Vertices::Ones(nv - 1, 3)).cwiseAbs().maxCoeff(), 0.0);
+}
+
 TEST_F(ToyModelTest, StitcherMatchesADirectSparseSolve) {
   const BodyTemplate& body = symmetric().body();
   const int nv = body.num_vertices(), nf = body.num_faces();

@@ -121,6 +121,58 @@ TEST(FitMeshTest, ComponentEdgesEntryMajorMatchTheOneByOneProductToTheBit) {
   for (int k = 0; k < 6; ++k) EXPECT_DOUBLE_EQ(e[k], expect[k]) << k;
 }
 
+TEST(FitMeshTest, ComponentEdgeDotsAreTheComponentEdgesTransposed) {
+  // The coarse β step's gradient: dots of an edge gradient g with every component's edges,
+  // accumulated into what the output held.
+  constexpr int kCount = 23, kStride = 25, kFaces = 40;
+  std::mt19937 rng(23);
+  std::normal_distribution<double> normal;
+  for (int f = 0; f < kFaces; ++f) {
+    double R[9], qe[6], g[6];
+    for (double& x : R) x = normal(rng);
+    for (double& x : qe) x = normal(rng);
+    for (double& x : g) x = normal(rng);
+    std::vector<float> entry_major(9 * kStride);
+    for (float& x : entry_major) x = static_cast<float>(normal(rng));
+    std::vector<double> edges(6 * kCount);
+    internal::ComponentFaceEdgesEntryMajor(R, entry_major.data(), kStride, kCount, qe,
+                                           edges.data());
+    std::vector<double> dots(kCount + 1, 0.5);  // one past the end stays as it was
+    internal::ComponentEdgeDotsEntryMajor(R, entry_major.data(), kStride, kCount, qe, g,
+                                          dots.data());
+    for (int c = 0; c < kCount; ++c) {
+      double want = 0.5;
+      for (int k = 0; k < 6; ++k) want += g[k] * edges[6 * c + k];
+      EXPECT_NEAR(dots[c], want, 1e-10 * (1 + std::abs(want)))
+          << "face " << f << " component " << c;
+    }
+    EXPECT_EQ(dots[kCount], 0.5);
+  }
+}
+
+TEST(FitMeshTest, PointTermForceAndCurvatureAreThoseOfTheTermsRows) {
+  // The rows of a point term: w k_plane nᵀ and w k_point I against the residual e. For any
+  // displacement g of the point: Σ_rows (row · g)(row · e) = g · force, Σ_rows (row · g)² =
+  // curvature.
+  std::mt19937 rng(29);
+  std::normal_distribution<double> normal;
+  for (int t = 0; t < 20; ++t) {
+    const Eigen::Vector3d n = Eigen::Vector3d(normal(rng), normal(rng), normal(rng)).normalized();
+    const Eigen::Vector3d e(normal(rng), normal(rng), normal(rng));
+    const Eigen::Vector3d g(normal(rng), normal(rng), normal(rng));
+    const double w = 0.5 + std::abs(normal(rng)), kp = 1.0 + t * 0.1, kq = 0.3;
+    Eigen::Matrix<double, 4, 3> rows;
+    rows.row(0) = w * kp * n.transpose();
+    rows.bottomRows<3>() = w * kq * Eigen::Matrix3d::Identity();
+    const double want_dot = (rows * g).dot(rows * e);
+    const double want_curvature = (rows * g).squaredNorm();
+    EXPECT_NEAR(g.dot(internal::PointTermForce(n, e, w, kp, kq)), want_dot,
+                1e-12 * (1 + std::abs(want_dot)));
+    EXPECT_NEAR(internal::PointTermCurvature(n, g, w, kp, kq), want_curvature,
+                1e-12 * (1 + want_curvature));
+  }
+}
+
 TEST(FitComponentsTest, RecoversAComponentPastTheEntryMajorOnes) {
   // The β step takes components 0 .. kEntryMajorComponents − 1 from the cache's entry-major copy
   // and the rest (and, in learned mode, the antisymmetric ones) one by one from the model's rows.

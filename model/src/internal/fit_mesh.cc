@@ -237,4 +237,23 @@ void ComponentFaceEdgesEntryMajor(const double* R, const float* S, int stride, i
   }
 }
 
+void ComponentEdgeDotsEntryMajor(const double* R, const float* S, int stride, int count,
+                                 const double* qe, const double* g, double* out) {
+  // g_k · R S ē_k = Σ_mj S_mj (Rᵀ g_k)_m ē_kj: one 3x3 weight per face, then a dot per component.
+  double M[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+  for (int k = 0; k < 2; ++k) {
+    const double* gk = g + 3 * k;
+    const double* q = qe + 3 * k;
+    for (int m = 0; m < 3; ++m) {
+      const double rg = R[m] * gk[0] + R[3 + m] * gk[1] + R[6 + m] * gk[2];
+      for (int j = 0; j < 3; ++j) M[3 * m + j] += rg * q[j];
+    }
+  }
+  for (int i = 0; i < 9; ++i) {
+    const float* s = S + static_cast<size_t>(i) * stride;
+    const double m = M[i];
+    for (int c = 0; c < count; ++c) out[c] += m * s[c];
+  }
+}
+
 }  // namespace symscape::internal

@@ -34,6 +34,26 @@ void ComponentFaceEdges(const double* R, const float* S, const double* qe, doubl
 void ComponentFaceEdgesEntryMajor(const double* R, const float* S, int stride, int count,
                                   const double* qe, double* e);
 
+// The transpose of the two above, over the same entry-major storage (no bitwise promise):
+// out[c] += g · (R S^c ē) for face f's edge gradient g (6 numbers, e_2 then e_3), c < count: the
+// gradient carried from the edges to the shape coefficients.
+void ComponentEdgeDotsEntryMajor(const double* R, const float* S, int stride, int count,
+                                 const double* qe, const double* g, double* out);
+
+// A point term of the β steps: residual e = p − z (mesh point minus scan point) with rows
+// w·k_plane·nᵀ and w·k_point·I (the point-to-plane and point-to-point parts). Its rows' J r for a
+// displacement g of p is g · PointTermForce(...), and its rows' ‖J g‖² is PointTermCurvature(...).
+inline Eigen::Vector3d PointTermForce(const Eigen::Vector3d& normal, const Eigen::Vector3d& e,
+                                      double w, double plane_weight, double point_weight) {
+  return w * w *
+         (plane_weight * plane_weight * normal.dot(e) * normal + point_weight * point_weight * e);
+}
+inline double PointTermCurvature(const Eigen::Vector3d& normal, const Eigen::Vector3d& g, double w,
+                                 double plane_weight, double point_weight) {
+  const double plane = plane_weight * normal.dot(g);
+  return w * w * (plane * plane + point_weight * point_weight * g.squaredNorm());
+}
+
 // Closest point to p on triangle (a, b, c); `bary` receives its barycentric weights.
 Eigen::Vector3d ClosestPointOnTriangle(const Eigen::Vector3d& p, const Eigen::Vector3d& a,
                                        const Eigen::Vector3d& b, const Eigen::Vector3d& c,

@@ -164,6 +164,24 @@ void Stitcher::SolveRhs(double* Y, double* xyz) const {
   }
 }
 
+void Stitcher::EdgeGradients(const double* forces, double* g) const {
+  const size_t n = static_cast<size_t>(n_);
+  std::vector<double> Y(3 * n), xyz(3 * n);
+  for (size_t i = 0; i < n; ++i) std::copy(forces + 3 * i, forces + 3 * i + 3, &Y[3 * perm_[i]]);
+  SolveRhs(Y.data(), xyz.data());  // leaves L⁻¹ forces in Y, in the permuted numbering of faces_
+  const int nf = num_faces();
+  for (int f = 0; f < nf; ++f) {
+    const double* a = &Y[3 * static_cast<size_t>(faces_(f, 0))];
+    const double* b = &Y[3 * static_cast<size_t>(faces_(f, 1))];
+    const double* c = &Y[3 * static_cast<size_t>(faces_(f, 2))];
+    double* out = g + 6 * static_cast<size_t>(f);
+    for (int k = 0; k < 3; ++k) {
+      out[k] = b[k] - a[k];
+      out[3 + k] = c[k] - a[k];
+    }
+  }
+}
+
 void Stitcher::SolveRhsWide(double* Y, int sets, double* xyz) const {
   const int n = n_;
   const size_t w = 3 * static_cast<size_t>(sets);

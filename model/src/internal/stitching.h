@@ -68,6 +68,13 @@ class Stitcher {
   // of every set at the origin.
   void SolveRhsWide(double* rhs, int sets, double* xyz) const;
 
+  // The transpose of Solve's map from edges to vertices: for per-vertex `forces` (|V| x 3
+  // row-major, original numbering) writes `g` (6|F|, laid out as Solve's edges) such that
+  // Σ_i forces_i · xyz_i = Σ_f g_f · edges_f for every edge set. One solve with the forces as
+  // right-hand sides (L is symmetric); the gradient of any function of the stitched vertices with
+  // respect to the edges.
+  void EdgeGradients(const double* forces, double* g) const;
+
   // Number of non-zeros of the factor (for reports).
   int factor_nonzeros() const { return static_cast<int>(values_.size()); }
 
