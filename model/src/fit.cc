@@ -125,7 +125,7 @@ constexpr double kRestScanUnexplained = 0.15;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
-// CoarseShapeStep computes the components' displacements again after this many steps used them.
+// HeldShapeStep computes the components' displacements again after this many steps used them.
 constexpr int kShapeDisplacementsAge = 4;
 // The coarse stage has converged when its mean match distance changed by less than
 // kCoarseConvergedRelative and the mesh moved by less than kCoarseConvergedMovedM (RMS over the
@@ -243,6 +243,7 @@ struct Matches {
 struct Component {
   bool asym = false;
   int index = 0;
+  bool operator==(const Component& o) const { return asym == o.asym && index == o.index; }
 };
 
 double Cauchy(double d, double scale) { return 1.0 / (1.0 + (d / scale) * (d / scale)); }
@@ -301,34 +302,30 @@ class Fitter {
                             std::vector<int>* nearest, std::vector<double>* d2);
   absl::Status PoseStep(const Matches* matches, const Vertices* target, bool rigid,
                         int* ceres_iterations);
-  absl::Status ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps);
   absl::Status ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps);
-  // The normal equations of the two β steps (J^T J and J^T r over `comps`).
-  void PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
-                        Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
   // The vertex displacements of the components for the current pose (one stitch per component).
   std::vector<Vertices> ShapeDisplacements(const std::vector<Component>& comps) const;
-  // PointShapeSystem over the first n of the given displacements, with the mesh's normals given
-  // (Jtr may be null).
+  // The normal equations of the β step against the points (J^T J and J^T r) over the first n of
+  // the given displacements, with the mesh's normals given (Jtr may be null).
   void PointShapeSystemFrom(const Matches& matches, const Normals& face_normals,
                             const Normals& vertex_normals, const std::vector<Vertices>& basis,
                             int n, Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) const;
-  // The coarse stage's β step against the points. The components' vertex displacements (a stitch
-  // per component: the bulk of a coarse iteration) are computed when the components change, after
-  // a limb jump or a new start, and when kShapeDisplacementsAge steps have used them; every other
-  // step builds J^T J from the held displacements at the current matches, takes the exact gradient
-  // J^T r (one stitch, by the stitching's transpose) and goes to the minimum of the β objective
-  // along that direction (one stitch more). So every step lowers the objective, and β's fixed
-  // point is the exact step's.
+  // The β step against the points of the coarse and fine stages. The components' vertex
+  // displacements (a stitch per component: the bulk of a coarse iteration) are computed when the
+  // components change, after a limb jump or a new start, and when kShapeDisplacementsAge steps
+  // have used them; every other step builds J^T J from the held displacements at the current
+  // matches, takes the exact gradient J^T r (one stitch, by the stitching's transpose) and goes to
+  // the minimum of the β objective along that direction (one stitch more). So every step lowers
+  // the objective, and β's fixed point is the exact step's.
   // Only the first `active` of `comps` move (the first coarse iterations use few components); the
-  // held J^T J is over all of them.
-  absl::Status CoarseShapeStep(const Matches& matches, const std::vector<Component>& comps,
-                               int active);
-  // J^T r of PointShapeSystem, by the stitching's transpose.
+  // displacements are held for all of them.
+  absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps,
+                             int active);
+  // J^T r of PointShapeSystemFrom, by the stitching's transpose.
   void PointShapeGradient(const Matches& matches, const Normals& face_normals,
                           const Normals& vertex_normals, const std::vector<Component>& comps,
                           Eigen::VectorXd* Jtr);
-  // ‖J δ‖² of PointShapeSystem's J for coefficient changes δ of `comps` (the mesh synthesised
+  // ‖J δ‖² of PointShapeSystemFrom's J for coefficient changes δ of `comps` (the mesh synthesised
   // again: T is linear in β).
   absl::StatusOr<double> PointShapeQuadratic(const Matches& matches, const Normals& face_normals,
                                              const Normals& vertex_normals,
@@ -360,6 +357,7 @@ class Fitter {
     shape_ = WithCoefficients(comps, values);
     return UpdateShape();
   }
+  // The normal equations of the β step against V's edges (J^T J and J^T r over `comps`).
   void EdgeShapeSystem(const Vertices& target, const std::vector<Component>& comps,
                        Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
   absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
@@ -385,6 +383,7 @@ class Fitter {
     EdgeMatrix qe, edges;
     Vertices mesh;
     std::vector<Vertices> shape_displacements;
+    std::vector<Component> shape_displacement_comps;
     int shape_displacements_age = 0;
   };
   // Calls fn(member, saved) for every body member of the fitter and its slot in *s (all of
@@ -401,6 +400,7 @@ class Fitter {
     fn(edges_, s->edges);
     fn(mesh_, s->mesh);
     fn(shape_displacements_, s->shape_displacements);
+    fn(shape_displacement_comps_, s->shape_displacement_comps);
     fn(shape_displacements_age_, s->shape_displacements_age);
   }
   void SwapState(BodyState* s) {
@@ -497,9 +497,10 @@ class Fitter {
   FaceMatrix S_, Q_, R_;
   EdgeMatrix qe_, edges_;
   Vertices mesh_;
-  // CoarseShapeStep's held vertex displacements per component (empty when none) and the steps
-  // that have used them.
+  // HeldShapeStep's held vertex displacements of the components shape_displacement_comps_
+  // (empty when none) and the steps that have used them.
   std::vector<Vertices> shape_displacements_;
+  std::vector<Component> shape_displacement_comps_;
   int shape_displacements_age_ = 0;
   std::unique_ptr<internal::VertexSolver> vertex_solver_;
   // Robust loss scale of the point terms: annealed from large to the option's during the coarse
@@ -876,14 +877,6 @@ absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen
   return SetShapeCoefficients(comps, step.current + step.delta);
 }
 
-absl::Status Fitter::ShapeStepPoints(const Matches& matches, const std::vector<Component>& comps) {
-  if (comps.empty()) return absl::OkStatus();
-  Eigen::MatrixXd JtJ;
-  Eigen::VectorXd Jtr;
-  PointShapeSystem(matches, comps, &JtJ, &Jtr);
-  return SolveShape(comps, JtJ, Jtr);
-}
-
 template <typename Fn>
 void Fitter::ForEachShapeTerm(const Matches& matches, const Normals& face_normals,
                               const Normals& vertex_normals, Fn fn) const {
@@ -937,15 +930,6 @@ std::vector<Vertices> Fitter::ShapeDisplacements(const std::vector<Component>& c
                                            entry_major_count, qe_.row(f).data(), e);
     for (int i = entry_major_count; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
   });
-}
-
-void Fitter::PointShapeSystem(const Matches& matches, const std::vector<Component>& comps,
-                              Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) {
-  const std::vector<Vertices> basis = ShapeDisplacements(comps);
-  Normals face_normals, vertex_normals;
-  topology_.Normals(mesh_, &face_normals, &vertex_normals);
-  PointShapeSystemFrom(matches, face_normals, vertex_normals, basis, static_cast<int>(comps.size()),
-                       JtJ, Jtr);
 }
 
 void Fitter::PointShapeSystemFrom(const Matches& matches, const Normals& face_normals,
@@ -1037,8 +1021,8 @@ absl::StatusOr<double> Fitter::PointShapeQuadratic(const Matches& matches,
   return sum;
 }
 
-absl::Status Fitter::CoarseShapeStep(const Matches& matches, const std::vector<Component>& comps,
-                                     int active) {
+absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Component>& comps,
+                                   int active) {
   const int n = std::min<int>(active, static_cast<int>(comps.size()));
   if (n <= 0) return absl::OkStatus();
   const std::vector<Component> moving(comps.begin(), comps.begin() + n);
@@ -1046,9 +1030,10 @@ absl::Status Fitter::CoarseShapeStep(const Matches& matches, const std::vector<C
   Eigen::VectorXd Jtr;
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);
-  if (shape_displacements_.size() != comps.size() ||
+  if (shape_displacement_comps_ != comps || shape_displacements_.size() != comps.size() ||
       shape_displacements_age_ >= kShapeDisplacementsAge) {
     shape_displacements_ = ShapeDisplacements(comps);
+    shape_displacement_comps_ = comps;
     shape_displacements_age_ = 1;
     PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                          &Jtr);
@@ -1211,7 +1196,7 @@ void Fitter::ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta) {
   pose_ = next;
   UpdatePose();
   Synthesize();
-  shape_displacements_.clear();  // the limbs jumped: CoarseShapeStep's are another body's
+  shape_displacements_.clear();  // the limbs jumped: HeldShapeStep's are another body's
 }
 
 void Fitter::PlaceOnto(const Vertices& target) {
@@ -1244,7 +1229,7 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
     const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
                                               : options_.shape_components;
     SYMSCAPE_RETURN_IF_ERROR(
-        CoarseShapeStep(matches, Components(options_.shape_components, /*with_asym=*/false), n));
+        HeldShapeStep(matches, Components(options_.shape_components, /*with_asym=*/false), n));
     Synthesize();
   }
   *mean_distance_m = matches.mean_distance_m;
@@ -1740,7 +1725,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       // 6.14). A single view keeps the edges: without the model-to-scan terms the points leave
       // the unseen side to the prior (single-view worst 7.70 -> 7.87 mm by points).
       Synthesize();
-      SYMSCAPE_RETURN_IF_ERROR(ShapeStepPoints(mesh_matches, all));
+      SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(mesh_matches, all, static_cast<int>(all.size())));
     }
     Synthesize();
     PlaceOnto(V);
