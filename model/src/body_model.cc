@@ -803,8 +803,9 @@ std::vector<Vertices> BodyModel::StitchDisplacements(
 Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> BodyModel::StitchEdgeGradients(
     const Vertices& forces) const {
   const int nv = num_vertices();
-  Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> g(num_faces(), 6);
-  if (forces.rows() != nv) return g.setZero();  // precondition: one row per vertex
+  using Gradients = Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor>;
+  if (forces.rows() != nv) return Gradients();  // precondition: one row per vertex
+  Gradients g(num_faces(), 6);
   // Place() moves every vertex by minus the root vertices' mean: its transpose takes the total
   // force off the root vertices, shared evenly.
   Eigen::Matrix<double, Eigen::Dynamic, 3, Eigen::RowMajor> f = forces;

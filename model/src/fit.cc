@@ -4,12 +4,12 @@
 //   align         units, up axis, facing and placement (internal/fit_align.h)
 //   coarse        articulated ICP: correspondences on the model mesh T(β, θ), a Ceres pose solve
 //                 with robust point terms (every part moved rigidly, parts tied at their joints),
-//                 then β by a linear solve against the points (T is linear in β for fixed θ);
-//                 few components first, subsampled points
+//                 then a β step against the points (T is linear in β for fixed θ; see
+//                 HeldShapeStep); few components first, subsampled points
 //   fine          the paper's alternation with free vertices V: correspondences on V, V by the
 //                 sparse stitching solve with point terms, θ by a Ceres solve of the stitching
-//                 energy against V plus point terms on the model mesh, β by a linear solve against
-//                 those point terms (a single view: against V's edges)
+//                 energy against V plus point terms on the model mesh, a β step against those
+//                 point terms (a single view: a linear solve against V's edges)
 //   refit         a last V step, then θ fitted to V's vertices vertex to vertex, β held (full
 //                 scans after a fine stage, but not scans the rest-coverage test found to be rest
 //                 scans)
@@ -125,8 +125,6 @@ constexpr double kRestScanUnexplained = 0.15;
 constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
 constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
-// HeldShapeStep computes the components' displacements again after this many steps used them.
-constexpr int kShapeDisplacementsAge = 4;
 // The coarse stage has converged when its mean match distance changed by less than
 // kCoarseConvergedRelative and the mesh moved by less than kCoarseConvergedMovedM (RMS over the
 // vertices) in one iteration. At 0.5 mm the stage stopped while the limbs and the shape were still
@@ -239,12 +237,7 @@ struct Matches {
   double mean_distance_m = 0;  // scan to model, over the kept matches
 };
 
-// One active shape coefficient: symmetric component s or antisymmetric component a.
-struct Component {
-  bool asym = false;
-  int index = 0;
-  bool operator==(const Component& o) const { return asym == o.asym && index == o.index; }
-};
+using Component = internal::ShapeComponent;
 
 double Cauchy(double d, double scale) { return 1.0 / (1.0 + (d / scale) * (d / scale)); }
 
@@ -287,8 +280,6 @@ class Fitter {
   void Synthesize() { mesh_ = Stitched(edges_, model_.RootCentroid(pose_)); }
   // d(edges)/d(coefficient) for the current pose: R_f S^c_f Q_f ē_fk.
   EdgeMatrix ComponentEdges(const Component& c) const;
-  // Face f's row of ComponentEdges(c) (6 numbers) into `e`.
-  void ComponentFaceEdges(const Component& c, int f, double* e) const;
 
   // --- Steps.
   // `dead_zone_m` > 0 shortens model-to-scan pairs by that much and drops shorter ones.
@@ -303,7 +294,8 @@ class Fitter {
   absl::Status PoseStep(const Matches* matches, const Vertices* target, bool rigid,
                         int* ceres_iterations);
   absl::Status ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps);
-  // The vertex displacements of the components for the current pose (one stitch per component).
+  // The vertex displacements of the components for the current pose (the stitching of every
+  // component's edges, in one wide solve).
   std::vector<Vertices> ShapeDisplacements(const std::vector<Component>& comps) const;
   // The normal equations of the β step against the points (J^T J and J^T r) over the first n of
   // the given displacements, with the mesh's normals given (Jtr may be null).
@@ -311,26 +303,31 @@ class Fitter {
                             const Normals& vertex_normals, const std::vector<Vertices>& basis,
                             int n, Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) const;
   // The β step against the points of the coarse and fine stages. The components' vertex
-  // displacements (a stitch per component: the bulk of a coarse iteration) are computed when the
-  // components change, after a limb jump or a new start, and when kShapeDisplacementsAge steps
-  // have used them; every other step builds J^T J from the held displacements at the current
-  // matches, takes the exact gradient J^T r (one stitch, by the stitching's transpose) and goes to
-  // the minimum of the β objective along that direction (one stitch more). So every step lowers
-  // the objective, and β's fixed point is the exact step's.
+  // displacements (the bulk of a coarse iteration) are computed when the components change, after
+  // a limb jump or a new start, and when FitOptions::shape_displacement_steps steps have used
+  // them, and that step is the exact Gauss-Newton step. The steps in between build J^T J from the
+  // held displacements at the current matches, take the exact gradient J^T r (one stitch, by the
+  // stitching's transpose) and go to the minimum of the β objective along that direction (one
+  // synthesis more). So each step lowers the objective for its matches, weights and normals, and
+  // a fixed point of these steps is one of the exact step.
   // Only the first `active` of `comps` move (the first coarse iterations use few components); the
-  // displacements are held for all of them.
+  // displacements are held for all of them. (In symmetric mode the fine stage's components are the
+  // coarse stage's, and its first step may use the coarse stage's displacements; with
+  // antisymmetric components it computes its own.)
   absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps,
                              int active);
   // J^T r of PointShapeSystemFrom, by the stitching's transpose.
   void PointShapeGradient(const Matches& matches, const Normals& face_normals,
                           const Normals& vertex_normals, const std::vector<Component>& comps,
-                          Eigen::VectorXd* Jtr);
-  // ‖J δ‖² of PointShapeSystemFrom's J for coefficient changes δ of `comps` (the mesh synthesised
-  // again: T is linear in β).
+                          Eigen::VectorXd* Jtr) const;
+  // ‖J δ‖² of PointShapeSystemFrom's J for the change δ that takes the coefficients of `comps` to
+  // `moved`: the mesh is synthesised at `moved` (T is linear in β; the shape matrices are summed
+  // in floats, as for the fit's own mesh) and compared with mesh_, which must be the current
+  // synthesis.
   absl::StatusOr<double> PointShapeQuadratic(const Matches& matches, const Normals& face_normals,
                                              const Normals& vertex_normals,
                                              const std::vector<Component>& comps,
-                                             const Eigen::VectorXd& delta);
+                                             const Eigen::VectorXd& moved) const;
   // Calls fn(p, normal, z, w, vertices, bary, count) for each point term of the β steps: the mesh
   // point p (Σ bary_j mesh(vertices_j) over `count` vertices), its unit normal (from the mesh's
   // normals given), its scan target z and its weight w (the Cauchy weight's square root times the
@@ -338,12 +335,11 @@ class Fitter {
   template <typename Fn>
   void ForEachShapeTerm(const Matches& matches, const Normals& face_normals,
                         const Normals& vertex_normals, Fn fn) const;
-  // How many of `comps` lead as 0, 1, ... within the cache's entry-major copy of the basis.
-  int EntryMajorCount(const std::vector<Component>& comps) const;
   // The Gauss-Newton step of a β system with the shape prior: the coefficients of `comps` now,
   // the step, the prior's precisions and the right-hand side b (the step solves A δ = b).
   struct ShapeNewton {
     Eigen::VectorXd current, delta, precision, b;
+    double ridge = 0;  // added to A's diagonal beside the precisions
   };
   ShapeNewton NewtonShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
                           const Eigen::VectorXd& Jtr) const;
@@ -522,17 +518,12 @@ absl::Status Fitter::UpdateShape() {
   return absl::OkStatus();
 }
 
-void Fitter::ComponentFaceEdges(const Component& c, int f, double* e) const {
-  const ModelData& d = model_.data();
-  const float* basis = c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data();
-  internal::ComponentFaceEdges(R_.row(f).data(), basis + 9 * static_cast<size_t>(f),
-                               qe_.row(f).data(), e);
-}
-
 EdgeMatrix Fitter::ComponentEdges(const Component& c) const {
   const int nf = model_.num_faces();
   EdgeMatrix out(nf, 6);
-  for (int f = 0; f < nf; ++f) ComponentFaceEdges(c, f, out.row(f).data());
+  for (int f = 0; f < nf; ++f) {
+    internal::ComponentFaceEdges(model_.data(), c, R_, qe_, f, out.row(f).data());
+  }
   return out;
 }
 
@@ -849,7 +840,8 @@ Fitter::ShapeNewton Fitter::NewtonShape(const std::vector<Component>& comps,
     out.b[i] -= precision * out.current[i];
   }
   // A tiny ridge keeps the system definite when the prior is off and a component is unseen.
-  A.diagonal().array() += 1e-9 * std::max(1.0, A.diagonal().maxCoeff());
+  out.ridge = 1e-9 * std::max(1.0, A.diagonal().maxCoeff());
+  A.diagonal().array() += out.ridge;
   out.delta = A.ldlt().solve(out.b);
   return out;
 }
@@ -907,29 +899,8 @@ void Fitter::ForEachShapeTerm(const Matches& matches, const Normals& face_normal
   }
 }
 
-int Fitter::EntryMajorCount(const std::vector<Component>& comps) const {
-  const int n = static_cast<int>(comps.size());
-  const int stride = cache_->shape_basis_entry_major_components;
-  int count = 0;
-  while (count < n && count < stride && !comps[count].asym && comps[count].index == count) {
-    ++count;
-  }
-  return count;
-}
-
 std::vector<Vertices> Fitter::ShapeDisplacements(const std::vector<Component>& comps) const {
-  const int n = static_cast<int>(comps.size());
-  // T(β, θ) is linear in β: each component moves the vertices by Stitch(R S^c Q ē, 0).
-  // Components 0, 1, ... from the cache's entry-major copy of the basis, the rest one by one.
-  const int stride = cache_->shape_basis_entry_major_components;
-  const int entry_major_count = EntryMajorCount(comps);
-  const float* entry_major = cache_->shape_basis_entry_major.data();
-  return model_.StitchDisplacements(n, [&](int f, double* e) {
-    internal::ComponentFaceEdgesEntryMajor(R_.row(f).data(),
-                                           entry_major + 9 * static_cast<size_t>(f) * stride, stride,
-                                           entry_major_count, qe_.row(f).data(), e);
-    for (int i = entry_major_count; i < n; ++i) ComponentFaceEdges(comps[i], f, e + 6 * i);
-  });
+  return internal::ComponentDisplacements(model_, *cache_, R_, qe_, comps);
 }
 
 void Fitter::PointShapeSystemFrom(const Matches& matches, const Normals& face_normals,
@@ -960,11 +931,11 @@ void Fitter::PointShapeSystemFrom(const Matches& matches, const Normals& face_no
 
 void Fitter::PointShapeGradient(const Matches& matches, const Normals& face_normals,
                                 const Normals& vertex_normals, const std::vector<Component>& comps,
-                                Eigen::VectorXd* Jtr) {
-  const int n = static_cast<int>(comps.size());
+                                Eigen::VectorXd* Jtr) const {
   // Σ_rows J r = Σ_terms g · F with g the term's displacement per coefficient and F its force
   // (internal::PointTermForce), spread on its vertices; the stitching's transpose carries the
-  // forces to the edges, and the components' edges carry those to the coefficients.
+  // forces to the edges, and the components' edges carry those to the coefficients
+  // (internal::ComponentForceDots).
   Vertices forces = Vertices::Zero(model_.num_vertices(), 3);
   ForEachShapeTerm(
       matches, face_normals, vertex_normals,
@@ -974,37 +945,14 @@ void Fitter::PointShapeGradient(const Matches& matches, const Normals& face_norm
             internal::PointTermForce(normal, p - z, w, kPlaneWeight, kPointWeight);
         for (int j = 0; j < count; ++j) forces.row(v[j]) += bary[j] * force.transpose();
       });
-  const auto g = model_.StitchEdgeGradients(forces);
-  const int stride = cache_->shape_basis_entry_major_components;
-  const int entry_major_count = EntryMajorCount(comps);
-  const float* entry_major = cache_->shape_basis_entry_major.data();
-  Jtr->setZero(n);
-  const int nf = model_.num_faces();
-  double e[6];
-  for (int f = 0; f < nf; ++f) {
-    internal::ComponentEdgeDotsEntryMajor(
-        R_.row(f).data(), entry_major + 9 * static_cast<size_t>(f) * stride, stride,
-        entry_major_count, qe_.row(f).data(), g.row(f).data(), Jtr->data());
-    for (int i = entry_major_count; i < n; ++i) {
-      ComponentFaceEdges(comps[i], f, e);
-      double sum = 0;
-      for (int k = 0; k < 6; ++k) sum += e[k] * g(f, k);
-      (*Jtr)[i] += sum;
-    }
-  }
+  *Jtr = internal::ComponentForceDots(model_, *cache_, R_, qe_, comps, forces);
 }
 
 absl::StatusOr<double> Fitter::PointShapeQuadratic(const Matches& matches,
                                                    const Normals& face_normals,
                                                    const Normals& vertex_normals,
                                                    const std::vector<Component>& comps,
-                                                   const Eigen::VectorXd& delta) {
-  Eigen::VectorXd moved(comps.size());
-  for (size_t i = 0; i < comps.size(); ++i) {
-    const Component& c = comps[i];
-    const Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
-    moved[i] = (c.index < coeffs.size() ? coeffs[c.index] : 0.0) + delta[i];
-  }
+                                                   const Eigen::VectorXd& moved) const {
   SYMSCAPE_ASSIGN_OR_RETURN(const FaceMatrix S, model_.FaceShapes(WithCoefficients(comps, moved)));
   EdgeMatrix edges;
   internal::ShapeAndRotateEdges(R_, S, qe_, &edges);
@@ -1031,7 +979,7 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);
   if (shape_displacement_comps_ != comps || shape_displacements_.size() != comps.size() ||
-      shape_displacements_age_ >= kShapeDisplacementsAge) {
+      shape_displacements_age_ >= options_.shape_displacement_steps) {
     shape_displacements_ = ShapeDisplacements(comps);
     shape_displacement_comps_ = comps;
     shape_displacements_age_ = 1;
@@ -1046,11 +994,14 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
   const ShapeNewton step = NewtonShape(moving, JtJ, Jtr);
   if (!step.delta.allFinite()) return absl::OkStatus();
   // The β objective along δ is the quadratic ‖r + α J δ‖² + Σ_i p_i (β_i + α δ_i)² (T is linear
-  // in β): its minimum is at α = δ·b / (‖J δ‖² + Σ_i p_i δ_i²), b = −J^T r − p β.
-  SYMSCAPE_ASSIGN_OR_RETURN(
-      const double along,
-      PointShapeQuadratic(matches, face_normals, vertex_normals, moving, step.delta));
-  const double curvature = along + step.delta.cwiseAbs2().dot(step.precision);
+  // in β): its minimum is at α = δ·b / (‖J δ‖² + Σ_i p_i δ_i²), b = −J^T r − p β. The exact
+  // step's ridge counts too: with the prior off, a direction the matches do not see would
+  // otherwise have no curvature.
+  SYMSCAPE_ASSIGN_OR_RETURN(const double along,
+                            PointShapeQuadratic(matches, face_normals, vertex_normals, moving,
+                                                step.current + step.delta));
+  const double curvature =
+      along + step.delta.cwiseAbs2().dot(step.precision) + step.ridge * step.delta.squaredNorm();
   const double slope = step.delta.dot(step.b);
   if (!(curvature > 0) || !(slope > 0)) return absl::OkStatus();
   const double alpha = slope / curvature;
@@ -1596,6 +1547,12 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
           }
           if (u.score < t.score || (u.score == t.score && &u < &t)) t.alive = false;
         }
+      }
+      // A dropped trial does not run again: its held β displacements (6 MB on the default body)
+      // go now, not with the trials. (Were it swapped in again, the next β step would compute
+      // them anew.)
+      for (Trial& t : states) {
+        if (!t.alive) std::vector<Vertices>().swap(t.state.shape_displacements);
       }
       done += 2;
     }

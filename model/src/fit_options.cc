@@ -124,6 +124,10 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
     return absl::InvalidArgumentError(
         absl::StrCat("shape_prior_weight must be finite and >= 0, got ", shape_prior_weight));
   }
+  if (shape_displacement_steps < 1 || shape_displacement_steps > 1000) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "shape_displacement_steps must be in [1, 1000], got ", shape_displacement_steps));
+  }
   if (max_points < 1) {
     return absl::InvalidArgumentError(absl::StrCat("max_points must be >= 1, got ", max_points));
   }

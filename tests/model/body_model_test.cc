@@ -252,8 +252,8 @@ TEST_F(ToyModelTest, StitchEdgeGradientsAreTheTransposeOfTheDisplacements) {
   for (int v = 0; v < nv; ++v) root_count += on_root(v, 0) != 0;
   ASSERT_GT(root_count, 0);
   EXPECT_LT(symmetric().StitchEdgeGradients(on_root).cwiseAbs().maxCoeff(), 1e-9);
-  // The wrong row count gives zeros, not a read past the end.
-  EXPECT_EQ(symmetric().StitchEdgeGradients(Vertices::Ones(nv - 1, 3)).cwiseAbs().maxCoeff(), 0.0);
+  // The wrong row count gives nothing, not a read past the end.
+  EXPECT_EQ(symmetric().StitchEdgeGradients(Vertices::Ones(nv - 1, 3)).rows(), 0);
 }
 
 TEST_F(ToyModelTest, StitcherMatchesADirectSparseSolve) {

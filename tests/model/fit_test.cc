@@ -173,6 +173,50 @@ TEST(FitMeshTest, PointTermForceAndCurvatureAreThoseOfTheTermsRows) {
   }
 }
 
+TEST(FitComponentsTest, ForceDotsAreTheForcesOnEachComponentsDisplacements) {
+  // The held β steps' gradient: Σ_v F_v · D_c(v) for every component, through the stitching's
+  // transpose, against the displacements themselves. The components are the entry-major ones,
+  // two past the copy and two antisymmetric, in a bent pose.
+  testutil::ToyModelOptions o;
+  o.num_shape_components = internal::kEntryMajorComponents + 2;
+  o.num_asym_components = 2;
+  o.seed = 13;
+  absl::StatusOr<std::shared_ptr<const BodyModel>> model =
+      BodyModel::Create(testutil::MakeToyModelData(o));
+  ASSERT_TRUE(model.ok()) << model.status();
+  const BodyModel& m = **model;
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
+      internal::GetFitModelCache(m);
+  ASSERT_TRUE(cache.ok()) << cache.status();
+  Pose pose = Pose::Rest(m.num_parts());
+  std::mt19937 rng(31);
+  std::normal_distribution<double> normal;
+  for (int b = 1; b < m.num_parts(); ++b) {
+    pose.rotations[b] = 0.4 * Eigen::Vector3d(normal(rng), normal(rng), normal(rng));
+  }
+  internal::FaceMatrix Q, R;
+  m.FacePoseDeformations(pose, &Q, &R);
+  internal::EdgeMatrix qe;
+  internal::PoseDeformEdges(Q, (*cache)->template_edges, &qe);
+  std::vector<internal::ShapeComponent> comps;
+  for (int c = 0; c < o.num_shape_components; ++c) comps.push_back({false, c});
+  comps.push_back({true, 1});
+  comps.push_back({true, 0});
+  ASSERT_EQ(internal::EntryMajorCount(**cache, comps), internal::kEntryMajorComponents);
+  Vertices forces(m.num_vertices(), 3);
+  for (int64_t i = 0; i < forces.size(); ++i) forces.data()[i] = normal(rng);
+  const std::vector<Vertices> D = internal::ComponentDisplacements(m, **cache, R, qe, comps);
+  const Eigen::VectorXd dots = internal::ComponentForceDots(m, **cache, R, qe, comps, forces);
+  ASSERT_EQ(D.size(), comps.size());
+  ASSERT_EQ(dots.size(), static_cast<Eigen::Index>(comps.size()));
+  for (size_t c = 0; c < comps.size(); ++c) {
+    const double want = (forces.array() * D[c].array()).sum();
+    EXPECT_NEAR(dots[c], want, 1e-9 * std::max(1.0, std::abs(want)))
+        << (comps[c].asym ? "antisymmetric " : "symmetric ") << comps[c].index;
+    EXPECT_GT(std::abs(want), 1e-6) << c;  // a component that moves the body
+  }
+}
+
 TEST(FitComponentsTest, RecoversAComponentPastTheEntryMajorOnes) {
   // The β step takes components 0 .. kEntryMajorComponents − 1 from the cache's entry-major copy
   // and the rest (and, in learned mode, the antisymmetric ones) one by one from the model's rows.
@@ -201,14 +245,21 @@ TEST(FitComponentsTest, RecoversAComponentPastTheEntryMajorOnes) {
   absl::StatusOr<testutil::ScanFixture> s =
       testutil::MakeScan(**model, shape, Pose::Rest((*model)->num_parts()), synth);
   ASSERT_TRUE(s.ok()) << s.status();
-  FitOptions options;
-  options.shape_components = o.num_shape_components;
-  options.symmetry = SymmetryMode::kLearned;
-  absl::StatusOr<FitResult> r = Fit(**model, s->scan.cloud, options);
-  ASSERT_TRUE(r.ok()) << r.status();
-  ASSERT_EQ(r->shape.coefficients.size(), o.num_shape_components);
-  EXPECT_NEAR(r->shape.coefficients[k], shape.coefficients[k], 0.25 * shape.coefficients[k]);
-  EXPECT_LT(MeanVertexDistance(r->mesh, s->truth_scan), 0.006) << r->summary.message;
+  // Every β step exact, the default, and the displacements computed only when the components
+  // change (every other step a held one, so a wrong held gradient would leave component k off).
+  for (int steps : {1, 4, 1000}) {
+    FitOptions options;
+    options.shape_components = o.num_shape_components;
+    options.symmetry = SymmetryMode::kLearned;
+    options.shape_displacement_steps = steps;
+    absl::StatusOr<FitResult> r = Fit(**model, s->scan.cloud, options);
+    ASSERT_TRUE(r.ok()) << r.status();
+    ASSERT_EQ(r->shape.coefficients.size(), o.num_shape_components);
+    EXPECT_NEAR(r->shape.coefficients[k], shape.coefficients[k], 0.25 * shape.coefficients[k])
+        << "shape_displacement_steps " << steps;
+    EXPECT_LT(MeanVertexDistance(r->mesh, s->truth_scan), 0.006)
+        << "shape_displacement_steps " << steps << ": " << r->summary.message;
+  }
 }
 
 TEST_F(FitTest, CacheHoldsTheFirstShapeComponentsEntryMajor) {
@@ -910,6 +961,10 @@ TEST_F(FitTest, RejectsBadOptions) {
   o = Options();
   o.num_threads = 0;
   EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  o = Options();
+  o.shape_displacement_steps = 0;
+  EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(o.Validate(model()).message().find("shape_displacement_steps"), std::string::npos);
   absl::Status named = [&] {
     FitOptions bad = Options();
     bad.time_limit_s = std::nan("");

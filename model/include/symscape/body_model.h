@@ -165,7 +165,8 @@ class BodyModel {
   // The transpose of StitchDisplacements' map from edges to displacements: for per-vertex
   // `forces` (|V| x 3) the per-face gradients g (|F| x 6, laid out as the edges) with
   // Σ_v forces_v · D(e)_v = Σ_f g_f · e_f for every edge set e, D(e) = Stitch(e, 0). The gradient
-  // of a function of the stitched vertices with respect to the edges, in one solve.
+  // of a function of the stitched vertices with respect to the edges, in one solve. Empty when
+  // `forces` does not have a row per vertex (as Stitch() for a wrong edge count).
   Eigen::Matrix<double, Eigen::Dynamic, 6, Eigen::RowMajor> StitchEdgeGradients(
       const Vertices& forces) const;
   // Where the root part's centroid goes under `pose` (rigid transform of the template's).

@@ -68,6 +68,12 @@ struct FitOptions {
   bool return_registration = false;  // also compute the free-form registration V
   // Multiplies the Gaussian shape prior (from the model's variances), >= 0; 0 = no prior.
   double shape_prior_weight = 1.0;
+  // β steps against the points per stitch of the shape components' displacements, >= 1. The steps
+  // in between reuse them for J^T J, with the exact gradient and a line search; 1 makes every
+  // step the exact Gauss-Newton step. 4: both posed benchmark sets at or below the exact step's
+  // median M_abs, 14-15% fewer instructions per fit; 8 was faster but moved two posed scans by
+  // 2-9 mm.
+  int shape_displacement_steps = 4;
   int max_points = 200000;           // larger clouds are rejected (ResourceExhausted)
   int num_threads = 1;               // >= 1
   // Before the articulated iterations, swing every limb to its best-scoring direction about its

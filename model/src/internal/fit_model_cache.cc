@@ -155,6 +155,68 @@ absl::StatusOr<std::shared_ptr<const FitModelCache>> GetFitModelCache(const Body
   return std::shared_ptr<const FitModelCache>(held, slot.cache.get());
 }
 
+void ComponentFaceEdges(const ModelData& d, const ShapeComponent& c, const FaceMatrix& R,
+                        const EdgeMatrix& qe, int f, double* e) {
+  const float* basis =
+      c.asym ? d.asym_basis.row(c.index).data() : d.shape_basis.row(c.index).data();
+  ComponentFaceEdges(R.row(f).data(), basis + 9 * static_cast<size_t>(f), qe.row(f).data(), e);
+}
+
+int EntryMajorCount(const FitModelCache& cache, const std::vector<ShapeComponent>& comps) {
+  const int n = static_cast<int>(comps.size());
+  const int stride = cache.shape_basis_entry_major_components;
+  int count = 0;
+  while (count < n && count < stride && !comps[count].asym && comps[count].index == count) {
+    ++count;
+  }
+  return count;
+}
+
+std::vector<Vertices> ComponentDisplacements(const BodyModel& model, const FitModelCache& cache,
+                                             const FaceMatrix& R, const EdgeMatrix& qe,
+                                             const std::vector<ShapeComponent>& comps) {
+  const int n = static_cast<int>(comps.size());
+  const int stride = cache.shape_basis_entry_major_components;
+  const int entry_major_count = EntryMajorCount(cache, comps);
+  const float* entry_major = cache.shape_basis_entry_major.data();
+  return model.StitchDisplacements(n, [&](int f, double* e) {
+    ComponentFaceEdgesEntryMajor(R.row(f).data(), entry_major + 9 * static_cast<size_t>(f) * stride,
+                                 stride, entry_major_count, qe.row(f).data(), e);
+    for (int i = entry_major_count; i < n; ++i) {
+      ComponentFaceEdges(model.data(), comps[i], R, qe, f, e + 6 * i);
+    }
+  });
+}
+
+Eigen::VectorXd ComponentForceDots(const BodyModel& model, const FitModelCache& cache,
+                                   const FaceMatrix& R, const EdgeMatrix& qe,
+                                   const std::vector<ShapeComponent>& comps,
+                                   const Vertices& forces) {
+  const int n = static_cast<int>(comps.size());
+  Eigen::VectorXd out = Eigen::VectorXd::Zero(n);
+  const auto g = model.StitchEdgeGradients(forces);
+  if (g.rows() != model.num_faces()) return out;  // precondition: a force per vertex
+  const int stride = cache.shape_basis_entry_major_components;
+  const int entry_major_count = EntryMajorCount(cache, comps);
+  const float* entry_major = cache.shape_basis_entry_major.data();
+  const int nf = model.num_faces();
+  double e[6];
+  for (int f = 0; f < nf; ++f) {
+    if (entry_major_count > 0) {
+      ComponentEdgeDotsEntryMajor(R.row(f).data(),
+                                  entry_major + 9 * static_cast<size_t>(f) * stride, stride,
+                                  entry_major_count, qe.row(f).data(), g.row(f).data(), out.data());
+    }
+    for (int i = entry_major_count; i < n; ++i) {
+      ComponentFaceEdges(model.data(), comps[i], R, qe, f, e);
+      double sum = 0;
+      for (int k = 0; k < 6; ++k) sum += e[k] * g(f, k);
+      out[i] += sum;
+    }
+  }
+  return out;
+}
+
 Vertices SurfaceSamples(const FitModelCache& cache, const Faces& faces, const Vertices& mesh) {
   Vertices out(cache.sample_faces.size(), 3);
   for (size_t k = 0; k < cache.sample_faces.size(); ++k) {

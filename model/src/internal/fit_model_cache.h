@@ -57,6 +57,34 @@ struct FitModelCache {
   AlignReferences align;
 };
 
+// One shape coefficient of the fit's β steps: symmetric component `index` (ModelData::shape_basis)
+// or antisymmetric component `index` (asym_basis).
+struct ShapeComponent {
+  bool asym = false;
+  int index = 0;
+  bool operator==(const ShapeComponent& o) const { return asym == o.asym && index == o.index; }
+};
+
+// Face f's edges of component c for the pose terms R (per face rotation) and qe (Q ē):
+// R_f S^c_f Q_f ē_f, e_2 then e_3 (6 numbers) into `e`.
+void ComponentFaceEdges(const ModelData& d, const ShapeComponent& c, const FaceMatrix& R,
+                        const EdgeMatrix& qe, int f, double* e);
+// How many of `comps` lead as 0, 1, ... within the cache's entry-major copy of the basis (those
+// are read from it, the rest from the model's rows).
+int EntryMajorCount(const FitModelCache& cache, const std::vector<ShapeComponent>& comps);
+// The vertex displacements D_c of every component's edges, stitched with the root centroid at the
+// origin (BodyModel::StitchDisplacements, one wide solve): T(β, θ) moves by Σ_c δ_c D_c.
+std::vector<Vertices> ComponentDisplacements(const BodyModel& model, const FitModelCache& cache,
+                                             const FaceMatrix& R, const EdgeMatrix& qe,
+                                             const std::vector<ShapeComponent>& comps);
+// Σ_v forces_v · D_c(v) for every component (D_c as above), without the displacements: the
+// forces go back through the stitching's transpose (BodyModel::StitchEdgeGradients, one solve)
+// and then to the components. `forces` has a row per vertex.
+Eigen::VectorXd ComponentForceDots(const BodyModel& model, const FitModelCache& cache,
+                                   const FaceMatrix& R, const EdgeMatrix& qe,
+                                   const std::vector<ShapeComponent>& comps,
+                                   const Vertices& forces);
+
 // The cache of `model`: built by the first call (concurrent callers wait for it), then shared.
 // A model the fit cannot use (no per-face shape space) gives the error every time.
 absl::StatusOr<std::shared_ptr<const FitModelCache>> GetFitModelCache(const BodyModel& model);

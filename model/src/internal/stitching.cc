@@ -122,6 +122,16 @@ void Stitcher::Solve(const double* edges, double* xyz, std::vector<double>* rhs)
 }
 
 void Stitcher::SolveRhs(double* Y, double* xyz) const {
+  Substitute(Y);
+  for (int i = 0; i < n_; ++i) {
+    const double* src = Y + 3 * static_cast<size_t>(perm_[i]);
+    xyz[3 * i] = src[0];
+    xyz[3 * i + 1] = src[1];
+    xyz[3 * i + 2] = src[2];
+  }
+}
+
+void Stitcher::Substitute(double* Y) const {
   const int n = n_;
   // L D Lᵀ y = rhs, all three coordinates in one pass over the factor.
   const int* cs = col_start_.data();
@@ -156,19 +166,13 @@ void Stitcher::SolveRhs(double* Y, double* xyz) const {
     Y[3 * j + 1] = y1;
     Y[3 * j + 2] = y2;
   }
-  for (int i = 0; i < n; ++i) {
-    const double* src = Y + 3 * static_cast<size_t>(perm_[i]);
-    xyz[3 * i] = src[0];
-    xyz[3 * i + 1] = src[1];
-    xyz[3 * i + 2] = src[2];
-  }
 }
 
 void Stitcher::EdgeGradients(const double* forces, double* g) const {
   const size_t n = static_cast<size_t>(n_);
-  std::vector<double> Y(3 * n), xyz(3 * n);
+  std::vector<double> Y(3 * n);
   for (size_t i = 0; i < n; ++i) std::copy(forces + 3 * i, forces + 3 * i + 3, &Y[3 * perm_[i]]);
-  SolveRhs(Y.data(), xyz.data());  // leaves L⁻¹ forces in Y, in the permuted numbering of faces_
+  Substitute(Y.data());  // L⁻¹ forces, in the permuted numbering of faces_
   const int nf = num_faces();
   for (int f = 0; f < nf; ++f) {
     const double* a = &Y[3 * static_cast<size_t>(faces_(f, 0))];

@@ -79,6 +79,9 @@ class Stitcher {
   int factor_nonzeros() const { return static_cast<int>(values_.size()); }
 
  private:
+  // L y = rhs in place, in the permuted numbering (SolveRhs without writing the vertices out).
+  void Substitute(double* Y) const;
+
   int n_ = 0;
   Faces faces_;  // in the permuted numbering, so that AddFaceEdges fills the permuted system
   // Unit lower-triangular factor in compressed columns (diagonal not stored), D⁻¹, and the
