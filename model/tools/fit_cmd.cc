@@ -204,6 +204,7 @@ struct BenchArgs {
   double shape_prior = FitOptions().shape_prior_weight;
   double loss_scale_m = FitOptions().robust_loss_scale_m;
   int max_iterations = FitOptions().max_iterations;
+  int shape_displacement_steps = FitOptions().shape_displacement_steps;
   int only = -1;  // a single test mesh of the set
   // Only the scan at this position of the selected set (from 0), synthesised exactly as in the
   // whole set's run (same seed, units, rotation and view), so that one scan of a set's run can be
@@ -455,6 +456,7 @@ int RunBench(BenchArgs args) {
     o.shape_prior_weight = args.shape_prior;
     o.robust_loss_scale_m = args.loss_scale_m;
     o.max_iterations = args.max_iterations;
+    o.shape_displacement_steps = args.shape_displacement_steps;
     o.time_limit_s = args.time_limit_s;
     o.search_limbs = args.search_limbs;
     o.pose_hypotheses = !args.no_pose_hypotheses;
@@ -746,6 +748,10 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
+  bench->add_option("--shape-displacement-steps", b->shape_displacement_steps,
+                    "β steps per stitch of the shape components' displacements, >= 1 (1: every "
+                    "step exact; FitOptions::shape_displacement_steps)")
+      ->capture_default_str();
   bench->add_option("--loss-scale", b->loss_scale_m,
                     "robust (Cauchy) loss scale of the point residuals in metres, in (0, 1]")
       ->capture_default_str();
