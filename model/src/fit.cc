@@ -241,6 +241,14 @@ using Component = internal::ShapeComponent;
 
 double Cauchy(double d, double scale) { return 1.0 / (1.0 + (d / scale) * (d / scale)); }
 
+// Σ_j bary_j x(v_j) over `count` rows of x: where a point term of the β steps sits on a mesh (or
+// how far it moves with a displacement field).
+Eigen::Vector3d AtTerm(const Vertices& x, const int* v, const double* bary, int count) {
+  Eigen::Vector3d out = bary[0] * x.row(v[0]).transpose();
+  for (int j = 1; j < count; ++j) out += bary[j] * x.row(v[j]).transpose();
+  return out;
+}
+
 DistanceStats Stats(std::vector<double> d_m) {
   DistanceStats s;
   if (d_m.empty()) return s;
@@ -879,9 +887,7 @@ void Fitter::ForEachShapeTerm(const Matches& matches, const Normals& face_normal
       const int fc = m.surface.face;
       const double bary[3] = {m.surface.bary[0], m.surface.bary[1], m.surface.bary[2]};
       const int v[3] = {body_.faces(fc, 0), body_.faces(fc, 1), body_.faces(fc, 2)};
-      const Eigen::Vector3d p = bary[0] * mesh_.row(v[0]).transpose() +
-                                bary[1] * mesh_.row(v[1]).transpose() +
-                                bary[2] * mesh_.row(v[2]).transpose();
+      const Eigen::Vector3d p = AtTerm(mesh_, v, bary, 3);
       const Eigen::Vector3d z = scan_.row(m.scan).transpose();
       const double w = std::sqrt(Cauchy((p - z).norm(), scale)) * f;
       fn(p, Eigen::Vector3d(face_normals.row(fc).transpose()), z, w, v, bary, 3);
@@ -916,8 +922,7 @@ void Fitter::PointShapeSystemFrom(const Matches& matches, const Normals& face_no
           double w, const int* v, const double* bary, int count) {
         const Eigen::Vector3d e = p - z;
         for (int i = 0; i < n; ++i) {
-          Eigen::Vector3d g = bary[0] * basis[i].row(v[0]).transpose();
-          for (int j = 1; j < count; ++j) g += bary[j] * basis[i].row(v[j]).transpose();
+          const Eigen::Vector3d g = AtTerm(basis[i], v, bary, count);
           J(row, i) = w * kPlaneWeight * normal.dot(g);
           for (int k = 0; k < 3; ++k) J(row + 1 + k, i) = w * kPointWeight * g[k];
         }
@@ -962,9 +967,8 @@ absl::StatusOr<double> Fitter::PointShapeQuadratic(const Matches& matches,
       matches, face_normals, vertex_normals,
       [&](const Eigen::Vector3d&, const Eigen::Vector3d& normal, const Eigen::Vector3d&, double w,
           const int* v, const double* bary, int count) {
-        Eigen::Vector3d g = bary[0] * d.row(v[0]).transpose();
-        for (int j = 1; j < count; ++j) g += bary[j] * d.row(v[j]).transpose();
-        sum += internal::PointTermCurvature(normal, g, w, kPlaneWeight, kPointWeight);
+        sum += internal::PointTermCurvature(normal, AtTerm(d, v, bary, count), w, kPlaneWeight,
+                                            kPointWeight);
       });
   return sum;
 }
