@@ -1233,6 +1233,85 @@ TEST(CorrespondenceTest, NearestMatchesBruteForce) {
   }
 }
 
+// A search started from a guess finds what Nearest finds, whatever the guess (good, bad, none,
+// out of range), on 1 and 2 threads. Approximate searches stay within their factor of the nearest
+// distance; a search bounded by a distance finds the points within it and no others.
+TEST(CorrespondenceTest, NearestFromAGuessFindsTheNearest) {
+  std::mt19937 rng(6);
+  std::uniform_real_distribution<double> u(-1, 1);
+  Vertices pts(2000, 3), q(1200, 3);
+  for (int i = 0; i < pts.rows(); ++i) pts.row(i) << u(rng), u(rng), 0.3 * u(rng);
+  // Queries near the points and far off them (up to 3 units away).
+  for (int i = 0; i < q.rows(); ++i) q.row(i) << 3 * u(rng), 3 * u(rng), 3 * u(rng);
+  internal::PointIndex index;
+  ASSERT_TRUE(index.Build(pts).ok());
+  std::vector<int> exact;
+  std::vector<double> exact_d2;
+  index.Nearest(q, nullptr, 1, &exact, &exact_d2);
+  std::vector<int> hints(q.rows());
+  for (int i = 0; i < q.rows(); ++i) {
+    switch (i % 5) {
+      case 0:
+        hints[i] = exact[i];
+        break;  // the answer
+      case 1:
+        hints[i] = static_cast<int>(rng() % pts.rows());
+        break;  // anywhere
+      case 2:
+        hints[i] = -1;
+        break;  // none
+      case 3:
+        hints[i] = static_cast<int>(pts.rows()) + 5;
+        break;  // not in the index
+      default:
+        hints[i] = (exact[i] + 1) % static_cast<int>(pts.rows());  // a neighbour's
+    }
+  }
+  for (int threads : {1, 2}) {
+    std::vector<int> idx;
+    std::vector<double> d2;
+    index.NearestFrom(q, nullptr, hints, threads, &idx, &d2);
+    ASSERT_EQ(idx.size(), exact.size());
+    for (int i = 0; i < q.rows(); ++i) {
+      EXPECT_EQ(idx[i], exact[i]) << i;
+      EXPECT_EQ(d2[i], exact_d2[i]) << i;
+    }
+  }
+  // A subset of the rows, fewer hints than queries (the rest have none).
+  const std::vector<int> which = {7, 3, 1100};
+  std::vector<int> idx;
+  std::vector<double> d2;
+  index.NearestFrom(q, &which, {hints[7]}, 1, &idx, &d2);
+  ASSERT_EQ(idx.size(), which.size());
+  for (size_t i = 0; i < which.size(); ++i) EXPECT_EQ(idx[i], exact[which[i]]);
+
+  int farther = 0;
+  index.NearestFrom(q, nullptr, hints, 1, &idx, &d2, /*approximation=*/3);
+  for (int i = 0; i < q.rows(); ++i) {
+    ASSERT_GE(idx[i], 0);
+    EXPECT_LE(d2[i], 4 * exact_d2[i] * (1 + 1e-5) + 1e-12) << i;
+    EXPECT_NEAR(d2[i], (pts.row(idx[i]) - q.row(i)).squaredNorm(), 1e-12);
+    farther += d2[i] > exact_d2[i];
+  }
+  EXPECT_GT(farther, 0);  // else the approximation was not used
+
+  const double radius = 0.25;
+  int within = 0;
+  index.NearestFrom(q, nullptr, hints, 2, &idx, &d2, 0, radius);
+  for (int i = 0; i < q.rows(); ++i) {
+    if (exact_d2[i] <= radius * radius) {
+      ++within;
+      EXPECT_EQ(idx[i], exact[i]) << i;
+      EXPECT_EQ(d2[i], exact_d2[i]) << i;
+    } else if (exact_d2[i] > 1.01 * radius * radius) {
+      EXPECT_EQ(idx[i], -1) << i;
+      EXPECT_TRUE(std::isinf(d2[i])) << i;
+    }
+  }
+  EXPECT_GT(within, 20);
+  EXPECT_LT(within, q.rows() - 20);
+}
+
 TEST(VertexSolverTest, ReproducesAMeshFromItsEdgesAndAnAnchor) {
   const BodyTemplate body = testutil::MakeToyTemplate();
   Vertices mesh = body.vertices;

@@ -1,10 +1,12 @@
 #include "internal/correspondence.h"
 
 #include <algorithm>
+#include <cmath>
 #include <exception>
+#include <flann/flann.hpp>
 #include <limits>
 
-#include <flann/flann.hpp>
+#include "internal/parallel.h"
 
 namespace symscape::internal {
 
@@ -14,7 +16,7 @@ namespace symscape::internal {
 // (spread over `num_threads`).
 struct PointIndex::Impl {
   std::vector<float> data;  // row-major xyz, owned: FLANN keeps a pointer into it
-  std::unique_ptr<flann::Index<flann::L2_Simple<float>>> tree;
+  std::unique_ptr<flann::KDTreeSingleIndex<flann::L2_Simple<float>>> tree;
   Vertices points;          // double copy, for exact distances
   int size = 0;
 };
@@ -33,7 +35,7 @@ absl::Status PointIndex::Build(const Vertices& points) {
       for (int k = 0; k < 3; ++k) impl_->data[3 * i + k] = static_cast<float>(points(i, k));
     }
     const flann::Matrix<float> mat(impl_->data.data(), points.rows(), 3);
-    impl_->tree = std::make_unique<flann::Index<flann::L2_Simple<float>>>(
+    impl_->tree = std::make_unique<flann::KDTreeSingleIndex<flann::L2_Simple<float>>>(
         mat, flann::KDTreeSingleIndexParams(15));
     impl_->tree->buildIndex();
     impl_->points = points;
@@ -76,6 +78,89 @@ void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which,
     // Recomputed in double: the tree's float distance loses precision far from the origin.
     (*squared_distance)[i] = (queries.row(row) - impl_->points.row(nn[i])).squaredNorm();
   }
+}
+
+namespace {
+
+// FLANN's single nearest point, started from a known candidate: the search prunes every cell
+// farther than the candidate from the start, and otherwise keeps what FLANN's own one-point result
+// set keeps (the first point strictly nearer than the best so far).
+class NearestFromGuess : public flann::ResultSet<float> {
+ public:
+  NearestFromGuess(float bound, int index) : worst_(bound), index_(index) {}
+  bool full() const override { return true; }
+  void addPoint(float dist, size_t index) override {
+    if (dist < worst_) {
+      worst_ = dist;
+      index_ = static_cast<int>(index);
+    }
+  }
+  float worstDist() const override { return worst_; }
+  int index() const { return index_; }
+
+ private:
+  float worst_;
+  int index_;
+};
+
+}  // namespace
+
+void PointIndex::NearestFrom(const Vertices& queries, const std::vector<int>* which,
+                             const std::vector<int>& hints, int num_threads,
+                             std::vector<int>* index, std::vector<double>* squared_distance,
+                             float approximation, double max_distance) const {
+  const int n =
+      which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
+  index->assign(n, -1);
+  squared_distance->assign(n, 0.0);
+  if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
+  const flann::SearchParams params(-1, std::max(0.0f, approximation), /*sorted=*/false);
+  const auto search = [&](int i) {
+    const int row = which != nullptr ? (*which)[i] : i;
+    float q[3];
+    for (int k = 0; k < 3; ++k) q[k] = static_cast<float>(queries(row, k));
+    const int h = i < static_cast<int>(hints.size()) ? hints[i] : -1;
+    // Enlarged a little, so that a point at max_distance is still found.
+    float bound = max_distance > 0 ? static_cast<float>(max_distance * max_distance) * 1.0001f
+                                   : std::numeric_limits<float>::max();
+    int guess = -1;
+    if (h >= 0 && h < impl_->size) {
+      // The guess's distance as FLANN's L2_Simple sums it, a little enlarged so that the guess
+      // itself (or a tie with it) is still taken when the search reaches it.
+      float d = 0;
+      for (int k = 0; k < 3; ++k) {
+        const float diff = q[k] - impl_->data[3 * static_cast<size_t>(h) + k];
+        d += diff * diff;
+      }
+      const float guess_bound = d * 1.0001f + std::numeric_limits<float>::min();
+      if (std::isfinite(d) && guess_bound < bound) {
+        bound = guess_bound;
+        guess = h;
+      }
+    }
+    NearestFromGuess result(bound, guess);
+    try {
+      impl_->tree->findNeighbors(result, q, params);
+    } catch (const std::exception&) {
+      return;
+    }
+    const int p = result.index();
+    if (p < 0 || p >= impl_->size) {
+      if (max_distance > 0) (*squared_distance)[i] = std::numeric_limits<double>::infinity();
+      return;
+    }
+    (*index)[i] = p;
+    (*squared_distance)[i] = (queries.row(row) - impl_->points.row(p)).squaredNorm();
+  };
+  const int threads = std::max(1, std::min(num_threads, n / 256));
+  if (threads == 1) {
+    for (int i = 0; i < n; ++i) search(i);
+    return;
+  }
+  const int chunk = (n + threads - 1) / threads;
+  ParallelFor(threads, threads, [&](int t) {
+    for (int i = t * chunk; i < std::min(n, (t + 1) * chunk); ++i) search(i);
+  });
 }
 
 void PointIndex::KNearest(const Vertices& queries, const std::vector<int>* which, int k,

@@ -29,6 +29,18 @@ class PointIndex {
   // `num_threads` contiguous batches.
   void Nearest(const Vertices& queries, const std::vector<int>* which, int num_threads,
                std::vector<int>* index, std::vector<double>* squared_distance) const;
+  // Nearest, with a guess per query: `hints` (one entry per query, in `which` order) names an
+  // indexed point that is probably near it (the query's nearest point before it moved a little),
+  // or is -1. The search then only looks where a point nearer than the guess can be, and returns
+  // the same nearest point as Nearest (up to exact ties). Hints outside the index are ignored.
+  // `approximation` > 0 makes the search approximate: the point returned may be up to
+  // sqrt(1 + approximation) times farther than the nearest. With `max_distance` > 0 only points
+  // within about that distance are looked for: a query with none gets index -1 and an infinite
+  // distance.
+  void NearestFrom(const Vertices& queries, const std::vector<int>* which,
+                   const std::vector<int>& hints, int num_threads, std::vector<int>* index,
+                   std::vector<double>* squared_distance, float approximation = 0,
+                   double max_distance = 0) const;
   // The `k` (>= 1) nearest indexed points of each query, nearest first: entries k*i .. k*i+k-1
   // belong to query i. Where fewer than k points are indexed the rest get index -1 and an
   // infinite distance.

@@ -1,5 +1,8 @@
 #include "internal/fit_align.h"
 
+#include <Eigen/Eigenvalues>
+#include <Eigen/Geometry>
+#include <Eigen/SVD>
 #include <algorithm>
 #include <cmath>
 #include <numeric>
@@ -7,11 +10,8 @@
 #include <utility>
 #include <vector>
 
-#include <Eigen/Eigenvalues>
-#include <Eigen/Geometry>
-#include <Eigen/SVD>
-
 #include "absl/strings/str_cat.h"
+#include "symscape/status_macros.h"
 
 namespace symscape::internal {
 namespace {
@@ -129,6 +129,11 @@ struct IcpSetup {
   const PointIndex* ref_index;    // over *ref_sub
   std::vector<int> scan_sample;   // scan rows
   std::vector<int> ref_sample;    // rows of *ref_sub
+  // The scan points the reference's points are matched to, and their index: the whole scan
+  // (null) or a subsample of it.
+  const Vertices* back_points = nullptr;
+  const PointIndex* back_index = nullptr;
+  float approximation = 0;  // PointIndex::NearestFrom's
 };
 
 // An ICP setup against one reference, with the scan's and the reference's rows in one fixed
@@ -161,11 +166,18 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
   constexpr double kTruncation = 0.08;
   double score = 0;
   Vertices moved(ns, 3), ref_in_scan(nm, 3);
-  std::vector<int> idx;
+  // Each pass starts its searches from the previous pass's nearest points (the transform moves
+  // little between passes): the same nearest points, found in fewer steps.
+  std::vector<int> idx, idx_back, hints;
   std::vector<double> d2;
   for (int it = 0; it <= iterations; ++it) {
     for (int i = 0; i < ns; ++i) moved.row(i) = sim->Apply(in.scan->row(scan_rows[i]).transpose());
-    setup.ref_index->Nearest(moved, nullptr, in.num_threads, &idx, &d2);
+    hints.swap(idx);
+    // The last pass only scores, and the score truncates every distance at kTruncation: points
+    // farther than that need not be found.
+    const bool last = it == iterations;
+    setup.ref_index->NearestFrom(moved, nullptr, hints, in.num_threads, &idx, &d2,
+                                 setup.approximation, last ? kTruncation : 0);
     std::vector<Eigen::Vector3d> xs, ys;
     std::vector<double> w;
     const double sigma = std::max(0.025, 0.15 * std::pow(0.7, it));
@@ -173,6 +185,7 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
     for (int i = 0; i < ns; ++i) {
       const double d = std::sqrt(d2[i]);
       sum_s += std::min(d, kTruncation);
+      if (last) continue;
       xs.push_back(in.scan->row(scan_rows[i]).transpose());
       ys.push_back(setup.ref_sub->row(idx[i]).transpose());
       w.push_back(1.0 / (1.0 + (d / sigma) * (d / sigma)));
@@ -180,17 +193,22 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
     double sum_m = 0;
     if (nm > 0) {
       for (int j = 0; j < nm; ++j) ref_in_scan.row(j) = sim->Inverse(setup.ref_sub->row(ref_rows[j]).transpose());
-      in.scan_index->Nearest(ref_in_scan, nullptr, in.num_threads, &idx, &d2);
+      hints.swap(idx_back);
+      const Vertices& back = setup.back_points != nullptr ? *setup.back_points : *in.scan;
+      (setup.back_index != nullptr ? setup.back_index : in.scan_index)
+          ->NearestFrom(ref_in_scan, nullptr, hints, in.num_threads, &idx_back, &d2,
+                        setup.approximation, last ? kTruncation / sim->s : 0);
       for (int j = 0; j < nm; ++j) {
         const double d = sim->s * std::sqrt(d2[j]);
         sum_m += std::min(d, kTruncation);
-        xs.push_back(in.scan->row(idx[j]).transpose());
+        if (last) continue;
+        xs.push_back(back.row(idx_back[j]).transpose());
         ys.push_back(setup.ref_sub->row(ref_rows[j]).transpose());
         w.push_back(1.0 / (1.0 + (d / sigma) * (d / sigma)));
       }
     }
     score = sum_s / std::max(ns, 1) + (nm > 0 ? sum_m / nm : 0.0);
-    if (it < iterations) FitSimilarity(xs, ys, w, with_scale, sim);
+    if (!last) FitSimilarity(xs, ys, w, with_scale, sim);
   }
   return score;
 }
@@ -311,6 +329,18 @@ void DropDuplicateCandidates(size_t first, std::vector<Candidate>* candidates) {
 // half, a weaker signal (at half the cost already): it keeps three iterations on 150 points.
 constexpr int kPosedCoarseIterations = 2;
 constexpr int kPosedCoarsePoints = 100;
+// Cost. Most of the search's KD-tree queries come from orientations that are far off, whose
+// points are tens of centimetres from the other surface, and such a query visits a large part of
+// the tree. So the first pass and the refinement of a full scan match the references' points to
+// a fixed random subsample of this many scan points (spaced about 2 cm on a body), not to all of
+// them, and the first pass's queries may return a point up to sqrt(1 + kPosedCoarseApproximation)
+// times farther than the nearest. The finalists' ICP and their scores, which compare with the
+// rest search's, use the whole scan and exact queries. On posed #87 of the second set (30
+// references searched) the search went from 11.7 G to 5.2 G instructions, with the same start.
+// Without the subsample in the refinement it was 6.0 G; the posed sets' medians were 7.59 and
+// 7.30 mm then (7.09 and 7.31 with it), each set still oriented 8/8.
+constexpr int kPosedCoarseScanIndexPoints = 4000;
+constexpr float kPosedCoarseApproximation = 3;
 constexpr int kPartialPosedCoarseIterations = 3;
 constexpr int kPartialPosedCoarsePoints = 150;
 
@@ -597,6 +627,15 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
 
   const int coarse_iterations = in.partial ? kPartialPosedCoarseIterations : kPosedCoarseIterations;
   const int coarse_points = in.partial ? kPartialPosedCoarsePoints : kPosedCoarsePoints;
+  Vertices coarse_scan;
+  PointIndex coarse_scan_index;
+  const bool subsampled = !in.partial && scan.rows() > kPosedCoarseScanIndexPoints;
+  if (subsampled) {
+    coarse_scan.resize(kPosedCoarseScanIndexPoints, 3);
+    for (int i = 0; i < kPosedCoarseScanIndexPoints; ++i)
+      coarse_scan.row(i) = scan.row(scan_sample[i]);
+    SYMSCAPE_RETURN_IF_ERROR(coarse_scan_index.Build(coarse_scan));
+  }
   std::vector<IcpSetup> setups(keep);
   std::vector<Candidate> candidates;
   for (int k = 0; k < keep; ++k) {
@@ -622,10 +661,16 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
       AddCandidates(scan, pa, ups, frame, ref.centre, k, &candidates);
     }
     DropDuplicateCandidates(first, &candidates);
+    IcpSetup coarse_setup = setup;
+    if (subsampled) {
+      coarse_setup.back_points = &coarse_scan;
+      coarse_setup.back_index = &coarse_scan_index;
+    }
+    coarse_setup.approximation = kPosedCoarseApproximation;
     for (size_t c = first; c < candidates.size(); ++c) {
       if (in.should_stop && in.should_stop()) break;
-      candidates[c].score = RunIcp(setup, coarse_iterations, coarse_points, /*with_scale=*/true,
-                                   &candidates[c].sim);
+      candidates[c].score = RunIcp(coarse_setup, coarse_iterations, coarse_points,
+                                   /*with_scale=*/true, &candidates[c].sim);
       out.iterations += coarse_iterations;
     }
   }
@@ -640,7 +685,12 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     if (c >= 2 && candidates[c - 2].reference == candidates[c].reference) continue;
     if (in.should_stop && in.should_stop()) break;
     Candidate r = candidates[c];
-    r.score = RunIcp(setups[r.reference], 6, 400, /*with_scale=*/true, &r.sim);
+    IcpSetup refine_setup = setups[r.reference];
+    if (subsampled) {
+      refine_setup.back_points = &coarse_scan;
+      refine_setup.back_index = &coarse_scan_index;
+    }
+    r.score = RunIcp(refine_setup, 6, 400, /*with_scale=*/true, &r.sim);
     out.iterations += 6;
     refined.push_back(r);
   }

@@ -1,4 +1,4 @@
-// A minimal parallel loop for the offline tools (prepare, train, eval).
+// A minimal parallel loop (the offline tools; the fit's batched nearest-point searches).
 #ifndef SYMSCAPE_INTERNAL_PARALLEL_H_
 #define SYMSCAPE_INTERNAL_PARALLEL_H_
 
