@@ -689,33 +689,40 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   if (use_points) {
     Normals face_normals, vertex_normals;
     topology_.Normals(mesh_, &face_normals, &vertex_normals);
+    // Each term has the Cauchy loss of scale f · loss_scale_m_ on its residual; the terms of a
+    // part are one residual block (internal::PartPointsCost).
+    std::vector<std::vector<internal::PartPointsCost::Term>> terms(active_parts);
     const auto add_point = [&](int part, const Eigen::Vector3d& x, const Eigen::Vector3d& n,
-                               const Eigen::Vector3d& z, double f, ceres::LossFunction* loss) {
+                               const Eigen::Vector3d& z, double f) {
       const Eigen::Matrix3d Rt = world[part].transpose();
       const Eigen::Vector3d c = pivots.row(part).transpose();
-      problem.AddResidualBlock(
-          internal::PointToSurfaceCost::Create(Rt * (x - c), Rt * n, c, z, f * kPlaneWeight,
-                                               f * kPointWeight),
-          loss, omega[part].data(), trans[part].data());
+      internal::PartPointsCost::Term t;
+      t.offset = Rt * (x - c);
+      t.normal = Rt * n;
+      t.pivot_minus_target = c - z;
+      t.plane_weight = f * kPlaneWeight;
+      t.point_weight = f * kPointWeight;
+      t.loss_scale = f * loss_scale_m_;
+      terms[part].push_back(t);
     };
-    const double scale = loss_scale_m_;
     if (!matches->scan_to_model.empty()) {
-      const double f =
-          std::sqrt(kEffectivePoints / matches->scan_to_model.size()) / kPointSigmaM;
-      ceres::LossFunction* loss = new ceres::CauchyLoss(f * scale);
+      const double f = std::sqrt(kEffectivePoints / matches->scan_to_model.size()) / kPointSigmaM;
       for (const ScanMatch& m : matches->scan_to_model) {
         add_point(part_of(body_.face_part[m.surface.face]), m.surface.point, m.surface.normal,
-                  scan_.row(m.scan).transpose(), f, loss);
+                  scan_.row(m.scan).transpose(), f);
       }
     }
     if (!matches->model_to_scan.empty()) {
-      const double f =
-          std::sqrt(kEffectivePoints / matches->model_to_scan.size()) / kPointSigmaM;
-      ceres::LossFunction* loss = new ceres::CauchyLoss(f * scale);
+      const double f = std::sqrt(kEffectivePoints / matches->model_to_scan.size()) / kPointSigmaM;
       for (const ModelMatch& m : matches->model_to_scan) {
         add_point(part_of(layout_.vertex_part[m.vertex]), mesh_.row(m.vertex).transpose(),
-                  vertex_normals.row(m.vertex).transpose(), m.target, f, loss);
+                  vertex_normals.row(m.vertex).transpose(), m.target, f);
       }
+    }
+    for (int b = 0; b < active_parts; ++b) {
+      if (terms[b].empty()) continue;
+      problem.AddResidualBlock(new internal::PartPointsCost(std::move(terms[b])), nullptr,
+                               omega[b].data(), trans[b].data());
     }
     const double wj = std::sqrt(kJointWeight * kEffectivePoints) / kPointSigmaM;
     for (int b = 1; b < active_parts; ++b) {

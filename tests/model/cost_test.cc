@@ -170,6 +170,92 @@ TEST(PointToSurfaceCostTest, EvaluatesOnlyTheRequestedJacobians) {
   for (int i = 0; i < 4; ++i) EXPECT_EQ(r[i], r_all[i]);
 }
 
+// Terms near their targets (residuals well inside the loss scale), at it and far beyond it
+// (outliers), with their own weights and loss scales; one has no loss.
+std::vector<PartPointsCost::Term> SomePartTerms() {
+  std::mt19937 rng(9);
+  std::uniform_real_distribution<double> u(-1, 1);
+  std::vector<PartPointsCost::Term> terms;
+  for (int i = 0; i < 12; ++i) {
+    PartPointsCost::Term t;
+    t.offset = Eigen::Vector3d(u(rng), u(rng), u(rng)) * 0.2;
+    t.normal = Eigen::Vector3d(u(rng), u(rng), u(rng)).normalized();
+    const double reach = i < 4 ? 0.002 : i < 8 ? 0.05 : 0.5;
+    t.pivot_minus_target = Eigen::Vector3d(u(rng), u(rng), u(rng)) * reach;
+    t.plane_weight = i % 2 == 0 ? 40.0 : 25.0;
+    t.point_weight = 0.3 * t.plane_weight;
+    t.loss_scale = i == 11 ? 0.0 : t.plane_weight * (i % 3 == 0 ? 0.05 : 0.02);
+    terms.push_back(t);
+  }
+  return terms;
+}
+
+// One PartPointsCost block has the cost and the gradient of one PointToSurfaceCost block per term,
+// each under ceres::CauchyLoss of the term's scale (the pose step's terms before they were
+// grouped).
+TEST(PartPointsCostTest, CostAndGradientAreThoseOfOneCauchyBlockPerTerm) {
+  const std::vector<PartPointsCost::Term> terms = SomePartTerms();
+  const Eigen::Vector3d pivot(0.1, 1.0, -0.2);
+  for (const Eigen::Vector3d& w : {Eigen::Vector3d(0.3, -0.2, 0.1), Eigen::Vector3d(0, 0, 0)}) {
+    double omega[3] = {w.x(), w.y(), w.z()};
+    double t[3] = {0.01, -0.02, 0.03};
+    ceres::Problem separate, grouped;
+    for (const PartPointsCost::Term& term : terms) {
+      // PointToSurfaceCost takes the pivot and the target: any pair with their difference.
+      const Eigen::Vector3d target = pivot - term.pivot_minus_target;
+      ceres::LossFunction* loss =
+          term.loss_scale > 0 ? new ceres::CauchyLoss(term.loss_scale) : nullptr;
+      separate.AddResidualBlock(PointToSurfaceCost::Create(term.offset, term.normal, pivot, target,
+                                                           term.plane_weight, term.point_weight),
+                                loss, omega, t);
+    }
+    grouped.AddResidualBlock(new PartPointsCost(terms), nullptr, omega, t);
+    double cost_separate = 0, cost_grouped = 0;
+    std::vector<double> g_separate, g_grouped;
+    ASSERT_TRUE(separate.Evaluate(ceres::Problem::EvaluateOptions(), &cost_separate, nullptr,
+                                  &g_separate, nullptr));
+    ASSERT_TRUE(grouped.Evaluate(ceres::Problem::EvaluateOptions(), &cost_grouped, nullptr,
+                                 &g_grouped, nullptr));
+    EXPECT_GT(cost_separate, 0);
+    EXPECT_NEAR(cost_grouped, cost_separate, 1e-12 * cost_separate);
+    ASSERT_EQ(g_grouped.size(), 6u);
+    ASSERT_EQ(g_separate.size(), 6u);
+    const double g_norm = Eigen::Map<const Eigen::VectorXd>(g_separate.data(), 6).norm();
+    EXPECT_GT(g_norm, 0);
+    for (int k = 0; k < 6; ++k) EXPECT_NEAR(g_grouped[k], g_separate[k], 1e-10 * g_norm) << k;
+  }
+}
+
+TEST(PartPointsCostTest, JacobiansMatchFiniteDifferences) {
+  const PartPointsCost cost(SomePartTerms());
+  EXPECT_EQ(cost.num_residuals(), 12 * PartPointsCost::kNumResiduals);
+  const double omega[3] = {0.3, -0.2, 0.1};
+  const double t[3] = {0.01, -0.02, 0.03};
+  std::string log;
+  EXPECT_TRUE(Probe(cost, {omega, t}, &log)) << log;
+  const double zero[3] = {0, 0, 0};
+  EXPECT_TRUE(Probe(cost, {zero, t}, &log)) << log;
+}
+
+// g(s) = sqrt(ρ(s)/s) and its derivative on both sides of the series' switch (s/a² = 1e-3) and at
+// a zero residual, against the closed forms and a central difference.
+TEST(PartPointsCostTest, LossScalingMatchesItsClosedFormAndDerivative) {
+  const double b = 0.04;
+  for (double x : {0.0, 1e-6, 5e-4, 0.999e-3, 1.001e-3, 0.02, 1.0, 30.0}) {
+    const double s = x * b;
+    double g, dg;
+    PartPointsCost::Scaling(s, b, &g, &dg);
+    const double expected = x == 0 ? 1.0 : std::sqrt(b * std::log1p(x) / s);
+    EXPECT_NEAR(g, expected, 1e-12) << x;
+    const double h = 1e-6 * b;
+    double gp, gm, unused;
+    PartPointsCost::Scaling(s + h, b, &gp, &unused);
+    PartPointsCost::Scaling(std::max(0.0, s - h), b, &gm, &unused);
+    const double numeric = (gp - gm) / (s + h - std::max(0.0, s - h));
+    EXPECT_NEAR(dg, numeric, 1e-6 * std::abs(numeric) + 1e-9) << x;
+  }
+}
+
 TEST(JointConnectionCostTest, ZeroWhenPartsMoveTogether) {
   // The parent rotates by R about its pivot; the child's translation is where the joint went.
   const Eigen::Vector3d pivot(0, 1, 0), joint(0.3, 1.2, 0);

@@ -4,13 +4,15 @@
 #define SYMSCAPE_INTERNAL_POINT_TO_SURFACE_COST_H_
 
 #include <ceres/autodiff_cost_function.h>
+#include <ceres/cost_function.h>
 #include <ceres/rotation.h>
 #include <ceres/sized_cost_function.h>
 
-#include <cmath>
-
 #include <Eigen/Core>
 #include <Eigen/Geometry>  // cross
+#include <cmath>
+#include <utility>
+#include <vector>
 
 namespace symscape::internal {
 
@@ -96,40 +98,57 @@ class PointToSurfaceCost
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
-    const Eigen::Map<const Eigen::Vector3d> omega(parameters[0]);
-    const Eigen::Map<const Eigen::Vector3d> t(parameters[1]);
-    // sin θ/θ, (1 − cos θ)/θ² and (θ − sin θ)/θ³, finite at θ = 0.
-    double s1, c2, s3;
-    Coefficients(omega.squaredNorm(), &s1, &c2, &s3);
-    const Eigen::Matrix3d W = Skew(omega);
-    const Eigen::Matrix3d W2 = W * W;
-    // Rodrigues: R = I + sin θ/θ [ω]× + (1 − cos θ)/θ² [ω]×².
-    const Eigen::Matrix3d R = Eigen::Matrix3d::Identity() + s1 * W + c2 * W2;
-    const Eigen::Vector3d xr = R * offset_;
-    const Eigen::Vector3d n = R * normal_;
-    const Eigen::Vector3d d = xr + pivot_minus_target_ + t;
-    residuals[0] = plane_weight_ * n.dot(d);
-    for (int i = 0; i < 3; ++i) residuals[1 + i] = point_weight_ * d[i];
-    if (jacobians == nullptr) return true;
+    const Rotation rot(parameters[0], jacobians != nullptr && jacobians[0] != nullptr);
+    Evaluate(rot, offset_, normal_, pivot_minus_target_, plane_weight_, point_weight_,
+             parameters[1], residuals, jacobians == nullptr ? nullptr : jacobians[0],
+             jacobians == nullptr ? nullptr : jacobians[1]);
+    return true;
+  }
 
+  // R(ω) and J_l(ω) (the latter only when asked for), shared by every point of a part.
+  struct Rotation {
+    Rotation(const double* omega_in, bool with_jacobian) {
+      const Eigen::Map<const Eigen::Vector3d> omega(omega_in);
+      // sin θ/θ, (1 − cos θ)/θ² and (θ − sin θ)/θ³, finite at θ = 0.
+      double s1, c2, s3;
+      Coefficients(omega.squaredNorm(), &s1, &c2, &s3);
+      const Eigen::Matrix3d W = Skew(omega);
+      const Eigen::Matrix3d W2 = W * W;
+      // Rodrigues: R = I + sin θ/θ [ω]× + (1 − cos θ)/θ² [ω]×².
+      R = Eigen::Matrix3d::Identity() + s1 * W + c2 * W2;
+      if (with_jacobian) Jl = Eigen::Matrix3d::Identity() + c2 * W + s3 * W2;
+    }
+    Eigen::Matrix3d R, Jl;
+  };
+
+  // One point's residual (4) and, where not null, its row-major 4 × 3 Jacobians in ω (which
+  // needs rot.Jl) and t.
+  static void Evaluate(const Rotation& rot, const Eigen::Vector3d& offset,
+                       const Eigen::Vector3d& normal, const Eigen::Vector3d& pivot_minus_target,
+                       double plane_weight, double point_weight, const double* t_in,
+                       double* residuals, double* jacobian_omega, double* jacobian_t) {
+    const Eigen::Map<const Eigen::Vector3d> t(t_in);
+    const Eigen::Vector3d xr = rot.R * offset;
+    const Eigen::Vector3d n = rot.R * normal;
+    const Eigen::Vector3d d = xr + pivot_minus_target + t;
+    residuals[0] = plane_weight * n.dot(d);
+    for (int i = 0; i < 3; ++i) residuals[1 + i] = point_weight * d[i];
     // Ceres stores each Jacobian row-major, kNumResiduals × 3.
     using Jacobian = Eigen::Matrix<double, kNumResiduals, 3, Eigen::RowMajor>;
-    if (jacobians[0] != nullptr) {
-      const Eigen::Matrix3d Jl = Eigen::Matrix3d::Identity() + c2 * W + s3 * W2;
+    if (jacobian_omega != nullptr) {
       const Eigen::Vector3d g = n.cross(xr - d);
-      Eigen::Map<Jacobian> J(jacobians[0]);
-      J.row(0) = -plane_weight_ * (Jl.transpose() * g).transpose();
+      Eigen::Map<Jacobian> J(jacobian_omega);
+      J.row(0) = -plane_weight * (rot.Jl.transpose() * g).transpose();
       // −[x_r]× J_l column by column: −x_r × (J_l e_k) = (J_l e_k) × x_r.
       for (int k = 0; k < 3; ++k) {
-        J.block<3, 1>(1, k) = point_weight_ * Jl.col(k).cross(xr);
+        J.block<3, 1>(1, k) = point_weight * rot.Jl.col(k).cross(xr);
       }
     }
-    if (jacobians[1] != nullptr) {
-      Eigen::Map<Jacobian> J(jacobians[1]);
-      J.row(0) = plane_weight_ * n.transpose();
-      J.bottomRows<3>() = point_weight_ * Eigen::Matrix3d::Identity();
+    if (jacobian_t != nullptr) {
+      Eigen::Map<Jacobian> J(jacobian_t);
+      J.row(0) = plane_weight * n.transpose();
+      J.bottomRows<3>() = point_weight * Eigen::Matrix3d::Identity();
     }
-    return true;
   }
 
   // Ceres takes ownership.
@@ -173,6 +192,87 @@ class PointToSurfaceCost
   Eigen::Vector3d offset_, normal_;
   Eigen::Vector3d pivot_minus_target_;  // c − z, the constant part of d
   double plane_weight_, point_weight_;
+};
+
+// Every point term of one part in one residual block, each with Ceres's Cauchy loss of its own
+// scale a: ρ(s) = a² log(1 + s/a²) of the term's squared residual s = ‖r‖². The cost
+// ½ Σ_i ρ(s_i) is that of one PointToSurfaceCost block per point under ceres::CauchyLoss(a), and
+// so is the gradient, but Ceres handles one block per part instead of thousands (its per-block
+// work was most of the pose step). The residuals are r̃ = g(s) r with g(s) = sqrt(ρ(s)/s), so that
+// ‖r̃‖² = ρ(s), and their Jacobian is the exact one,
+//   ∂r̃/∂x = g J + 2 g'(s) r (rᵀ J),
+// (Ceres's own robust blocks scale r and J by sqrt(ρ'(s)) instead, a different Gauss-Newton model
+// of the same cost). With x = s/a², L(x) = log(1 + x)/x: g = sqrt(L), g' = L'(x) / (2 a² g),
+// L'(x) = (x/(1 + x) − log(1 + x))/x², by its series near 0. A scale a <= 0 means no loss.
+class PartPointsCost : public ceres::CostFunction {
+ public:
+  static constexpr int kNumResiduals = PointToSurfaceCost::kNumResiduals;
+  struct Term {
+    Eigen::Vector3d offset, normal, pivot_minus_target;  // as PointToSurfaceCost's
+    double plane_weight = 1, point_weight = 1, loss_scale = 0;
+  };
+
+  explicit PartPointsCost(std::vector<Term> terms) : terms_(std::move(terms)) {
+    set_num_residuals(kNumResiduals * static_cast<int>(terms_.size()));
+    mutable_parameter_block_sizes()->push_back(3);
+    mutable_parameter_block_sizes()->push_back(3);
+  }
+
+  bool Evaluate(double const* const* parameters, double* residuals,
+                double** jacobians) const override {
+    const bool want_omega = jacobians != nullptr && jacobians[0] != nullptr;
+    const bool want_t = jacobians != nullptr && jacobians[1] != nullptr;
+    const PointToSurfaceCost::Rotation rot(parameters[0], want_omega);
+    using Jacobian = Eigen::Matrix<double, kNumResiduals, 3, Eigen::RowMajor>;
+    using Residual = Eigen::Matrix<double, kNumResiduals, 1>;
+    for (size_t i = 0; i < terms_.size(); ++i) {
+      const Term& term = terms_[i];
+      double* r = residuals + kNumResiduals * i;
+      double* jw = want_omega ? jacobians[0] + kNumResiduals * 3 * i : nullptr;
+      double* jt = want_t ? jacobians[1] + kNumResiduals * 3 * i : nullptr;
+      PointToSurfaceCost::Evaluate(rot, term.offset, term.normal, term.pivot_minus_target,
+                                   term.plane_weight, term.point_weight, parameters[1], r, jw, jt);
+      if (!(term.loss_scale > 0)) continue;
+      Eigen::Map<Residual> rv(r);
+      double g, dg;
+      Scaling(rv.squaredNorm(), term.loss_scale * term.loss_scale, &g, &dg);
+      // 2 g' r rᵀ J, with the residual before scaling.
+      const Residual two_dg_r = 2 * dg * rv;
+      if (jw != nullptr) {
+        Eigen::Map<Jacobian> J(jw);
+        const Eigen::RowVector3d rJ = rv.transpose() * J;
+        J = g * J + two_dg_r * rJ;
+      }
+      if (jt != nullptr) {
+        Eigen::Map<Jacobian> J(jt);
+        const Eigen::RowVector3d rJ = rv.transpose() * J;
+        J = g * J + two_dg_r * rJ;
+      }
+      rv *= g;
+    }
+    return true;
+  }
+
+  // g(s) and g'(s) for the squared scale b = a².
+  static void Scaling(double s, double b, double* g, double* dg) {
+    const double x = s / b;
+    double L, dL;
+    if (x < 1e-3) {
+      // log(1 + x)/x = 1 − x/2 + x²/3 − x³/4 + x⁴/5 …; its derivative's dropped terms are
+      // below 1e-12 here.
+      L = 1 - x * (1.0 / 2 - x * (1.0 / 3 - x * (1.0 / 4 - x / 5)));
+      dL = -1.0 / 2 + x * (2.0 / 3 - x * (3.0 / 4 - x * (4.0 / 5)));
+    } else {
+      const double log1px = std::log1p(x);
+      L = log1px / x;
+      dL = (x / (1 + x) - log1px) / (x * x);
+    }
+    *g = std::sqrt(L);
+    *dg = dL / (2 * b * *g);
+  }
+
+ private:
+  std::vector<Term> terms_;
 };
 
 }  // namespace symscape::internal
