@@ -318,10 +318,11 @@ class Fitter {
   // stitching's transpose) and go to the minimum of the β objective along that direction (one
   // synthesis more). So each step lowers the objective for its matches, weights and normals, and
   // a fixed point of these steps is one of the exact step.
-  // Only the first `active` of `comps` move (the first coarse iterations use few components); the
-  // displacements are held for all of them. (In symmetric mode the fine stage's components are the
-  // coarse stage's, and its first step may use the coarse stage's displacements; with
-  // antisymmetric components it computes its own.)
+  // Only the first `active` of `comps` move (the first coarse iterations use few components), and
+  // only theirs are computed: a start trial dropped after its first round (two iterations of 5
+  // components) never stitches the other 15. When more become active, the step computes them all.
+  // (In symmetric mode the fine stage's components are the coarse stage's, and its first step may
+  // use the coarse stage's displacements; with antisymmetric components it computes its own.)
   absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps,
                              int active);
   // J^T r of PointShapeSystemFrom, by the stitching's transpose.
@@ -989,10 +990,10 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
   Eigen::VectorXd Jtr;
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);
-  if (shape_displacement_comps_ != comps || shape_displacements_.size() != comps.size() ||
+  if (shape_displacement_comps_ != moving || shape_displacements_.size() != moving.size() ||
       shape_displacements_age_ >= options_.shape_displacement_steps) {
-    shape_displacements_ = ShapeDisplacements(comps);
-    shape_displacement_comps_ = comps;
+    shape_displacements_ = ShapeDisplacements(moving);
+    shape_displacement_comps_ = moving;
     shape_displacements_age_ = 1;
     PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                          &Jtr);
