@@ -170,35 +170,61 @@ TEST(PointToSurfaceCostTest, EvaluatesOnlyTheRequestedJacobians) {
   for (int i = 0; i < 4; ++i) EXPECT_EQ(r[i], r_all[i]);
 }
 
-// Terms near their targets (residuals well inside the loss scale), at it and far beyond it
+// Terms of a part at rotation ω and translation t: near their targets (residuals far inside the
+// loss scale, the series branch of PartPointsCost::Scaling), about at the scale, and far beyond it
 // (outliers), with their own weights and loss scales; one has no loss.
-std::vector<PartPointsCost::Term> SomePartTerms() {
+std::vector<PartPointsCost::Term> SomePartTerms(const double* omega, const double* t) {
   std::mt19937 rng(9);
   std::uniform_real_distribution<double> u(-1, 1);
+  double R[9];
+  ceres::AngleAxisToRotationMatrix(omega, R);  // column-major
+  const Eigen::Map<const Eigen::Matrix3d> rotation(R);
   std::vector<PartPointsCost::Term> terms;
   for (int i = 0; i < 12; ++i) {
-    PartPointsCost::Term t;
-    t.offset = Eigen::Vector3d(u(rng), u(rng), u(rng)) * 0.2;
-    t.normal = Eigen::Vector3d(u(rng), u(rng), u(rng)).normalized();
-    const double reach = i < 4 ? 0.002 : i < 8 ? 0.05 : 0.5;
-    t.pivot_minus_target = Eigen::Vector3d(u(rng), u(rng), u(rng)) * reach;
-    t.plane_weight = i % 2 == 0 ? 40.0 : 25.0;
-    t.point_weight = 0.3 * t.plane_weight;
-    t.loss_scale = i == 11 ? 0.0 : t.plane_weight * (i % 3 == 0 ? 0.05 : 0.02);
-    terms.push_back(t);
+    PartPointsCost::Term term;
+    term.offset = Eigen::Vector3d(u(rng), u(rng), u(rng)) * 0.2;
+    term.normal = Eigen::Vector3d(u(rng), u(rng), u(rng)).normalized();
+    const double reach = i < 3 ? 1e-5 : i < 6 ? 0.002 : i < 9 ? 0.05 : 0.5;
+    // The residual's d = R a + (c − z) + t is `reach` times a random vector.
+    term.pivot_minus_target = -(rotation * term.offset) - Eigen::Vector3d(t[0], t[1], t[2]) +
+                              Eigen::Vector3d(u(rng), u(rng), u(rng)) * reach;
+    term.plane_weight = i % 2 == 0 ? 40.0 : 25.0;
+    term.point_weight = 0.3 * term.plane_weight;
+    term.loss_scale = i == 11 ? 0.0 : term.plane_weight * (i % 3 == 0 ? 0.05 : 0.02);
+    terms.push_back(term);
   }
   return terms;
+}
+
+// The range of s/a² that `terms` cover at (omega, t): both branches of Scaling and the outliers.
+void ExpectTermsSpanTheLoss(const std::vector<PartPointsCost::Term>& terms, const double* omega,
+                            const double* t) {
+  double smallest = std::numeric_limits<double>::infinity(), largest = 0;
+  for (const PartPointsCost::Term& term : terms) {
+    if (!(term.loss_scale > 0)) continue;
+    const std::unique_ptr<ceres::CostFunction> one(
+        PointToSurfaceCost::Create(term.offset, term.normal, Eigen::Vector3d::Zero(),
+                                   -term.pivot_minus_target, term.plane_weight, term.point_weight));
+    const std::vector<double> r = Evaluate(*one, {omega, t});
+    const double x = Eigen::Map<const Eigen::Vector4d>(r.data()).squaredNorm() /
+                     (term.loss_scale * term.loss_scale);
+    smallest = std::min(smallest, x);
+    largest = std::max(largest, x);
+  }
+  EXPECT_LT(smallest, 1e-3);
+  EXPECT_GT(largest, 10.0);
 }
 
 // One PartPointsCost block has the cost and the gradient of one PointToSurfaceCost block per term,
 // each under ceres::CauchyLoss of the term's scale (the pose step's terms before they were
 // grouped).
 TEST(PartPointsCostTest, CostAndGradientAreThoseOfOneCauchyBlockPerTerm) {
-  const std::vector<PartPointsCost::Term> terms = SomePartTerms();
   const Eigen::Vector3d pivot(0.1, 1.0, -0.2);
   for (const Eigen::Vector3d& w : {Eigen::Vector3d(0.3, -0.2, 0.1), Eigen::Vector3d(0, 0, 0)}) {
     double omega[3] = {w.x(), w.y(), w.z()};
     double t[3] = {0.01, -0.02, 0.03};
+    const std::vector<PartPointsCost::Term> terms = SomePartTerms(omega, t);
+    ExpectTermsSpanTheLoss(terms, omega, t);
     ceres::Problem separate, grouped;
     for (const PartPointsCost::Term& term : terms) {
       // PointToSurfaceCost takes the pivot and the target: any pair with their difference.
@@ -227,32 +253,43 @@ TEST(PartPointsCostTest, CostAndGradientAreThoseOfOneCauchyBlockPerTerm) {
 }
 
 TEST(PartPointsCostTest, JacobiansMatchFiniteDifferences) {
-  const PartPointsCost cost(SomePartTerms());
-  EXPECT_EQ(cost.num_residuals(), 12 * PartPointsCost::kNumResiduals);
-  const double omega[3] = {0.3, -0.2, 0.1};
   const double t[3] = {0.01, -0.02, 0.03};
-  std::string log;
-  EXPECT_TRUE(Probe(cost, {omega, t}, &log)) << log;
-  const double zero[3] = {0, 0, 0};
-  EXPECT_TRUE(Probe(cost, {zero, t}, &log)) << log;
+  for (const Eigen::Vector3d& w : {Eigen::Vector3d(0.3, -0.2, 0.1), Eigen::Vector3d(0, 0, 0)}) {
+    const double omega[3] = {w.x(), w.y(), w.z()};
+    const PartPointsCost cost(SomePartTerms(omega, t));
+    EXPECT_EQ(cost.num_residuals(), 12 * PartPointsCost::kNumResiduals);
+    std::string log;
+    EXPECT_TRUE(Probe(cost, {omega, t}, &log)) << log;
+  }
 }
 
-// g(s) = sqrt(ρ(s)/s) and its derivative on both sides of the series' switch (s/a² = 1e-3) and at
-// a zero residual, against the closed forms and a central difference.
+// g(s) = sqrt(ρ(s)/s) and g'(s) on both sides of the series' switch (s/a² = 1e-3) and at a zero
+// residual, against closed forms in long double: g = sqrt(L), g' = L'/(2 a² g) with L = log1p(x)/x
+// and L' = (x/(1 + x) − log1p(x))/x², the latter by its alternating series Σ_k (−1)^k k
+// x^(k−1)/(k+1) where the closed form cancels.
 TEST(PartPointsCostTest, LossScalingMatchesItsClosedFormAndDerivative) {
   const double b = 0.04;
   for (double x : {0.0, 1e-6, 5e-4, 0.999e-3, 1.001e-3, 0.02, 1.0, 30.0}) {
-    const double s = x * b;
     double g, dg;
-    PartPointsCost::Scaling(s, b, &g, &dg);
-    const double expected = x == 0 ? 1.0 : std::sqrt(b * std::log1p(x) / s);
-    EXPECT_NEAR(g, expected, 1e-12) << x;
-    const double h = 1e-6 * b;
-    double gp, gm, unused;
-    PartPointsCost::Scaling(s + h, b, &gp, &unused);
-    PartPointsCost::Scaling(std::max(0.0, s - h), b, &gm, &unused);
-    const double numeric = (gp - gm) / (s + h - std::max(0.0, s - h));
-    EXPECT_NEAR(dg, numeric, 1e-6 * std::abs(numeric) + 1e-9) << x;
+    PartPointsCost::Scaling(x * b, b, &g, &dg);
+    const long double lx = x;
+    long double L = 1, dL = -0.5L;
+    if (x > 0) L = std::log1p(lx) / lx;
+    if (x >= 0.01) {
+      dL = (lx / (1 + lx) - std::log1p(lx)) / (lx * lx);
+    } else {
+      dL = 0;
+      long double power = 1;  // x^(k-1)
+      for (int k = 1; k < 30; ++k) {
+        dL += (k % 2 == 0 ? 1 : -1) * k * power / (k + 1);
+        power *= lx;
+      }
+    }
+    const long double g_ref = std::sqrt(L);
+    const long double dg_ref = dL / (2 * b * g_ref);
+    EXPECT_NEAR(g, static_cast<double>(g_ref), 1e-15) << x;
+    EXPECT_NEAR(dg, static_cast<double>(dg_ref), 1e-11 * std::abs(static_cast<double>(dg_ref)))
+        << x;
   }
 }
 

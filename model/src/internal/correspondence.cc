@@ -142,11 +142,12 @@ void PointIndex::NearestFrom(const Vertices& queries, const std::vector<int>* wh
     try {
       impl_->tree->findNeighbors(result, q, params);
     } catch (const std::exception&) {
+      (*squared_distance)[i] = std::numeric_limits<double>::infinity();
       return;
     }
     const int p = result.index();
     if (p < 0 || p >= impl_->size) {
-      if (max_distance > 0) (*squared_distance)[i] = std::numeric_limits<double>::infinity();
+      (*squared_distance)[i] = std::numeric_limits<double>::infinity();
       return;
     }
     (*index)[i] = p;

@@ -35,8 +35,8 @@ class PointIndex {
   // the same nearest point as Nearest (up to exact ties). Hints outside the index are ignored.
   // `approximation` > 0 makes the search approximate: the point returned may be up to
   // sqrt(1 + approximation) times farther than the nearest. With `max_distance` > 0 only points
-  // within about that distance are looked for: a query with none gets index -1 and an infinite
-  // distance.
+  // within about that distance are looked for. A query with no point found (none within
+  // max_distance, or non-finite coordinates) gets index -1 and an infinite distance.
   void NearestFrom(const Vertices& queries, const std::vector<int>* which,
                    const std::vector<int>& hints, int num_threads, std::vector<int>* index,
                    std::vector<double>* squared_distance, float approximation = 0,

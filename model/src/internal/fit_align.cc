@@ -185,7 +185,7 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
     for (int i = 0; i < ns; ++i) {
       const double d = std::sqrt(d2[i]);
       sum_s += std::min(d, kTruncation);
-      if (last) continue;
+      if (last || idx[i] < 0) continue;
       xs.push_back(in.scan->row(scan_rows[i]).transpose());
       ys.push_back(setup.ref_sub->row(idx[i]).transpose());
       w.push_back(1.0 / (1.0 + (d / sigma) * (d / sigma)));
@@ -201,7 +201,7 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
       for (int j = 0; j < nm; ++j) {
         const double d = sim->s * std::sqrt(d2[j]);
         sum_m += std::min(d, kTruncation);
-        if (last) continue;
+        if (last || idx_back[j] < 0) continue;
         xs.push_back(back.row(idx_back[j]).transpose());
         ys.push_back(setup.ref_sub->row(ref_rows[j]).transpose());
         w.push_back(1.0 / (1.0 + (d / sigma) * (d / sigma)));
@@ -333,12 +333,13 @@ constexpr int kPosedCoarsePoints = 100;
 // points are tens of centimetres from the other surface, and such a query visits a large part of
 // the tree. So the first pass and the refinement of a full scan match the references' points to
 // a fixed random subsample of this many scan points (spaced about 2 cm on a body), not to all of
-// them, and the first pass's queries may return a point up to sqrt(1 + kPosedCoarseApproximation)
-// times farther than the nearest. The finalists' ICP and their scores, which compare with the
-// rest search's, use the whole scan and exact queries. On posed #87 of the second set (30
-// references searched) the search went from 11.7 G to 5.2 G instructions, with the same start.
-// Without the subsample in the refinement it was 6.0 G; the posed sets' medians were 7.59 and
-// 7.30 mm then (7.09 and 7.31 with it), each set still oriented 8/8.
+// them, and the first pass's queries (a single view's too, which only match scan to reference)
+// may return a point up to sqrt(1 + kPosedCoarseApproximation) times farther than the nearest. The
+// finalists' ICP and their scores, which compare with the rest search's, use the whole scan and
+// exact queries. On posed #87 of the second set (30 references searched) the search went from 11.7
+// G to 5.2 G instructions, with the same start. Without the subsample in the refinement it was 6.0
+// G; the posed sets' medians were 7.59 and 7.30 mm then (7.09 and 7.31 with it), each set still
+// oriented 8/8.
 constexpr int kPosedCoarseScanIndexPoints = 4000;
 constexpr float kPosedCoarseApproximation = 3;
 constexpr int kPartialPosedCoarseIterations = 3;

@@ -258,10 +258,10 @@ class PartPointsCost : public ceres::CostFunction {
     const double x = s / b;
     double L, dL;
     if (x < 1e-3) {
-      // log(1 + x)/x = 1 − x/2 + x²/3 − x³/4 + x⁴/5 …; its derivative's dropped terms are
-      // below 1e-12 here.
+      // log(1 + x)/x = 1 − x/2 + x²/3 − x³/4 + x⁴/5 − …; the first dropped terms, x⁵/6 and
+      // 6x⁵/7 in the derivative, are below 1e-15 here.
       L = 1 - x * (1.0 / 2 - x * (1.0 / 3 - x * (1.0 / 4 - x / 5)));
-      dL = -1.0 / 2 + x * (2.0 / 3 - x * (3.0 / 4 - x * (4.0 / 5)));
+      dL = -1.0 / 2 + x * (2.0 / 3 - x * (3.0 / 4 - x * (4.0 / 5 - x * (5.0 / 6))));
     } else {
       const double log1px = std::log1p(x);
       L = log1px / x;
