@@ -24,9 +24,9 @@ namespace symscape::internal {
 // point-to-plane (so the surface can slide) plus a smaller point-to-point part (well posed when
 // the normal is unreliable).
 //
-// The templated form of the residual, for automatic differentiation. The fit uses
-// PointToSurfaceCost below, which evaluates the same residual with hand-derived Jacobians; this
-// one is the reference it is tested against.
+// The templated form of the residual, for automatic differentiation. The fit evaluates the same
+// residual with hand-derived Jacobians (PointToSurfaceCost below, through PartPointsCost, which
+// holds all of a part's terms); this one is the reference they are tested against.
 class PointToSurfaceResidual {
  public:
   static constexpr int kNumResiduals = 4;
@@ -72,9 +72,9 @@ class PointToSurfaceResidual {
   double plane_weight_, point_weight_;
 };
 
-// The residual above with analytic Jacobians: the pose step evaluates thousands of these blocks
+// The residual above with analytic Jacobians: the pose step evaluates thousands of these terms
 // per Ceres iteration, and dual numbers would rotate two points with 6 derivatives each and build
-// the rotation twice per block. With R = R(ω), θ = |ω| and the right Jacobian of SO(3)
+// the rotation twice per term. With R = R(ω), θ = |ω| and the right Jacobian of SO(3)
 //   J_r(ω) = I − (1 − cos θ)/θ² [ω]× + (θ − sin θ)/θ³ [ω]×²,
 // R(ω + δ) ≈ R Exp(J_r δ), so ∂(R v)/∂ω = −R [v]× J_r. Since R [v]× = [R v]× R and
 // R J_r = J_rᵀ = J_l (R commutes with [ω]×), this is −[R v]× J_l with
