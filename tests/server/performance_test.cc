@@ -89,7 +89,7 @@ TEST(PerformanceTest, FitOverRpcCostsLittleMoreThanInProcess) {
   absl::StatusOr<FitJob> job = DecodeFitRequest(request, *model, LimitsFrom(TestOptions()));
   ASSERT_TRUE(job.ok()) << job.status();
 
-  std::vector<double> local_s, rpc_s, overhead_ms, compute_ms;
+  std::vector<double> local_s, rpc_s, overhead_ms, compute_ms, outside_ms;
   for (int i = 0; i < 3; ++i) {
     Clock::time_point t0 = Clock::now();
     absl::StatusOr<FitResult> local = symscape::Fit(*model, job->scan, job->options);
@@ -102,6 +102,8 @@ TEST(PerformanceTest, FitOverRpcCostsLittleMoreThanInProcess) {
     const v1::ServerTiming& t = remote->timing();
     overhead_ms.push_back(t.decode_ms() + t.queue_ms() + t.encode_ms());
     compute_ms.push_back(t.compute_ms());
+    // The call's wall time outside the server's solve: the transport, both ends' (de)coding.
+    outside_ms.push_back(1e3 * rpc_s.back() - t.compute_ms());
     // The same deterministic fit on both sides.
     EXPECT_NEAR(remote->summary().scan_to_model().mean_mm(), local->summary.scan_to_model.mean_mm,
                 1e-6);
@@ -109,13 +111,16 @@ TEST(PerformanceTest, FitOverRpcCostsLittleMoreThanInProcess) {
   const double local = Median(local_s), rpc = Median(rpc_s);
   std::printf(
       "[ measure  ] Fit of 5000 points on the toy model: in-process %.1f ms, over loopback "
-      "RPC %.1f ms (%+.1f%%); server decode+queue+encode %.2f ms next to %.1f ms solving\n",
+      "RPC %.1f ms (%+.1f%%); server decode+queue+encode %.2f ms next to %.1f ms solving; "
+      "the call outside the solve %.1f ms\n",
       1e3 * local, 1e3 * rpc, 100.0 * (rpc - local) / local, Median(overhead_ms),
-      Median(compute_ms));
-  // What the server adds around the solver is well under the 5% budget; the wall-clock
-  // comparison gets slack for a shared machine.
+      Median(compute_ms), Median(outside_ms));
+  // What the server adds around the solver is well under the 5% budget, and so is what the whole
+  // call adds around it (with 100 ms of slack for a shared machine). The two solves' own times
+  // are not compared: under ctest -j2 another test's load on the other core changed one of them by
+  // 70% (521 ms in process against 884 ms in the server, with 0.4 ms of server overhead).
   EXPECT_LT(Median(overhead_ms), 0.05 * Median(compute_ms));
-  EXPECT_LT(rpc, 1.5 * local + 0.1);
+  EXPECT_LT(Median(outside_ms), 0.05 * Median(compute_ms) + 100.0);
 }
 
 }  // namespace
