@@ -318,13 +318,12 @@ class Fitter {
   // stitching's transpose) and go to the minimum of the β objective along that direction (one
   // synthesis more). So each step lowers the objective for its matches, weights and normals, and
   // a fixed point of these steps is one of the exact step.
-  // Only the first `active` of `comps` move (the first coarse iterations use few components), and
-  // only theirs are computed: a start trial dropped after its first round (two iterations of 5
-  // components) never stitches the other 15. When more become active, the step computes them all.
-  // (In symmetric mode the fine stage's components are the coarse stage's, and its first step may
-  // use the coarse stage's displacements; with antisymmetric components it computes its own.)
-  absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps,
-                             int active);
+  // Only the displacements of `comps` are computed: a start trial dropped after its first round
+  // (two iterations of 5 components) never stitches the other 15, and the step that first uses
+  // all 20 computes them. (In symmetric mode the fine stage's components are the coarse stage's,
+  // and its first step may use the coarse stage's displacements; with antisymmetric components
+  // it computes its own.)
+  absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps);
   // J^T r of PointShapeSystemFrom, by the stitching's transpose.
   void PointShapeGradient(const Matches& matches, const Normals& face_normals,
                           const Normals& vertex_normals, const std::vector<Component>& comps,
@@ -981,44 +980,42 @@ absl::StatusOr<double> Fitter::PointShapeQuadratic(const Matches& matches,
   return sum;
 }
 
-absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Component>& comps,
-                                   int active) {
-  const int n = std::min<int>(active, static_cast<int>(comps.size()));
-  if (n <= 0) return absl::OkStatus();
-  const std::vector<Component> moving(comps.begin(), comps.begin() + n);
+absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Component>& comps) {
+  const int n = static_cast<int>(comps.size());
+  if (n == 0) return absl::OkStatus();
   Eigen::MatrixXd JtJ;
   Eigen::VectorXd Jtr;
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);
-  if (shape_displacement_comps_ != moving || shape_displacements_.size() != moving.size() ||
+  if (shape_displacement_comps_ != comps || shape_displacements_.size() != comps.size() ||
       shape_displacements_age_ >= options_.shape_displacement_steps) {
-    shape_displacements_ = ShapeDisplacements(moving);
-    shape_displacement_comps_ = moving;
+    shape_displacements_ = ShapeDisplacements(comps);
+    shape_displacement_comps_ = comps;
     shape_displacements_age_ = 1;
     PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                          &Jtr);
-    return SolveShape(moving, JtJ, Jtr);
+    return SolveShape(comps, JtJ, Jtr);
   }
   ++shape_displacements_age_;
   PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                        nullptr);
-  PointShapeGradient(matches, face_normals, vertex_normals, moving, &Jtr);
-  const ShapeNewton step = NewtonShape(moving, JtJ, Jtr);
+  PointShapeGradient(matches, face_normals, vertex_normals, comps, &Jtr);
+  const ShapeNewton step = NewtonShape(comps, JtJ, Jtr);
   if (!step.delta.allFinite()) return absl::OkStatus();
   // The β objective along δ is the quadratic ‖r + α J δ‖² + Σ_i p_i (β_i + α δ_i)² (T is linear
   // in β): its minimum is at α = δ·b / (‖J δ‖² + Σ_i p_i δ_i²), b = −J^T r − p β. The exact
   // step's ridge counts too: with the prior off, a direction the matches do not see would
   // otherwise have no curvature.
-  SYMSCAPE_ASSIGN_OR_RETURN(const double along,
-                            PointShapeQuadratic(matches, face_normals, vertex_normals, moving,
-                                                step.current + step.delta));
+  SYMSCAPE_ASSIGN_OR_RETURN(
+      const double along,
+      PointShapeQuadratic(matches, face_normals, vertex_normals, comps, step.current + step.delta));
   const double curvature =
       along + step.delta.cwiseAbs2().dot(step.precision) + step.ridge * step.delta.squaredNorm();
   const double slope = step.delta.dot(step.b);
   if (!(curvature > 0) || !(slope > 0)) return absl::OkStatus();
   const double alpha = slope / curvature;
   if (!std::isfinite(alpha)) return absl::OkStatus();
-  return SetShapeCoefficients(moving, step.current + alpha * step.delta);
+  return SetShapeCoefficients(comps, step.current + alpha * step.delta);
 }
 
 absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps) {
@@ -1191,8 +1188,7 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
   if (!stopper_.stopped()) {
     const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
                                               : options_.shape_components;
-    SYMSCAPE_RETURN_IF_ERROR(
-        HeldShapeStep(matches, Components(options_.shape_components, /*with_asym=*/false), n));
+    SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(matches, Components(n, /*with_asym=*/false)));
     Synthesize();
   }
   *mean_distance_m = matches.mean_distance_m;
@@ -1694,7 +1690,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       // 6.14). A single view keeps the edges: without the model-to-scan terms the points leave
       // the unseen side to the prior (single-view worst 7.70 -> 7.87 mm by points).
       Synthesize();
-      SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(mesh_matches, all, static_cast<int>(all.size())));
+      SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(mesh_matches, all));
     }
     Synthesize();
     PlaceOnto(V);

@@ -3,8 +3,9 @@
 #include <algorithm>
 #include <cmath>
 #include <exception>
-#include <flann/flann.hpp>
 #include <limits>
+
+#include <flann/flann.hpp>
 
 #include "internal/parallel.h"
 

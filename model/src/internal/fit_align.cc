@@ -1,14 +1,15 @@
 #include "internal/fit_align.h"
 
-#include <Eigen/Eigenvalues>
-#include <Eigen/Geometry>
-#include <Eigen/SVD>
 #include <algorithm>
 #include <cmath>
 #include <numeric>
 #include <random>
 #include <utility>
 #include <vector>
+
+#include <Eigen/Eigenvalues>
+#include <Eigen/Geometry>
+#include <Eigen/SVD>
 
 #include "absl/strings/str_cat.h"
 #include "symscape/status_macros.h"
@@ -129,11 +130,14 @@ struct IcpSetup {
   const PointIndex* ref_index;    // over *ref_sub
   std::vector<int> scan_sample;   // scan rows
   std::vector<int> ref_sample;    // rows of *ref_sub
-  // The scan points the reference's points are matched to, and their index: the whole scan
-  // (null) or a subsample of it.
+};
+
+// How RunIcp matches: the scan points the reference's points are matched to, and their index (the
+// whole scan when null, or a subsample of it), and PointIndex::NearestFrom's approximation.
+struct IcpMatching {
   const Vertices* back_points = nullptr;
   const PointIndex* back_index = nullptr;
-  float approximation = 0;  // PointIndex::NearestFrom's
+  float approximation = 0;
 };
 
 // An ICP setup against one reference, with the scan's and the reference's rows in one fixed
@@ -157,7 +161,7 @@ IcpSetup MakeIcpSetup(const AlignInputs& in, const AlignReference& ref) {
 // Runs `iterations` ICP steps from `sim`; returns the truncated mean distance (both directions
 // for full scans).
 double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_scale,
-              Similarity* sim) {
+              Similarity* sim, const IcpMatching& matching = {}) {
   const AlignInputs& in = *setup.in;
   const int ns = std::min<int>(sample_size, setup.scan_sample.size());
   const int nm = in.partial ? 0 : std::min<int>(sample_size, setup.ref_sample.size());
@@ -177,7 +181,7 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
     // farther than that need not be found.
     const bool last = it == iterations;
     setup.ref_index->NearestFrom(moved, nullptr, hints, in.num_threads, &idx, &d2,
-                                 setup.approximation, last ? kTruncation : 0);
+                                 matching.approximation, last ? kTruncation : 0);
     std::vector<Eigen::Vector3d> xs, ys;
     std::vector<double> w;
     const double sigma = std::max(0.025, 0.15 * std::pow(0.7, it));
@@ -194,10 +198,10 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
     if (nm > 0) {
       for (int j = 0; j < nm; ++j) ref_in_scan.row(j) = sim->Inverse(setup.ref_sub->row(ref_rows[j]).transpose());
       hints.swap(idx_back);
-      const Vertices& back = setup.back_points != nullptr ? *setup.back_points : *in.scan;
-      (setup.back_index != nullptr ? setup.back_index : in.scan_index)
+      const Vertices& back = matching.back_points != nullptr ? *matching.back_points : *in.scan;
+      (matching.back_index != nullptr ? matching.back_index : in.scan_index)
           ->NearestFrom(ref_in_scan, nullptr, hints, in.num_threads, &idx_back, &d2,
-                        setup.approximation, last ? kTruncation / sim->s : 0);
+                        matching.approximation, last ? kTruncation / sim->s : 0);
       for (int j = 0; j < nm; ++j) {
         const double d = sim->s * std::sqrt(d2[j]);
         sum_m += std::min(d, kTruncation);
@@ -637,6 +641,14 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
       coarse_scan.row(i) = scan.row(scan_sample[i]);
     SYMSCAPE_RETURN_IF_ERROR(coarse_scan_index.Build(coarse_scan));
   }
+  // The first pass's matching and the refinement's.
+  IcpMatching refine_matching;
+  if (subsampled) {
+    refine_matching.back_points = &coarse_scan;
+    refine_matching.back_index = &coarse_scan_index;
+  }
+  IcpMatching coarse_matching = refine_matching;
+  coarse_matching.approximation = kPosedCoarseApproximation;
   std::vector<IcpSetup> setups(keep);
   std::vector<Candidate> candidates;
   for (int k = 0; k < keep; ++k) {
@@ -662,16 +674,10 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
       AddCandidates(scan, pa, ups, frame, ref.centre, k, &candidates);
     }
     DropDuplicateCandidates(first, &candidates);
-    IcpSetup coarse_setup = setup;
-    if (subsampled) {
-      coarse_setup.back_points = &coarse_scan;
-      coarse_setup.back_index = &coarse_scan_index;
-    }
-    coarse_setup.approximation = kPosedCoarseApproximation;
     for (size_t c = first; c < candidates.size(); ++c) {
       if (in.should_stop && in.should_stop()) break;
-      candidates[c].score = RunIcp(coarse_setup, coarse_iterations, coarse_points,
-                                   /*with_scale=*/true, &candidates[c].sim);
+      candidates[c].score = RunIcp(setup, coarse_iterations, coarse_points, /*with_scale=*/true,
+                                   &candidates[c].sim, coarse_matching);
       out.iterations += coarse_iterations;
     }
   }
@@ -686,12 +692,7 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     if (c >= 2 && candidates[c - 2].reference == candidates[c].reference) continue;
     if (in.should_stop && in.should_stop()) break;
     Candidate r = candidates[c];
-    IcpSetup refine_setup = setups[r.reference];
-    if (subsampled) {
-      refine_setup.back_points = &coarse_scan;
-      refine_setup.back_index = &coarse_scan_index;
-    }
-    r.score = RunIcp(refine_setup, 6, 400, /*with_scale=*/true, &r.sim);
+    r.score = RunIcp(setups[r.reference], 6, 400, /*with_scale=*/true, &r.sim, refine_matching);
     out.iterations += 6;
     refined.push_back(r);
   }

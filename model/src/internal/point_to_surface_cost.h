@@ -8,11 +8,12 @@
 #include <ceres/rotation.h>
 #include <ceres/sized_cost_function.h>
 
-#include <Eigen/Core>
-#include <Eigen/Geometry>  // cross
 #include <cmath>
 #include <utility>
 #include <vector>
+
+#include <Eigen/Core>
+#include <Eigen/Geometry>  // cross
 
 namespace symscape::internal {
 
@@ -87,20 +88,21 @@ class PointToSurfaceCost
  public:
   static constexpr int kNumResiduals = PointToSurfaceResidual::kNumResiduals;
 
+  // One term's constants: a, n_a, c − z (the constant part of d) and the two weights.
+  struct Term {
+    Eigen::Vector3d offset, normal, pivot_minus_target;
+    double plane_weight = 1, point_weight = 1;
+  };
+
   PointToSurfaceCost(const Eigen::Vector3d& offset, const Eigen::Vector3d& normal,
                      const Eigen::Vector3d& pivot, const Eigen::Vector3d& target,
                      double plane_weight, double point_weight)
-      : offset_(offset),
-        normal_(normal),
-        pivot_minus_target_(pivot - target),
-        plane_weight_(plane_weight),
-        point_weight_(point_weight) {}
+      : term_{offset, normal, pivot - target, plane_weight, point_weight} {}
 
   bool Evaluate(double const* const* parameters, double* residuals,
                 double** jacobians) const override {
     const Rotation rot(parameters[0], jacobians != nullptr && jacobians[0] != nullptr);
-    Evaluate(rot, offset_, normal_, pivot_minus_target_, plane_weight_, point_weight_,
-             parameters[1], residuals, jacobians == nullptr ? nullptr : jacobians[0],
+    Evaluate(rot, term_, parameters[1], residuals, jacobians == nullptr ? nullptr : jacobians[0],
              jacobians == nullptr ? nullptr : jacobians[1]);
     return true;
   }
@@ -123,14 +125,13 @@ class PointToSurfaceCost
 
   // One point's residual (4) and, where not null, its row-major 4 × 3 Jacobians in ω (which
   // needs rot.Jl) and t.
-  static void Evaluate(const Rotation& rot, const Eigen::Vector3d& offset,
-                       const Eigen::Vector3d& normal, const Eigen::Vector3d& pivot_minus_target,
-                       double plane_weight, double point_weight, const double* t_in,
+  static void Evaluate(const Rotation& rot, const Term& term, const double* t_in,
                        double* residuals, double* jacobian_omega, double* jacobian_t) {
+    const double plane_weight = term.plane_weight, point_weight = term.point_weight;
     const Eigen::Map<const Eigen::Vector3d> t(t_in);
-    const Eigen::Vector3d xr = rot.R * offset;
-    const Eigen::Vector3d n = rot.R * normal;
-    const Eigen::Vector3d d = xr + pivot_minus_target + t;
+    const Eigen::Vector3d xr = rot.R * term.offset;
+    const Eigen::Vector3d n = rot.R * term.normal;
+    const Eigen::Vector3d d = xr + term.pivot_minus_target + t;
     residuals[0] = plane_weight * n.dot(d);
     for (int i = 0; i < 3; ++i) residuals[1 + i] = point_weight * d[i];
     // Ceres stores each Jacobian row-major, kNumResiduals × 3.
@@ -189,9 +190,7 @@ class PointToSurfaceCost
     return m;
   }
 
-  Eigen::Vector3d offset_, normal_;
-  Eigen::Vector3d pivot_minus_target_;  // c − z, the constant part of d
-  double plane_weight_, point_weight_;
+  Term term_;
 };
 
 // Every point term of one part in one residual block, each with Ceres's Cauchy loss of its own
@@ -207,9 +206,8 @@ class PointToSurfaceCost
 class PartPointsCost : public ceres::CostFunction {
  public:
   static constexpr int kNumResiduals = PointToSurfaceCost::kNumResiduals;
-  struct Term {
-    Eigen::Vector3d offset, normal, pivot_minus_target;  // as PointToSurfaceCost's
-    double plane_weight = 1, point_weight = 1, loss_scale = 0;
+  struct Term : PointToSurfaceCost::Term {
+    double loss_scale = 0;
   };
 
   explicit PartPointsCost(std::vector<Term> terms) : terms_(std::move(terms)) {
@@ -230,21 +228,16 @@ class PartPointsCost : public ceres::CostFunction {
       double* r = residuals + kNumResiduals * i;
       double* jw = want_omega ? jacobians[0] + kNumResiduals * 3 * i : nullptr;
       double* jt = want_t ? jacobians[1] + kNumResiduals * 3 * i : nullptr;
-      PointToSurfaceCost::Evaluate(rot, term.offset, term.normal, term.pivot_minus_target,
-                                   term.plane_weight, term.point_weight, parameters[1], r, jw, jt);
+      PointToSurfaceCost::Evaluate(rot, term, parameters[1], r, jw, jt);
       if (!(term.loss_scale > 0)) continue;
       Eigen::Map<Residual> rv(r);
       double g, dg;
       Scaling(rv.squaredNorm(), term.loss_scale * term.loss_scale, &g, &dg);
-      // 2 g' r rᵀ J, with the residual before scaling.
+      // J ← g J + 2 g' r rᵀ J, with the residual before scaling.
       const Residual two_dg_r = 2 * dg * rv;
-      if (jw != nullptr) {
-        Eigen::Map<Jacobian> J(jw);
-        const Eigen::RowVector3d rJ = rv.transpose() * J;
-        J = g * J + two_dg_r * rJ;
-      }
-      if (jt != nullptr) {
-        Eigen::Map<Jacobian> J(jt);
+      for (double* j : {jw, jt}) {
+        if (j == nullptr) continue;
+        Eigen::Map<Jacobian> J(j);
         const Eigen::RowVector3d rJ = rv.transpose() * J;
         J = g * J + two_dg_r * rJ;
       }
