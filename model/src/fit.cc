@@ -316,8 +316,9 @@ class Fitter {
   // them, and that step is the exact Gauss-Newton step. The steps in between build J^T J from the
   // held displacements at the current matches, take the exact gradient J^T r (one stitch, by the
   // stitching's transpose) and go to the minimum of the β objective along that direction (one
-  // synthesis more). So each step lowers the objective for its matches, weights and normals, and
-  // a fixed point of these steps is one of the exact step.
+  // synthesis more, which also gives the body there). So each step lowers the objective for its
+  // matches, weights and normals, and a fixed point of these steps is one of the exact step. The
+  // mesh is left synthesised at the new coefficients.
   // Only the displacements of `comps` are computed: a start trial dropped after its first round
   // (two iterations of 5 components) never stitches the other 15, and the step that first uses
   // all 20 computes them. (In symmetric mode the fine stage's components are the coarse stage's,
@@ -328,14 +329,23 @@ class Fitter {
   void PointShapeGradient(const Matches& matches, const Normals& face_normals,
                           const Normals& vertex_normals, const std::vector<Component>& comps,
                           Eigen::VectorXd* Jtr) const;
-  // ‖J δ‖² of PointShapeSystemFrom's J for the change δ that takes the coefficients of `comps` to
-  // `moved`: the mesh is synthesised at `moved` (T is linear in β; the shape matrices are summed
-  // in floats, as for the fit's own mesh) and compared with mesh_, which must be the current
+  // The body at the coefficients `moved` of `comps`, as PointShapeQuadratic synthesises it: its
+  // shape matrices and edges, its vertices' displacement from mesh_, and ‖J δ‖² of
+  // PointShapeSystemFrom's J for the change δ.
+  struct ShapeMove {
+    FaceMatrix S;
+    EdgeMatrix edges;
+    Vertices displacement;
+    double along = 0;
+  };
+  // The mesh is synthesised at `moved` (T is linear in β; the shape matrices are summed in
+  // floats, as for the fit's own mesh) and compared with mesh_, which must be the current
   // synthesis.
-  absl::StatusOr<double> PointShapeQuadratic(const Matches& matches, const Normals& face_normals,
-                                             const Normals& vertex_normals,
-                                             const std::vector<Component>& comps,
-                                             const Eigen::VectorXd& moved) const;
+  absl::StatusOr<ShapeMove> PointShapeQuadratic(const Matches& matches,
+                                                const Normals& face_normals,
+                                                const Normals& vertex_normals,
+                                                const std::vector<Component>& comps,
+                                                const Eigen::VectorXd& moved) const;
   // Calls fn(p, normal, z, w, vertices, bary, count) for each point term of the β steps: the mesh
   // point p (Σ bary_j mesh(vertices_j) over `count` vertices), its unit normal (from the mesh's
   // normals given), its scan target z and its weight w (the Cauchy weight's square root times the
@@ -449,9 +459,13 @@ class Fitter {
   // For the current start (a library pose, `*coarse_iterations` iterations into the schedule):
   // fits the same pose turned 180° about the up axis for as many iterations (at least
   // kFlipIterations, the current start is advanced to match) and keeps whichever scores better.
+  // The turned start runs in rounds of two iterations, like the start trials, and stops after a
+  // round that leaves it behind the current start at the same count by the trials' prune ratio.
+  // `*scores` holds the current start's scores after each round of two it ran (the trial's); the
+  // ones missing are measured as it advances.
   absl::Status CheckFrontBack(const Vertices& scan_metric, double dead_zone_m,
                               internal::Alignment* alignment, int* coarse_iterations,
-                              int* align_iterations);
+                              int* align_iterations, std::vector<double>* scores);
   // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
   Vertices CurrentPivots() const;
   // Model frame (metres) to the scan's frame and units, by the alignment the fit settled on.
@@ -960,24 +974,22 @@ void Fitter::PointShapeGradient(const Matches& matches, const Normals& face_norm
   *Jtr = internal::ComponentForceDots(model_, *cache_, R_, qe_, comps, forces);
 }
 
-absl::StatusOr<double> Fitter::PointShapeQuadratic(const Matches& matches,
-                                                   const Normals& face_normals,
-                                                   const Normals& vertex_normals,
-                                                   const std::vector<Component>& comps,
-                                                   const Eigen::VectorXd& moved) const {
-  SYMSCAPE_ASSIGN_OR_RETURN(const FaceMatrix S, model_.FaceShapes(WithCoefficients(comps, moved)));
-  EdgeMatrix edges;
-  internal::ShapeAndRotateEdges(R_, S, qe_, &edges);
-  const Vertices d = Stitched(edges, model_.RootCentroid(pose_)) - mesh_;
-  double sum = 0;
+absl::StatusOr<Fitter::ShapeMove> Fitter::PointShapeQuadratic(
+    const Matches& matches, const Normals& face_normals, const Normals& vertex_normals,
+    const std::vector<Component>& comps, const Eigen::VectorXd& moved) const {
+  ShapeMove out;
+  SYMSCAPE_ASSIGN_OR_RETURN(out.S, model_.FaceShapes(WithCoefficients(comps, moved)));
+  internal::ShapeAndRotateEdges(R_, out.S, qe_, &out.edges);
+  out.displacement = Stitched(out.edges, model_.RootCentroid(pose_)) - mesh_;
+  const Vertices& d = out.displacement;
   ForEachShapeTerm(
       matches, face_normals, vertex_normals,
       [&](const Eigen::Vector3d&, const Eigen::Vector3d& normal, const Eigen::Vector3d&, double w,
           const int* v, const double* bary, int count) {
-        sum += internal::PointTermCurvature(normal, AtTerm(d, v, bary, count), w, kPlaneWeight,
-                                            kPointWeight);
+        out.along += internal::PointTermCurvature(normal, AtTerm(d, v, bary, count), w,
+                                                  kPlaneWeight, kPointWeight);
       });
-  return sum;
+  return out;
 }
 
 absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Component>& comps) {
@@ -994,7 +1006,9 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
     shape_displacements_age_ = 1;
     PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                          &Jtr);
-    return SolveShape(comps, JtJ, Jtr);
+    SYMSCAPE_RETURN_IF_ERROR(SolveShape(comps, JtJ, Jtr));
+    Synthesize();
+    return absl::OkStatus();
   }
   ++shape_displacements_age_;
   PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
@@ -1007,15 +1021,21 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
   // step's ridge counts too: with the prior off, a direction the matches do not see would
   // otherwise have no curvature.
   SYMSCAPE_ASSIGN_OR_RETURN(
-      const double along,
+      const ShapeMove move,
       PointShapeQuadratic(matches, face_normals, vertex_normals, comps, step.current + step.delta));
-  const double curvature =
-      along + step.delta.cwiseAbs2().dot(step.precision) + step.ridge * step.delta.squaredNorm();
+  const double curvature = move.along + step.delta.cwiseAbs2().dot(step.precision) +
+                           step.ridge * step.delta.squaredNorm();
   const double slope = step.delta.dot(step.b);
   if (!(curvature > 0) || !(slope > 0)) return absl::OkStatus();
   const double alpha = slope / curvature;
   if (!std::isfinite(alpha)) return absl::OkStatus();
-  return SetShapeCoefficients(comps, step.current + alpha * step.delta);
+  // S, the edges and the placed mesh are affine in β at a fixed pose (the placement depends on
+  // the pose alone): the body at α δ is α of the way to the body at δ, with no synthesis more.
+  shape_ = WithCoefficients(comps, step.current + alpha * step.delta);
+  S_ += alpha * (move.S - S_);
+  edges_ += alpha * (move.edges - edges_);
+  mesh_ += alpha * move.displacement;
+  return absl::OkStatus();
 }
 
 absl::Status Fitter::ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps) {
@@ -1189,7 +1209,6 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
     const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
                                               : options_.shape_components;
     SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(matches, Components(n, /*with_asym=*/false)));
-    Synthesize();
   }
   *mean_distance_m = matches.mean_distance_m;
   *moved_m = std::sqrt((mesh_ - before).rowwise().squaredNorm().mean());
@@ -1331,12 +1350,18 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
 
 absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zone_m,
                                     internal::Alignment* alignment, int* coarse_iterations,
-                                    int* align_iterations) {
+                                    int* align_iterations, std::vector<double>* scores) {
   const int n = std::max(*coarse_iterations, kFlipIterations);
   double mean = 0, moved = 0;
   for (int k = *coarse_iterations; k < n && !stopper_.Check(); ++k) {
     SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
     ++*align_iterations;
+    // The score after each round of two (not the last: that one is `score` below).
+    if ((k + 1) % 2 == 0 && k + 1 < n && static_cast<int>(scores->size()) < (k + 1) / 2) {
+      SYMSCAPE_ASSIGN_OR_RETURN(const double s, Score());
+      scores->resize((k + 1) / 2 - 1, std::numeric_limits<double>::infinity());
+      scores->push_back(s);
+    }
   }
   *coarse_iterations = n;
   if (stopper_.Check()) return absl::OkStatus();
@@ -1353,11 +1378,18 @@ absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zon
   BodyState current;
   SwapState(&current);
   SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, flipped));
-  for (int k = 0; k < n && !stopper_.Check(); ++k) {
+  bool behind = false;
+  for (int k = 0; k < n && !behind && !stopper_.Check(); ++k) {
     SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
     ++*align_iterations;
+    const int round = (k + 1) / 2 - 1;
+    if ((k + 1) % 2 == 0 && k + 1 < n && round < static_cast<int>(scores->size()) &&
+        std::isfinite((*scores)[round])) {
+      SYMSCAPE_ASSIGN_OR_RETURN(const double s, Score());
+      behind = s > internal::TrialPruneRatio(k + 1) * (*scores)[round];
+    }
   }
-  if (!stopper_.Check()) {
+  if (!behind && !stopper_.Check()) {
     SYMSCAPE_ASSIGN_OR_RETURN(const double flipped_score, Score());
     if (flipped_score < score) {
       *alignment = flipped;
@@ -1494,6 +1526,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // Whether a start trial already fitted the winner's pose turned 180° about the up axis and lost:
   // the front/back check would fit that start again.
   bool flip_tried = false;
+  // The chosen start's scores after each round of two it ran as a trial.
+  std::vector<double> start_scores;
   if (trials.size() > 1) {
     // Trials advance in rounds of two iterations; one that falls clearly behind is dropped.
     struct Trial {
@@ -1502,6 +1536,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       bool started = false;
       double score = std::numeric_limits<double>::infinity();
       double previous_score = std::numeric_limits<double>::infinity();  // a round before
+      std::vector<double> scores;  // after each round
       bool alive = true;
     };
     std::vector<Trial> states(trials.size());
@@ -1532,14 +1567,13 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
         }
         t.previous_score = t.score;
         SYMSCAPE_ASSIGN_OR_RETURN(t.score, Score());
+        t.scores.push_back(t.score);
         SwapState(&t.state);
       }
       if (stopper_.stopped()) break;
-      double best = std::numeric_limits<double>::infinity();
-      for (const Trial& t : states) best = t.alive ? std::min(best, t.score) : best;
-      for (Trial& t : states) {
-        t.alive = t.alive && t.score <= internal::TrialPruneRatio(done + 2) * best;
-      }
+      std::vector<internal::TrialProgress> pruned = progress();
+      internal::PruneTrials(done + 2, &pruned);
+      for (size_t k = 0; k < states.size(); ++k) states[k].alive = pruned[k].alive;
       // Two trials of one start pose in about the same orientation (the rest pose placed by the
       // rest search and by the posed search's rest reference) are one hypothesis placed twice:
       // the articulated fit takes both to the same body (on the benchmark's rest scans they
@@ -1576,6 +1610,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     }
     if (winner->started && done > 0) {
       SwapState(&winner->state);
+      start_scores = winner->scores;
       coarse_iterations = done;  // the schedule goes on after the trial's iterations
       late_trial_iterations = std::max(0, done - internal::kTrialIterations);
     } else {
@@ -1591,7 +1626,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     // (5 of the 16 posed benchmark scans: pruned after 2-6 iterations at 2-4x the winner's score;
     // the check fitted them again for 0.3-0.65 s, and none won).
     SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,
-                                            &coarse_iterations, &align_iterations));
+                                            &coarse_iterations, &align_iterations,
+                                            &start_scores));
   }
   alignment_ = alignment;
   metres_ = metres;
@@ -1682,6 +1718,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     SYMSCAPE_RETURN_IF_ERROR(PoseStep(&mesh_matches, &V, /*rigid=*/false, &ceres_iterations));
     if (options_.partial) {
       SYMSCAPE_RETURN_IF_ERROR(ShapeStepEdges(V, all));
+      Synthesize();
     } else {
       // β by the point terms on the model mesh at the new pose (their matches from before the θ
       // step, moved with the mesh), not by V's edges: V slides along the surface, and its edges
@@ -1692,7 +1729,6 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       Synthesize();
       SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(mesh_matches, all));
     }
-    Synthesize();
     PlaceOnto(V);
     ++fine_iterations;
     ++used;

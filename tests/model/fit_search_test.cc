@@ -315,5 +315,44 @@ TEST(FitSearchTest, StartTrialsGoOnWhileAPosedScanIsStillSettling) {
   EXPECT_GT(1.4, internal::TrialPruneRatio(ten + 2));
 }
 
+// A round drops the trials too far behind the best alive one; from 10 iterations on, only the
+// internal::kLateTrials best go on. The scores are those of posed #112 of the second benchmark
+// set after 8 and 10 iterations (its winner, library pose #13, is the fourth trial).
+TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
+  using internal::TrialProgress;
+  const auto alive = [](const std::vector<TrialProgress>& trials) {
+    std::vector<int> out;
+    for (size_t k = 0; k < trials.size(); ++k) {
+      if (trials[k].alive) out.push_back(static_cast<int>(k));
+    }
+    return out;
+  };
+  const double inf = std::numeric_limits<double>::infinity();
+  const std::vector<double> at8 = {0.0249, 0.0253, 0.0278, 0.0240, 0.0261, 0.0289, 0.0250, 0.0244};
+  const std::vector<double> at10 = {0.0228, 0.0238, 0.0259, 0.0218, 0.0238, 0.0270, 0.0233, 0.0227};
+  std::vector<TrialProgress> trials;
+  for (double s : at8) trials.push_back({s, inf, true});
+  // Within the ratio of the best and before 10 iterations: all go on.
+  internal::PruneTrials(8, &trials);
+  EXPECT_EQ(alive(trials), (std::vector<int>{0, 1, 2, 3, 4, 5, 6, 7}));
+  for (size_t k = 0; k < trials.size(); ++k) trials[k].score = at10[k];
+  internal::PruneTrials(internal::kTrialIterations, &trials);
+  ASSERT_EQ(internal::kLateTrials, 3);
+  EXPECT_EQ(alive(trials), (std::vector<int>{0, 3, 7}));
+  // A dropped trial stays dropped however it scored, and equal scores keep the earlier trial.
+  trials[1] = {0.0100, 0.0238, false};
+  trials[4] = {0.0228, 0.0238, true};
+  internal::PruneTrials(internal::kTrialIterations + 2, &trials);
+  EXPECT_EQ(alive(trials), (std::vector<int>{0, 3, 7}));
+  // Far behind the best: dropped at once, whatever the count.
+  std::vector<TrialProgress> two = {{0.0254, inf, true}, {0.0389, inf, true}, {0.0420, inf, true}};
+  internal::PruneTrials(2, &two);
+  EXPECT_EQ(alive(two), (std::vector<int>{0, 1}));
+  // With no trial alive nothing changes.
+  std::vector<TrialProgress> none = {{0.02, inf, false}};
+  internal::PruneTrials(12, &none);
+  EXPECT_TRUE(alive(none).empty());
+}
+
 }  // namespace
 }  // namespace symscape

@@ -4,6 +4,7 @@
 #define SYMSCAPE_INTERNAL_FIT_TRIALS_H_
 
 #include <algorithm>
+#include <limits>
 #include <vector>
 
 namespace symscape::internal {
@@ -26,6 +27,11 @@ inline constexpr double kTrialSettlingGain = 0.03;
 // the limbs have mostly moved and a trial this far behind does not catch up.
 inline constexpr double kTrialPruneRatio = 1.6;
 inline constexpr double kLateTrialPruneRatio = 1.25;
+// After kTrialIterations at most this many trials go on, the best-scoring. On the two 8-scan posed
+// benchmark sets, the trial that won was among the best two at 10 iterations on every scan whose
+// trials went past 10 (5 of 16), while 4-7 trials were still alive (4 to 6 more iterations each,
+// about 45% of those fits' time).
+inline constexpr int kLateTrials = 3;
 
 // One trial's scores after its last round (infinity before it ran) and whether it is alive.
 struct TrialProgress {
@@ -60,6 +66,24 @@ inline int PosedTrialExtraIterations(int max_iterations) {
 // The prune ratio of the round that ends after `done` iterations.
 inline double TrialPruneRatio(int done) {
   return done <= kTrialIterations ? kTrialPruneRatio : kLateTrialPruneRatio;
+}
+
+// Drops the trials that the round ending after `done` iterations leaves behind: those scoring
+// worse than TrialPruneRatio(done) times the best alive, and from kTrialIterations on all but the
+// kLateTrials best (the earlier of equal scores first).
+inline void PruneTrials(int done, std::vector<TrialProgress>* trials) {
+  double best = std::numeric_limits<double>::infinity();
+  for (const TrialProgress& t : *trials) best = t.alive ? std::min(best, t.score) : best;
+  for (TrialProgress& t : *trials) t.alive = t.alive && t.score <= TrialPruneRatio(done) * best;
+  if (done < kTrialIterations) return;
+  std::vector<size_t> alive;
+  for (size_t k = 0; k < trials->size(); ++k) {
+    if ((*trials)[k].alive) alive.push_back(k);
+  }
+  std::stable_sort(alive.begin(), alive.end(), [trials](size_t a, size_t b) {
+    return (*trials)[a].score < (*trials)[b].score;
+  });
+  for (size_t k = kLateTrials; k < alive.size(); ++k) (*trials)[alive[k]].alive = false;
 }
 
 }  // namespace symscape::internal
