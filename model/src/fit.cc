@@ -99,6 +99,11 @@ constexpr int kIsolationSample = 256;
 constexpr int kTargetCandidates = 16;
 constexpr int kStatsScanPoints = 20000;
 constexpr int kStatsModelPoints = 20000;
+// The β steps' held displacements are stitched again after FitOptions::shape_displacement_steps
+// steps only once a part has turned by more than this since they were: until then their J^T J is
+// that of a body within this turn of the current one (the steps' gradients and line searches are
+// exact either way).
+constexpr double kHeldBasisTurnRad = 3.0 * M_PI / 180;
 constexpr int kFewComponents = 5;          // coarse iterations before all components are used
 constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
@@ -167,6 +172,17 @@ constexpr double kSameStartRad = M_PI / 6;
 
 // The front/back check's turn: 180° about the model's up axis (+y).
 Eigen::Matrix3d HalfTurnAboutUp() { return Eigen::Vector3d(-1, 1, -1).asDiagonal(); }
+
+// The largest angle between two lists' rotations, index by index (infinite when their lengths
+// differ).
+double LargestTurnRad(const std::vector<Eigen::Matrix3d>& a, const std::vector<Eigen::Matrix3d>& b) {
+  if (a.size() != b.size()) return std::numeric_limits<double>::infinity();
+  double largest = 0;
+  for (size_t k = 0; k < a.size(); ++k) {
+    largest = std::max(largest, Eigen::AngleAxisd(a[k].transpose() * b[k]).angle());
+  }
+  return largest;
+}
 
 // Adds a further orientation search's counts and finalists to `into`, keeping its finalists best
 // first (a stable sort: among equal scores the earlier search's finalist stays ahead).
@@ -399,6 +415,7 @@ class Fitter {
     std::vector<Vertices> shape_displacements;
     std::vector<Component> shape_displacement_comps;
     int shape_displacements_age = 0;
+    std::vector<Eigen::Matrix3d> shape_displacement_world;
   };
   // Calls fn(member, saved) for every body member of the fitter and its slot in *s (all of
   // BodyState but the scan and its index).
@@ -416,6 +433,7 @@ class Fitter {
     fn(shape_displacements_, s->shape_displacements);
     fn(shape_displacement_comps_, s->shape_displacement_comps);
     fn(shape_displacements_age_, s->shape_displacements_age);
+    fn(shape_displacement_world_, s->shape_displacement_world);
   }
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
@@ -520,6 +538,8 @@ class Fitter {
   std::vector<Vertices> shape_displacements_;
   std::vector<Component> shape_displacement_comps_;
   int shape_displacements_age_ = 0;
+  // The parts' world rotations the held displacements were computed at.
+  std::vector<Eigen::Matrix3d> shape_displacement_world_;
   std::unique_ptr<internal::VertexSolver> vertex_solver_;
   // Robust loss scale of the point terms: annealed from large to the option's during the coarse
   // stage, so that far-off parts are pulled in before they are treated as outliers.
@@ -999,11 +1019,15 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
   Eigen::VectorXd Jtr;
   Normals face_normals, vertex_normals;
   topology_.Normals(mesh_, &face_normals, &vertex_normals);
+  const std::vector<Eigen::Matrix3d> world = WorldRotations(body_.parts, pose_);
   if (shape_displacement_comps_ != comps || shape_displacements_.size() != comps.size() ||
-      shape_displacements_age_ >= options_.shape_displacement_steps) {
+      (shape_displacements_age_ >= options_.shape_displacement_steps &&
+       (options_.shape_displacement_steps == 1 ||
+        LargestTurnRad(world, shape_displacement_world_) > kHeldBasisTurnRad))) {
     shape_displacements_ = ShapeDisplacements(comps);
     shape_displacement_comps_ = comps;
     shape_displacements_age_ = 1;
+    shape_displacement_world_ = world;
     PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                          &Jtr);
     SYMSCAPE_RETURN_IF_ERROR(SolveShape(comps, JtJ, Jtr));

@@ -72,7 +72,8 @@ struct FitOptions {
   // in between reuse them for J^T J, with the exact gradient and a line search; 1 makes every
   // step the exact Gauss-Newton step. 4: both posed benchmark sets at or below the exact step's
   // median M_abs, 14-15% fewer instructions per fit; 8 was faster but moved two posed scans by
-  // 2-9 mm.
+  // 2-9 mm. After this many steps (above 1) they are stitched again only once some part has
+  // turned by more than 3° since they were.
   int shape_displacement_steps = 4;
   int max_points = 200000;           // larger clouds are rejected (ResourceExhausted)
   int num_threads = 1;               // >= 1
