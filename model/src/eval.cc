@@ -196,8 +196,11 @@ class PoseFitter {
     return Unflat(st.r + target_);
   }
 
-  // Fits from `pose`; `*cost_out` (if given) receives the final squared residual.
-  Pose Fit(Pose pose, int iterations, double* cost_out) {
+  // Fits from `pose`; `*cost_out` (if given) receives the final squared residual. The first
+  // `differenced` iterations (all when negative) difference their Jacobians, 3 stitches per part;
+  // the later ones take the last Jacobian with Broyden's rank-one update along the accepted step
+  // (exact along it, for the cost of a product).
+  Pose Fit(Pose pose, int iterations, double* cost_out, int differenced = -1) {
     State st;
     if (!Evaluate(pose, &st)) return pose;
     // Start with the best translation.
@@ -206,10 +209,17 @@ class PoseFitter {
     const int nr = 3 * np_, nv = static_cast<int>(target_.size() / 3);
     double cost = st.r.squaredNorm(), mu = 1e-3;
     Eigen::MatrixXd J(st.r.size(), nr + 3);
+    Eigen::VectorXd last_step, last_r;  // the accepted step and the residual it started from
     for (int it = 0; it < iterations; ++it) {
-      Jacobian(pose, st, &J);
-      J.rightCols(3).setZero();
-      for (int c = 0; c < 3; ++c) J.col(nr + c).segment(c * nv, nv).setOnes();
+      if (differenced < 0 || it < differenced || last_step.size() == 0) {
+        Jacobian(pose, st, &J);
+        J.rightCols(3).setZero();
+        for (int c = 0; c < 3; ++c) J.col(nr + c).segment(c * nv, nv).setOnes();
+      } else {
+        // J += (Δr − J s) sᵀ / sᵀs: the secant condition J s = Δr for the step just taken.
+        const Eigen::VectorXd miss = (st.r - last_r) - J * last_step;
+        J.noalias() += miss * (last_step.transpose() / last_step.squaredNorm());
+      }
       // JᵀJ from its lower triangle (half the product; LDLT reads only the lower part).
       Eigen::MatrixXd H = Eigen::MatrixXd::Zero(nr + 3, nr + 3);
       H.selfadjointView<Eigen::Lower>().rankUpdate(J.transpose());
@@ -226,6 +236,8 @@ class PoseFitter {
         State sq;
         if (Evaluate(q, &sq) && sq.r.squaredNorm() < cost) {
           pose = q;
+          last_step = step;
+          last_r = std::move(st.r);
           st = std::move(sq);
           cost = st.r.squaredNorm();
           mu = std::max(1e-7, mu * 0.3);
@@ -456,11 +468,12 @@ double RigidlyAlignedError(const Vertices& a, const Vertices& b, const std::vect
 
 Pose FitPoseWithFaceShapes(const BodyModel& model,
                            const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
-                           const Vertices& target, const Pose& start, int iterations) {
+                           const Vertices& target, const Pose& start, int iterations,
+                           int differenced) {
   if (model.variant() == Variant::kVertex || face_shapes.rows() != model.num_faces() ||
       target.rows() != model.num_vertices())
     return start;
-  return PoseFitter(model, face_shapes, target).Fit(start, iterations, nullptr);
+  return PoseFitter(model, face_shapes, target).Fit(start, iterations, nullptr, differenced);
 }
 
 double FitShapeAndPoseToMesh(const BodyModel& model, const Vertices& target, int k, int ka,

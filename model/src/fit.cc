@@ -150,8 +150,13 @@ constexpr double kRestScanConvergedMovedM = 0.0005;
 constexpr int kMaxFineIterations = 12;
 // Levenberg-Marquardt iterations of the final pose refit to the registration V (each about 0.1 s:
 // 3 stitches per part for its Jacobian). From the true pose 2 iterations kept all but 0.01-0.04 mm
-// of the gain of 15 (8.16 against 8.15 mm median) at 0.2-0.3 s instead of 0.4-0.8.
+// of the gain of 15 (8.16 against 8.15 mm median) at 0.2-0.3 s instead of 0.4-0.8. Only the first
+// differences its Jacobian; the second updates it along the first's step (Broyden): on both posed
+// sets and from the true pose every scan within 0.03 mm of two differenced Jacobians but #50
+// (+0.19) and #112 and #137 (+0.07, -0.09), for about 45 stitches less (1 iteration alone: #50
+// +0.70, 6 scans +0.06-0.13).
 constexpr int kRefitPoseIterations = 2;
+constexpr int kRefitDifferencedIterations = 1;
 // Limb rescue after the coarse stage: scan points this far from the model are unexplained; the
 // rescue runs when more than this fraction of the scan is (3% are the benchmark's outliers).
 constexpr double kUnexplainedM = 0.05;
@@ -1782,7 +1787,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       Matches matches;
       SYMSCAPE_RETURN_IF_ERROR(StepRegistration(dead_zone_m, &V, &matches));
       if (!stopper_.Check()) {
-        pose_ = FitPoseWithFaceShapes(model_, S_, V, pose_, kRefitPoseIterations);
+        pose_ = FitPoseWithFaceShapes(model_, S_, V, pose_, kRefitPoseIterations,
+                                      kRefitDifferencedIterations);
         UpdatePose();
         Synthesize();
         refit_iterations = 1;

@@ -435,6 +435,21 @@ TEST(EvalTest, FitPoseWithFaceShapesRecoversTheGeneratingPose) {
   // Shape matrices of the wrong size: the start comes back unchanged.
   const Pose same = FitPoseWithFaceShapes(model, S->topRows(3), target, start, 30);
   EXPECT_EQ(same.ToVector(), start.ToVector());
+
+  // The fit's refit: one differenced Jacobian, then Broyden's update of it. The second iteration
+  // gains on the first, most of what a second differenced Jacobian gains, and the ones after it
+  // go on converging (0.005 mm after 4 iterations; keeping the first Jacobian unchanged instead
+  // ends at 0.016 mm, every Jacobian differenced at 0.001).
+  const auto error_mm = [&](const Pose& p) {
+    return 1000.0 * (*model.Synthesize(shape, p) - target).rowwise().norm().mean();
+  };
+  const double one = error_mm(FitPoseWithFaceShapes(model, *S, target, start, 1));
+  const double two_exact = error_mm(FitPoseWithFaceShapes(model, *S, target, start, 2));
+  const double two_updated = error_mm(FitPoseWithFaceShapes(model, *S, target, start, 2, 1));
+  EXPECT_LT(two_exact, one);
+  EXPECT_LT(two_updated, one - 0.5 * (one - two_exact))
+      << "one " << one << ", two exact " << two_exact << ", two updated " << two_updated;
+  EXPECT_LT(error_mm(FitPoseWithFaceShapes(model, *S, target, start, 4, 1)), 0.01);
 }
 
 TEST(EvalTest, RejectsBadOptions) {

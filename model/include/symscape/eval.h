@@ -56,10 +56,13 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
 
 // Levenberg-Marquardt fit of the part rotations and translation of `target` (a registration)
 // by the model's pose path with the per-face shape matrices held fixed (|F| x 9, row-major),
-// started from `start`. Returns `start` unchanged for a kVertex model or mismatched sizes.
+// started from `start`. Returns `start` unchanged for a kVertex model or mismatched sizes. The
+// first `differenced` iterations (every one when negative) take finite-difference Jacobians (3
+// stitches per part); the later ones update the last one along the accepted step (Broyden).
 Pose FitPoseWithFaceShapes(const BodyModel& model,
                            const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
-                           const Vertices& target, const Pose& start, int iterations);
+                           const Vertices& target, const Pose& start, int iterations,
+                           int differenced = -1);
 
 // Shape (k symmetric and ka antisymmetric components, linear least squares) and pose (the
 // Levenberg-Marquardt fit above, `iterations` per round) of `target`, a mesh of the model's
