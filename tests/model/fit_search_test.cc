@@ -344,9 +344,18 @@ TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
   trials[4] = {0.0228, 0.0238, true};
   internal::PruneTrials(internal::kTrialIterations + 2, &trials);
   EXPECT_EQ(alive(trials), (std::vector<int>{0, 3, 7}));
-  // Far behind the best: dropped at once, whatever the count.
+  // Far behind the best: dropped at once, whatever the count. After the first round (scores like
+  // posed #100's: the winner, trials 1.53x, 1.38x and 1.31x behind) the ratio is tighter.
+  const std::vector<TrialProgress> first = {
+      {0.0254, inf, true}, {0.0389, inf, true}, {0.0350, inf, true}, {0.0333, inf, true}};
+  std::vector<TrialProgress> after_first = first;
+  internal::PruneTrials(2, &after_first);
+  EXPECT_EQ(alive(after_first), (std::vector<int>{0, 2, 3}));
+  std::vector<TrialProgress> after_second = first;
+  internal::PruneTrials(4, &after_second);
+  EXPECT_EQ(alive(after_second), (std::vector<int>{0, 1, 2, 3}));
   std::vector<TrialProgress> two = {{0.0254, inf, true}, {0.0389, inf, true}, {0.0420, inf, true}};
-  internal::PruneTrials(2, &two);
+  internal::PruneTrials(4, &two);
   EXPECT_EQ(alive(two), (std::vector<int>{0, 1}));
   // With no trial alive nothing changes.
   std::vector<TrialProgress> none = {{0.02, inf, false}};

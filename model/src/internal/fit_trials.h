@@ -27,6 +27,12 @@ inline constexpr double kTrialSettlingGain = 0.03;
 // the limbs have mostly moved and a trial this far behind does not catch up.
 inline constexpr double kTrialPruneRatio = 1.6;
 inline constexpr double kLateTrialPruneRatio = 1.25;
+// After the first round (two rigid iterations) a trial this far behind the best is dropped. On the
+// 16 posed benchmark scans the trial that won was at most 1.31x behind after its first round
+// (posed #75: 0.0488 against the rest pose's 0.0371), and dropping the others at 1.4x changed no
+// fit of the 40 benchmark scans (posed, shapes, single views); a second round would have cost
+// each of them a 20-component β step, about as much as the rest of the round.
+inline constexpr double kFirstRoundPruneRatio = 1.4;
 // After kTrialIterations at most this many trials go on, the best-scoring. On the two 8-scan posed
 // benchmark sets, the trial that won was among the best two at 10 iterations on every scan whose
 // trials went past 10 (5 of 16), while 4-7 trials were still alive (4 to 6 more iterations each,
@@ -65,6 +71,7 @@ inline int PosedTrialExtraIterations(int max_iterations) {
 
 // The prune ratio of the round that ends after `done` iterations.
 inline double TrialPruneRatio(int done) {
+  if (done <= 2) return kFirstRoundPruneRatio;
   return done <= kTrialIterations ? kTrialPruneRatio : kLateTrialPruneRatio;
 }
 
