@@ -749,8 +749,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
   bench->add_option("--shape-displacement-steps", b->shape_displacement_steps,
-                    "β steps per stitch of the shape components' displacements, >= 1 (1: every "
-                    "step exact; FitOptions::shape_displacement_steps)")
+                    "β steps per stitch of the shape components' displacements, >= 1: at least "
+                    "this many, more while no part has turned 3° (1: every step exact; "
+                    "FitOptions::shape_displacement_steps)")
       ->capture_default_str();
   bench->add_option("--loss-scale", b->loss_scale_m,
                     "robust (Cauchy) loss scale of the point residuals in metres, in (0, 1]")
