@@ -1385,10 +1385,10 @@ absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zon
   for (int k = *coarse_iterations; k < n && !stopper_.Check(); ++k) {
     SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
     ++*align_iterations;
-    // The score after each round of two (not the last: that one is `score` below).
-    if ((k + 1) % 2 == 0 && k + 1 < n && static_cast<int>(scores->size()) < (k + 1) / 2) {
+    // The score after each round of two (not the last: that one is `score` below). `*scores`
+    // holds one per round before `*coarse_iterations` (an even count).
+    if ((k + 1) % 2 == 0 && k + 1 < n) {
       SYMSCAPE_ASSIGN_OR_RETURN(const double s, Score());
-      scores->resize((k + 1) / 2 - 1, std::numeric_limits<double>::infinity());
       scores->push_back(s);
     }
   }
@@ -1411,11 +1411,9 @@ absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zon
   for (int k = 0; k < n && !behind && !stopper_.Check(); ++k) {
     SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
     ++*align_iterations;
-    const int round = (k + 1) / 2 - 1;
-    if ((k + 1) % 2 == 0 && k + 1 < n && round < static_cast<int>(scores->size()) &&
-        std::isfinite((*scores)[round])) {
+    if ((k + 1) % 2 == 0 && k + 1 < n) {
       SYMSCAPE_ASSIGN_OR_RETURN(const double s, Score());
-      behind = s > internal::TrialPruneRatio(k + 1) * (*scores)[round];
+      behind = s > internal::TrialPruneRatio(k + 1) * (*scores)[(k + 1) / 2 - 1];
     }
   }
   if (!behind && !stopper_.Check()) {
@@ -1563,10 +1561,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       internal::Alignment alignment;
       BodyState state;  // while the trial is not running
       bool started = false;
-      double score = std::numeric_limits<double>::infinity();
-      double previous_score = std::numeric_limits<double>::infinity();  // a round before
       std::vector<double> scores;  // after each round
       bool alive = true;
+      // The score after the last round and after the one before (infinity before they ran).
+      double score() const {
+        return scores.empty() ? std::numeric_limits<double>::infinity() : scores.back();
+      }
+      double previous_score() const {
+        return scores.size() < 2 ? std::numeric_limits<double>::infinity()
+                                 : scores[scores.size() - 2];
+      }
     };
     std::vector<Trial> states(trials.size());
     for (size_t k = 0; k < trials.size(); ++k) states[k].alignment = trials[k];
@@ -1576,7 +1580,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
                                      : 0;
     const auto progress = [&states] {
       std::vector<internal::TrialProgress> p;
-      for (const Trial& t : states) p.push_back({t.score, t.previous_score, t.alive});
+      for (const Trial& t : states) p.push_back({t.score(), t.previous_score(), t.alive});
       return p;
     };
     int done = 0;
@@ -1594,9 +1598,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
           SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
           ++align_iterations;
         }
-        t.previous_score = t.score;
-        SYMSCAPE_ASSIGN_OR_RETURN(t.score, Score());
-        t.scores.push_back(t.score);
+        SYMSCAPE_ASSIGN_OR_RETURN(const double score, Score());
+        t.scores.push_back(score);
         SwapState(&t.state);
       }
       if (stopper_.stopped()) break;
@@ -1616,7 +1619,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
               !SameStart(t.alignment, u.alignment)) {
             continue;
           }
-          if (u.score < t.score || (u.score == t.score && &u < &t)) t.alive = false;
+          if (u.score() < t.score() || (u.score() == t.score() && &u < &t)) t.alive = false;
         }
       }
       // A dropped trial does not run again: its held β displacements (6 MB on the default body)
@@ -1629,7 +1632,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     }
     Trial* winner = &states.front();
     for (Trial& t : states) {
-      if (t.alive && t.score < winner->score) winner = &t;
+      if (t.alive && t.score() < winner->score()) winner = &t;
     }
     alignment = winner->alignment;
     internal::Alignment turned = alignment;
