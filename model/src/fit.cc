@@ -44,6 +44,7 @@
 #include "internal/fit_vertex_solve.h"
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
+#include "internal/normal_equations_cost.h"
 #include "internal/point_to_surface_cost.h"
 #include "symscape/eval.h"
 #include "symscape/status_macros.h"
@@ -251,6 +252,7 @@ struct ModelMatch {
   double distance = 0;
   // The nearest scan point pulled back towards the vertex by the dead zone (see Correspond).
   Eigen::Vector3d target = Eigen::Vector3d::Zero();
+  Eigen::Vector3d normal = Eigen::Vector3d::Zero();  // the vertex's, on the matched surface
 };
 struct Matches {
   std::vector<ScanMatch> scan_to_model;
@@ -301,6 +303,9 @@ class Fitter {
  private:
   // --- Model evaluation for the current state.
   void UpdatePose();   // Q, R, QE and edges from pose_
+  // Takes the body to `next`, which differs from pose_ only in the root's rotation and the
+  // translation, without synthesising it again (see the definition).
+  void MoveRigidly(const Pose& next);
   absl::Status UpdateShape();  // S and edges from shape_
   void UpdateEdges();
   Vertices Stitched(const EdgeMatrix& edges, const Eigen::Vector3d& root) const {
@@ -421,6 +426,7 @@ class Fitter {
     std::vector<Component> shape_displacement_comps;
     int shape_displacements_age = 0;
     std::vector<Eigen::Matrix3d> shape_displacement_world;
+    bool shape_displacements_exact = false;
   };
   // Calls fn(member, saved) for every body member of the fitter and its slot in *s (all of
   // BodyState but the scan and its index).
@@ -439,6 +445,7 @@ class Fitter {
     fn(shape_displacement_comps_, s->shape_displacement_comps);
     fn(shape_displacements_age_, s->shape_displacements_age);
     fn(shape_displacement_world_, s->shape_displacement_world);
+    fn(shape_displacements_exact_, s->shape_displacements_exact);
   }
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
@@ -545,6 +552,9 @@ class Fitter {
   int shape_displacements_age_ = 0;
   // The parts' world rotations the held displacements were computed at.
   std::vector<Eigen::Matrix3d> shape_displacement_world_;
+  // Whether the held displacements are those of the current pose (computed at it, or turned with
+  // the body by MoveRigidly); UpdatePose() clears it.
+  bool shape_displacements_exact_ = false;
   std::unique_ptr<internal::VertexSolver> vertex_solver_;
   // Robust loss scale of the point terms: annealed from large to the option's during the coarse
   // stage, so that far-off parts are pulled in before they are treated as outliers.
@@ -554,6 +564,7 @@ class Fitter {
 void Fitter::UpdateEdges() { internal::ShapeAndRotateEdges(R_, S_, qe_, &edges_); }
 
 void Fitter::UpdatePose() {
+  shape_displacements_exact_ = false;
   model_.FacePoseDeformations(pose_, &Q_, &R_);
   internal::PoseDeformEdges(Q_, template_edges_, &qe_);
   UpdateEdges();
@@ -639,7 +650,8 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
       const Eigen::Vector3d v = surface.row(verts[q]).transpose();
       const Eigen::Vector3d z = scan_.row(nearest[q]).transpose();
       const Eigen::Vector3d target = dead_zone_m > 0 ? Eigen::Vector3d(z + (v - z) * (dead_zone_m / d)) : z;
-      out->model_to_scan.push_back({verts[q], nearest[q], d, target});
+      out->model_to_scan.push_back(
+          {verts[q], nearest[q], d, target, vertex_normals.row(verts[q]).transpose()});
     }
   }
   return absl::OkStatus();
@@ -726,8 +738,7 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   const auto part_of = [rigid](int b) { return rigid ? 0 : b; };
 
   if (use_points) {
-    Normals face_normals, vertex_normals;
-    topology_.Normals(mesh_, &face_normals, &vertex_normals);
+    // The matches carry the normals of the mesh they were made on, this one.
     // Each term has the Cauchy loss of scale f · loss_scale_m_ on its residual; the terms of a
     // part are one residual block (internal::PartPointsCost).
     std::vector<std::vector<internal::PartPointsCost::Term>> terms(active_parts);
@@ -754,14 +765,16 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
     if (!matches->model_to_scan.empty()) {
       const double f = std::sqrt(kEffectivePoints / matches->model_to_scan.size()) / kPointSigmaM;
       for (const ModelMatch& m : matches->model_to_scan) {
-        add_point(part_of(layout_.vertex_part[m.vertex]), mesh_.row(m.vertex).transpose(),
-                  vertex_normals.row(m.vertex).transpose(), m.target, f);
+        add_point(part_of(layout_.vertex_part[m.vertex]), mesh_.row(m.vertex).transpose(), m.normal,
+                  m.target, f);
       }
     }
     for (int b = 0; b < active_parts; ++b) {
       if (terms[b].empty()) continue;
-      problem.AddResidualBlock(new internal::PartPointsCost(std::move(terms[b])), nullptr,
-                               omega[b].data(), trans[b].data());
+      // Ceres sees a part's normal equations (7 residuals), not its 4 per term: the same steps.
+      problem.AddResidualBlock(new internal::NormalEquationsCost<internal::PartPointsCost>(
+                                   std::make_unique<internal::PartPointsCost>(std::move(terms[b]))),
+                               nullptr, omega[b].data(), trans[b].data());
     }
     const double wj = std::sqrt(kJointWeight * kEffectivePoints) / kPointSigmaM;
     for (int b = 1; b < active_parts; ++b) {
@@ -845,7 +858,8 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
     for (int b = 1; b < nb; ++b) world_new[b] = delta * world[b];
   }
   Pose next = pose_;
-  for (int b = 0; b < nb; ++b) {
+  // A rigid step turns the root alone: the joints keep their rotations.
+  for (int b = 0; b < (rigid ? 1 : nb); ++b) {
     const int a = tree.parent[b];
     next.rotations[b] =
         MatrixToAxisAngle(a < 0 ? world_new[b] : Eigen::Matrix3d(world_new[a].transpose() * world_new[b]));
@@ -863,9 +877,43 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   for (const auto& r : next.rotations) {
     if (!r.allFinite()) return absl::OkStatus();
   }
+  if (rigid) {
+    MoveRigidly(next);
+    return absl::OkStatus();
+  }
   pose_ = next;
   UpdatePose();
   return absl::OkStatus();
+}
+
+// Every part's world rotation is the root's times its chain of joints, so a new root rotation
+// turns every part by the same G: R_f (a blend of the parts' world rotations, linear in them)
+// becomes G R_f, Q_f (a function of the joints' rotations, never the root's) stays, the edges
+// R_f S_f Q_f ē turn by G, and so does their stitch (the normal equations act on each coordinate
+// alike; vertex 0 stays at the origin). Placed, the mesh turns by G about the root centroid, which
+// goes where the new pose puts it. The held β displacements (stitched edges, placed at the origin)
+// turn by G too. The same body as UpdatePose() and a synthesis would give, up to rounding.
+void Fitter::MoveRigidly(const Pose& next) {
+  const Eigen::Matrix3d G = AxisAngleToMatrix(next.rotations[0]) *
+                            AxisAngleToMatrix(pose_.rotations[0]).transpose();
+  const Eigen::RowVector3d from = model_.RootCentroid(pose_).transpose();
+  const Eigen::RowVector3d to = model_.RootCentroid(next).transpose();
+  pose_ = next;
+  const int nf = static_cast<int>(R_.rows());
+  for (int f = 0; f < nf; ++f) {
+    Eigen::Map<RowMatrix3d> r(R_.row(f).data());
+    r = (G * r).eval();
+  }
+  const Eigen::Matrix3d Gt = G.transpose();
+  for (int f = 0; f < static_cast<int>(edges_.rows()); ++f) {
+    for (int k = 0; k < 2; ++k) {
+      Eigen::Map<Eigen::RowVector3d> e(edges_.row(f).data() + 3 * k);
+      e = (e * Gt).eval();
+    }
+  }
+  mesh_ = ((mesh_.rowwise() - from) * Gt).rowwise() + to;
+  for (Vertices& d : shape_displacements_) d = d * Gt;
+  for (Eigen::Matrix3d& w : shape_displacement_world_) w = G * w;
 }
 
 Fitter::ShapeNewton Fitter::NewtonShape(const std::vector<Component>& comps,
@@ -1031,15 +1079,23 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
         LargestTurnRad(world, shape_displacement_world_) > kHeldBasisTurnRad))) {
     shape_displacements_ = ShapeDisplacements(comps);
     shape_displacement_comps_ = comps;
-    shape_displacements_age_ = 1;
+    shape_displacements_age_ = 0;
     shape_displacement_world_ = world;
-    PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
-                         &Jtr);
-    SYMSCAPE_RETURN_IF_ERROR(SolveShape(comps, JtJ, Jtr));
-    Synthesize();
-    return absl::OkStatus();
+    shape_displacements_exact_ = true;
   }
   ++shape_displacements_age_;
+  if (shape_displacements_exact_) {
+    // The displacements are the current pose's: J is exact, the objective at fixed weights is
+    // the quadratic it gives, and its Newton step is the whole step. The body there is the mesh
+    // moved by the displacements (affine in β), with no synthesis.
+    PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
+                         &Jtr);
+    const ShapeNewton step = NewtonShape(comps, JtJ, Jtr);
+    if (!step.delta.allFinite()) return absl::OkStatus();
+    SYMSCAPE_RETURN_IF_ERROR(SetShapeCoefficients(comps, step.current + step.delta));
+    for (int i = 0; i < n; ++i) mesh_ += step.delta[i] * shape_displacements_[i];
+    return absl::OkStatus();
+  }
   PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                        nullptr);
   PointShapeGradient(matches, face_normals, vertex_normals, comps, &Jtr);
@@ -1232,8 +1288,9 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
       Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints, gate, dead_zone_m, &matches));
   const Vertices before = mesh_;
   int ceres_iterations = 0;
-  SYMSCAPE_RETURN_IF_ERROR(PoseStep(&matches, nullptr, k < kRigidIterations, &ceres_iterations));
-  Synthesize();
+  const bool rigid = k < kRigidIterations;
+  SYMSCAPE_RETURN_IF_ERROR(PoseStep(&matches, nullptr, rigid, &ceres_iterations));
+  if (!rigid) Synthesize();  // a rigid step moved the synthesised body along
   if (!stopper_.stopped()) {
     const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
                                               : options_.shape_components;

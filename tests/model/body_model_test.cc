@@ -370,6 +370,40 @@ TEST_F(ToyModelTest, RootOnlyPoseMovesTheBodyRigidly) {
   EXPECT_LT(MaxDistance(FromFloat(out), expected), 1e-5);
 }
 
+// A new root rotation turns every part by the same G and leaves the joints' rotations, which alone
+// drive the pose deformations: the synthesised body, posed, shaped and deformed, turns by G about
+// its root centroid, which goes where the new pose places it (the fit's rigid steps move the body
+// so instead of synthesising it again).
+TEST_F(ToyModelTest, ANewRootRotationTurnsAPosedBodyAboutItsRootCentroid) {
+  ShapeParams shape;
+  shape.coefficients = Eigen::VectorXd::Zero(3);
+  shape.coefficients << 0.5, -0.3, 0.2;
+  for (int i = 0; i < 3; ++i) shape.coefficients[i] *= std::sqrt(symmetric().data().shape_variances[i]);
+  Pose pose = Pose::Rest(17);
+  for (int b = 1; b < 17; ++b) pose.rotations[b] = Eigen::Vector3d(0.05 * b, -0.3, 0.02 * (b % 5));
+  pose.rotations[0] = Eigen::Vector3d(0.2, 0.1, -0.4);
+  pose.translation = Eigen::Vector3d(0.1, 0.9, -0.3);
+  Pose turned = pose;
+  turned.rotations[0] = Eigen::Vector3d(-0.7, 1.1, 0.3);
+  turned.translation = Eigen::Vector3d(-0.4, 1.2, 0.6);
+  const Vertices before = *symmetric().Synthesize(shape, pose);
+  const Vertices after = *symmetric().Synthesize(shape, turned);
+  const Eigen::Matrix3d G =
+      AxisAngleToMatrix(turned.rotations[0]) * AxisAngleToMatrix(pose.rotations[0]).transpose();
+  const Eigen::RowVector3d from = symmetric().RootCentroid(pose).transpose();
+  const Eigen::RowVector3d to = symmetric().RootCentroid(turned).transpose();
+  const Vertices expected = ((before.rowwise() - from) * G.transpose()).rowwise() + to;
+  EXPECT_LT(MaxDistance(after, expected), 1e-10);
+  // Not trivially: the joints' rotations and the shape moved the body off the rigidly turned
+  // template, and the turn is large.
+  Pose root_only = Pose::Rest(17);
+  root_only.rotations[0] = turned.rotations[0];
+  root_only.translation = turned.translation;
+  const Vertices rigid_template = *symmetric().Synthesize(ShapeParams{}, root_only);
+  EXPECT_GT(MaxDistance(after, rigid_template), 0.02);
+  EXPECT_GT(MaxDistance(after, before), 0.3);
+}
+
 TEST_F(ToyModelTest, BendingTheLeftElbowMovesOnlyTheLeftForearmAndHand) {
   const BodyTemplate& body = symmetric().body();
   Pose pose = Pose::Rest(17);

@@ -15,6 +15,7 @@
 #include "internal/edge_energy_cost.h"
 #include "internal/joint_connection_cost.h"
 #include "internal/joint_rotation_prior_cost.h"
+#include "internal/normal_equations_cost.h"
 #include "internal/point_to_surface_cost.h"
 #include "symscape/pose.h"
 
@@ -260,6 +261,107 @@ TEST(PartPointsCostTest, JacobiansMatchFiniteDifferences) {
     EXPECT_EQ(cost.num_residuals(), 12 * PartPointsCost::kNumResiduals);
     std::string log;
     EXPECT_TRUE(Probe(cost, {omega, t}, &log)) << log;
+  }
+}
+
+// Cost ½‖r‖², gradient Jᵀr and JᵀJ of `cost` at (omega, t), over the blocks whose Jacobians are
+// asked for (`want`; all when empty), from its residuals and Jacobians as Ceres would form them.
+struct NormalEquations {
+  double cost = 0;
+  Eigen::VectorXd gradient;
+  Eigen::MatrixXd JtJ;
+};
+NormalEquations NormalEquationsOf(const ceres::CostFunction& cost, const double* omega,
+                                  const double* t, std::vector<bool> want = {true, true}) {
+  using RowMajor = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  const int m = cost.num_residuals();
+  std::vector<double> r(m), jw(3 * m), jt(3 * m);
+  double* jacobians[2] = {want[0] ? jw.data() : nullptr, want[1] ? jt.data() : nullptr};
+  const double* parameters[2] = {omega, t};
+  EXPECT_TRUE(cost.Evaluate(parameters, r.data(), jacobians));
+  const Eigen::Map<const Eigen::VectorXd> rv(r.data(), m);
+  RowMajor J(m, 0);
+  for (int b = 0; b < 2; ++b) {
+    if (!want[b]) continue;
+    J.conservativeResize(m, J.cols() + 3);
+    J.rightCols(3) = Eigen::Map<const RowMajor>(jacobians[b], m, 3);
+  }
+  NormalEquations out;
+  out.cost = 0.5 * rv.squaredNorm();
+  out.gradient = J.transpose() * rv;
+  out.JtJ = J.transpose() * J;
+  // The cost alone, as Ceres evaluates a candidate step: the same.
+  std::vector<double> r_only(m);
+  EXPECT_TRUE(cost.Evaluate(parameters, r_only.data(), nullptr));
+  EXPECT_NEAR(0.5 * Eigen::Map<const Eigen::VectorXd>(r_only.data(), m).squaredNorm(), out.cost,
+              1e-12 * out.cost);
+  return out;
+}
+
+void ExpectSameNormalEquations(const NormalEquations& a, const NormalEquations& b) {
+  EXPECT_GT(a.cost, 0);
+  EXPECT_NEAR(b.cost, a.cost, 1e-10 * a.cost);
+  ASSERT_EQ(b.gradient.size(), a.gradient.size());
+  EXPECT_GT(a.gradient.norm(), 0);
+  EXPECT_LT((b.gradient - a.gradient).norm(), 1e-9 * a.gradient.norm());
+  EXPECT_LT((b.JtJ - a.JtJ).norm(), 1e-9 * a.JtJ.norm());
+}
+
+// The wrapper hands Ceres 7 residuals per part with the part's cost, gradient and Gauss-Newton
+// matrix, for every subset of the blocks Ceres may ask Jacobians for, and when the terms are too
+// few to fix every direction (one term: JᵀJ of rank 4, factored by its eigenvectors).
+TEST(NormalEquationsCostTest, KeepsTheCostGradientAndGaussNewtonMatrix) {
+  for (const Eigen::Vector3d& w : {Eigen::Vector3d(0.3, -0.2, 0.1), Eigen::Vector3d(0, 0, 0)}) {
+    const double omega[3] = {w.x(), w.y(), w.z()};
+    const double t[3] = {0.01, -0.02, 0.03};
+    std::vector<PartPointsCost::Term> all = SomePartTerms(omega, t);
+    for (const std::vector<PartPointsCost::Term>& terms :
+         {all, std::vector<PartPointsCost::Term>(all.begin() + 4, all.begin() + 5)}) {
+      const PartPointsCost inner(terms);
+      const NormalEquationsCost<PartPointsCost> wrapped(std::make_unique<PartPointsCost>(terms));
+      EXPECT_EQ(wrapped.num_residuals(), 7);
+      for (const std::vector<bool>& want :
+           {std::vector<bool>{true, true}, {true, false}, {false, true}}) {
+        ExpectSameNormalEquations(NormalEquationsOf(inner, omega, t, want),
+                                  NormalEquationsOf(wrapped, omega, t, want));
+      }
+    }
+  }
+}
+
+// So a Levenberg-Marquardt solve takes the same steps: the same iterations, to the same point.
+TEST(NormalEquationsCostTest, LevenbergMarquardtTakesTheSameSteps) {
+  const double omega0[3] = {0.3, -0.2, 0.1};
+  const double t0[3] = {0.01, -0.02, 0.03};
+  const std::vector<PartPointsCost::Term> terms = SomePartTerms(omega0, t0);
+  double omega[2][3], t[2][3];
+  ceres::Solver::Summary summary[2];
+  for (int k = 0; k < 2; ++k) {
+    // Started away from where the terms were made, so that the solve has far to go.
+    for (int i = 0; i < 3; ++i) {
+      omega[k][i] = omega0[i] + 0.2;
+      t[k][i] = t0[i] - 0.05;
+    }
+    ceres::Problem problem;
+    problem.AddResidualBlock(
+        k == 0 ? static_cast<ceres::CostFunction*>(new PartPointsCost(terms))
+               : new NormalEquationsCost<PartPointsCost>(std::make_unique<PartPointsCost>(terms)),
+        nullptr, omega[k], t[k]);
+    ceres::Solver::Options options;
+    options.max_num_iterations = 30;
+    options.linear_solver_type = ceres::DENSE_QR;
+    ceres::Solve(options, &problem, &summary[k]);
+  }
+  EXPECT_GT(summary[0].iterations.size(), 3u);
+  EXPECT_LT(summary[0].final_cost, 0.5 * summary[0].initial_cost);
+  ASSERT_EQ(summary[1].iterations.size(), summary[0].iterations.size());
+  for (size_t i = 0; i < summary[0].iterations.size(); ++i) {
+    const double c = summary[0].iterations[i].cost;
+    EXPECT_NEAR(summary[1].iterations[i].cost, c, 1e-8 * c) << i;
+  }
+  for (int i = 0; i < 3; ++i) {
+    EXPECT_NEAR(omega[1][i], omega[0][i], 1e-8) << i;
+    EXPECT_NEAR(t[1][i], t[0][i], 1e-8) << i;
   }
 }
 

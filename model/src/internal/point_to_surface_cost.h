@@ -221,29 +221,41 @@ class PartPointsCost : public ceres::CostFunction {
     const bool want_omega = jacobians != nullptr && jacobians[0] != nullptr;
     const bool want_t = jacobians != nullptr && jacobians[1] != nullptr;
     const PointToSurfaceCost::Rotation rot(parameters[0], want_omega);
-    using Jacobian = Eigen::Matrix<double, kNumResiduals, 3, Eigen::RowMajor>;
-    using Residual = Eigen::Matrix<double, kNumResiduals, 1>;
     for (size_t i = 0; i < terms_.size(); ++i) {
-      const Term& term = terms_[i];
-      double* r = residuals + kNumResiduals * i;
-      double* jw = want_omega ? jacobians[0] + kNumResiduals * 3 * i : nullptr;
-      double* jt = want_t ? jacobians[1] + kNumResiduals * 3 * i : nullptr;
-      PointToSurfaceCost::Evaluate(rot, term, parameters[1], r, jw, jt);
-      if (!(term.loss_scale > 0)) continue;
-      Eigen::Map<Residual> rv(r);
-      double g, dg;
-      Scaling(rv.squaredNorm(), term.loss_scale * term.loss_scale, &g, &dg);
-      // J ← g J + 2 g' r rᵀ J, with the residual before scaling.
-      const Residual two_dg_r = 2 * dg * rv;
-      for (double* j : {jw, jt}) {
-        if (j == nullptr) continue;
-        Eigen::Map<Jacobian> J(j);
-        const Eigen::RowVector3d rJ = rv.transpose() * J;
-        J = g * J + two_dg_r * rJ;
-      }
-      rv *= g;
+      EvaluateTerm(rot, terms_[i], parameters[1], residuals + kNumResiduals * i,
+                   want_omega ? jacobians[0] + kNumResiduals * 3 * i : nullptr,
+                   want_t ? jacobians[1] + kNumResiduals * 3 * i : nullptr);
     }
     return true;
+  }
+
+  // The Gauss-Newton parts of the same residuals, term by term (no m x 6 Jacobian is written):
+  // ‖r‖² into *squared_norm and, unless null, JᵀJ and Jᵀr over (ω, t), for NormalEquationsCost.
+  bool NormalEquations(double const* const* parameters, double* squared_norm, Eigen::MatrixXd* JtJ,
+                       Eigen::VectorXd* Jtr) const {
+    const bool want = JtJ != nullptr && Jtr != nullptr;
+    const PointToSurfaceCost::Rotation rot(parameters[0], want);
+    Eigen::Matrix<double, 6, 6> A = Eigen::Matrix<double, 6, 6>::Zero();
+    Eigen::Matrix<double, 6, 1> g = Eigen::Matrix<double, 6, 1>::Zero();
+    Eigen::Matrix<double, kNumResiduals, 6, Eigen::RowMajor> J;
+    Eigen::Matrix<double, kNumResiduals, 3, Eigen::RowMajor> jw, jt;
+    Residual r;
+    double r2 = 0;
+    for (const Term& term : terms_) {
+      EvaluateTerm(rot, term, parameters[1], r.data(), want ? jw.data() : nullptr,
+                   want ? jt.data() : nullptr);
+      r2 += r.squaredNorm();
+      if (!want) continue;
+      J << jw, jt;
+      A.noalias() += J.transpose() * J;
+      g.noalias() += J.transpose() * r;
+    }
+    *squared_norm = r2;
+    if (want) {
+      *JtJ = A;
+      *Jtr = g;
+    }
+    return std::isfinite(r2);
   }
 
   // g(s) and g'(s) for the squared scale b = a².
@@ -265,6 +277,28 @@ class PartPointsCost : public ceres::CostFunction {
   }
 
  private:
+  using Jacobian = Eigen::Matrix<double, kNumResiduals, 3, Eigen::RowMajor>;
+  using Residual = Eigen::Matrix<double, kNumResiduals, 1>;
+
+  // One term's scaled residual and, where not null, its Jacobians (row-major 4 x 3).
+  static void EvaluateTerm(const PointToSurfaceCost::Rotation& rot, const Term& term,
+                           const double* t, double* r, double* jw, double* jt) {
+    PointToSurfaceCost::Evaluate(rot, term, t, r, jw, jt);
+    if (!(term.loss_scale > 0)) return;
+    Eigen::Map<Residual> rv(r);
+    double g, dg;
+    Scaling(rv.squaredNorm(), term.loss_scale * term.loss_scale, &g, &dg);
+    // J ← g J + 2 g' r rᵀ J, with the residual before scaling.
+    const Residual two_dg_r = 2 * dg * rv;
+    for (double* j : {jw, jt}) {
+      if (j == nullptr) continue;
+      Eigen::Map<Jacobian> J(j);
+      const Eigen::RowVector3d rJ = rv.transpose() * J;
+      J = g * J + two_dg_r * rJ;
+    }
+    rv *= g;
+  }
+
   std::vector<Term> terms_;
 };
 
