@@ -325,6 +325,8 @@ class Fitter {
   // `queries`) by the nearest scan point that is not isolated (-1 when none is near).
   void AvoidIsolatedTargets(const Vertices& queries, const std::vector<int>& which,
                             std::vector<int>* nearest, std::vector<double>* d2);
+  // θ by the matches (made on the current mesh_: they carry its normals) and, when given, V's
+  // edges; `rigid` moves the root alone (MoveRigidly).
   absl::Status PoseStep(const Matches* matches, const Vertices* target, bool rigid,
                         int* ceres_iterations);
   absl::Status ShapeStepEdges(const Vertices& target, const std::vector<Component>& comps);
@@ -1077,7 +1079,20 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
       (shape_displacements_age_ >= options_.shape_displacement_steps &&
        (options_.shape_displacement_steps == 1 ||
         LargestTurnRad(world, shape_displacement_world_) > kHeldBasisTurnRad))) {
-    shape_displacements_ = ShapeDisplacements(comps);
+    // Components added to held displacements of the current pose (the coarse stage's first
+    // iterations use the first few): only the new ones are stitched.
+    const size_t held = shape_displacements_.size();
+    const bool extend = shape_displacements_exact_ && held > 0 && held < comps.size() &&
+                        shape_displacement_comps_.size() == held &&
+                        std::equal(shape_displacement_comps_.begin(),
+                                   shape_displacement_comps_.end(), comps.begin());
+    if (extend) {
+      std::vector<Vertices> added =
+          ShapeDisplacements(std::vector<Component>(comps.begin() + held, comps.end()));
+      for (Vertices& d : added) shape_displacements_.push_back(std::move(d));
+    } else {
+      shape_displacements_ = ShapeDisplacements(comps);
+    }
     shape_displacement_comps_ = comps;
     shape_displacements_age_ = 0;
     shape_displacement_world_ = world;

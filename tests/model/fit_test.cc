@@ -202,7 +202,9 @@ TEST(FitComponentsTest, ForceDotsAreTheForcesOnEachComponentsDisplacements) {
   for (int c = 0; c < o.num_shape_components; ++c) comps.push_back({false, c});
   comps.push_back({true, 1});
   comps.push_back({true, 0});
-  ASSERT_EQ(internal::EntryMajorCount(**cache, comps), internal::kEntryMajorComponents);
+  int first = -1;
+  ASSERT_EQ(internal::EntryMajorCount(**cache, comps, &first), internal::kEntryMajorComponents);
+  EXPECT_EQ(first, 0);
   Vertices forces(m.num_vertices(), 3);
   for (int64_t i = 0; i < forces.size(); ++i) forces.data()[i] = normal(rng);
   const std::vector<Vertices> D = internal::ComponentDisplacements(m, **cache, R, qe, comps);
@@ -214,6 +216,21 @@ TEST(FitComponentsTest, ForceDotsAreTheForcesOnEachComponentsDisplacements) {
     EXPECT_NEAR(dots[c], want, 1e-9 * std::max(1.0, std::abs(want)))
         << (comps[c].asym ? "antisymmetric " : "symmetric ") << comps[c].index;
     EXPECT_GT(std::abs(want), 1e-6) << c;  // a component that moves the body
+  }
+  // A later run of them (the components a β step adds to held displacements) reads the
+  // entry-major copy from its first and gives the same displacements and dots, bit for bit.
+  const int skip = 3;
+  const std::vector<internal::ShapeComponent> tail(comps.begin() + skip, comps.end());
+  ASSERT_EQ(internal::EntryMajorCount(**cache, tail, &first),
+            internal::kEntryMajorComponents - skip);
+  EXPECT_EQ(first, skip);
+  const std::vector<Vertices> D_tail = internal::ComponentDisplacements(m, **cache, R, qe, tail);
+  const Eigen::VectorXd dots_tail = internal::ComponentForceDots(m, **cache, R, qe, tail, forces);
+  ASSERT_EQ(D_tail.size(), tail.size());
+  for (size_t c = 0; c < tail.size(); ++c) {
+    EXPECT_EQ((D_tail[c] - D[skip + c]).cwiseAbs().maxCoeff(), 0.0) << c;
+    EXPECT_EQ(dots_tail[static_cast<Eigen::Index>(c)], dots[static_cast<Eigen::Index>(skip + c)])
+        << c;
   }
 }
 

@@ -162,11 +162,14 @@ void ComponentFaceEdges(const ModelData& d, const ShapeComponent& c, const FaceM
   ComponentFaceEdges(R.row(f).data(), basis + 9 * static_cast<size_t>(f), qe.row(f).data(), e);
 }
 
-int EntryMajorCount(const FitModelCache& cache, const std::vector<ShapeComponent>& comps) {
+int EntryMajorCount(const FitModelCache& cache, const std::vector<ShapeComponent>& comps,
+                    int* first) {
   const int n = static_cast<int>(comps.size());
   const int stride = cache.shape_basis_entry_major_components;
+  *first = n > 0 ? comps[0].index : 0;
   int count = 0;
-  while (count < n && count < stride && !comps[count].asym && comps[count].index == count) {
+  while (count < n && *first + count < stride && !comps[count].asym &&
+         comps[count].index == *first + count) {
     ++count;
   }
   return count;
@@ -177,8 +180,9 @@ std::vector<Vertices> ComponentDisplacements(const BodyModel& model, const FitMo
                                              const std::vector<ShapeComponent>& comps) {
   const int n = static_cast<int>(comps.size());
   const int stride = cache.shape_basis_entry_major_components;
-  const int entry_major_count = EntryMajorCount(cache, comps);
-  const float* entry_major = cache.shape_basis_entry_major.data();
+  int first = 0;
+  const int entry_major_count = EntryMajorCount(cache, comps, &first);
+  const float* entry_major = cache.shape_basis_entry_major.data() + first;
   return model.StitchDisplacements(n, [&](int f, double* e) {
     ComponentFaceEdgesEntryMajor(R.row(f).data(), entry_major + 9 * static_cast<size_t>(f) * stride,
                                  stride, entry_major_count, qe.row(f).data(), e);
@@ -197,8 +201,9 @@ Eigen::VectorXd ComponentForceDots(const BodyModel& model, const FitModelCache& 
   const auto g = model.StitchEdgeGradients(forces);
   if (g.rows() != model.num_faces()) return out;  // precondition: a force per vertex
   const int stride = cache.shape_basis_entry_major_components;
-  const int entry_major_count = EntryMajorCount(cache, comps);
-  const float* entry_major = cache.shape_basis_entry_major.data();
+  int first = 0;
+  const int entry_major_count = EntryMajorCount(cache, comps, &first);
+  const float* entry_major = cache.shape_basis_entry_major.data() + first;
   const int nf = model.num_faces();
   double e[6];
   for (int f = 0; f < nf; ++f) {

@@ -69,9 +69,11 @@ struct ShapeComponent {
 // R_f S^c_f Q_f ē_f, e_2 then e_3 (6 numbers) into `e`.
 void ComponentFaceEdges(const ModelData& d, const ShapeComponent& c, const FaceMatrix& R,
                         const EdgeMatrix& qe, int f, double* e);
-// How many of `comps` lead as 0, 1, ... within the cache's entry-major copy of the basis (those
-// are read from it, the rest from the model's rows).
-int EntryMajorCount(const FitModelCache& cache, const std::vector<ShapeComponent>& comps);
+// How many of `comps` lead as consecutive symmetric components (comps[0].index = *first, then
+// *first + 1, ...) within the cache's entry-major copy of the basis (those are read from it, the
+// rest from the model's rows).
+int EntryMajorCount(const FitModelCache& cache, const std::vector<ShapeComponent>& comps,
+                    int* first);
 // The vertex displacements D_c of every component's edges, stitched with the root centroid at the
 // origin (BodyModel::StitchDisplacements, one wide solve): T(β, θ) moves by Σ_c δ_c D_c.
 std::vector<Vertices> ComponentDisplacements(const BodyModel& model, const FitModelCache& cache,
