@@ -531,6 +531,8 @@ class Fitter {
   // Scan in the model frame (metres), its index and fixed random sample orders.
   Vertices scan_;
   std::unique_ptr<PointIndex> scan_index_;
+  // The scan's index in metres (scan_index_ shares its tree).
+  PointIndex metric_index_;
   std::vector<int> scan_order_, vertex_order_;
   // Per scan row (the same rows in every placement of the scan): -1 not classified yet, 0 on a
   // surface, 1 isolated (see kIsolationNeighbours). Filled on demand, only for the rows that come
@@ -1318,8 +1320,15 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
 
 absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alignment& a) {
   scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
-  if (scan_index_ == nullptr) scan_index_ = std::make_unique<PointIndex>();
-  SYMSCAPE_RETURN_IF_ERROR(scan_index_->Build(scan_));
+  if (metric_index_.size() == scan_metric.rows()) {
+    // The scan's tree in metres serves every placement: queries go back by the placement's
+    // inverse, x_metric = Rᵀ (x_model − t).
+    scan_index_ = PointIndex::Moved(metric_index_, a.rotation.transpose(),
+                                    -(a.rotation.transpose() * a.translation));
+  } else {
+    scan_index_ = std::make_unique<PointIndex>();
+    SYMSCAPE_RETURN_IF_ERROR(scan_index_->Build(scan_));
+  }
   const bool posed = IsLibraryStart(a.reference);
   const bool given = a.reference == kGivenStart && options_.start.has_value();
   if (given) {
@@ -1510,8 +1519,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   SYMSCAPE_ASSIGN_OR_RETURN(const double metres,
                             internal::ResolveUnits(input.points, options_.units, &units_used));
   const Vertices scan_metric = input.points * metres;
-  PointIndex metric_index;
-  SYMSCAPE_RETURN_IF_ERROR(metric_index.Build(scan_metric));
+  SYMSCAPE_RETURN_IF_ERROR(metric_index_.Build(scan_metric));
   const int nb = model_.num_parts();
   pose_ = Pose::Rest(nb);
   prior_pose_ = pose_;
@@ -1522,7 +1530,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // The body state is set by StartFrom; the searches use the cache's mean body.
   internal::AlignInputs align_in;
   align_in.scan = &scan_metric;
-  align_in.scan_index = &metric_index;
+  align_in.scan_index = &metric_index_;
   align_in.references = &cache_->align;
   align_in.up_hint = options_.up_axis;
   align_in.partial = options_.partial;

@@ -1250,6 +1250,52 @@ TEST(CorrespondenceTest, NearestMatchesBruteForce) {
   }
 }
 
+// A moved index (the fit's scan in each start's placement, sharing the tree built in metres)
+// answers as a tree built over the moved points: the same nearest rows and distances for Nearest,
+// NearestFrom and KNearest, also moved twice, and after its base is built again over other points.
+TEST(CorrespondenceTest, AMovedIndexAnswersAsOneBuiltOverTheMovedPoints) {
+  std::mt19937 rng(8);
+  std::uniform_real_distribution<double> u(-1, 1);
+  Vertices pts(800, 3), q(300, 3);
+  for (int i = 0; i < pts.rows(); ++i) pts.row(i) << u(rng), 2 * u(rng), 0.4 * u(rng);
+  for (int i = 0; i < q.rows(); ++i) q.row(i) << 2 * u(rng), 2 * u(rng), 2 * u(rng);
+  const Eigen::Matrix3d R1 = Eigen::AngleAxisd(0.7, Eigen::Vector3d(1, 2, -1).normalized()).matrix();
+  const Eigen::Matrix3d R2 = Eigen::AngleAxisd(-2.1, Eigen::Vector3d(0, 1, 3).normalized()).matrix();
+  const Eigen::Vector3d t1(0.3, -1.2, 0.5), t2(-0.4, 0.1, 2.0);
+  // x -> R^T (x - t): once by (R1, t1), then by (R2, t2).
+  const Vertices once = (pts.rowwise() - t1.transpose()) * R1;
+  const Vertices twice = (once.rowwise() - t2.transpose()) * R2;
+  internal::PointIndex base, direct_once, direct_twice;
+  ASSERT_TRUE(base.Build(pts).ok());
+  ASSERT_TRUE(direct_once.Build(once).ok());
+  ASSERT_TRUE(direct_twice.Build(twice).ok());
+  const std::unique_ptr<internal::PointIndex> moved = internal::PointIndex::Moved(base, R1, t1);
+  const std::unique_ptr<internal::PointIndex> moved_twice =
+      internal::PointIndex::Moved(*moved, R2, t2);
+  // Building the base again over other points leaves the moved indices with the first tree.
+  ASSERT_TRUE(base.Build(q).ok());
+  const std::vector<int> which = {4, 0, 299, 17};
+  std::vector<int> hints(which.size(), 11);
+  for (const auto& [index, direct] :
+       {std::pair{moved.get(), &direct_once}, std::pair{moved_twice.get(), &direct_twice}}) {
+    EXPECT_EQ(index->size(), 800);
+    std::vector<int> a, b;
+    std::vector<double> da, db;
+    index->Nearest(q, nullptr, 1, &a, &da);
+    direct->Nearest(q, nullptr, 1, &b, &db);
+    EXPECT_EQ(a, b);
+    for (size_t i = 0; i < a.size(); ++i) EXPECT_NEAR(da[i], db[i], 1e-12) << i;
+    index->NearestFrom(q, &which, hints, 1, &a, &da);
+    direct->NearestFrom(q, &which, hints, 1, &b, &db);
+    EXPECT_EQ(a, b);
+    for (size_t i = 0; i < a.size(); ++i) EXPECT_NEAR(da[i], db[i], 1e-12) << i;
+    index->KNearest(q, &which, 5, 1, &a, &da);
+    direct->KNearest(q, &which, 5, 1, &b, &db);
+    EXPECT_EQ(a, b);
+    for (size_t i = 0; i < a.size(); ++i) EXPECT_NEAR(da[i], db[i], 1e-12) << i;
+  }
+}
+
 // A search started from a guess finds what Nearest finds, whatever the guess (good, bad, none,
 // out of range), on 1 and 2 threads. Approximate searches stay within their factor of the nearest
 // distance; a search bounded by a distance finds the points within it and no others.

@@ -22,31 +22,51 @@ struct PointIndex::Impl {
   int size = 0;
 };
 
-PointIndex::PointIndex() : impl_(std::make_unique<Impl>()) {}
+PointIndex::PointIndex() : impl_(std::make_shared<Impl>()) {}
 PointIndex::~PointIndex() = default;
 
 int PointIndex::size() const { return impl_->size; }
 
 absl::Status PointIndex::Build(const Vertices& points) {
   if (points.rows() == 0) return absl::InvalidArgumentError("cannot index an empty point set");
+  moved_ = false;
+  q_rotation_.setIdentity();
+  q_translation_.setZero();
+  auto impl = std::make_shared<Impl>();
   try {
-    impl_->tree.reset();
-    impl_->data.resize(3 * static_cast<size_t>(points.rows()));
+    impl->data.resize(3 * static_cast<size_t>(points.rows()));
     for (Eigen::Index i = 0; i < points.rows(); ++i) {
-      for (int k = 0; k < 3; ++k) impl_->data[3 * i + k] = static_cast<float>(points(i, k));
+      for (int k = 0; k < 3; ++k) impl->data[3 * i + k] = static_cast<float>(points(i, k));
     }
-    const flann::Matrix<float> mat(impl_->data.data(), points.rows(), 3);
-    impl_->tree = std::make_unique<flann::KDTreeSingleIndex<flann::L2_Simple<float>>>(
+    const flann::Matrix<float> mat(impl->data.data(), points.rows(), 3);
+    impl->tree = std::make_unique<flann::KDTreeSingleIndex<flann::L2_Simple<float>>>(
         mat, flann::KDTreeSingleIndexParams(15));
-    impl_->tree->buildIndex();
-    impl_->points = points;
-    impl_->size = static_cast<int>(points.rows());
+    impl->tree->buildIndex();
+    impl->points = points;
+    impl->size = static_cast<int>(points.rows());
   } catch (const std::exception& e) {
-    impl_->size = 0;
-    impl_->tree.reset();
+    impl_ = std::make_shared<Impl>();
     return absl::InternalError(std::string("KD-tree build failed: ") + e.what());
   }
+  impl_ = std::move(impl);
   return absl::OkStatus();
+}
+
+std::unique_ptr<PointIndex> PointIndex::Moved(const PointIndex& base,
+                                              const Eigen::Matrix3d& rotation,
+                                              const Eigen::Vector3d& translation) {
+  auto out = std::make_unique<PointIndex>();
+  out->impl_ = base.impl_;
+  // Composed with base's own query transform, if it has one.
+  out->q_rotation_ = base.q_rotation_ * rotation;
+  out->q_translation_ = base.q_rotation_ * translation + base.q_translation_;
+  out->moved_ = true;
+  return out;
+}
+
+Eigen::Vector3d PointIndex::ToIndexFrame(const Vertices& queries, int row) const {
+  const Eigen::Vector3d x = queries.row(row).transpose();
+  return moved_ ? Eigen::Vector3d(q_rotation_ * x + q_translation_) : x;
 }
 
 void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which, int num_threads,
@@ -56,9 +76,10 @@ void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which,
   squared_distance->assign(n, 0.0);
   if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
   std::vector<float> q(3 * static_cast<size_t>(n));
+  std::vector<Eigen::Vector3d> x(n);
   for (int i = 0; i < n; ++i) {
-    const int row = which != nullptr ? (*which)[i] : i;
-    for (int k = 0; k < 3; ++k) q[3 * i + k] = static_cast<float>(queries(row, k));
+    x[i] = ToIndexFrame(queries, which != nullptr ? (*which)[i] : i);
+    for (int k = 0; k < 3; ++k) q[3 * i + k] = static_cast<float>(x[i][k]);
   }
   std::vector<int> nn(n, -1);
   std::vector<float> nd(n, 0.0f);
@@ -74,10 +95,9 @@ void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which,
   }
   for (int i = 0; i < n; ++i) {
     if (nn[i] < 0 || nn[i] >= impl_->size) continue;
-    const int row = which != nullptr ? (*which)[i] : i;
     (*index)[i] = nn[i];
     // Recomputed in double: the tree's float distance loses precision far from the origin.
-    (*squared_distance)[i] = (queries.row(row) - impl_->points.row(nn[i])).squaredNorm();
+    (*squared_distance)[i] = (x[i] - impl_->points.row(nn[i]).transpose()).squaredNorm();
   }
 }
 
@@ -117,9 +137,9 @@ void PointIndex::NearestFrom(const Vertices& queries, const std::vector<int>* wh
   if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
   const flann::SearchParams params(-1, std::max(0.0f, approximation), /*sorted=*/false);
   const auto search = [&](int i) {
-    const int row = which != nullptr ? (*which)[i] : i;
+    const Eigen::Vector3d x = ToIndexFrame(queries, which != nullptr ? (*which)[i] : i);
     float q[3];
-    for (int k = 0; k < 3; ++k) q[k] = static_cast<float>(queries(row, k));
+    for (int k = 0; k < 3; ++k) q[k] = static_cast<float>(x[k]);
     const int h = i < static_cast<int>(hints.size()) ? hints[i] : -1;
     // Enlarged a little, so that a point at max_distance is still found.
     float bound = max_distance > 0 ? static_cast<float>(max_distance * max_distance) * 1.0001f
@@ -152,7 +172,7 @@ void PointIndex::NearestFrom(const Vertices& queries, const std::vector<int>* wh
       return;
     }
     (*index)[i] = p;
-    (*squared_distance)[i] = (queries.row(row) - impl_->points.row(p)).squaredNorm();
+    (*squared_distance)[i] = (x - impl_->points.row(p).transpose()).squaredNorm();
   };
   const int threads = std::max(1, std::min(num_threads, n / 256));
   if (threads == 1) {
@@ -175,9 +195,10 @@ void PointIndex::KNearest(const Vertices& queries, const std::vector<int>* which
   if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
   const int found = std::min(k, impl_->size);
   std::vector<float> q(3 * static_cast<size_t>(n));
+  std::vector<Eigen::Vector3d> x(n);
   for (int i = 0; i < n; ++i) {
-    const int row = which != nullptr ? (*which)[i] : i;
-    for (int c = 0; c < 3; ++c) q[3 * i + c] = static_cast<float>(queries(row, c));
+    x[i] = ToIndexFrame(queries, which != nullptr ? (*which)[i] : i);
+    for (int c = 0; c < 3; ++c) q[3 * i + c] = static_cast<float>(x[i][c]);
   }
   std::vector<int> nn(static_cast<size_t>(n) * found, -1);
   std::vector<float> nd(static_cast<size_t>(n) * found, 0.0f);
@@ -192,13 +213,12 @@ void PointIndex::KNearest(const Vertices& queries, const std::vector<int>* which
     return;
   }
   for (int i = 0; i < n; ++i) {
-    const int row = which != nullptr ? (*which)[i] : i;
     for (int j = 0; j < found; ++j) {
       const int p = nn[static_cast<size_t>(i) * found + j];
       if (p < 0 || p >= impl_->size) continue;
       (*index)[static_cast<size_t>(i) * k + j] = p;
       (*squared_distance)[static_cast<size_t>(i) * k + j] =
-          (queries.row(row) - impl_->points.row(p)).squaredNorm();
+          (x[i] - impl_->points.row(p).transpose()).squaredNorm();
     }
   }
 }

@@ -22,6 +22,13 @@ class PointIndex {
   // (Re)builds the tree over the rows of `points`. InvalidArgument for an empty set; Internal if
   // PCL fails (its exceptions are caught here).
   absl::Status Build(const Vertices& points);
+  // The index of `base`'s points moved by x -> rotation^T (x - translation), without building a
+  // tree: it shares base's tree (which lives as long as either does; rebuilding base leaves it
+  // alone) and takes each query x to rotation x + translation first. Answers as an index built
+  // over the moved points would, up to the rounding of the moved queries (indices are base's rows,
+  // distances those to the moved points).
+  static std::unique_ptr<PointIndex> Moved(const PointIndex& base, const Eigen::Matrix3d& rotation,
+                                           const Eigen::Vector3d& translation);
   int size() const;
 
   // Nearest indexed point of query rows `which` (all rows when null). Writes one entry per query
@@ -49,7 +56,12 @@ class PointIndex {
 
  private:
   struct Impl;
-  std::unique_ptr<Impl> impl_;
+  // Query x -> q_rotation_ x + q_translation_ before searching (identity unless Moved()).
+  Eigen::Vector3d ToIndexFrame(const Vertices& queries, int row) const;
+  std::shared_ptr<const Impl> impl_;
+  Eigen::Matrix3d q_rotation_ = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d q_translation_ = Eigen::Vector3d::Zero();
+  bool moved_ = false;
 };
 
 }  // namespace symscape::internal
