@@ -340,16 +340,18 @@ class Fitter {
                             int n, Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) const;
   // The β step against the points of the coarse and fine stages. The components' vertex
   // displacements (the bulk of a coarse iteration) are computed when the components change, after
-  // a limb jump or a new start, and when FitOptions::shape_displacement_steps steps have used
-  // them, and that step is the exact Gauss-Newton step. The steps in between build J^T J from the
-  // held displacements at the current matches, take the exact gradient J^T r (one stitch, by the
-  // stitching's transpose) and go to the minimum of the β objective along that direction (one
-  // synthesis more, which also gives the body there). So each step lowers the objective for its
-  // matches, weights and normals, and a fixed point of these steps is one of the exact step. The
-  // mesh is left synthesised at the new coefficients.
+  // a limb jump or a new start, and once FitOptions::shape_displacement_steps steps have used them
+  // and some part has turned by more than kHeldBasisTurnRad since. While they are the current
+  // pose's (just computed, or turned with the body by MoveRigidly) the step is the exact
+  // Gauss-Newton step, and the body there is the mesh moved by them. The steps in between build
+  // J^T J from the held displacements at the current matches, take the exact gradient J^T r (one
+  // stitch, by the stitching's transpose) and go to the minimum of the β objective along that
+  // direction (one synthesis more, which also gives the body there). So each step lowers the
+  // objective for its matches, weights and normals, and a fixed point of these steps is one of
+  // the exact step. The mesh is left synthesised at the new coefficients.
   // Only the displacements of `comps` are computed: a start trial dropped after its first round
   // (two iterations of 5 components) never stitches the other 15, and the step that first uses
-  // all 20 computes them. (In symmetric mode the fine stage's components are the coarse stage's,
+  // all 20 computes them (only those 15 while the 5 are the current pose's). (In symmetric mode the fine stage's components are the coarse stage's,
   // and its first step may use the coarse stage's displacements; with antisymmetric components
   // it computes its own.)
   absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps);
@@ -402,8 +404,10 @@ class Fitter {
   // The normal equations of the β step against V's edges (J^T J and J^T r over `comps`).
   void EdgeShapeSystem(const Vertices& target, const std::vector<Component>& comps,
                        Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr);
+  // Takes the Newton step of these normal equations (with the prior) and sets the coefficients
+  // there; `*delta` (may be null) receives the step, empty when it was not finite and not taken.
   absl::Status SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
-                          const Eigen::VectorXd& Jtr);
+                          const Eigen::VectorXd& Jtr, Eigen::VectorXd* delta = nullptr);
   absl::Status VertexStep(const Matches& matches, Vertices* V);
   // One step of the registration V, as the fine stage takes it: V's fine correspondences with the
   // scan (into *matches) and VertexStep by them.
@@ -903,13 +907,10 @@ void Fitter::MoveRigidly(const Pose& next) {
   const Eigen::RowVector3d from = model_.RootCentroid(pose_).transpose();
   const Eigen::RowVector3d to = model_.RootCentroid(next).transpose();
   pose_ = next;
-  const int nf = static_cast<int>(R_.rows());
-  for (int f = 0; f < nf; ++f) {
+  const Eigen::Matrix3d Gt = G.transpose();
+  for (int f = 0; f < static_cast<int>(R_.rows()); ++f) {
     Eigen::Map<RowMatrix3d> r(R_.row(f).data());
     r = (G * r).eval();
-  }
-  const Eigen::Matrix3d Gt = G.transpose();
-  for (int f = 0; f < static_cast<int>(edges_.rows()); ++f) {
     for (int k = 0; k < 2; ++k) {
       Eigen::Map<Eigen::RowVector3d> e(edges_.row(f).data() + 3 * k);
       e = (e * Gt).eval();
@@ -969,10 +970,13 @@ ShapeParams Fitter::WithCoefficients(const std::vector<Component>& comps,
 }
 
 absl::Status Fitter::SolveShape(const std::vector<Component>& comps, const Eigen::MatrixXd& JtJ,
-                                const Eigen::VectorXd& Jtr) {
+                                const Eigen::VectorXd& Jtr, Eigen::VectorXd* delta) {
   const ShapeNewton step = NewtonShape(comps, JtJ, Jtr);
+  if (delta != nullptr) delta->resize(0);
   if (!step.delta.allFinite()) return absl::OkStatus();
-  return SetShapeCoefficients(comps, step.current + step.delta);
+  SYMSCAPE_RETURN_IF_ERROR(SetShapeCoefficients(comps, step.current + step.delta));
+  if (delta != nullptr) *delta = step.delta;
+  return absl::OkStatus();
 }
 
 template <typename Fn>
@@ -1107,10 +1111,9 @@ absl::Status Fitter::HeldShapeStep(const Matches& matches, const std::vector<Com
     // moved by the displacements (affine in β), with no synthesis.
     PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
                          &Jtr);
-    const ShapeNewton step = NewtonShape(comps, JtJ, Jtr);
-    if (!step.delta.allFinite()) return absl::OkStatus();
-    SYMSCAPE_RETURN_IF_ERROR(SetShapeCoefficients(comps, step.current + step.delta));
-    for (int i = 0; i < n; ++i) mesh_ += step.delta[i] * shape_displacements_[i];
+    Eigen::VectorXd delta;
+    SYMSCAPE_RETURN_IF_ERROR(SolveShape(comps, JtJ, Jtr, &delta));
+    for (Eigen::Index i = 0; i < delta.size(); ++i) mesh_ += delta[i] * shape_displacements_[i];
     return absl::OkStatus();
   }
   PointShapeSystemFrom(matches, face_normals, vertex_normals, shape_displacements_, n, &JtJ,
