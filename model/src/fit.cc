@@ -158,15 +158,31 @@ constexpr int kMaxFineIterations = 12;
 // +0.70, 6 scans +0.06-0.13).
 constexpr int kRefitPoseIterations = 2;
 constexpr int kRefitDifferencedIterations = 1;
-// Limb rescue after the coarse stage: scan points this far from the model are unexplained; the
-// rescue runs when more than this fraction of the scan is (3% are the benchmark's outliers).
+// Limb rescue after the coarse stage. Scan points this far from the model are unexplained, and
+// those that are not isolated (ClassifyScanRows) are surface that no part of the model covers: the
+// rescue runs when more than kRescueUnexplained of a sample of kUnexplainedSample scan points are.
+// Isolated points are outliers, which no limb should be moved onto. On the 16 posed benchmark
+// scans and 39 more (--count 48 --offset 1), every fit that ended within 12 mm of the truth left
+// 0.0000 of its scan such surface, and the fits that lost a hand or the feet (15-42 cm off)
+// 0.0068-0.0152, but for the seated #25, whose lost hand lies on the body (0.0003).
+// The rule it replaces counted every unexplained point against 4%, just over the benchmark's 3%
+// uniform outliers: it did not run on four scans whose left hand ended 35-42 cm from the truth
+// (3.3-3.7% unexplained, of which 0.7-1.0% surface), and a scan with more outliers would have had
+// the rescue run on every fit.
 constexpr double kUnexplainedM = 0.05;
-constexpr double kRescueUnexplained = 0.04;
+constexpr int kUnexplainedSample = 6000;
+constexpr double kRescueUnexplained = 0.003;
 constexpr int kRescueIterations = 6;
 constexpr int kRescueRounds = 2;  // a second round only after a first that scored better
 // A rescue is kept only when it lowers the score by 10%: on the held-out posed scans smaller gains
 // were as often limbs moved onto the wrong points (M_abs 34 and 51 mm worse) as wins of a few mm.
+// Or when it lowers the score at all and covers at least half of the unexplained surface: a hand
+// is too little of the body to move the score by 10%. Posed #0 of the benchmark (the left hand
+// 38 cm off) went from 52.1 to 21.7 mm M_abs that way (its best refit scored 3.7% better and
+// covered all of the 0.73% unexplained), and #56 and #136 of the wider set from 58.2 and 61.5 to
+// 14.1 and 10.2 mm; no other fit of the posed, rest and single-view benchmark sets changed.
 constexpr double kRescueMinGain = 0.9;
+constexpr double kRescueCoveredFraction = 0.5;
 // Front/back check of a library start: the same pose turned 180° about the up axis gets this many
 // coarse iterations (at least; as many as the start trials ran) and replaces the start when it
 // then scores better. Posed silhouettes seen from the front and the back differ by little (fight01
@@ -474,12 +490,16 @@ class Fitter {
   // (a.reference >= 0) in that library pose, placed where its posed reference was. Sets every
   // member of BodyState.
   absl::Status StartFrom(const Vertices& scan_metric, const internal::Alignment& a);
-  // Truncated mean distance between mesh and scan (both directions unless partial). `unexplained`
-  // (may be null): the fraction of the scored scan points farther than kUnexplainedM from the mesh.
-  absl::StatusOr<double> Score(double* unexplained = nullptr);
-  // When many scan points are left unexplained after the coarse stage (a limb of the scan that no
-  // part of the model covers), swings the limbs to the best-scoring directions and refits; the
-  // result is kept only when it scores better. `iterations` counts the refit's iterations.
+  // Truncated mean distance between mesh and scan (both directions unless partial).
+  absl::StatusOr<double> Score();
+  // The fraction of the first kUnexplainedSample scan points (scan_order_) farther than
+  // kUnexplainedM from the mesh that are not isolated: scanned surface that the model leaves
+  // uncovered.
+  absl::StatusOr<double> UnexplainedSurface();
+  // When the coarse stage leaves scanned surface unexplained (a limb of the scan that no part of
+  // the model covers), swings the limbs to the best-scoring directions and refits; the result is
+  // kept only when it scores clearly better, or better and covers much of that surface.
+  // `iterations` counts the refit's iterations.
   absl::Status RescueLimbs(double dead_zone_m, int* iterations);
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
   // `chains`: the two-part chain search (LimbSearchInputs::chains).
@@ -1372,30 +1392,38 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
   return absl::OkStatus();
 }
 
-absl::StatusOr<double> Fitter::Score(double* unexplained) {
+absl::StatusOr<double> Fitter::Score() {
   constexpr double kTruncationM = 0.05;
   Matches matches;
   SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints,
                                       std::numeric_limits<double>::infinity(), 0.0, &matches));
   double s2m = 0, m2s = 0;
-  int far = 0;
-  for (const ScanMatch& m : matches.scan_to_model) {
-    s2m += std::min(m.surface.distance, kTruncationM);
-    far += m.surface.distance > kUnexplainedM;
-  }
-  if (unexplained != nullptr) {
-    *unexplained = static_cast<double>(far) / std::max<size_t>(1, matches.scan_to_model.size());
-  }
+  for (const ScanMatch& m : matches.scan_to_model) s2m += std::min(m.surface.distance, kTruncationM);
   for (const ModelMatch& m : matches.model_to_scan) m2s += std::min(m.distance, kTruncationM);
   return s2m / std::max<size_t>(1, matches.scan_to_model.size()) +
          (matches.model_to_scan.empty() ? 0.0 : m2s / matches.model_to_scan.size());
 }
 
+absl::StatusOr<double> Fitter::UnexplainedSurface() {
+  Matches matches;
+  SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kUnexplainedSample, 0,
+                                      std::numeric_limits<double>::infinity(), 0.0, &matches));
+  std::vector<int> far;
+  for (const ScanMatch& m : matches.scan_to_model) {
+    if (m.surface.distance > kUnexplainedM) far.push_back(m.scan);
+  }
+  ClassifyScanRows(far);
+  const auto surface = std::count_if(far.begin(), far.end(), [this](int r) { return isolated_[r] == 0; });
+  return static_cast<double>(surface) / std::max<size_t>(1, matches.scan_to_model.size());
+}
+
 absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
-  const double loss_scale = loss_scale_m_;
-  double unexplained = 0;
-  SYMSCAPE_ASSIGN_OR_RETURN(double best_score, Score(&unexplained));
   const int rounds = options_.rescue_limbs ? kRescueRounds : 0;
+  if (rounds == 0) return absl::OkStatus();
+  const double loss_scale = loss_scale_m_;
+  SYMSCAPE_ASSIGN_OR_RETURN(double unexplained, UnexplainedSurface());
+  if (unexplained < kRescueUnexplained) return absl::OkStatus();
+  SYMSCAPE_ASSIGN_OR_RETURN(double best_score, Score());
   for (int round = 0; round < rounds && unexplained >= kRescueUnexplained; ++round) {
     if (stopper_.Check()) break;
     // The body state to go back to (the scan and its index do not change here).
@@ -1411,7 +1439,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
     // refit goes on.
     enum class Search { kSwing, kChains, kTransplant };
     BodyState first;  // the best refit so far
-    double score = std::numeric_limits<double>::infinity(), first_unexplained = 0;
+    double score = std::numeric_limits<double>::infinity();
     for (const Search search : {Search::kSwing, Search::kChains, Search::kTransplant}) {
       if (stopper_.Check()) break;
       if (search != Search::kSwing) {
@@ -1436,20 +1464,23 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
         ++*iterations;
       }
       Snapshot(absl::StrCat(name, "-refit").c_str());
-      double refit_unexplained = 0;
-      SYMSCAPE_ASSIGN_OR_RETURN(const double refit, Score(&refit_unexplained));
+      SYMSCAPE_ASSIGN_OR_RETURN(const double refit, Score());
       if (search == Search::kSwing || refit < score) {
         score = refit;
-        first_unexplained = refit_unexplained;
         ForEachBodyMember(&first, [](const auto& member, auto& slot) { slot = member; });
       }
     }
-    // The best refit goes on (none when the time ran out before the first).
-    if (score < std::numeric_limits<double>::infinity()) {
-      ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
+    // The best refit (none when the time ran out before the first) is kept when it scores clearly
+    // better, or better and covers much of the unexplained surface.
+    if (score == std::numeric_limits<double>::infinity()) {
+      ForEachBodyMember(&saved, [](auto& member, auto& slot) { member = std::move(slot); });
+      break;
     }
-    unexplained = first_unexplained;
-    if (score < kRescueMinGain * best_score) {
+    ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
+    SYMSCAPE_ASSIGN_OR_RETURN(const double left, UnexplainedSurface());
+    if (score < kRescueMinGain * best_score ||
+        (score < best_score && left <= (1 - kRescueCoveredFraction) * unexplained)) {
+      unexplained = left;
       best_score = score;
       prior_pose_ = pose_;
       continue;

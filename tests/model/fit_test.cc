@@ -544,6 +544,45 @@ TEST_F(FitTest, RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained) {
   EXPECT_EQ(stage(*rest, "limbs"), 0);
 }
 
+// What the rescue counts as unexplained is scanned surface, not outliers: a near-rest scan with 5%
+// uniform outliers (4.4% of its points farther than 5 cm from the body, which the rule before
+// counted against 4%, running the rescue) does not have it run (0.14% of the scan unexplained
+// surface); the same scan with a patch of 2% of its points beside the body (a stray hand, a wall),
+// which no part of the model covers, does (2.0%). Both fits stay on the body.
+TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
+  ScanSynthOptions synth = Synth(4000, 8);
+  synth.outlier_fraction = 0.05;
+  const testutil::ScanFixture s = Scan(8, 0.2, synth);
+  const auto limbs = [](const FitResult& f) {
+    for (const StageTiming& st : f.summary.stages) {
+      if (st.stage == "limbs") return st.iterations;
+    }
+    return -1;
+  };
+  absl::StatusOr<FitResult> scattered = Fit(model(), s.scan.cloud, Options());
+  ASSERT_TRUE(scattered.ok()) << scattered.status();
+  EXPECT_EQ(limbs(*scattered), 0);
+  EXPECT_LT(MeanVertexDistance(scattered->mesh, s.truth_scan), 0.008);
+
+  const Vertices& body = s.truth_scan;
+  const Eigen::RowVector3d lo = body.colwise().minCoeff(), hi = body.colwise().maxCoeff();
+  const double height = hi.y() - lo.y();
+  const int patch = 80;
+  PointCloud with_patch = s.scan.cloud;
+  with_patch.points.conservativeResize(with_patch.points.rows() + patch, 3);
+  std::mt19937 rng(8);
+  std::uniform_real_distribution<double> u(-0.03 * height, 0.03 * height);
+  for (int i = 0; i < patch; ++i) {
+    with_patch.points.row(with_patch.points.rows() - patch + i) =
+        Eigen::RowVector3d(hi.x() + 0.15 * height, 0.5 * (lo.y() + hi.y()) + u(rng),
+                           0.5 * (lo.z() + hi.z()) + u(rng));
+  }
+  absl::StatusOr<FitResult> uncovered = Fit(model(), with_patch, Options());
+  ASSERT_TRUE(uncovered.ok()) << uncovered.status();
+  EXPECT_GT(limbs(*uncovered), 0);
+  EXPECT_LT(MeanVertexDistance(uncovered->mesh, s.truth_scan), 0.008);
+}
+
 TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);
