@@ -1429,20 +1429,28 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
     // The body state to go back to (the scan and its index do not change here).
     BodyState saved;
     ForEachBodyMember(&saved, [](const auto& member, auto& slot) { slot = member; });
-    // Three searches from the same body, each refitted: every part swung whole; the two-part
-    // chains with their bends scored on the points the rest of the body leaves (it lays a folded
-    // arm onto a straight one, but on its own it lost the legs of a seated scan that the first
-    // finds); and every arm and leg given the joint rotations it has in a library pose
-    // (TransplantLimbs): bent as bodies bend, where the free searches bend a limb towards the
-    // nearest points (with it the seated #25 of the posed bench went from 45.2 to 17.7 mm M_abs
-    // and #112 from 131.3 to 15.3; the scans it does not win are unchanged). The best-scoring
-    // refit goes on.
-    enum class Search { kSwing, kChains, kTransplant };
+    // Three searches from the same body, each refitted: every arm and leg given the joint rotations
+    // it has in a library pose (TransplantLimbs): bent as bodies bend, where the free searches bend
+    // a limb towards the nearest points (with it the seated #25 of the posed bench went from 45.2
+    // to 17.7 mm M_abs and #112 from 131.3 to 15.3; the scans it does not win are unchanged);
+    // every part swung whole; and the two-part chains with their bends scored on the points the
+    // rest of the body leaves (it lays a folded arm onto a straight one, but on its own it lost
+    // the legs of a seated scan that the first finds). The best-scoring refit goes on.
+    // A transplant whose refit is kept and leaves less than kRescueUnexplained uncovered ends the
+    // round: on the 55 posed scans of the three posed sets the rescue ran 17 rounds, and in each of
+    // the 7 such rounds the transplant's refit also scored best of the three, while the chain
+    // search alone took 2.8-3.0 s of a round's 4.3-4.6 s (posed #0, second-set #112).
+    enum class Search { kTransplant, kSwing, kChains };
     BodyState first;  // the best refit so far
     double score = std::numeric_limits<double>::infinity();
-    for (const Search search : {Search::kSwing, Search::kChains, Search::kTransplant}) {
+    double left = 0;  // the surface the best refit leaves uncovered
+    const auto kept = [&](double s, double l) {
+      return s < kRescueMinGain * best_score ||
+             (s < best_score && l <= (1 - kRescueCoveredFraction) * unexplained);
+    };
+    for (const Search search : {Search::kTransplant, Search::kSwing, Search::kChains}) {
       if (stopper_.Check()) break;
-      if (search != Search::kSwing) {
+      if (search != Search::kTransplant) {
         ForEachBodyMember(&saved, [](auto& member, const auto& slot) { member = slot; });
       }
       const char* name = search == Search::kSwing    ? "limb"
@@ -1465,10 +1473,12 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
       }
       Snapshot(absl::StrCat(name, "-refit").c_str());
       SYMSCAPE_ASSIGN_OR_RETURN(const double refit, Score());
-      if (search == Search::kSwing || refit < score) {
+      if (search == Search::kTransplant || refit < score) {
         score = refit;
+        SYMSCAPE_ASSIGN_OR_RETURN(left, UnexplainedSurface());
         ForEachBodyMember(&first, [](const auto& member, auto& slot) { slot = member; });
       }
+      if (search == Search::kTransplant && kept(score, left) && left < kRescueUnexplained) break;
     }
     // The best refit (none when the time ran out before the first) is kept when it scores clearly
     // better, or better and covers much of the unexplained surface.
@@ -1477,9 +1487,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
       break;
     }
     ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
-    SYMSCAPE_ASSIGN_OR_RETURN(const double left, UnexplainedSurface());
-    if (score < kRescueMinGain * best_score ||
-        (score < best_score && left <= (1 - kRescueCoveredFraction) * unexplained)) {
+    if (kept(score, left)) {
       unexplained = left;
       best_score = score;
       prior_pose_ = pose_;

@@ -577,10 +577,19 @@ TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
         Eigen::RowVector3d(hi.x() + 0.15 * height, 0.5 * (lo.y() + hi.y()) + u(rng),
                            0.5 * (lo.z() + hi.z()) + u(rng));
   }
-  absl::StatusOr<FitResult> uncovered = Fit(model(), with_patch, Options());
+  FitOptions watched = Options();
+  std::vector<std::string> stages;
+  watched.snapshot = [&](const FitSnapshot& snap) { stages.push_back(snap.stage); };
+  absl::StatusOr<FitResult> uncovered = Fit(model(), with_patch, watched);
   ASSERT_TRUE(uncovered.ok()) << uncovered.status();
   EXPECT_GT(limbs(*uncovered), 0);
   EXPECT_LT(MeanVertexDistance(uncovered->mesh, s.truth_scan), 0.008);
+  // No limb covers the patch, so the round runs every search, the transplant first, and no refit
+  // is kept.
+  EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
+                                              "transplant-refit", "limb-search", "limb-refit",
+                                              "chain-search", "chain-refit", "rescue", "fine",
+                                              "final"}));
 }
 
 TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
@@ -604,16 +613,11 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
     EXPECT_EQ(s.mesh.rows(), model().num_vertices()) << s.stage;
     EXPECT_TRUE(s.mesh.allFinite()) << s.stage;
   }
-  // The rescue runs on this scan (RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained): one round
-  // at least, each with all three searches and their refits.
-  ASSERT_GE(stages.size(), 11u);
-  EXPECT_EQ(std::vector<std::string>(stages.begin(), stages.begin() + 9),
-            (std::vector<std::string>{"align", "start", "coarse", "limb-search", "limb-refit",
-                                      "chain-search", "chain-refit", "transplant-search",
-                                      "transplant-refit"}));
-  EXPECT_EQ(stages[stages.size() - 3], "rescue");
-  EXPECT_EQ(stages[stages.size() - 2], "fine");
-  EXPECT_EQ(stages.back(), "final");
+  // The rescue runs on this scan (RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained), and its
+  // first search, the transplant, is kept and leaves no surface uncovered: that ends the rescue
+  // (RescueRunsForUncoveredSurfaceNotForScatteredOutliers has a round run all three searches).
+  EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
+                                              "transplant-refit", "rescue", "fine", "final"}));
   // The final snapshot is the result, in the scan's frame.
   EXPECT_EQ(snaps.back().mesh, b->mesh);
 }
