@@ -4,6 +4,7 @@
 #include <iterator>
 #include <cmath>
 #include <limits>
+#include <memory>
 #include <numeric>
 #include <vector>
 
@@ -41,9 +42,9 @@ constexpr double kMinGainM = 0.003;
 constexpr double kRingAnglesRad[] = {15 * M_PI / 180, 30 * M_PI / 180};
 constexpr double kTransplantRefineRad[] = {7 * M_PI / 180};
 constexpr int kRingDirections = 8;
-// The first pass over every transplant placement scores this many moving vertices against this
-// many scan points (about a fifteenth of the full count's cost); this many of its best are
-// scored on all of them.
+// The first pass over every transplant placement, and over every direction and bend of a chain
+// (SearchLimbs with chains), scores this many moving vertices against this many scan points
+// (about a fifteenth of the full count's cost); this many of its best are scored on all of them.
 constexpr int kCoarseMovingVertices = 80;
 constexpr int kCoarseLocalScanPoints = 300;
 constexpr size_t kTransplantFinalists = 8;
@@ -320,6 +321,35 @@ LimbSearchResult LimbSearchState::Search() {
     const Eigen::MatrixXd lower_rel =
         moving_rel.bottomRows(num_lower).rowwise() - e.transpose();
     const Eigen::MatrixXd upper_rel = moving_rel.topRows(num_upper);
+    // A chain's first pass over the sphere's directions, each with every bend, scores a thinner set
+    // of the moving rows against a thinner set of the scan points, as TransplantLimbs does; the
+    // kTransplantFinalists best are scored in full. (Scored in full, the chain search took 2.8-3.0
+    // s of a rescue round's 4.3-4.6 s on posed #0 and second-set #112.)
+    std::unique_ptr<PlacementScorer> coarse_scorer;
+    Eigen::MatrixXd coarse_upper_rel, coarse_lower_rel;
+    if (bends) {
+      std::vector<int> all_moving(moving_rows.size()), all_local(local.rows());
+      std::iota(all_moving.begin(), all_moving.end(), 0);
+      std::iota(all_local.begin(), all_local.end(), 0);
+      const std::vector<int> coarse_moving = Thin(all_moving, kCoarseMovingVertices);
+      const std::vector<int> coarse_local = Thin(all_local, kCoarseLocalScanPoints);
+      Eigen::MatrixXd coarse_local_points(coarse_local.size(), 3);
+      std::vector<double> coarse_fixed(coarse_local.size());
+      for (size_t k = 0; k < coarse_local.size(); ++k) {
+        coarse_local_points.row(k) = local.row(coarse_local[k]);
+        coarse_fixed[k] = fixed_distance[coarse_local[k]];
+      }
+      // Thin keeps the rows in order, so the top part's rows still come first.
+      const Eigen::Index coarse_upper = std::count_if(
+          coarse_moving.begin(), coarse_moving.end(), [&](int r) { return r < num_upper; });
+      Eigen::MatrixXd coarse_rel(coarse_moving.size(), 3);
+      for (size_t k = 0; k < coarse_moving.size(); ++k) coarse_rel.row(k) = moving_rel.row(coarse_moving[k]);
+      coarse_upper_rel = coarse_rel.topRows(coarse_upper);
+      coarse_lower_rel = coarse_rel.bottomRows(coarse_rel.rows() - coarse_upper).rowwise() - e.transpose();
+      coarse_scorer = std::make_unique<PlacementScorer>(std::move(coarse_local_points),
+                                                        std::move(coarse_fixed), std::move(coarse_rel),
+                                                        p, m2s_weight, /*free_only=*/in.chains);
+    }
     PlacementScorer scorer(std::move(local), std::move(fixed_distance), std::move(moving_rel), p,
                            m2s_weight, /*free_only=*/in.chains);
 
@@ -332,6 +362,26 @@ LimbSearchResult LimbSearchState::Search() {
     const std::vector<Eigen::Vector3d> bend_dirs =
         bends ? SphereDirections(kBendDirections) : std::vector<Eigen::Vector3d>();
     Eigen::MatrixXd moved(upper_rel.rows() + lower_rel.rows(), 3);
+    Eigen::MatrixXd coarse_moved(coarse_upper_rel.rows() + coarse_lower_rel.rows(), 3);
+    // The chain with its top part swung by R and its lower group turned by RL, scored on all the
+    // points or on the first pass's.
+    const auto score_bent = [&](const Eigen::Matrix3d& R, const Eigen::Matrix3d& RL, bool coarse) {
+      const Eigen::MatrixXd& up = coarse ? coarse_upper_rel : upper_rel;
+      const Eigen::MatrixXd& low = coarse ? coarse_lower_rel : lower_rel;
+      Eigen::MatrixXd& m = coarse ? coarse_moved : moved;
+      m.topRows(up.rows()) = (up * R.transpose()).rowwise() + p.transpose();
+      m.bottomRows(low.rows()) = (low * RL.transpose()).rowwise() + (p + R * e).transpose();
+      ++result.candidates;
+      return (coarse ? *coarse_scorer : scorer).ScorePlaced(m);
+    };
+    // The lower group's turns tried with a direction d of the top part: the bend as it is,
+    // straight, and bent towards each of bend_dirs.
+    const auto bends_of = [&](const Eigen::Vector3d& d, const Eigen::Matrix3d& R) {
+      const Eigen::Vector3d moved_u2 = R * u2;
+      std::vector<Eigen::Matrix3d> out = {R, Swing(moved_u2, d) * R};
+      for (const Eigen::Vector3d& b2 : bend_dirs) out.push_back(Swing(moved_u2, b2) * R);
+      return out;
+    };
     const auto consider = [&](const Eigen::Vector3d& d) {
       const Eigen::Matrix3d R = Swing(u, d);
       if (!bends) {
@@ -344,26 +394,44 @@ LimbSearchResult LimbSearchState::Search() {
         }
         return;
       }
-      moved.topRows(num_upper) = (upper_rel * R.transpose()).rowwise() + p.transpose();
-      const Eigen::Vector3d bend_joint = p + R * e;
-      const Eigen::Vector3d moved_u2 = R * u2;
-      const auto try_lower = [&](const Eigen::Matrix3d& RL) {
-        moved.bottomRows(num_lower) =
-            (lower_rel * RL.transpose()).rowwise() + bend_joint.transpose();
-        const double s = scorer.ScorePlaced(moved);
-        ++result.candidates;
+      for (const Eigen::Matrix3d& RL : bends_of(d, R)) {
+        const double s = score_bent(R, RL, /*coarse=*/false);
         if (s < best) {
           best = s;
           best_dir = d;
           best_R = R;
           best_lower_R = RL;
         }
-      };
-      try_lower(R);                          // the bend as it is
-      try_lower(Swing(moved_u2, d) * R);     // straight
-      for (const Eigen::Vector3d& b2 : bend_dirs) try_lower(Swing(moved_u2, b2) * R);
+      }
     };
-    for (const Eigen::Vector3d& d : sphere) consider(d);
+    if (!bends) {
+      for (const Eigen::Vector3d& d : sphere) consider(d);
+    } else {
+      struct Bent {
+        double score;
+        Eigen::Vector3d d;
+        Eigen::Matrix3d R, RL;
+      };
+      std::vector<Bent> first;
+      for (const Eigen::Vector3d& d : sphere) {
+        const Eigen::Matrix3d R = Swing(u, d);
+        for (const Eigen::Matrix3d& RL : bends_of(d, R)) {
+          first.push_back({score_bent(R, RL, /*coarse=*/true), d, R, RL});
+        }
+      }
+      std::stable_sort(first.begin(), first.end(),
+                       [](const Bent& x, const Bent& y) { return x.score < y.score; });
+      first.resize(std::min<size_t>(first.size(), kTransplantFinalists));
+      for (const Bent& f : first) {
+        const double s = score_bent(f.R, f.RL, /*coarse=*/false);
+        if (s < best) {
+          best = s;
+          best_dir = f.d;
+          best_R = f.R;
+          best_lower_R = f.RL;
+        }
+      }
+    }
     for (const double angle : kRefineAnglesRad) {
       const Eigen::Vector3d centre = best_dir;
       const Eigen::Vector3d e1 = centre.unitOrthogonal(), e2 = centre.cross(e1);
