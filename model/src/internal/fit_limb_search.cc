@@ -69,6 +69,31 @@ std::vector<int> Thin(const std::vector<int>& rows, int cap) {
   return out;
 }
 
+// The first pass of a search over many placements: kCoarseMovingVertices of the full pass's moving
+// rows (their indices, in order) against kCoarseLocalScanPoints of the scan points near the joint,
+// with those points' distances to the fixed mesh.
+struct FirstPass {
+  std::vector<int> moving;
+  Eigen::MatrixXd local;
+  std::vector<double> fixed;
+};
+FirstPass ThinForFirstPass(Eigen::Index num_moving, const Eigen::MatrixXd& local,
+                           const std::vector<double>& fixed) {
+  std::vector<int> all_moving(num_moving), all_local(local.rows());
+  std::iota(all_moving.begin(), all_moving.end(), 0);
+  std::iota(all_local.begin(), all_local.end(), 0);
+  FirstPass f;
+  f.moving = Thin(all_moving, kCoarseMovingVertices);
+  const std::vector<int> rows = Thin(all_local, kCoarseLocalScanPoints);
+  f.local.resize(rows.size(), 3);
+  f.fixed.resize(rows.size());
+  for (size_t k = 0; k < rows.size(); ++k) {
+    f.local.row(k) = local.row(rows[k]);
+    f.fixed[k] = fixed[rows[k]];
+  }
+  return f;
+}
+
 // Scores candidate placements of one part's moving vertices against the scan points near its
 // joint. Mean over those points of the distance to the nearer of the fixed mesh and the moved
 // vertices, plus the mean distance of the moved vertices to those points (with `free_only`, to
@@ -328,27 +353,17 @@ LimbSearchResult LimbSearchState::Search() {
     std::unique_ptr<PlacementScorer> coarse_scorer;
     Eigen::MatrixXd coarse_upper_rel, coarse_lower_rel;
     if (bends) {
-      std::vector<int> all_moving(moving_rows.size()), all_local(local.rows());
-      std::iota(all_moving.begin(), all_moving.end(), 0);
-      std::iota(all_local.begin(), all_local.end(), 0);
-      const std::vector<int> coarse_moving = Thin(all_moving, kCoarseMovingVertices);
-      const std::vector<int> coarse_local = Thin(all_local, kCoarseLocalScanPoints);
-      Eigen::MatrixXd coarse_local_points(coarse_local.size(), 3);
-      std::vector<double> coarse_fixed(coarse_local.size());
-      for (size_t k = 0; k < coarse_local.size(); ++k) {
-        coarse_local_points.row(k) = local.row(coarse_local[k]);
-        coarse_fixed[k] = fixed_distance[coarse_local[k]];
-      }
+      FirstPass thin = ThinForFirstPass(moving_rel.rows(), local, fixed_distance);
       // Thin keeps the rows in order, so the top part's rows still come first.
       const Eigen::Index coarse_upper = std::count_if(
-          coarse_moving.begin(), coarse_moving.end(), [&](int r) { return r < num_upper; });
-      Eigen::MatrixXd coarse_rel(coarse_moving.size(), 3);
-      for (size_t k = 0; k < coarse_moving.size(); ++k) coarse_rel.row(k) = moving_rel.row(coarse_moving[k]);
+          thin.moving.begin(), thin.moving.end(), [&](int r) { return r < num_upper; });
+      Eigen::MatrixXd coarse_rel(thin.moving.size(), 3);
+      for (size_t k = 0; k < thin.moving.size(); ++k) coarse_rel.row(k) = moving_rel.row(thin.moving[k]);
       coarse_upper_rel = coarse_rel.topRows(coarse_upper);
       coarse_lower_rel = coarse_rel.bottomRows(coarse_rel.rows() - coarse_upper).rowwise() - e.transpose();
-      coarse_scorer = std::make_unique<PlacementScorer>(std::move(coarse_local_points),
-                                                        std::move(coarse_fixed), std::move(coarse_rel),
-                                                        p, m2s_weight, /*free_only=*/in.chains);
+      coarse_scorer = std::make_unique<PlacementScorer>(std::move(thin.local), std::move(thin.fixed),
+                                                        std::move(coarse_rel), p, m2s_weight,
+                                                        /*free_only=*/in.chains);
     }
     PlacementScorer scorer(std::move(local), std::move(fixed_distance), std::move(moving_rel), p,
                            m2s_weight, /*free_only=*/in.chains);
@@ -536,26 +551,16 @@ LimbSearchResult LimbSearchState::Transplant(const LimbTransplantInputs& t) {
       row_slot[k] = slot[vertex_part[moving_rows[k]]];
       rel.row(k) = work.row(moving_rows[k]) - pivots.row(chain[row_slot[k]]);
     }
-    std::vector<int> all_moving(moving_rows.size()), all_local(local.rows());
-    std::iota(all_moving.begin(), all_moving.end(), 0);
-    std::iota(all_local.begin(), all_local.end(), 0);
-    const std::vector<int> coarse_moving = Thin(all_moving, kCoarseMovingVertices);
-    const std::vector<int> coarse_local = Thin(all_local, kCoarseLocalScanPoints);
-    Eigen::MatrixXd coarse_local_points(coarse_local.size(), 3);
-    std::vector<double> coarse_fixed(coarse_local.size());
-    for (size_t k = 0; k < coarse_local.size(); ++k) {
-      coarse_local_points.row(k) = local.row(coarse_local[k]);
-      coarse_fixed[k] = fixed_distance[coarse_local[k]];
-    }
-    Eigen::MatrixXd coarse_rel(coarse_moving.size(), 3);
-    std::vector<int> coarse_slot(coarse_moving.size());
-    for (size_t k = 0; k < coarse_moving.size(); ++k) {
-      coarse_rel.row(k) = rel.row(coarse_moving[k]);
-      coarse_slot[k] = row_slot[coarse_moving[k]];
+    FirstPass thin = ThinForFirstPass(rel.rows(), local, fixed_distance);
+    Eigen::MatrixXd coarse_rel(thin.moving.size(), 3);
+    std::vector<int> coarse_slot(thin.moving.size());
+    for (size_t k = 0; k < thin.moving.size(); ++k) {
+      coarse_rel.row(k) = rel.row(thin.moving[k]);
+      coarse_slot[k] = row_slot[thin.moving[k]];
     }
     PlacementScorer scorer(std::move(local), std::move(fixed_distance),
                            Eigen::MatrixXd(rel.rows(), 3), p, m2s_weight, /*free_only=*/true);
-    PlacementScorer coarse_scorer(std::move(coarse_local_points), std::move(coarse_fixed),
+    PlacementScorer coarse_scorer(std::move(thin.local), std::move(thin.fixed),
                                   Eigen::MatrixXd(coarse_rel.rows(), 3), p, m2s_weight,
                                   /*free_only=*/true);
 
