@@ -497,8 +497,9 @@ class Fitter {
   // uncovered.
   absl::StatusOr<double> UnexplainedSurface();
   // When the coarse stage leaves scanned surface unexplained (a limb of the scan that no part of
-  // the model covers), swings the limbs to the best-scoring directions and refits; the result is
-  // kept only when it scores clearly better, or better and covers much of that surface.
+  // the model covers), moves the limbs where library limbs, swings or bent chains fit the scan
+  // best and refits; the result is kept only when it scores clearly better, or better and covers
+  // much of that surface.
   // `iterations` counts the refit's iterations.
   absl::Status RescueLimbs(double dead_zone_m, int* iterations);
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
@@ -1435,7 +1436,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
     // to 17.7 mm M_abs and #112 from 131.3 to 15.3; the scans it does not win are unchanged);
     // every part swung whole; and the two-part chains with their bends scored on the points the
     // rest of the body leaves (it lays a folded arm onto a straight one, but on its own it lost
-    // the legs of a seated scan that the first finds). The best-scoring refit goes on.
+    // the legs of a seated scan that the part swing finds). The best-scoring refit goes on.
     // A transplant whose refit is kept and leaves less than kRescueUnexplained uncovered ends the
     // round: on the 55 posed scans of the three posed sets the rescue ran 17 rounds, and in each of
     // the 7 such rounds the transplant's refit also scored best of the three, while the chain
