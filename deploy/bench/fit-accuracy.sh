@@ -13,6 +13,8 @@
 #   truth        the posed set started from the true pose             (... --start-from-truth)
 #   wide         39 more posed scans, test meshes 1, 6, ..., 191      (--count 48 --offset 1)
 #   wide-truth   the wide set started from the true pose
+#   wide-shapes  40 more bodies near the rest pose, test shapes 1, 6, ..., 196 (--count 40 --offset 1)
+#   wide-single-view  the same 40 seen from one side
 # Every scan is 30,000 surface points with 2 mm noise and 3% outliers, randomly rotated, some in
 # millimetres (fit-bench's defaults). Each set's full output goes to OUT/NAME.txt (written under
 # another name and renamed when the run succeeded); OUT defaults to a new folder under /tmp.
@@ -23,7 +25,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 # shellcheck source=deploy/common.sh
 source "$ROOT/deploy/common.sh"
 BIN="${SYMSCAPE_BIN_DIR:-$SYMSCAPE_BIN}"
-ALL_SETS="shapes single-view posed posed2 truth wide wide-truth"
+ALL_SETS="shapes single-view posed posed2 truth wide wide-truth wide-shapes wide-single-view"
 MODEL="" DATASET="" OUT="" SETS="$ALL_SETS" TIME_LIMIT=300 THREADS=1
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -61,6 +63,8 @@ set_flags() {
     truth) echo "--set poses --count 8 --start-from-truth" ;;
     wide) echo "--set poses --count 48 --offset 1" ;;
     wide-truth) echo "--set poses --count 48 --offset 1 --start-from-truth" ;;
+    wide-shapes) echo "--set shapes --count 40 --offset 1" ;;
+    wide-single-view) echo "--set shapes --count 40 --offset 1 --partial" ;;
   esac
 }
 
@@ -79,7 +83,7 @@ for s in "${SET_LIST[@]}"; do
 done
 
 # fit-bench's last line per set: "scans N  median M_abs X mm  median time W s (cpu C s)  oriented A/B ..."
-printf '%-12s %6s %14s %16s %9s\n' set scans "median M_abs" "median CPU/fit" oriented
+printf '%-17s %6s %14s %16s %9s\n' set scans "median M_abs" "median CPU/fit" oriented
 for s in "${SET_LIST[@]}"; do
   line="$(grep '^scans ' "$OUT/$s.txt" | tail -n 1 || true)"
   [ -n "$line" ] || die "set $s: no summary line in $OUT/$s.txt"
@@ -87,5 +91,5 @@ for s in "${SET_LIST[@]}"; do
   mabs="$(sed -E 's/.*median M_abs +([0-9.]+) mm.*/\1/' <<<"$line")"
   cpu="$(sed -E 's/.*\(cpu ([0-9.]+) s\).*/\1/' <<<"$line")"
   oriented="$(sed -E 's/.*oriented ([0-9]+\/[0-9]+).*/\1/' <<<"$line")"
-  printf '%-12s %6s %11s mm %14s s %9s\n' "$s" "$scans" "$mabs" "$cpu" "$oriented"
+  printf '%-17s %6s %11s mm %14s s %9s\n' "$s" "$scans" "$mabs" "$cpu" "$oriented"
 done
