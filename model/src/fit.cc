@@ -367,9 +367,9 @@ class Fitter {
   // the exact step. The mesh is left synthesised at the new coefficients.
   // Only the displacements of `comps` are computed: a start trial dropped after its first round
   // (two iterations of 5 components) never stitches the other 15, and the step that first uses
-  // all 20 computes them (only those 15 while the 5 are the current pose's). (In symmetric mode the fine stage's components are the coarse stage's,
-  // and its first step may use the coarse stage's displacements; with antisymmetric components
-  // it computes its own.)
+  // all 20 computes them (only those 15 while the 5 are the current pose's). (In symmetric mode the
+  // fine stage's components are the coarse stage's, and its first step may use the coarse stage's
+  // displacements; with antisymmetric components it computes its own.)
   absl::Status HeldShapeStep(const Matches& matches, const std::vector<Component>& comps);
   // J^T r of PointShapeSystemFrom, by the stitching's transpose.
   void PointShapeGradient(const Matches& matches, const Normals& face_normals,
@@ -923,8 +923,8 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
 // goes where the new pose puts it. The held β displacements (stitched edges, placed at the origin)
 // turn by G too. The same body as UpdatePose() and a synthesis would give, up to rounding.
 void Fitter::MoveRigidly(const Pose& next) {
-  const Eigen::Matrix3d G = AxisAngleToMatrix(next.rotations[0]) *
-                            AxisAngleToMatrix(pose_.rotations[0]).transpose();
+  const Eigen::Matrix3d G =
+      AxisAngleToMatrix(next.rotations[0]) * AxisAngleToMatrix(pose_.rotations[0]).transpose();
   const Eigen::RowVector3d from = model_.RootCentroid(pose_).transpose();
   const Eigen::RowVector3d to = model_.RootCentroid(next).transpose();
   pose_ = next;
@@ -1399,7 +1399,9 @@ absl::StatusOr<double> Fitter::Score() {
   SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kCoarseScanPoints, kCoarseModelPoints,
                                       std::numeric_limits<double>::infinity(), 0.0, &matches));
   double s2m = 0, m2s = 0;
-  for (const ScanMatch& m : matches.scan_to_model) s2m += std::min(m.surface.distance, kTruncationM);
+  for (const ScanMatch& m : matches.scan_to_model) {
+    s2m += std::min(m.surface.distance, kTruncationM);
+  }
   for (const ModelMatch& m : matches.model_to_scan) m2s += std::min(m.distance, kTruncationM);
   return s2m / std::max<size_t>(1, matches.scan_to_model.size()) +
          (matches.model_to_scan.empty() ? 0.0 : m2s / matches.model_to_scan.size());
@@ -1414,7 +1416,8 @@ absl::StatusOr<double> Fitter::UnexplainedSurface() {
     if (m.surface.distance > kUnexplainedM) far.push_back(m.scan);
   }
   ClassifyScanRows(far);
-  const auto surface = std::count_if(far.begin(), far.end(), [this](int r) { return isolated_[r] == 0; });
+  const auto surface =
+      std::count_if(far.begin(), far.end(), [this](int r) { return isolated_[r] == 0; });
   return static_cast<double>(surface) / std::max<size_t>(1, matches.scan_to_model.size());
 }
 

@@ -378,7 +378,9 @@ TEST_F(ToyModelTest, ANewRootRotationTurnsAPosedBodyAboutItsRootCentroid) {
   ShapeParams shape;
   shape.coefficients = Eigen::VectorXd::Zero(3);
   shape.coefficients << 0.5, -0.3, 0.2;
-  for (int i = 0; i < 3; ++i) shape.coefficients[i] *= std::sqrt(symmetric().data().shape_variances[i]);
+  for (int i = 0; i < 3; ++i) {
+    shape.coefficients[i] *= std::sqrt(symmetric().data().shape_variances[i]);
+  }
   Pose pose = Pose::Rest(17);
   for (int b = 1; b < 17; ++b) pose.rotations[b] = Eigen::Vector3d(0.05 * b, -0.3, 0.02 * (b % 5));
   pose.rotations[0] = Eigen::Vector3d(0.2, 0.1, -0.4);

@@ -1302,8 +1302,10 @@ TEST(CorrespondenceTest, AMovedIndexAnswersAsOneBuiltOverTheMovedPoints) {
   Vertices pts(800, 3), q(300, 3);
   for (int i = 0; i < pts.rows(); ++i) pts.row(i) << u(rng), 2 * u(rng), 0.4 * u(rng);
   for (int i = 0; i < q.rows(); ++i) q.row(i) << 2 * u(rng), 2 * u(rng), 2 * u(rng);
-  const Eigen::Matrix3d R1 = Eigen::AngleAxisd(0.7, Eigen::Vector3d(1, 2, -1).normalized()).matrix();
-  const Eigen::Matrix3d R2 = Eigen::AngleAxisd(-2.1, Eigen::Vector3d(0, 1, 3).normalized()).matrix();
+  const Eigen::Matrix3d R1 =
+      Eigen::AngleAxisd(0.7, Eigen::Vector3d(1, 2, -1).normalized()).matrix();
+  const Eigen::Matrix3d R2 =
+      Eigen::AngleAxisd(-2.1, Eigen::Vector3d(0, 1, 3).normalized()).matrix();
   const Eigen::Vector3d t1(0.3, -1.2, 0.5), t2(-0.4, 0.1, 2.0);
   // x -> R^T (x - t): once by (R1, t1), then by (R2, t2).
   const Vertices once = (pts.rowwise() - t1.transpose()) * R1;

@@ -358,12 +358,16 @@ LimbSearchResult LimbSearchState::Search() {
       const Eigen::Index coarse_upper = std::count_if(
           thin.moving.begin(), thin.moving.end(), [&](int r) { return r < num_upper; });
       Eigen::MatrixXd coarse_rel(thin.moving.size(), 3);
-      for (size_t k = 0; k < thin.moving.size(); ++k) coarse_rel.row(k) = moving_rel.row(thin.moving[k]);
+      for (size_t k = 0; k < thin.moving.size(); ++k) {
+        coarse_rel.row(k) = moving_rel.row(thin.moving[k]);
+      }
       coarse_upper_rel = coarse_rel.topRows(coarse_upper);
-      coarse_lower_rel = coarse_rel.bottomRows(coarse_rel.rows() - coarse_upper).rowwise() - e.transpose();
-      coarse_scorer = std::make_unique<PlacementScorer>(std::move(thin.local), std::move(thin.fixed),
-                                                        std::move(coarse_rel), p, m2s_weight,
-                                                        /*free_only=*/in.chains);
+      coarse_lower_rel =
+          coarse_rel.bottomRows(coarse_rel.rows() - coarse_upper).rowwise() - e.transpose();
+      coarse_scorer =
+          std::make_unique<PlacementScorer>(std::move(thin.local), std::move(thin.fixed),
+                                            std::move(coarse_rel), p, m2s_weight,
+                                            /*free_only=*/in.chains);
     }
     PlacementScorer scorer(std::move(local), std::move(fixed_distance), std::move(moving_rel), p,
                            m2s_weight, /*free_only=*/in.chains);
