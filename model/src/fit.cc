@@ -17,6 +17,7 @@
 #include "symscape/fit.h"
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <exception>
@@ -183,6 +184,29 @@ constexpr int kRescueRounds = 2;  // a second round only after a first that scor
 // 14.1 and 10.2 mm; no other fit of the posed, rest and single-view benchmark sets changed.
 constexpr double kRescueMinGain = 0.9;
 constexpr double kRescueCoveredFraction = 0.5;
+// Wrist search, after the limb rescue: the forearm's twist about its own axis and the hand's
+// orientation, which the articulated ICP leaves near where it started. A forearm is nearly a
+// cylinder, so its twist barely moves the surface, but the hands hold 24% of the default body's
+// vertices (fingers): started from the truth's Procrustes pose, the stages ended a median 1.8 mm
+// worse than from the model's own known-correspondence fit of the truth on the wider posed set,
+// and that start's forearms and hands alone (the rest Procrustes) took back 1.0 mm of it; the two
+// fits' forearms differed by a median 19-22° of twist. Each arm's end is turned by coordinate
+// descent over four angles (the forearm's twist, carrying the hand, and the hand about the
+// forearm's axis and two axes across it), each tried at ±1 and ±2 steps of kWristStepDeg, then
+// half that, kWristLevels times, every candidate synthesised in full (the pose-dependent
+// deformation moves the fingers with the hand) and scored on the arm alone. Both arms are tried in
+// the same synthesis and kept apart. Legs searched the same way changed no posed scan (mean
+// -0.03 mm), so only the arms are.
+constexpr double kWristStepDeg = 20;
+constexpr int kWristLevels = 3;
+// The scan points scored for an arm: of the first kWristScanSample (scan_order_), those whose
+// nearest mesh vertex is the arm's and within kWristRegionM; distances truncated at
+// kWristTruncationM, in both directions; every kWristVertexStride-th vertex of the arm.
+constexpr int kWristScanSample = 6000;
+constexpr double kWristRegionM = 0.08;
+constexpr double kWristTruncationM = 0.03;
+constexpr int kWristVertexStride = 3;
+
 // Front/back check of a library start: the same pose turned 180° about the up axis gets this many
 // coarse iterations (at least; as many as the start trials ran) and replaces the start when it
 // then scores better. Posed silhouettes seen from the front and the back differ by little (fight01
@@ -502,6 +526,10 @@ class Fitter {
   // much of that surface.
   // `iterations` counts the refit's iterations.
   absl::Status RescueLimbs(double dead_zone_m, int* iterations);
+  // Turns each arm's forearm about its axis and its hand (kWristStepDeg, kWristLevels) to where the
+  // arm scores best; full scans only. Leaves the body as it was when neither arm moves. Counts the
+  // candidate bodies synthesised in *candidates.
+  void SearchWrists(int* candidates);
   // Swings every limb to its best-scoring direction (internal/fit_limb_search.h).
   // `chains`: the two-part chain search (LimbSearchInputs::chains).
   void SearchLimbs(bool chains = false);
@@ -1305,6 +1333,155 @@ void Fitter::ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta) {
   shape_displacements_.clear();  // the limbs jumped: HeldShapeStep's are another body's
 }
 
+void Fitter::SearchWrists(int* candidates) {
+  *candidates = 0;
+  const PartTree& tree = body_.parts;
+  const int nb = tree.size();
+  // An arm: a limb chain of three parts (upper arm, forearm, hand) that does not hang off the root
+  // (the legs hang off the pelvis). Its forearm and hand are turned and scored. (Scoring the upper
+  // arm as well changed the wider posed set by +0.16 mm on average: #46 15.6 -> 13.2 mm, #91 10.0
+  // -> 17.7.)
+  struct Arm {
+    int forearm = -1, hand = -1;
+    std::vector<int> vertices, scored_vertices, scan_rows;
+    Eigen::Vector3d forearm_axis;  // rest, unit: the forearm's joint to the hand's
+    double best = std::numeric_limits<double>::infinity();
+  };
+  std::vector<std::vector<int>> children(nb);
+  for (int b = 0; b < nb; ++b) {
+    if (tree.parent[b] >= 0) children[tree.parent[b]].push_back(b);
+  }
+  std::vector<Arm> arms;
+  std::vector<int> arm_of(mesh_.rows(), -1);
+  for (const int top : internal::LimbChainTops(tree)) {
+    if (tree.parent[tree.parent[top]] < 0) continue;  // hangs off the root: a leg
+    Arm arm;
+    arm.forearm = children[top][0];
+    arm.hand = children[arm.forearm][0];
+    for (int v = 0; v < static_cast<int>(mesh_.rows()); ++v) {
+      const int part = layout_.vertex_part[v];
+      if (part == arm.forearm || part == arm.hand) {
+        arm.vertices.push_back(v);
+        arm_of[v] = static_cast<int>(arms.size());
+      }
+    }
+    for (size_t k = 0; k < arm.vertices.size(); k += kWristVertexStride) {
+      arm.scored_vertices.push_back(arm.vertices[k]);
+    }
+    const Eigen::Vector3d axis =
+        (body_.joints.row(arm.hand) - body_.joints.row(arm.forearm)).transpose();
+    if (arm.vertices.empty() || axis.norm() == 0) continue;
+    arm.forearm_axis = axis.normalized();
+    arms.push_back(std::move(arm));
+  }
+  if (arms.empty()) return;
+  {
+    PointIndex mesh_index;
+    if (!mesh_index.Build(mesh_).ok()) return;
+    const std::vector<int> rows(
+        scan_order_.begin(),
+        scan_order_.begin() + std::min<size_t>(kWristScanSample, scan_order_.size()));
+    std::vector<int> nearest;
+    std::vector<double> d2;
+    mesh_index.Nearest(scan_, &rows, options_.num_threads, &nearest, &d2);
+    for (size_t q = 0; q < rows.size(); ++q) {
+      if (nearest[q] >= 0 && d2[q] < kWristRegionM * kWristRegionM && arm_of[nearest[q]] >= 0) {
+        arms[arm_of[nearest[q]]].scan_rows.push_back(rows[q]);
+      }
+    }
+  }
+  // Truncated mean distance of the arm's vertices to the scan plus that of its scan points to the
+  // arm's vertices, on the current mesh.
+  const auto score = [this](const Arm& arm) {
+    std::vector<int> nearest;
+    std::vector<double> d2;
+    scan_index_->Nearest(mesh_, &arm.scored_vertices, options_.num_threads, &nearest, &d2);
+    double to_scan = 0;
+    for (double e : d2) to_scan += std::min(std::sqrt(e), kWristTruncationM);
+    to_scan /= std::max<size_t>(1, d2.size());
+    double to_arm = 0;
+    if (!arm.scan_rows.empty()) {
+      Vertices points(arm.vertices.size(), 3);
+      for (size_t k = 0; k < arm.vertices.size(); ++k) points.row(k) = mesh_.row(arm.vertices[k]);
+      PointIndex index;
+      if (!index.Build(points).ok()) return std::numeric_limits<double>::infinity();
+      index.Nearest(scan_, &arm.scan_rows, options_.num_threads, &nearest, &d2);
+      for (double e : d2) to_arm += std::min(std::sqrt(e), kWristTruncationM);
+      to_arm /= arm.scan_rows.size();
+    }
+    return to_scan + to_arm;
+  };
+  // What a candidate changes, to put back when no arm moves.
+  const Pose pose0 = pose_;
+  const FaceMatrix Q0 = Q_, R0 = R_;
+  const EdgeMatrix qe0 = qe_, edges0 = edges_;
+  const Vertices mesh0 = mesh_;
+  const bool exact0 = shape_displacements_exact_;
+  const std::vector<Eigen::Matrix3d> world0 = WorldRotations(tree, pose0);
+  // Per arm, degrees: the forearm's twist (the hand turning with it), then the hand about the
+  // forearm's axis and about two axes across it.
+  using Angles = std::array<double, 4>;
+  const auto place = [&](const std::vector<Angles>& angles) {
+    std::vector<Eigen::Matrix3d> world = world0;
+    for (size_t i = 0; i < arms.size(); ++i) {
+      const Arm& arm = arms[i];
+      const Eigen::Vector3d axis = (world0[arm.forearm] * arm.forearm_axis).normalized();
+      Eigen::Vector3d across = axis.cross(Eigen::Vector3d::UnitY());
+      if (across.norm() < 1e-3) across = axis.cross(Eigen::Vector3d::UnitX());
+      across.normalize();
+      const auto turn = [&angles, i](int k, const Eigen::Vector3d& about) {
+        return Eigen::AngleAxisd(angles[i][k] * M_PI / 180, about).toRotationMatrix();
+      };
+      const Eigen::Matrix3d twist = turn(0, axis);
+      world[arm.forearm] = twist * world0[arm.forearm];
+      world[arm.hand] =
+          turn(1, axis) * turn(2, across) * turn(3, axis.cross(across)) * twist * world0[arm.hand];
+    }
+    for (int b = 0; b < nb; ++b) {
+      const int a = tree.parent[b];
+      pose_.rotations[b] =
+          MatrixToAxisAngle(a < 0 ? world[b] : Eigen::Matrix3d(world[a].transpose() * world[b]));
+    }
+    UpdatePose();
+    Synthesize();
+  };
+  std::vector<Angles> best(arms.size(), Angles{0, 0, 0, 0});
+  for (Arm& arm : arms) arm.best = score(arm);
+  double step = kWristStepDeg;
+  for (int level = 0; level < kWristLevels; ++level, step /= 2) {
+    for (int k = 0; k < 4; ++k) {
+      const std::vector<Angles> around = best;
+      for (const int offset : {-2, -1, 1, 2}) {
+        if (stopper_.Check()) break;
+        std::vector<Angles> candidate = around;
+        for (Angles& a : candidate) a[k] += offset * step;
+        place(candidate);
+        ++*candidates;
+        for (size_t i = 0; i < arms.size(); ++i) {
+          const double sc = score(arms[i]);
+          if (sc < arms[i].best) arms[i].best = sc, best[i] = candidate[i];
+        }
+      }
+    }
+  }
+  bool moved = false;
+  for (const Angles& a : best) {
+    for (const double v : a) moved = moved || v != 0;
+  }
+  if (moved) {
+    place(best);
+    shape_displacements_.clear();  // HeldShapeStep stitches them again for the new pose
+  } else {
+    pose_ = pose0;
+    Q_ = Q0;
+    R_ = R0;
+    qe_ = qe0;
+    edges_ = edges0;
+    mesh_ = mesh0;
+    shape_displacements_exact_ = exact0;
+  }
+}
+
 void Fitter::PlaceOnto(const Vertices& target) {
   const Eigen::RowVector3d shift = (target - mesh_).colwise().mean();
   pose_.translation += shift.transpose();
@@ -1848,6 +2025,15 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   SYMSCAPE_RETURN_IF_ERROR(RescueLimbs(dead_zone_m, &rescue_iterations));
   summary.stages.push_back({"limbs", rescue_iterations, Now() - t0});
   Snapshot("rescue");
+
+  // --- wrists
+  t0 = Now();
+  int wrist_candidates = 0;
+  if (options_.search_wrists && !options_.partial && !stopper_.Check()) {
+    SearchWrists(&wrist_candidates);
+  }
+  summary.stages.push_back({"wrists", wrist_candidates, Now() - t0});
+  Snapshot("wrists");
 
   // --- fine
   t0 = Now();

@@ -217,6 +217,7 @@ struct BenchArgs {
   bool no_pose_hypotheses = false;
   bool no_limb_rescue = false;
   bool no_front_back = false;
+  bool no_wrist_search = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
   int offset = 0;            // first test mesh of each set (a disjoint set: offset < step)
   // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
@@ -462,6 +463,7 @@ int RunBench(BenchArgs args) {
     o.pose_hypotheses = !args.no_pose_hypotheses;
     o.rescue_limbs = !args.no_limb_rescue;
     o.front_back_check = !args.no_front_back;
+    o.search_wrists = !args.no_wrist_search;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     o.return_registration = args.registration;
     // The fit's own starts: the model's library and what the fit adds to it.
@@ -772,6 +774,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "no limb rescue after the coarse stage (FitOptions::rescue_limbs)");
   bench->add_flag("--no-front-back", b->no_front_back,
                   "no front/back check of a library start (FitOptions::front_back_check)");
+  bench->add_flag("--no-wrist-search", b->no_wrist_search,
+                  "no search of the forearms' twist and the hands (FitOptions::search_wrists)");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
   bench->add_option("--offset", b->offset,
                     "first test mesh of each set; an offset below the set's step gives a disjoint set")

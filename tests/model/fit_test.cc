@@ -588,8 +588,8 @@ TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
   // is kept.
   EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
                                               "transplant-refit", "limb-search", "limb-refit",
-                                              "chain-search", "chain-refit", "rescue", "fine",
-                                              "final"}));
+                                              "chain-search", "chain-refit", "rescue", "wrists",
+                                              "fine", "final"}));
 }
 
 TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
@@ -617,9 +617,81 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
   // first search, the transplant, is kept and leaves no surface uncovered: that ends the rescue
   // (RescueRunsForUncoveredSurfaceNotForScatteredOutliers has a round run all three searches).
   EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
-                                              "transplant-refit", "rescue", "fine", "final"}));
+                                              "transplant-refit", "rescue", "wrists", "fine",
+                                              "final"}));
   // The final snapshot is the result, in the scan's frame.
   EXPECT_EQ(snaps.back().mesh, b->mesh);
+}
+
+// The wrist search turns a forearm twisted about its own axis and a hand turned across it back onto
+// the scan, which the articulated stages alone do not: a scan with the left forearm twisted 60° and
+// the left hand bent 40°, fitted from its own pose with both at rest, ends with that arm's forearm
+// and hand 3.4 mm off (9.8 mm without the search). The right arm, already in place, stays there,
+// and a single view skips the search.
+TEST_F(FitTest, WristSearchTurnsTheForearmAndHandOntoTheScan) {
+  const PartTree& tree = model().body().parts;
+  const int forearm = tree.Find("forearm.L"), hand = tree.Find("hand.L");
+  ASSERT_GE(forearm, 0);
+  ASSERT_GE(hand, 0);
+  const ShapeParams shape = testutil::RandomShape(*data_, 4, 0, 31);
+  Pose truth = testutil::RandomPose(parts(), 0.1, 0.05, 31);
+  truth.rotations[forearm].setZero();
+  truth.rotations[hand].setZero();
+  Pose start_pose = truth;
+  // Rest: T-pose, the left arm along +x.
+  truth.rotations[forearm] = Eigen::Vector3d(60 * M_PI / 180, 0, 0);
+  truth.rotations[hand] = Eigen::Vector3d(0, 0, 40 * M_PI / 180);
+  ScanSynthOptions synth = Synth(6000, 31);
+  synth.random_rotation = true;
+  absl::StatusOr<testutil::ScanFixture> s = testutil::MakeScan(model(), shape, truth, synth);
+  ASSERT_TRUE(s.ok()) << s.status();
+  PosedCase c;
+  c.scan = *s;
+  FitOptions with = Options();
+  with.start = GivenStart(c, model(), start_pose);
+  FitOptions without = with;
+  without.search_wrists = false;
+  absl::StatusOr<FitResult> a = Fit(model(), s->scan.cloud, with);
+  absl::StatusOr<FitResult> b = Fit(model(), s->scan.cloud, without);
+  ASSERT_TRUE(a.ok()) << a.status();
+  ASSERT_TRUE(b.ok()) << b.status();
+  const auto stage = [](const FitResult& f) {
+    for (const StageTiming& st : f.summary.stages) {
+      if (st.stage == "wrists") return st.iterations;
+    }
+    return -1;
+  };
+  EXPECT_GT(stage(*a), 0);
+  EXPECT_EQ(stage(*b), 0);
+  // The arm's error: its forearm's and hand's vertices against the truth.
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
+      internal::GetFitModelCache(model());
+  ASSERT_TRUE(cache.ok()) << cache.status();
+  const std::vector<int>& vertex_part = (*cache)->layout.vertex_part;
+  const auto arm_error = [&](const FitResult& f, int f_part, int h_part) {
+    double sum = 0;
+    int n = 0;
+    for (int v = 0; v < f.mesh.rows(); ++v) {
+      if (vertex_part[v] != f_part && vertex_part[v] != h_part) continue;
+      sum += (f.mesh.row(v) - s->truth_scan.row(v)).norm();
+      ++n;
+    }
+    return sum / std::max(1, n);
+  };
+  const double with_mm = 1000 * arm_error(*a, forearm, hand);
+  const double without_mm = 1000 * arm_error(*b, forearm, hand);
+  RecordProperty("left_arm_end_mm", std::to_string(with_mm));
+  RecordProperty("left_arm_end_without_search_mm", std::to_string(without_mm));
+  EXPECT_LT(with_mm, 0.5 * without_mm);
+  EXPECT_LT(MeanVertexDistance(a->mesh, s->truth_scan), MeanVertexDistance(b->mesh, s->truth_scan));
+  const int forearm_r = tree.Find("forearm.R"), hand_r = tree.Find("hand.R");
+  EXPECT_LT(1000 * arm_error(*a, forearm_r, hand_r), 1000 * arm_error(*b, forearm_r, hand_r) + 1.0);
+
+  FitOptions partial = with;
+  partial.partial = true;
+  absl::StatusOr<FitResult> view = Fit(model(), s->scan.cloud, partial);
+  ASSERT_TRUE(view.ok()) << view.status();
+  EXPECT_EQ(stage(*view), 0);
 }
 
 // Acceptance test of issue 4 on the toy body: the same posed scan to 8 mm. It stopped at 8.9 mm
@@ -933,9 +1005,10 @@ TEST_F(FitTest, TimeLimitAndIterationLimit) {
   r = Fit(model(), s.scan.cloud, o);
   ASSERT_TRUE(r.ok()) << r.status();
   EXPECT_EQ(r->summary.termination, FitSummary::Termination::kIterationLimit);
+  // The alignment's and the wrist search's counts are of candidates tried, not of iterations.
   int total = 0;
   for (const StageTiming& st : r->summary.stages) {
-    if (st.stage != "align") total += st.iterations;
+    if (st.stage != "align" && st.stage != "wrists") total += st.iterations;
   }
   EXPECT_EQ(total, 2);
 }
@@ -1565,9 +1638,9 @@ TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
   absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, o);
   ASSERT_TRUE(r.ok()) << r.status();
   ASSERT_GT(coarse, 0);
-  ASSERT_GT(r->summary.stages.size(), 3u);
-  EXPECT_EQ(r->summary.stages[3].stage, "fine");
-  EXPECT_GT(r->summary.stages[3].iterations, 0);
+  ASSERT_GT(r->summary.stages.size(), 4u);
+  EXPECT_EQ(r->summary.stages[4].stage, "fine");
+  EXPECT_GT(r->summary.stages[4].iterations, 0);
   const double final_error = MeanVertexDistance(r->mesh, c.scan.truth_scan);
   RecordProperty("coarse_mm", std::to_string(1000 * coarse));
   RecordProperty("final_mm", std::to_string(1000 * final_error));

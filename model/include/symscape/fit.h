@@ -42,8 +42,8 @@ struct FitSnapshot {
   // "chain-search" and "transplant-search": right after each limb search of a rescue round (whole
   // parts, two-part chains, library limbs), "limb-refit", "chain-refit" and "transplant-refit":
   // after their refits; "rescue": after the limb rescue
-  // (kept or not); "fine": after the fine stage; "final": the result (after the refit, when it
-  // runs).
+  // (kept or not); "wrists": after the wrist search; "fine": after the fine stage; "final": the
+  // result (after the refit, when it runs).
   std::string stage;
   Vertices mesh;  // T(β, θ) in the scan's frame and units
 };
@@ -86,10 +86,14 @@ struct FitOptions {
   // starts decide; the fits start from the row as the model fits it (pose_library_fitted) where
   // the file has it. Without a library (older model files) the fit starts from the rest pose only.
   bool pose_hypotheses = true;
-  // After the coarse stage, when more than 4% of the scan points are over 5 cm from the model
-  // (a limb the model does not cover), search the limbs' directions again and refit; the result is
-  // kept only when it scores better. Costs nothing on scans the coarse stage explains.
+  // After the coarse stage, when more than 0.3% of the scanned surface is over 5 cm from the
+  // model (a limb the model does not cover), search the limbs again (library limbs, swings, bent
+  // chains) and refit; the result is kept only when it scores better. Costs one correspondence
+  // pass on scans the coarse stage explains.
   bool rescue_limbs = true;
+  // Then, on full scans, turn each forearm about its own axis and each hand to where the arm's
+  // points fit best (stage "wrists"): the articulated ICP leaves both near where they started.
+  bool search_wrists = true;
   // When the fit starts from a library pose, also fit that pose turned 180° about the up axis for
   // a few iterations and keep the better-scoring one (posed scans can be matched facing backwards).
   bool front_back_check = true;
