@@ -192,8 +192,10 @@ constexpr double kRescueCoveredFraction = 0.5;
 // and that start's forearms and hands alone (the rest Procrustes) took back 1.0 mm of it; the two
 // fits' forearms differed by a median 19-22° of twist. Each arm's end is turned by coordinate
 // descent over four angles (the forearm's twist, carrying the hand, and the hand about the
-// forearm's axis and two axes across it), each tried at ±1 and ±2 steps of kWristStepDeg, then
-// half that, kWristLevels times, every candidate synthesised in full (the pose-dependent
+// forearm's axis and two axes across it), each tried at ±1 and ±2 steps of kWristStepDeg, then at
+// ±1 step of half and a quarter of it (kWristLevels levels, 32 candidates; ±2 steps at every level
+// fitted the wider posed set the same to 0.01 mm on average with 48, two levels 0.16 mm worse),
+// every candidate synthesised in full (the pose-dependent
 // deformation moves the fingers with the hand) and scored on the arm alone. Both arms are tried in
 // the same synthesis and kept apart. Legs searched the same way changed no posed scan (mean
 // -0.03 mm), so only the arms are.
@@ -1452,6 +1454,8 @@ void Fitter::SearchWrists(int* candidates) {
     for (int k = 0; k < 4; ++k) {
       const std::vector<Angles> around = best;
       for (const int offset : {-2, -1, 1, 2}) {
+        // Past the first level the best angle is within a step of where it is.
+        if (level > 0 && std::abs(offset) > 1) continue;
         if (stopper_.Check()) break;
         std::vector<Angles> candidate = around;
         for (Angles& a : candidate) a[k] += offset * step;
