@@ -1360,6 +1360,10 @@ void Fitter::SearchWrists(int* candidates) {
     Arm arm;
     arm.forearm = children[top][0];
     arm.hand = children[arm.forearm][0];
+    const Eigen::Vector3d axis =
+        (body_.joints.row(arm.hand) - body_.joints.row(arm.forearm)).transpose();
+    if (axis.norm() == 0) continue;
+    arm.forearm_axis = axis.normalized();
     for (int v = 0; v < static_cast<int>(mesh_.rows()); ++v) {
       const int part = layout_.vertex_part[v];
       if (part == arm.forearm || part == arm.hand) {
@@ -1370,10 +1374,7 @@ void Fitter::SearchWrists(int* candidates) {
     for (size_t k = 0; k < arm.vertices.size(); k += kWristVertexStride) {
       arm.scored_vertices.push_back(arm.vertices[k]);
     }
-    const Eigen::Vector3d axis =
-        (body_.joints.row(arm.hand) - body_.joints.row(arm.forearm)).transpose();
-    if (arm.vertices.empty() || axis.norm() == 0) continue;
-    arm.forearm_axis = axis.normalized();
+    if (arm.vertices.empty()) continue;
     arms.push_back(std::move(arm));
   }
   if (arms.empty()) return;
