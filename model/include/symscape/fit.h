@@ -127,6 +127,10 @@ struct DistanceStats {
   double mean_mm = -1, median_mm = -1, p95_mm = -1;
 };
 
+// One stage of a fit, in order: "align" (the orientation search's and the start trials'
+// iterations), "coarse", "limbs" (the limb rescue's refit iterations), "wrists" (the wrist
+// search's candidate bodies), "fine", "refit" (posed full scans) and "registration" (when V is
+// returned). Only the coarse and fine iterations count against FitOptions::max_iterations.
 struct StageTiming {
   std::string stage;
   int iterations = 0;
