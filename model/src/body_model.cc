@@ -701,6 +701,38 @@ absl::StatusOr<FaceMatrices> BodyModel::FaceShapes(const ShapeParams& shape) con
   return out;
 }
 
+namespace {
+
+// Q_f and R_f of one face into row f of *Q and *R (either may be null).
+void FacePoseDeformation(
+    const ModelData& data, bool has_pose_coeffs, bool has_blend,
+    const Eigen::Matrix<double, Eigen::Dynamic, kMaxBlendParts, Eigen::RowMajor>& blend_weights,
+    const PoseContext& ctx, int f, FaceMatrices* Q, FaceMatrices* R) {
+  if (Q != nullptr) {
+    double* q = Q->row(f).data();
+    if (has_pose_coeffs) {
+      FaceQ(data.pose_coeffs.row(f).data(), data.face_joints.row(f).data(), ctx, q);
+    } else {
+      for (int e = 0; e < 9; ++e) q[e] = (e % 4 == 0) ? 1.0 : 0.0;
+    }
+  }
+  if (R != nullptr) {
+    Eigen::Map<Eigen::Matrix<double, 3, 3, Eigen::RowMajor>> r(R->row(f).data());
+    if (has_blend) {
+      // R_f(θ) = Σ_b w_{f,b} R_b(θ) (Eq. 1, BlendSCAPE).
+      r.setZero();
+      for (int k = 0; k < kMaxBlendParts; ++k) {
+        const int p = data.blend_parts(f, k);
+        if (p >= 0) r += blend_weights(f, k) * ctx.world[p];
+      }
+    } else {
+      r = ctx.world[data.body.face_part[f]];  // no blend data: the face's own part
+    }
+  }
+}
+
+}  // namespace
+
 void BodyModel::FacePoseDeformations(const Pose& pose, FaceMatrices* Q, FaceMatrices* R) const {
   const int nf = num_faces();
   if (!ValidatePose(pose, num_parts()).ok()) {
@@ -710,33 +742,50 @@ void BodyModel::FacePoseDeformations(const Pose& pose, FaceMatrices* Q, FaceMatr
     return;
   }
   const PoseContext ctx(data_.body.parts, pose);
-  if (Q != nullptr) {
-    Q->resize(nf, 9);
-    for (int f = 0; f < nf; ++f) {
-      double* q = Q->row(f).data();
-      if (impl_->has_pose_coeffs) {
-        FaceQ(data_.pose_coeffs.row(f).data(), data_.face_joints.row(f).data(), ctx, q);
-      } else {
-        for (int e = 0; e < 9; ++e) q[e] = (e % 4 == 0) ? 1.0 : 0.0;
-      }
-    }
+  if (Q != nullptr) Q->resize(nf, 9);
+  if (R != nullptr) R->resize(nf, 9);
+  for (int f = 0; f < nf; ++f) {
+    FacePoseDeformation(data_, impl_->has_pose_coeffs, impl_->has_blend, impl_->blend_weights, ctx,
+                        f, Q, R);
   }
-  if (R != nullptr) {
-    R->resize(nf, 9);
-    for (int f = 0; f < nf; ++f) {
-      Eigen::Map<Eigen::Matrix<double, 3, 3, Eigen::RowMajor>> r(R->row(f).data());
-      if (impl_->has_blend) {
-        // R_f(θ) = Σ_b w_{f,b} R_b(θ) (Eq. 1, BlendSCAPE).
-        r.setZero();
-        for (int k = 0; k < kMaxBlendParts; ++k) {
-          const int p = data_.blend_parts(f, k);
-          if (p >= 0) r += impl_->blend_weights(f, k) * ctx.world[p];
-        }
-      } else {
-        r = ctx.world[data_.body.face_part[f]];  // no blend data: the face's own part
-      }
-    }
+}
+
+void BodyModel::FacePoseDeformations(const Pose& pose, const std::vector<int>& faces,
+                                     FaceMatrices* Q, FaceMatrices* R) const {
+  const int nf = num_faces();
+  if (!ValidatePose(pose, num_parts()).ok()) return;
+  if ((Q != nullptr && Q->rows() != nf) || (R != nullptr && R->rows() != nf)) return;
+  for (const int f : faces) {
+    if (f < 0 || f >= nf) return;
   }
+  const PoseContext ctx(data_.body.parts, pose);
+  for (const int f : faces) {
+    FacePoseDeformation(data_, impl_->has_pose_coeffs, impl_->has_blend, impl_->blend_weights, ctx,
+                        f, Q, R);
+  }
+}
+
+std::vector<int> BodyModel::FacesDependingOn(const std::vector<int>& parts) const {
+  const int nb = num_parts();
+  std::vector<char> in(nb, 0);
+  for (const int b : parts) {
+    if (b >= 0 && b < nb) in[b] = 1;
+  }
+  const auto named = [&in, nb](int b) { return b >= 0 && b < nb && in[b]; };
+  std::vector<int> faces;
+  for (int f = 0; f < num_faces(); ++f) {
+    bool depends = false;
+    if (impl_->has_blend) {
+      for (int k = 0; k < kMaxBlendParts && !depends; ++k) depends = named(data_.blend_parts(f, k));
+    } else {
+      depends = named(data_.body.face_part[f]);
+    }
+    if (impl_->has_pose_coeffs) {
+      for (int j = 0; j < kJointsPerFace && !depends; ++j) depends = named(data_.face_joints(f, j));
+    }
+    if (depends) faces.push_back(f);
+  }
+  return faces;
 }
 
 Eigen::Vector3d BodyModel::RootCentroid(const Pose& pose) const {

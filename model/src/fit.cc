@@ -345,6 +345,9 @@ class Fitter {
  private:
   // --- Model evaluation for the current state.
   void UpdatePose();   // Q, R, QE and edges from pose_
+  // The same for the rows `faces` only: for a pose_ that changed only in parts these faces alone
+  // depend on (BodyModel::FacesDependingOn).
+  void UpdatePoseFaces(const std::vector<int>& faces);
   // Takes the body to `next`, which differs from pose_ only in the root's rotation and the
   // translation, without synthesising it again (see the definition).
   void MoveRigidly(const Pose& next);
@@ -627,6 +630,13 @@ void Fitter::UpdatePose() {
   model_.FacePoseDeformations(pose_, &Q_, &R_);
   internal::PoseDeformEdges(Q_, template_edges_, &qe_);
   UpdateEdges();
+}
+
+void Fitter::UpdatePoseFaces(const std::vector<int>& faces) {
+  shape_displacements_exact_ = false;
+  model_.FacePoseDeformations(pose_, faces, &Q_, &R_);
+  internal::PoseDeformEdges(Q_, template_edges_, faces, &qe_);
+  internal::ShapeAndRotateEdges(R_, S_, qe_, faces, &edges_);
 }
 
 absl::Status Fitter::UpdateShape() {
@@ -1414,6 +1424,17 @@ void Fitter::SearchWrists(int* candidates) {
     }
     return to_scan + to_arm;
   };
+  // A candidate turns the forearms and hands (and whatever hangs below them): only the faces that
+  // depend on those parts' rotations are deformed again for it.
+  std::vector<int> turned;
+  for (const Arm& arm : arms) {
+    std::vector<int> below = {arm.forearm};
+    for (size_t k = 0; k < below.size(); ++k) {
+      for (const int c : children[below[k]]) below.push_back(c);
+    }
+    turned.insert(turned.end(), below.begin(), below.end());
+  }
+  const std::vector<int> faces = model_.FacesDependingOn(turned);
   // What a candidate changes, to put back when no arm moves.
   const Pose pose0 = pose_;
   const FaceMatrix Q0 = Q_, R0 = R_;
@@ -1440,12 +1461,15 @@ void Fitter::SearchWrists(int* candidates) {
       world[arm.hand] =
           turn(1, axis) * turn(2, across) * turn(3, axis.cross(across)) * twist * world0[arm.hand];
     }
-    for (int b = 0; b < nb; ++b) {
-      const int a = tree.parent[b];
-      pose_.rotations[b] =
-          MatrixToAxisAngle(a < 0 ? world[b] : Eigen::Matrix3d(world[a].transpose() * world[b]));
+    // Only the forearms' and hands' own rotations change (relative to their parents); the parts
+    // below a hand keep theirs and turn with it.
+    for (const Arm& arm : arms) {
+      for (const int b : {arm.forearm, arm.hand}) {
+        pose_.rotations[b] =
+            MatrixToAxisAngle(Eigen::Matrix3d(world[tree.parent[b]].transpose() * world[b]));
+      }
     }
-    UpdatePose();
+    UpdatePoseFaces(faces);
     Synthesize();
   };
   std::vector<Angles> best(arms.size(), Angles{0, 0, 0, 0});

@@ -473,6 +473,56 @@ TEST_F(ToyModelTest, FacePoseDeformationsAndShapes) {
             absl::StatusCode::kFailedPrecondition);
 }
 
+// Deforming only the faces that depend on the turned parts gives what deforming every face gives,
+// and the faces left out are exactly the ones the turn does not change (the wrist search's
+// candidates turn the forearms and hands this way).
+TEST_F(ToyModelTest, FacePoseDeformationsOfTheFacesDependingOnTurnedParts) {
+  const BodyModel& m = symmetric();
+  const PartTree& tree = m.body().parts;
+  const int forearm = tree.Find("forearm.L"), hand = tree.Find("hand.L");
+  ASSERT_GE(forearm, 0);
+  ASSERT_GE(hand, 0);
+  const Pose before = testutil::RandomPose(m.num_parts(), 0.5, 0.0, 9);
+  Pose after = before;
+  after.rotations[forearm] += Eigen::Vector3d(0.4, -0.1, 0.2);
+  after.rotations[hand] += Eigen::Vector3d(-0.3, 0.5, 0.1);
+  FaceMatrices Q0, R0, Q1, R1;
+  m.FacePoseDeformations(before, &Q0, &R0);
+  m.FacePoseDeformations(after, &Q1, &R1);
+  const std::vector<int> faces = m.FacesDependingOn({forearm, hand});
+  ASSERT_FALSE(faces.empty());
+  EXPECT_LT(faces.size(), static_cast<size_t>(m.num_faces() / 4));
+  EXPECT_TRUE(std::is_sorted(faces.begin(), faces.end()));
+  std::vector<char> listed(m.num_faces(), 0);
+  for (const int f : faces) listed[f] = 1;
+  int changed = 0;
+  for (int f = 0; f < m.num_faces(); ++f) {
+    const bool differs = Q0.row(f) != Q1.row(f) || R0.row(f) != R1.row(f);
+    changed += differs;
+    if (!listed[f]) {
+      EXPECT_FALSE(differs) << "face " << f << " changed but is not listed";
+    }
+  }
+  EXPECT_GT(changed, 0);
+  FaceMatrices Q = Q0, R = R0;
+  m.FacePoseDeformations(after, faces, &Q, &R);
+  EXPECT_TRUE(Q == Q1);
+  EXPECT_TRUE(R == R1);
+  EXPECT_TRUE(m.FacesDependingOn({}).empty());
+
+  // Bad input leaves both matrices as they were.
+  FaceMatrices Qb = Q0, Rb = R0;
+  m.FacePoseDeformations(Pose::Rest(3), faces, &Qb, &Rb);
+  EXPECT_TRUE(Qb == Q0 && Rb == R0);
+  m.FacePoseDeformations(after, {0, m.num_faces()}, &Qb, &Rb);
+  EXPECT_TRUE(Qb == Q0 && Rb == R0);
+  FaceMatrices short_q(3, 9), short_r(3, 9);
+  short_q.setZero();
+  short_r.setZero();
+  m.FacePoseDeformations(after, {0}, &short_q, &short_r);
+  EXPECT_TRUE(short_q.isZero() && short_r.isZero());
+}
+
 TEST(BodyModelTest, MirrorTiedAndUntiedShapeSpacesAgree) {
   // An exactly mirror-tied shape space is applied through its compact half; breaking the tie by
   // one float ulp in one entry takes the general path. Both must give the same face shapes.

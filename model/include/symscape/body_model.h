@@ -151,6 +151,17 @@ class BodyModel {
   void FacePoseDeformations(const Pose& pose,
                             Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>* Q,
                             Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>* R) const;
+  // The same for the rows `faces` only, into Q and R that already have num_faces() rows (from the
+  // call above); the other rows are left as they are. Leaves both untouched when the pose is
+  // invalid, the matrices have another row count or a face index is out of range.
+  void FacePoseDeformations(const Pose& pose, const std::vector<int>& faces,
+                            Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>* Q,
+                            Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>* R) const;
+  // The faces whose Q_f or R_f depend on the rotation of any part in `parts` (a face blended with
+  // one of them, or with one of them among its pose-dependent joints), ascending. Turning a part
+  // turns its descendants too: a caller that changes part b's rotation passes b's descendants as
+  // well, unless their world rotations are set back (as a search that keeps a hand still does not).
+  std::vector<int> FacesDependingOn(const std::vector<int>& parts) const;
   // Stitching (model.md): vertices minimising Σ_f Σ_k ‖(v_k − v_1) − e_{f,k}‖² given the target
   // edges of every face (|F| x 6: e_2 then e_3), then translated so that the root part's vertex
   // centroid is at `root_centroid`. Uses the factor computed in Create().

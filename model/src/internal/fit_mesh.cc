@@ -172,28 +172,50 @@ Vertices PartPivots(const PartLayout& layout, const Vertices& mesh, const Vertic
   return pivots;
 }
 
+namespace {
+
+using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
+
+// Row f of qe: Q_f ē_f2, Q_f ē_f3.
+inline void PoseDeformFace(const FaceMatrix& Q, const EdgeMatrix& template_edges, Eigen::Index f,
+                           EdgeMatrix* qe) {
+  const Eigen::Map<const RowMatrix3d> Qf(Q.row(f).data());
+  qe->block<1, 3>(f, 0) = (Qf * template_edges.block<1, 3>(f, 0).transpose()).transpose();
+  qe->block<1, 3>(f, 3) = (Qf * template_edges.block<1, 3>(f, 3).transpose()).transpose();
+}
+
+// Row f of edges: R_f S_f (Q_f ē_fk).
+inline void ShapeAndRotateFace(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
+                               Eigen::Index f, EdgeMatrix* edges) {
+  const Eigen::Map<const RowMatrix3d> Sf(S.row(f).data()), Rf(R.row(f).data());
+  const RowMatrix3d RS = Rf * Sf;
+  edges->block<1, 3>(f, 0) = (RS * qe.block<1, 3>(f, 0).transpose()).transpose();
+  edges->block<1, 3>(f, 3) = (RS * qe.block<1, 3>(f, 3).transpose()).transpose();
+}
+
+}  // namespace
+
 void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges, EdgeMatrix* qe) {
-  using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
   const Eigen::Index nf = Q.rows();
   qe->resize(nf, 6);
-  for (Eigen::Index f = 0; f < nf; ++f) {
-    const Eigen::Map<const RowMatrix3d> Qf(Q.row(f).data());
-    qe->block<1, 3>(f, 0) = (Qf * template_edges.block<1, 3>(f, 0).transpose()).transpose();
-    qe->block<1, 3>(f, 3) = (Qf * template_edges.block<1, 3>(f, 3).transpose()).transpose();
-  }
+  for (Eigen::Index f = 0; f < nf; ++f) PoseDeformFace(Q, template_edges, f, qe);
 }
 
 void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
                          EdgeMatrix* edges) {
-  using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
   const Eigen::Index nf = R.rows();
   edges->resize(nf, 6);
-  for (Eigen::Index f = 0; f < nf; ++f) {
-    const Eigen::Map<const RowMatrix3d> Sf(S.row(f).data()), Rf(R.row(f).data());
-    const RowMatrix3d RS = Rf * Sf;
-    edges->block<1, 3>(f, 0) = (RS * qe.block<1, 3>(f, 0).transpose()).transpose();
-    edges->block<1, 3>(f, 3) = (RS * qe.block<1, 3>(f, 3).transpose()).transpose();
-  }
+  for (Eigen::Index f = 0; f < nf; ++f) ShapeAndRotateFace(R, S, qe, f, edges);
+}
+
+void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges,
+                     const std::vector<int>& faces, EdgeMatrix* qe) {
+  for (const int f : faces) PoseDeformFace(Q, template_edges, f, qe);
+}
+
+void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
+                         const std::vector<int>& faces, EdgeMatrix* edges) {
+  for (const int f : faces) ShapeAndRotateFace(R, S, qe, f, edges);
 }
 
 void ComponentFaceEdges(const double* R, const float* S, const double* qe, double* e) {

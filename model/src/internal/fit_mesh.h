@@ -25,6 +25,11 @@ using FaceMatrix = Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>;
 void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges, EdgeMatrix* qe);
 void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
                          EdgeMatrix* edges);
+// The same for the rows `faces` only, into a `qe` / `edges` that already has a row per face.
+void PoseDeformEdges(const FaceMatrix& Q, const EdgeMatrix& template_edges,
+                     const std::vector<int>& faces, EdgeMatrix* qe);
+void ShapeAndRotateEdges(const FaceMatrix& R, const FaceMatrix& S, const EdgeMatrix& qe,
+                         const std::vector<int>& faces, EdgeMatrix* edges);
 // One face's R_f S_f (Q_f ē_fk) for a single shape matrix `S` (row-major 9 floats: face f's
 // entries of a basis row) into e[0 .. 5]: a shape component's edges (the β step's d(edges)/dβ_c).
 void ComponentFaceEdges(const double* R, const float* S, const double* qe, double* e);
