@@ -194,11 +194,11 @@ constexpr double kRescueCoveredFraction = 0.5;
 // descent over four angles (the forearm's twist, carrying the hand, and the hand about the
 // forearm's axis and two axes across it), each tried at ±1 and ±2 steps of kWristStepDeg, then at
 // ±1 step of half and a quarter of it (kWristLevels levels, 32 candidates; ±2 steps at every level
-// fitted the wider posed set the same to 0.01 mm on average with 48, two levels 0.16 mm worse),
-// every candidate synthesised in full (the pose-dependent
-// deformation moves the fingers with the hand) and scored on the arm alone. Both arms are tried in
-// the same synthesis and kept apart. Legs searched the same way changed no posed scan (mean
-// -0.03 mm), so only the arms are.
+// fitted the wider posed set the same to 0.01 mm on average with 48, two levels 0.16 mm worse).
+// Every candidate is synthesised, the whole body stitched (the pose-dependent deformation moves
+// the fingers with the hand; only the faces that depend on the turned parts are deformed again),
+// and scored on the arm alone. Both arms are tried in the same synthesis and kept apart. Legs
+// searched the same way changed no posed scan (mean -0.03 mm), so only the arms are.
 constexpr double kWristStepDeg = 20;
 constexpr int kWristLevels = 3;
 // The scan points scored for an arm: of the first kWristScanSample (scan_order_), those whose
