@@ -1348,7 +1348,6 @@ void Fitter::ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta) {
 void Fitter::SearchWrists(int* candidates) {
   *candidates = 0;
   const PartTree& tree = body_.parts;
-  const int nb = tree.size();
   // An arm: a limb chain of three parts (upper arm, forearm, hand) that does not hang off the root
   // (the legs hang off the pelvis). Its forearm and hand are turned and scored. (Scoring the upper
   // arm as well changed the wider posed set by +0.16 mm on average: #46 15.6 -> 13.2 mm, #91 10.0
@@ -1359,17 +1358,13 @@ void Fitter::SearchWrists(int* candidates) {
     Eigen::Vector3d forearm_axis;  // rest, unit: the forearm's joint to the hand's
     double best = std::numeric_limits<double>::infinity();
   };
-  std::vector<std::vector<int>> children(nb);
-  for (int b = 0; b < nb; ++b) {
-    if (tree.parent[b] >= 0) children[tree.parent[b]].push_back(b);
-  }
   std::vector<Arm> arms;
   std::vector<int> arm_of(mesh_.rows(), -1);
   for (const int top : internal::LimbChainTops(tree)) {
     if (tree.parent[tree.parent[top]] < 0) continue;  // hangs off the root: a leg
     Arm arm;
-    arm.forearm = children[top][0];
-    arm.hand = children[arm.forearm][0];
+    arm.forearm = tree.Children(top)[0];
+    arm.hand = tree.Children(arm.forearm)[0];
     const Eigen::Vector3d axis =
         (body_.joints.row(arm.hand) - body_.joints.row(arm.forearm)).transpose();
     if (axis.norm() == 0) continue;
@@ -1430,7 +1425,7 @@ void Fitter::SearchWrists(int* candidates) {
   for (const Arm& arm : arms) {
     std::vector<int> below = {arm.forearm};
     for (size_t k = 0; k < below.size(); ++k) {
-      for (const int c : children[below[k]]) below.push_back(c);
+      for (const int c : tree.Children(below[k])) below.push_back(c);
     }
     turned.insert(turned.end(), below.begin(), below.end());
   }
