@@ -1877,8 +1877,11 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // posed #25 of the 8-scan set (the same start winning) went from 11.21 to 15.64 mm M_abs.
   int late_trial_iterations = 0;
   internal::Alignment alignment = trials.front();
-  // Whether a start trial already fitted the winner's pose turned 180° about the up axis and lost:
-  // the front/back check would fit that start again.
+  // Whether a start trial already fitted the winner's pose turned 180° about the up axis and lost
+  // by the prune ratio: the front/back check would fit that start again. (A turned trial dropped
+  // only for the count, internal::TrialProgress::outranked, was not beaten: posed #66 of the wider
+  // set, the rest pose facing the right way, was 1.18x behind at 10 iterations, cut as the fourth
+  // best, and the rest pose facing backwards won.)
   bool flip_tried = false;
   // The chosen start's scores after each round of two it ran as a trial.
   std::vector<double> start_scores;
@@ -1890,6 +1893,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       bool started = false;
       std::vector<double> scores;  // after each round
       bool alive = true;
+      bool outranked = false;  // see internal::TrialProgress
       // The score after the last round and after the one before (infinity before they ran).
       double score() const {
         return scores.empty() ? std::numeric_limits<double>::infinity() : scores.back();
@@ -1932,7 +1936,10 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
       if (stopper_.stopped()) break;
       std::vector<internal::TrialProgress> pruned = progress();
       internal::PruneTrials(done + 2, &pruned);
-      for (size_t k = 0; k < states.size(); ++k) states[k].alive = pruned[k].alive;
+      for (size_t k = 0; k < states.size(); ++k) {
+        states[k].outranked = states[k].outranked || pruned[k].outranked;
+        states[k].alive = pruned[k].alive;
+      }
       // Two trials of one start pose in about the same orientation (the rest pose placed by the
       // rest search and by the posed search's rest reference) are one hypothesis placed twice:
       // the articulated fit takes both to the same body (on the benchmark's rest scans they
@@ -1965,7 +1972,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     internal::Alignment turned = alignment;
     turned.rotation = HalfTurnAboutUp() * alignment.rotation;
     for (const Trial& t : states) {
-      flip_tried = flip_tried || (&t != winner && t.started && SameStart(t.alignment, turned));
+      flip_tried = flip_tried || (&t != winner && t.started && !t.outranked &&
+                                  SameStart(t.alignment, turned));
     }
     if (winner->started && done > 0) {
       SwapState(&winner->state);
@@ -1978,10 +1986,12 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   } else {
     SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alignment));
   }
-  if (options_.front_back_check && IsLibraryStart(alignment.reference) && !flip_tried &&
-      !stopper_.Check()) {
-    // Only library starts: a rest-pose start is the scan's own pose, and the rest body's front and
-    // back are told apart by the rigid search. Not when a trial fitted the turned start and lost
+  if (options_.front_back_check && (IsLibraryStart(alignment.reference) || posed_scan) &&
+      !flip_tried && !stopper_.Check()) {
+    // Library starts, and rest starts of posed scans. On a rest scan the rest pose is the scan's
+    // own pose, and the rest body's front and back are told apart by the rigid search; on a posed
+    // scan the rest pose is not, and the start trials can end with it facing backwards (#66, after
+    // its turned trial was outranked). Not when a trial fitted the turned start and lost
     // (5 of the 16 posed benchmark scans: pruned after 2-6 iterations at 2-4x the winner's score;
     // the check fitted them again for 0.3-0.65 s, and none won).
     SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,

@@ -316,7 +316,7 @@ TEST(FitSearchTest, StartTrialsGoOnWhileAPosedScanIsStillSettling) {
 }
 
 // A round drops the trials too far behind the best alive one; from 10 iterations on, only the
-// internal::kLateTrials best go on. The scores are those of posed #112 of the second benchmark
+// internal::kLateTrials best go on, and those cut for the count alone are marked outranked. The scores are those of posed #112 of the second benchmark
 // set after 8 and 10 iterations (its winner, library pose #13, is the fourth trial).
 TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
   using internal::TrialProgress;
@@ -339,6 +339,8 @@ TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
   internal::PruneTrials(internal::kTrialIterations, &trials);
   ASSERT_EQ(internal::kLateTrials, 3);
   EXPECT_EQ(alive(trials), (std::vector<int>{0, 3, 7}));
+  // Those cut for the count were within the ratio: outranked, not beaten.
+  for (size_t k = 0; k < trials.size(); ++k) EXPECT_EQ(trials[k].outranked, !trials[k].alive) << k;
   // A dropped trial stays dropped however it scored, and equal scores keep the earlier trial.
   trials[1] = {0.0100, 0.0238, false};
   trials[4] = {0.0228, 0.0238, true};
@@ -351,12 +353,21 @@ TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
   std::vector<TrialProgress> after_first = first;
   internal::PruneTrials(2, &after_first);
   EXPECT_EQ(alive(after_first), (std::vector<int>{0, 2, 3}));
+  EXPECT_FALSE(after_first[1].outranked);  // beaten by the ratio
   std::vector<TrialProgress> after_second = first;
   internal::PruneTrials(4, &after_second);
   EXPECT_EQ(alive(after_second), (std::vector<int>{0, 1, 2, 3}));
   std::vector<TrialProgress> two = {{0.0254, inf, true}, {0.0389, inf, true}, {0.0420, inf, true}};
   internal::PruneTrials(4, &two);
   EXPECT_EQ(alive(two), (std::vector<int>{0, 1}));
+  // After 10 iterations: one trial beyond the late ratio is beaten, one within it but fourth is
+  // outranked.
+  std::vector<TrialProgress> late = {{0.0300, inf, true}, {0.0310, inf, true}, {0.0320, inf, true},
+                                     {0.0330, inf, true}, {0.0400, inf, true}};
+  internal::PruneTrials(internal::kTrialIterations + 2, &late);
+  EXPECT_EQ(alive(late), (std::vector<int>{0, 1, 2}));
+  EXPECT_TRUE(late[3].outranked);
+  EXPECT_FALSE(late[4].outranked);
   // With no trial alive nothing changes.
   std::vector<TrialProgress> none = {{0.02, inf, false}};
   internal::PruneTrials(12, &none);

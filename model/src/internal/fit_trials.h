@@ -40,10 +40,13 @@ inline constexpr double kFirstRoundPruneRatio = 1.4;
 inline constexpr int kLateTrials = 3;
 
 // One trial's scores after its last round (infinity before it ran) and whether it is alive.
+// `outranked`: PruneTrials dropped it only because kLateTrials others scored better, while it
+// was still within the ratio of the best; such a trial was not beaten.
 struct TrialProgress {
   double score = 0;
   double previous_score = 0;
   bool alive = true;
+  bool outranked = false;
 };
 
 // Whether the trials take another round after `done` iterations: while more than one is alive,
@@ -77,7 +80,7 @@ inline double TrialPruneRatio(int done) {
 
 // Drops the trials that the round ending after `done` iterations leaves behind: those scoring
 // worse than TrialPruneRatio(done) times the best alive, and from kTrialIterations on all but the
-// kLateTrials best (the earlier of equal scores first).
+// kLateTrials best (the earlier of equal scores first; these are marked outranked).
 inline void PruneTrials(int done, std::vector<TrialProgress>* trials) {
   double best = std::numeric_limits<double>::infinity();
   for (const TrialProgress& t : *trials) best = t.alive ? std::min(best, t.score) : best;
@@ -90,7 +93,10 @@ inline void PruneTrials(int done, std::vector<TrialProgress>* trials) {
   std::stable_sort(alive.begin(), alive.end(), [trials](size_t a, size_t b) {
     return (*trials)[a].score < (*trials)[b].score;
   });
-  for (size_t k = kLateTrials; k < alive.size(); ++k) (*trials)[alive[k]].alive = false;
+  for (size_t k = kLateTrials; k < alive.size(); ++k) {
+    (*trials)[alive[k]].alive = false;
+    (*trials)[alive[k]].outranked = true;
+  }
 }
 
 }  // namespace symscape::internal
