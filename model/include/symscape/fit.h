@@ -94,8 +94,9 @@ struct FitOptions {
   // Then, on full scans, turn each forearm about its own axis and each hand to where the arm's
   // points fit best (stage "wrists"): the articulated ICP leaves both near where they started.
   bool search_wrists = true;
-  // When the fit starts from a library pose, also fit that pose turned 180° about the up axis for
-  // a few iterations and keep the better-scoring one (posed scans can be matched facing backwards).
+  // When the fit starts from a library pose (or from the rest pose on a scan found posed), also
+  // fit that pose turned 180° about the up axis for a few iterations and keep the better-scoring
+  // one (posed scans can be matched facing backwards).
   bool front_back_check = true;
 
   // Diagnostics (fit-bench --start-from-truth, tests): a known placement and pose to start from.
