@@ -20,6 +20,7 @@
 #include <array>
 #include <chrono>
 #include <cmath>
+#include <cstdint>
 #include <exception>
 #include <limits>
 #include <memory>
@@ -302,6 +303,23 @@ struct Matches {
   double mean_distance_m = 0;  // scan to model, over the kept matches
 };
 
+// What Correspond finds before its gate and dead zone, and what it was found for: a surface, a
+// placement of the scan (Fitter::placement_) and the point counts. A start trial scores its body
+// after each round (gate off) and its next round matches the same body again (gated): the second
+// Correspond gates these instead of searching again, with the same result.
+struct RawMatches {
+  Vertices surface;
+  uint64_t placement = 0;  // 0: none
+  int num_scan = -1;
+  int num_model = -1;
+  std::vector<int> rows;                      // scan rows queried
+  std::vector<SurfacePoint> nearest_surface;  // per row (face -1: none)
+  std::vector<int> verts;                     // model vertices queried (empty for single views)
+  std::vector<int> nearest;                   // per vertex, isolated scan points avoided
+  std::vector<double> d2;
+  Normals vertex_normals;
+};
+
 using Component = internal::ShapeComponent;
 
 double Cauchy(double d, double scale) { return 1.0 / (1.0 + (d / scale) * (d / scale)); }
@@ -468,6 +486,8 @@ class Fitter {
   struct BodyState {
     Vertices scan;
     std::unique_ptr<PointIndex> scan_index;
+    uint64_t placement = 0;
+    RawMatches raw_matches;
     ShapeParams shape;
     Pose pose, prior_pose;
     FaceMatrix S, Q, R;
@@ -501,6 +521,8 @@ class Fitter {
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
     std::swap(scan_index_, s->scan_index);
+    std::swap(placement_, s->placement);
+    std::swap(raw_matches_, s->raw_matches);
     ForEachBodyMember(s, [](auto& member, auto& saved) { std::swap(member, saved); });
   }
   // True when `reference` names a pose of the model's library (not rest, not the given start).
@@ -589,6 +611,11 @@ class Fitter {
   // Scan in the model frame (metres), its index and fixed random sample orders.
   Vertices scan_;
   std::unique_ptr<PointIndex> scan_index_;
+  // Which placement scan_ is (numbered by StartFrom from 1; swapped with the scan) and the last
+  // correspondences found against it.
+  uint64_t placement_ = 0;
+  uint64_t placements_ = 0;
+  RawMatches raw_matches_;
   // The scan's index in metres (scan_index_ shares its tree).
   PointIndex metric_index_;
   std::vector<int> scan_order_, vertex_order_;
@@ -676,52 +703,71 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
                                 double dead_zone_m, Matches* out) {
   out->scan_to_model.clear();
   out->model_to_scan.clear();
-  PointIndex index;
-  SYMSCAPE_RETURN_IF_ERROR(index.Build(surface));
-  Normals face_normals, vertex_normals;
-  topology_.Normals(surface, &face_normals, &vertex_normals);
+  RawMatches& raw = raw_matches_;
+  const bool model_to_scan = !options_.partial && num_model > 0;
+  if (placement_ == 0 || raw.placement != placement_ || raw.num_scan != num_scan ||
+      raw.num_model != num_model || raw.surface.rows() != surface.rows() ||
+      raw.surface != surface) {
+    raw.placement = 0;  // until complete
+    PointIndex index;
+    SYMSCAPE_RETURN_IF_ERROR(index.Build(surface));
+    Normals face_normals;
+    topology_.Normals(surface, &face_normals, &raw.vertex_normals);
+    raw.rows.assign(scan_order_.begin(),
+                    scan_order_.begin() + std::min<int>(num_scan, scan_order_.size()));
+    std::vector<int> nearest;
+    std::vector<double> d2;
+    index.Nearest(scan_, &raw.rows, options_.num_threads, &nearest, &d2);
+    raw.nearest_surface.resize(raw.rows.size());
+    for (size_t q = 0; q < raw.rows.size(); ++q) {
+      const Eigen::Vector3d z = scan_.row(raw.rows[q]).transpose();
+      raw.nearest_surface[q] = topology_.ClosestOnRing(surface, face_normals, nearest[q], z);
+    }
+    raw.verts.clear();
+    raw.nearest.clear();
+    raw.d2.clear();
+    if (model_to_scan) {
+      raw.verts.assign(vertex_order_.begin(),
+                       vertex_order_.begin() + std::min<int>(num_model, vertex_order_.size()));
+      scan_index_->Nearest(surface, &raw.verts, options_.num_threads, &raw.nearest, &raw.d2);
+      // An isolated scan point is no evidence of a surface there. Beyond the scan's surface (the
+      // legs of a body smaller than the mean hanging below the scan's feet, a limb off to the
+      // side) such points are nearer than the surface, and matched to them the vertices stay
+      // where they are, while the scan-to-model terms see nothing wrong (the scan's feet lie on
+      // the model's shins). Started from its true pose, #125 of the posed bench (0.8x the mean
+      // body's height, uniform outliers in its bounding box) kept its feet 10-16 cm below the
+      // scan's: 31.7 mm M_abs, 6.5 mm without the outliers, 6.0 mm with them and this.
+      AvoidIsolatedTargets(surface, raw.verts, &raw.nearest, &raw.d2);
+    }
+    raw.surface = surface;
+    raw.num_scan = num_scan;
+    raw.num_model = num_model;
+    raw.placement = placement_;
+  }
 
-  const std::vector<int> rows(scan_order_.begin(),
-                              scan_order_.begin() + std::min<int>(num_scan, scan_order_.size()));
-  std::vector<int> nearest;
-  std::vector<double> d2;
-  index.Nearest(scan_, &rows, options_.num_threads, &nearest, &d2);
   double sum = 0;
-  for (size_t q = 0; q < rows.size(); ++q) {
-    const Eigen::Vector3d z = scan_.row(rows[q]).transpose();
-    SurfacePoint sp = topology_.ClosestOnRing(surface, face_normals, nearest[q], z);
+  for (size_t q = 0; q < raw.rows.size(); ++q) {
+    const SurfacePoint& sp = raw.nearest_surface[q];
     if (sp.face < 0 || sp.distance > gate) continue;
     sum += sp.distance;
-    out->scan_to_model.push_back({rows[q], sp});
+    out->scan_to_model.push_back({raw.rows[q], sp});
   }
   out->mean_distance_m = out->scan_to_model.empty() ? gate : sum / out->scan_to_model.size();
 
-  if (!options_.partial && num_model > 0) {
-    const std::vector<int> verts(
-        vertex_order_.begin(), vertex_order_.begin() + std::min<int>(num_model, vertex_order_.size()));
-    scan_index_->Nearest(surface, &verts, options_.num_threads, &nearest, &d2);
-    // An isolated scan point is no evidence of a surface there. Beyond the scan's surface (the
-    // legs of a body smaller than the mean hanging below the scan's feet, a limb off to the side)
-    // such points are nearer than the surface, and matched to them the vertices stay where they
-    // are, while the scan-to-model terms see nothing wrong (the scan's feet lie on the model's
-    // shins). Started from its true pose, #125 of the posed bench (0.8x the mean body's height,
-    // uniform outliers in its bounding box) kept its feet 10-16 cm below the scan's: 31.7 mm
-    // M_abs, 6.5 mm without the outliers, 6.0 mm with them and this.
-    AvoidIsolatedTargets(surface, verts, &nearest, &d2);
-    for (size_t q = 0; q < verts.size(); ++q) {
-      const double d = std::sqrt(d2[q]);
-      if (nearest[q] < 0 || d > gate) continue;
-      // A vertex's nearest scan point lies, on average, half a sample spacing away even on a
-      // perfect fit, and on the inside of every convex bend: pulling the vertex all the way
-      // shrinks the body. Pairs within the dead zone carry no information and are dropped; the
-      // others pull only by the distance beyond it.
-      if (dead_zone_m > 0 && d <= dead_zone_m) continue;
-      const Eigen::Vector3d v = surface.row(verts[q]).transpose();
-      const Eigen::Vector3d z = scan_.row(nearest[q]).transpose();
-      const Eigen::Vector3d target = dead_zone_m > 0 ? Eigen::Vector3d(z + (v - z) * (dead_zone_m / d)) : z;
-      out->model_to_scan.push_back(
-          {verts[q], nearest[q], d, target, vertex_normals.row(verts[q]).transpose()});
-    }
+  for (size_t q = 0; q < raw.verts.size(); ++q) {
+    const double d = std::sqrt(raw.d2[q]);
+    if (raw.nearest[q] < 0 || d > gate) continue;
+    // A vertex's nearest scan point lies, on average, half a sample spacing away even on a
+    // perfect fit, and on the inside of every convex bend: pulling the vertex all the way
+    // shrinks the body. Pairs within the dead zone carry no information and are dropped; the
+    // others pull only by the distance beyond it.
+    if (dead_zone_m > 0 && d <= dead_zone_m) continue;
+    const Eigen::Vector3d v = surface.row(raw.verts[q]).transpose();
+    const Eigen::Vector3d z = scan_.row(raw.nearest[q]).transpose();
+    const Eigen::Vector3d target =
+        dead_zone_m > 0 ? Eigen::Vector3d(z + (v - z) * (dead_zone_m / d)) : z;
+    out->model_to_scan.push_back({raw.verts[q], raw.nearest[q], d, target,
+                                  raw.vertex_normals.row(raw.verts[q]).transpose()});
   }
   return absl::OkStatus();
 }
@@ -1545,6 +1591,7 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
 
 absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alignment& a) {
   scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
+  placement_ = ++placements_;
   if (metric_index_.size() == scan_metric.rows()) {
     // The scan's tree in metres serves every placement: queries go back by the placement's
     // inverse, x_metric = Rᵀ (x_model − t).
