@@ -568,16 +568,17 @@ class Fitter {
   void TransplantLimbs();
   // Left-multiplies every part's world rotation by its delta; the root stays where it is.
   void ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta);
-  // For the current start (a library pose, `*coarse_iterations` iterations into the schedule):
-  // fits the same pose turned 180° about the up axis for as many iterations (at least
-  // kFlipIterations, the current start is advanced to match) and keeps whichever scores better.
-  // The turned start runs in rounds of two iterations, like the start trials, and stops after a
+  // For the current start (`*coarse_iterations` iterations into the schedule): fits the start
+  // `alternative` for as many iterations (at least kFlipIterations, the current start is advanced
+  // to match) and keeps whichever scores better (*alignment becomes `alternative` when it wins).
+  // The alternative runs in rounds of two iterations, like the start trials, and stops after a
   // round that leaves it behind the current start at the same count by the trials' prune ratio.
   // `*scores` holds the current start's scores after each round of two it ran (the trial's); the
-  // ones missing are measured as it advances.
-  absl::Status CheckFrontBack(const Vertices& scan_metric, double dead_zone_m,
-                              internal::Alignment* alignment, int* coarse_iterations,
-                              int* align_iterations, std::vector<double>* scores);
+  // ones missing are measured as it advances, and the alternative's replace them when it wins.
+  absl::Status CheckStart(const Vertices& scan_metric, double dead_zone_m,
+                          const internal::Alignment& alternative, internal::Alignment* alignment,
+                          int* coarse_iterations, int* align_iterations,
+                          std::vector<double>* scores);
   // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
   Vertices CurrentPivots() const;
   // Model frame (metres) to the scan's frame and units, by the alignment the fit settled on.
@@ -1612,6 +1613,7 @@ absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alig
     // model fits a registration best; from the truth's Procrustes pose the hands of posed #0 and
     // #150 ended 25 mm off (5 mm for the model's own fit of the truth).
     pose_ = posed ? cache_->start_library[a.reference] : Pose::Rest(model_.num_parts());
+    if (posed && a.mirrored) pose_ = MirrorPose(body_.parts, pose_);
   }
   prior_pose_ = pose_;
   shape_displacements_.clear();
@@ -1752,9 +1754,10 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
   return absl::OkStatus();
 }
 
-absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zone_m,
-                                    internal::Alignment* alignment, int* coarse_iterations,
-                                    int* align_iterations, std::vector<double>* scores) {
+absl::Status Fitter::CheckStart(const Vertices& scan_metric, double dead_zone_m,
+                                const internal::Alignment& alternative,
+                                internal::Alignment* alignment, int* coarse_iterations,
+                                int* align_iterations, std::vector<double>* scores) {
   const int n = std::max(*coarse_iterations, kFlipIterations);
   double mean = 0, moved = 0;
   for (int k = *coarse_iterations; k < n && !stopper_.Check(); ++k) {
@@ -1772,29 +1775,25 @@ absl::Status Fitter::CheckFrontBack(const Vertices& scan_metric, double dead_zon
   SYMSCAPE_ASSIGN_OR_RETURN(const double score, Score());
   const double loss_scale = loss_scale_m_;
 
-  // The scan turned about the vertical line through its centroid in the model frame (model up is
-  // +y): the body then meets it from the other side.
-  internal::Alignment flipped = *alignment;
-  const Eigen::Matrix3d turn = HalfTurnAboutUp();
-  const Eigen::Vector3d centre = scan_.colwise().mean().transpose();
-  flipped.rotation = turn * alignment->rotation;
-  flipped.translation = turn * (alignment->translation - centre) + centre;
   BodyState current;
   SwapState(&current);
-  SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, flipped));
+  SYMSCAPE_RETURN_IF_ERROR(StartFrom(scan_metric, alternative));
   bool behind = false;
+  std::vector<double> alternative_scores;
   for (int k = 0; k < n && !behind && !stopper_.Check(); ++k) {
     SYMSCAPE_RETURN_IF_ERROR(CoarseIteration(k, dead_zone_m, &mean, &moved));
     ++*align_iterations;
     if ((k + 1) % 2 == 0 && k + 1 < n) {
       SYMSCAPE_ASSIGN_OR_RETURN(const double s, Score());
+      alternative_scores.push_back(s);
       behind = s > internal::TrialPruneRatio(k + 1) * (*scores)[(k + 1) / 2 - 1];
     }
   }
   if (!behind && !stopper_.Check()) {
-    SYMSCAPE_ASSIGN_OR_RETURN(const double flipped_score, Score());
-    if (flipped_score < score) {
-      *alignment = flipped;
+    SYMSCAPE_ASSIGN_OR_RETURN(const double alternative_score, Score());
+    if (alternative_score < score) {
+      *alignment = alternative;
+      *scores = std::move(alternative_scores);
       return absl::OkStatus();
     }
   }
@@ -2041,9 +2040,27 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     // its turned trial was outranked). Not when a trial fitted the turned start and lost
     // (5 of the 16 posed benchmark scans: pruned after 2-6 iterations at 2-4x the winner's score;
     // the check fitted them again for 0.3-0.65 s, and none won).
-    SYMSCAPE_RETURN_IF_ERROR(CheckFrontBack(scan_metric, dead_zone_m, &alignment,
-                                            &coarse_iterations, &align_iterations,
-                                            &start_scores));
+    // The scan turned about the vertical line through its centroid in the model frame (model up
+    // is +y): the body then meets it from the other side.
+    internal::Alignment flipped = alignment;
+    const Eigen::Matrix3d turn = HalfTurnAboutUp();
+    const Eigen::Vector3d centre = scan_.colwise().mean().transpose();
+    flipped.rotation = turn * alignment.rotation;
+    flipped.translation = turn * (alignment.translation - centre) + centre;
+    SYMSCAPE_RETURN_IF_ERROR(CheckStart(scan_metric, dead_zone_m, flipped, &alignment,
+                                        &coarse_iterations, &align_iterations, &start_scores));
+  }
+  if (options_.mirror_check && IsLibraryStart(alignment.reference) &&
+      cache_->mirror_missing[alignment.reference] && !stopper_.Check()) {
+    // The library has no row for the mirror image of this pose: it was dropped as too close to
+    // the pose itself (gym01, whose mirror image is within 14° of it in every part, the shins and
+    // feet furthest). From the pose itself the articulated fit does not reach its mirror image:
+    // the held-out mirrored gym01 scans (wider posed #86 and #151, and #23) ended with both shins
+    // 60° off and the feet 14-19 cm off.
+    internal::Alignment mirrored = alignment;
+    mirrored.mirrored = !alignment.mirrored;
+    SYMSCAPE_RETURN_IF_ERROR(CheckStart(scan_metric, dead_zone_m, mirrored, &alignment,
+                                        &coarse_iterations, &align_iterations, &start_scores));
   }
   alignment_ = alignment;
   metres_ = metres;
@@ -2064,6 +2081,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   summary.up_axis_used =
       internal::NearestAxis(alignment.rotation.transpose() * Eigen::Vector3d::UnitY());
   summary.start_pose = IsLibraryStart(alignment.reference) ? alignment.reference : -1;
+  summary.start_mirrored = summary.start_pose >= 0 && alignment.mirrored;
   summary.start_hypotheses = static_cast<int>(trials.size());
   summary.stages.push_back({"align", align_iterations - late_trial_iterations, Now() - t0});
 

@@ -14,6 +14,7 @@
 
 #include <Eigen/Geometry>
 #include <Eigen/SVD>
+#include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include <nlohmann/json.hpp>
 
@@ -217,6 +218,7 @@ struct BenchArgs {
   bool no_pose_hypotheses = false;
   bool no_limb_rescue = false;
   bool no_front_back = false;
+  bool no_mirror_check = false;
   bool no_wrist_search = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
   int offset = 0;            // first test mesh of each set (a disjoint set: offset < step)
@@ -463,6 +465,7 @@ int RunBench(BenchArgs args) {
     o.pose_hypotheses = !args.no_pose_hypotheses;
     o.rescue_limbs = !args.no_limb_rescue;
     o.front_back_check = !args.no_front_back;
+    o.mirror_check = !args.no_mirror_check;
     o.search_wrists = !args.no_wrist_search;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     o.return_registration = args.registration;
@@ -547,13 +550,17 @@ int RunBench(BenchArgs args) {
     seconds.push_back(r->summary.seconds);
     cpu.push_back(cpu_s);
     sym.push_back(sym_mm);
+    const std::string start =
+        r->summary.start_pose < 0
+            ? std::string("rest")
+            : absl::StrCat("library #", r->summary.start_pose,
+                           r->summary.start_mirrored ? " mirrored" : "");
     std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm, %4.1f%% > 5 cm  %s  %6.3f s (cpu %.3f s)  %s"
                 "  start %s (%d tried)  nearest library #%d (%.1f deg)\n",
                 truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
                 err_mm, r->summary.scan_to_model.median_mm, 100.0 * r->summary.outlier_fraction,
                 ok ? "oriented" : "MISORIENTED",
-                r->summary.seconds, cpu_s, r->summary.message.c_str(),
-                r->summary.start_pose < 0 ? "rest" : ("library #" + std::to_string(r->summary.start_pose)).c_str(),
+                r->summary.seconds, cpu_s, r->summary.message.c_str(), start.c_str(),
                 r->summary.start_hypotheses, nearest, nearest_deg);
     for (const StageTiming& st : r->summary.stages) {
       std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
@@ -625,6 +632,7 @@ int RunBench(BenchArgs args) {
                     {"cpu_seconds", cpu_s},
                     {"oriented", ok},
                     {"start_pose", r->summary.start_pose},
+                    {"start_mirrored", r->summary.start_mirrored},
                     {"nearest_library_pose", nearest},
                     {"nearest_library_deg", nearest_deg},
                     {"termination", TerminationName(r->summary.termination)},
@@ -774,6 +782,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "no limb rescue after the coarse stage (FitOptions::rescue_limbs)");
   bench->add_flag("--no-front-back", b->no_front_back,
                   "no front/back check of a library start (FitOptions::front_back_check)");
+  bench->add_flag("--no-mirror-check", b->no_mirror_check,
+                  "no check of a library start's missing mirror image (FitOptions::mirror_check)");
   bench->add_flag("--no-wrist-search", b->no_wrist_search,
                   "no search of the forearms' twist and the hands (FitOptions::search_wrists)");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");

@@ -456,6 +456,95 @@ TEST_F(FitTest, FrontBackCheckKeepsTheBetterFacingOfALibraryStart) {
   EXPECT_EQ(a->mesh, b->mesh);
 }
 
+// A library row whose mirror image the library lacks, though it lies within the library's
+// spacing of a row (a nearly symmetric pose, as gym01 is), is flagged; so is no row whose mirror
+// is a row or far from every row. A scan posed in that mirror image, fitted from the row, gets a
+// mirror check: more start iterations, and the fit keeps the mirror image, whose legs match the
+// scan's, and says so; without the check it starts and stays from the row itself.
+TEST_F(FitTest, MirrorCheckTriesTheMissingMirrorImageOfANearlySymmetricLibraryPose) {
+  const PartTree& tree = model().body().parts;
+  const auto part = [&](const char* name) {
+    const int b = tree.Find(name);
+    EXPECT_GE(b, 0) << name;
+    return b;
+  };
+  // One leg swung forward and the other back, 9° each: its mirror image swaps them, 17° off it
+  // at each thigh, within the library's 20° spacing.
+  Pose strided = Pose::Rest(parts());
+  strided.rotations[part("thigh.L")] = Eigen::Vector3d(-0.15, 0, 0);
+  strided.rotations[part("thigh.R")] = Eigen::Vector3d(0.15, 0, 0);
+  strided.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.2);  // far from rest
+  strided.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0, -1.2);
+  Pose arm_up = Pose::Rest(parts());
+  arm_up.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.2);  // its mirror is far
+  const Pose mirror = MirrorPose(tree, strided);
+  ASSERT_GT(internal::PoseDifference(tree, strided, mirror), 0.2);
+  ASSERT_LT(internal::PoseDifference(tree, strided, mirror), internal::kLibraryMinDifferenceRad);
+  const auto with_library = [&](const std::vector<Pose>& rows) {
+    ModelData d = *data_;
+    d.pose_library.resize(static_cast<Eigen::Index>(rows.size()), 3 * parts());
+    for (size_t k = 0; k < rows.size(); ++k) {
+      d.pose_library.row(static_cast<Eigen::Index>(k)) =
+          rows[k].ToVector().head(3 * parts()).transpose();
+    }
+    absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(d);
+    EXPECT_TRUE(m.ok()) << m.status();
+    return m.ok() ? *m : nullptr;
+  };
+  const std::shared_ptr<const BodyModel> mixed = with_library({strided, arm_up});
+  const std::shared_ptr<const BodyModel> complete = with_library({strided, mirror});
+  const std::shared_ptr<const BodyModel> lacking = with_library({strided});
+  ASSERT_NE(mixed, nullptr);
+  ASSERT_NE(complete, nullptr);
+  ASSERT_NE(lacking, nullptr);
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> mixed_cache =
+      internal::GetFitModelCache(*mixed);
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> complete_cache =
+      internal::GetFitModelCache(*complete);
+  ASSERT_TRUE(mixed_cache.ok()) << mixed_cache.status();
+  ASSERT_TRUE(complete_cache.ok()) << complete_cache.status();
+  ASSERT_GE((*mixed_cache)->mirror_missing.size(), 2u);
+  EXPECT_TRUE((*mixed_cache)->mirror_missing[0]);
+  EXPECT_FALSE((*mixed_cache)->mirror_missing[1]);
+  for (char missing : (*complete_cache)->mirror_missing) EXPECT_FALSE(missing);
+
+  ScanSynthOptions synth;
+  synth.num_points = 5000;
+  synth.noise_sigma_m = 0.001;
+  synth.seed = 23;
+  synth.random_rotation = true;
+  absl::StatusOr<testutil::ScanFixture> scan =
+      testutil::MakeScan(*lacking, testutil::RandomShape(*data_, 4, 0, 23), mirror, synth);
+  ASSERT_TRUE(scan.ok()) << scan.status();
+  FitOptions without = Options();
+  without.mirror_check = false;
+  absl::StatusOr<FitResult> r = Fit(*lacking, scan->scan.cloud, Options());
+  absl::StatusOr<FitResult> plain = Fit(*lacking, scan->scan.cloud, without);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  const double m_abs = MeanVertexDistance(r->mesh, scan->truth_scan);
+  const double m_abs_without = MeanVertexDistance(plain->mesh, scan->truth_scan);
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
+  RecordProperty("m_abs_without_mm", std::to_string(1000 * m_abs_without));
+  EXPECT_LT(m_abs, m_abs_without);  // 1.25 against 1.69 mm at the time of writing
+  EXPECT_EQ(r->summary.start_pose, 0);
+  EXPECT_TRUE(r->summary.start_mirrored);
+  EXPECT_EQ(plain->summary.start_pose, 0);
+  EXPECT_FALSE(plain->summary.start_mirrored);
+  ASSERT_FALSE(r->summary.stages.empty());
+  ASSERT_FALSE(plain->summary.stages.empty());
+  EXPECT_GT(r->summary.stages[0].iterations, plain->summary.stages[0].iterations);
+  // The thighs of the fit turned with the mirror image: each within 5° of the scan's.
+  const std::vector<Eigen::Matrix3d> fit_world = WorldRotations(tree, r->pose);
+  const std::vector<Eigen::Matrix3d> true_world = WorldRotations(tree, mirror);
+  const Eigen::Matrix3d scan_to_model = r->summary.rotation * scan->scan.rotation;
+  for (const char* name : {"thigh.L", "thigh.R"}) {
+    const int b = part(name);
+    const Eigen::Matrix3d d = fit_world[b].transpose() * scan_to_model * true_world[b];
+    EXPECT_LT(MatrixToAxisAngle(d).norm(), 5.0 * M_PI / 180) << name;
+  }
+}
+
 // FitOptions::start for a posed case: the true placement and `pose`, the root centroid placed at
 // the truth's (the shape is the mean until the fit finds it).
 FitOptions::Start GivenStart(const PosedCase& c, const BodyModel& toy, Pose pose) {

@@ -98,6 +98,10 @@ struct FitOptions {
   // fit that pose turned 180° about the up axis for a few iterations and keep the better-scoring
   // one (posed scans can be matched facing backwards).
   bool front_back_check = true;
+  // When the fit starts from a library pose whose mirror image is not in the library (a nearly
+  // symmetric pose: the library drops mirrors that close), also fit the mirror image for a few
+  // iterations and keep the better-scoring one.
+  bool mirror_check = true;
 
   // Diagnostics (fit-bench --start-from-truth, tests): a known placement and pose to start from.
   // The orientation search and the start trials are skipped, so that the articulated stages can
@@ -156,6 +160,7 @@ struct FitSummary {
   // The start the fit kept: -1 for the rest pose, 0..n-1 for row n of the model's pose library;
   // n and above are the fit's own starts appended after the model's rows (the arms-out pose).
   int start_pose = -1;
+  bool start_mirrored = false;  // the fit started from the mirror image of that library pose
   int start_hypotheses = 0;  // starts (orientation and pose) given a short articulated fit
 };
 const char* TerminationName(FitSummary::Termination t);

@@ -37,6 +37,8 @@ struct Alignment {
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();
   double score_m = 0;       // truncated mean distance after the rigid ICP
   int reference = -1;       // FindPosedAlignment: index of the posed reference; -1 the rest pose
+  // The fit starts from the mirror image of the reference's library pose (its mirror check).
+  bool mirrored = false;
 };
 struct AlignmentSearch {
   // Distinct orientations (more than 30° apart), best score first; never empty.

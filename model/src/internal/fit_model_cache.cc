@@ -1,12 +1,15 @@
 #include "internal/fit_model_cache.h"
 
 #include <algorithm>
+#include <cmath>
+#include <limits>
 #include <optional>
 #include <random>
 #include <utility>
 
 #include "internal/fit_pose_library.h"
 #include "internal/surface_sampler.h"
+#include "symscape/pose.h"
 #include "symscape/status_macros.h"
 
 namespace symscape::internal {
@@ -15,6 +18,12 @@ namespace {
 // Surface samples per posed reference: enough for the radial descriptor and the rigid ICP, few
 // enough that 75 references stay cheap to search.
 constexpr int kReferenceSamples = 2000;
+// A library row's mirror image closer than this to a row is that row's start: the library's
+// mirror rows are the mirror images of its own rows (they match to rounding), and a nearly
+// symmetric pose's mirror image this close to it changes little (row 33 of the default library,
+// 2.9° from its mirror image: fitted from the mirror image, wider posed #21 went 5.26 -> 5.42 mm).
+// gym01's, 14° from it, is out of the articulated fit's reach.
+constexpr double kMirrorDistinctRad = 10.0 * M_PI / 180.0;
 
 // What the slot of BodyModel::DerivedData holds: the cache, or why the model cannot have one.
 struct Slot {
@@ -104,6 +113,15 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
         c->library.push_back(*arms_out);
         c->start_library.push_back(*arms_out);
       }
+    }
+    c->mirror_missing.assign(c->library.size(), 0);
+    for (size_t k = 0; k < c->library.size(); ++k) {
+      const Pose mirror = MirrorPose(body.parts, c->library[k]);
+      double nearest = std::numeric_limits<double>::infinity();
+      for (const Pose& p : c->library) {
+        nearest = std::min(nearest, PoseDifference(body.parts, mirror, p));
+      }
+      c->mirror_missing[k] = nearest >= kMirrorDistinctRad && nearest < kLibraryMinDifferenceRad;
     }
     std::vector<Pose> poses = c->library;
     posed_refs.reserve(poses.size() + 1);

@@ -49,6 +49,13 @@ struct FitModelCache {
   // The same rows as the articulated fit starts from them: ModelData::pose_library_fitted where
   // the model has it (the library's own rows otherwise), then the arms-out pose if `library` has it.
   std::vector<Pose> start_library;
+  // Per row of `library`: its mirror image (MirrorPose) is not a row (none within 10°) but lies
+  // within kLibraryMinDifferenceRad of one. The library keeps a training pose's mirror only when
+  // it differs from every kept pose by that much, and a nearly symmetric pose's mirror can be
+  // closer than that to the pose itself (gym01's, 14° in the shins and feet), yet out of the
+  // articulated fit's reach from it; the fit then tries the mirror image as well
+  // (FitOptions::mirror_check).
+  std::vector<char> mirror_missing;
   // Fixed surface samples (face, barycentric weights) drawn by area on the mean body.
   std::vector<int> sample_faces;
   std::vector<Eigen::Vector3d> sample_bary;
