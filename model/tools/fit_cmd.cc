@@ -781,7 +781,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_flag("--no-limb-rescue", b->no_limb_rescue,
                   "no limb rescue after the coarse stage (FitOptions::rescue_limbs)");
   bench->add_flag("--no-front-back", b->no_front_back,
-                  "no front/back check of a library start (FitOptions::front_back_check)");
+                  "no front/back check of the chosen start (FitOptions::front_back_check)");
   bench->add_flag("--no-mirror-check", b->no_mirror_check,
                   "no check of a library start's missing mirror image (FitOptions::mirror_check)");
   bench->add_flag("--no-wrist-search", b->no_wrist_search,
