@@ -122,6 +122,7 @@ struct Scratch {
   std::vector<float> shape;
   std::vector<float> sym, asym;  // compact shape-space accumulators
   std::vector<float> offsets;
+  std::vector<double> q;  // Q_f, 9 per face
   std::vector<double> rhs;
   std::vector<double> xyz;
 };
@@ -130,21 +131,32 @@ Scratch& ThreadScratch() {
   return scratch;
 }
 
+// Sign of entry e (row-major) of A M A, A = diag(−1, 1, 1) (the mirror in x).
+constexpr float kMirrorSign[9] = {1, -1, -1, -1, 1, 1, -1, 1, 1};
+
 // Per-pose quantities shared by all faces: world rotations R_b(θ) and the pose features
 // (R(θ_c) − I) of every joint (body_model.h).
 struct PoseContext {
   std::vector<Eigen::Matrix3d> world;
   std::vector<std::array<double, 9>> features;
   std::vector<std::array<float, 9>> features_f;
+  // kMirrorSign ⊙ features_f: what a mirror face's coefficients, stored as a sign-flipped copy of
+  // its partner's, are multiplied by when the partner's are used instead (FaceQPair).
+  std::vector<std::array<float, 9>> signed_features_f;
   std::vector<char> active;  // some feature of the joint is non-zero
 
   PoseContext(const PartTree& tree, const Pose& pose)
-      : world(tree.size()), features(tree.size()), features_f(tree.size()), active(tree.size(), 0) {
+      : world(tree.size()),
+        features(tree.size()),
+        features_f(tree.size()),
+        signed_features_f(tree.size()),
+        active(tree.size(), 0) {
     internal::ComputeWorldRotations(tree, pose, world.data());
     for (int b = 0; b < tree.size(); ++b) {
       internal::PoseFeatures(AxisAngleToMatrix(pose.rotations[b]), features[b].data());
       for (int i = 0; i < 9; ++i) {
         features_f[b][i] = static_cast<float>(features[b][i]);
+        signed_features_f[b][i] = kMirrorSign[i] * features_f[b][i];
         active[b] |= (features[b][i] != 0.0);
       }
     }
@@ -166,6 +178,36 @@ inline void FaceQ(const float* coeffs, const int* joints, const PoseContext& ctx
                          .lazyProduct(Eigen::Map<const Vec9f>(ctx.features_f[c].data()));
   }
   for (int e = 0; e < 9; ++e) q[e] = acc[e];
+}
+
+// FaceQ of face f and of its mirror face g = σf from f's coefficients alone, for a model whose
+// coefficients are mirror-exact (PoseMirrorExact): g's are kMirrorSign[e] · kMirrorSign[i] times
+// f's and its joint slots hold the mirrors of f's (`mirror_joints`). Each of g's terms is then f's
+// coefficient times a signed feature, times kMirrorSign[e]; summed in the same order, and rounding
+// being symmetric under negation, q_g is bit for bit what FaceQ gives from g's own coefficients.
+// Streams the coefficients once for both faces (FaceQ is bound by reading them).
+inline void FaceQPair(const float* coeffs, const int* joints, const int* mirror_joints,
+                      const PoseContext& ctx, double* q_f, double* q_g) {
+  using Vec9f = Eigen::Matrix<float, 9, 1>;
+  using Block = Eigen::Matrix<float, 9, kFeaturesPerJoint>;
+  Vec9f acc_f = Eigen::Map<const Vec9f>(coeffs);
+  Vec9f acc_g = acc_f;
+  for (int j = 0; j < kJointsPerFace; ++j) {
+    const Eigen::Map<const Block> block(coeffs + 9 + 9 * kFeaturesPerJoint * j);
+    const int c = joints[j];
+    if (c >= 0 && ctx.active[c]) {
+      acc_f.noalias() += block.lazyProduct(Eigen::Map<const Vec9f>(ctx.features_f[c].data()));
+    }
+    const int m = mirror_joints[j];
+    if (m >= 0 && ctx.active[m]) {
+      acc_g.noalias() +=
+          block.lazyProduct(Eigen::Map<const Vec9f>(ctx.signed_features_f[m].data()));
+    }
+  }
+  for (int e = 0; e < 9; ++e) {
+    q_f[e] = acc_f[e];
+    q_g[e] = kMirrorSign[e] * acc_g[e];
+  }
 }
 
 // y = M x for a row-major 3x3 M.
@@ -215,8 +257,6 @@ struct CompactShapeSpace {
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> basis, asym;
 };
 
-// Sign of entry e (row-major) of A M A.
-constexpr float kMirrorSign[9] = {1, -1, -1, -1, 1, 1, -1, 1, 1};
 
 // Copies the kept faces of each of the `rows` rows of 9|F| floats at `data` into `out` (rows of
 // 9 * faces.size()), checking on the way that row_{σf} = sign · A row_f A exactly. One pass over
@@ -289,6 +329,27 @@ CompactShapeSpace MakeCompactShapeSpace(const ModelData& d) {
   return c;
 }
 
+// Whether every mirror face's pose coefficients are its partner's with the signs of Eq. 3 (the
+// trainers write them so: Q^{j,i}_{σf} = s_i A Q^{j,i}_f A), exactly in float: then FaceQPair
+// gives both faces of a pair from one face's coefficients.
+bool PoseMirrorExact(const ModelData& d) {
+  const int nf = d.body.num_faces();
+  if (d.pose_coeffs.rows() != nf || static_cast<int>(d.body.face_mirror.size()) != nf) return false;
+  for (int f = 0; f < nf; ++f) {
+    const int g = d.body.face_mirror[f];
+    if (g <= f) continue;
+    const float* cf = d.pose_coeffs.row(f).data();
+    const float* cg = d.pose_coeffs.row(g).data();
+    for (int q = 0; q < kQCoeffsPerFace / 9; ++q) {
+      const float feature_sign = q == 0 ? 1.0f : kMirrorSign[(q - 1) % kFeaturesPerJoint];
+      for (int e = 0; e < 9; ++e) {
+        if (cg[9 * q + e] != feature_sign * kMirrorSign[e] * cf[9 * q + e]) return false;
+      }
+    }
+  }
+  return true;
+}
+
 }  // namespace
 
 struct BodyModel::Impl {
@@ -301,6 +362,7 @@ struct BodyModel::Impl {
   // The per-face model, when the data has it (always for the SCAPE variants).
   bool has_blend = false;
   bool has_pose_coeffs = false;
+  bool pose_mirror_exact = false;  // PoseMirrorExact: Q_f by face pairs (FaceQPair)
   Eigen::Matrix<double, Eigen::Dynamic, kMaxBlendParts, Eigen::RowMajor> blend_weights;  // Σ = 1
   // Skinning weights in CSR form, normalised to sum 1.
   std::vector<int> skin_offsets, skin_parts;
@@ -550,6 +612,7 @@ absl::Status BodyModel::Prepare() {
   impl->compact = MakeCompactShapeSpace(data_);
   impl->has_blend = data_.blend_parts.rows() == nf;
   impl->has_pose_coeffs = data_.pose_coeffs.rows() == nf;
+  impl->pose_mirror_exact = impl->has_pose_coeffs && PoseMirrorExact(data_);
   if (impl->has_blend) {
     // Renormalise in double so that R_f(0) = I to double precision.
     impl->blend_weights.resize(nf, kMaxBlendParts);
@@ -731,6 +794,26 @@ void FacePoseDeformation(
   }
 }
 
+// Q_f of every face, row-major into q (9 per face): by mirror pairs when the coefficients are
+// mirror-exact (the same bits as face by face, from half the reads).
+void AllFaceQ(const ModelData& data, bool mirror_exact, const PoseContext& ctx, double* q) {
+  const int nf = data.body.num_faces();
+  const float* coeffs = data.pose_coeffs.data();
+  const int* joints = data.face_joints.data();
+  const std::vector<int>& mirror = data.body.face_mirror;
+  for (int f = 0; f < nf; ++f) {
+    const int g = mirror_exact ? mirror[f] : f;
+    if (g < f) continue;  // done with its partner
+    const float* c = coeffs + static_cast<size_t>(kQCoeffsPerFace) * f;
+    if (g == f) {
+      FaceQ(c, joints + kJointsPerFace * f, ctx, q + 9 * static_cast<size_t>(f));
+    } else {
+      FaceQPair(c, joints + kJointsPerFace * f, joints + kJointsPerFace * g, ctx,
+                q + 9 * static_cast<size_t>(f), q + 9 * static_cast<size_t>(g));
+    }
+  }
+}
+
 }  // namespace
 
 void BodyModel::FacePoseDeformations(const Pose& pose, FaceMatrices* Q, FaceMatrices* R) const {
@@ -744,9 +827,15 @@ void BodyModel::FacePoseDeformations(const Pose& pose, FaceMatrices* Q, FaceMatr
   const PoseContext ctx(data_.body.parts, pose);
   if (Q != nullptr) Q->resize(nf, 9);
   if (R != nullptr) R->resize(nf, 9);
+  FaceMatrices* per_face_q = Q;
+  if (Q != nullptr && impl_->has_pose_coeffs) {
+    AllFaceQ(data_, impl_->pose_mirror_exact, ctx, Q->data());
+    per_face_q = nullptr;
+  }
+  if (per_face_q == nullptr && R == nullptr) return;
   for (int f = 0; f < nf; ++f) {
     FacePoseDeformation(data_, impl_->has_pose_coeffs, impl_->has_blend, impl_->blend_weights, ctx,
-                        f, Q, R);
+                        f, per_face_q, R);
   }
 }
 
@@ -787,6 +876,8 @@ std::vector<int> BodyModel::FacesDependingOn(const std::vector<int>& parts) cons
   }
   return faces;
 }
+
+bool BodyModel::pose_mirror_exact() const { return impl_->pose_mirror_exact; }
 
 Eigen::Vector3d BodyModel::RootCentroid(const Pose& pose) const {
   const Eigen::Vector3d j0 = data_.body.joints.row(0).transpose();
@@ -936,14 +1027,12 @@ absl::StatusOr<Vertices> BodyModel::Synthesize(const ShapeParams& shape, const P
   scratch.rhs.assign(3 * static_cast<size_t>(nv), 0.0);
   double* rhs = scratch.rhs.data();
   const double* tedges = impl_->template_edges.data();
-  const float* pose_coeffs = data_.pose_coeffs.data();
-  const int* face_joints = data_.face_joints.data();
   const int* blend_parts = data_.blend_parts.data();
   const double* blend_weights = impl_->blend_weights.data();
+  scratch.q.resize(9 * static_cast<size_t>(nf));
+  AllFaceQ(data_, impl_->pose_mirror_exact, ctx, scratch.q.data());
   for (int f = 0; f < nf; ++f) {
-    double q[9];
-    FaceQ(pose_coeffs + static_cast<size_t>(kQCoeffsPerFace) * f, face_joints + kJointsPerFace * f,
-          ctx, q);
+    const double* q = scratch.q.data() + 9 * static_cast<size_t>(f);
     double r[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
     for (int k = 0; k < kMaxBlendParts; ++k) {
       const int p = blend_parts[kMaxBlendParts * f + k];

@@ -5,10 +5,12 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <ctime>
 #include <functional>
 #include <limits>
 #include <memory>
+#include <numeric>
 #include <random>
 #include <string>
 #include <utility>
@@ -471,6 +473,68 @@ TEST_F(ToyModelTest, FacePoseDeformationsAndShapes) {
   }
   EXPECT_EQ(vertex().FaceShapes(ShapeParams{}).status().code(),
             absl::StatusCode::kFailedPrecondition);
+}
+
+// Q_f by mirror pairs (one face's coefficients serve both faces) is bit for bit Q_f face by face
+// (the per-face list path), in FacePoseDeformations and in Synthesize; a model whose mirror
+// coefficients are not exact mirror images is evaluated face by face.
+TEST(BodyModelPoseMirrorTest, PairedPoseDeformationsKeepTheBitsOfFaceByFace) {
+  testutil::ToyModelOptions o;
+  o.num_shape_components = 4;
+  o.num_asym_components = 2;
+  o.pose_coeff_scale = 0.05;
+  o.seed = 11;
+  const ModelData data = testutil::MakeToyModelData(o);
+  const auto exact = MustCreate(data);
+  ASSERT_TRUE(exact->pose_mirror_exact());
+  const int nf = exact->num_faces();
+  // A mirror face g with pose terms in slot 0 and an unused last slot.
+  int g = -1;
+  for (int f = 0; f < nf && g < 0; ++f) {
+    const int m = data.body.face_mirror[f];
+    if (m > f && data.face_joints(m, 0) >= 0 && data.face_joints(m, kJointsPerFace - 1) < 0) g = m;
+  }
+  ASSERT_GE(g, 0);
+  // Broken in a used slot: Q_g changes. Broken in the unused slot: no Q changes, but the model is
+  // no longer mirror-exact, so it is evaluated face by face.
+  ModelData broken_data = data, unpaired_data = data;
+  broken_data.pose_coeffs(g, 9 + 4) += 0.25f;
+  unpaired_data.pose_coeffs(g, 9 + 9 * kFeaturesPerJoint * (kJointsPerFace - 1) + 4) += 0.25f;
+  const auto broken = MustCreate(broken_data);
+  const auto unpaired = MustCreate(unpaired_data);
+  EXPECT_FALSE(broken->pose_mirror_exact());
+  EXPECT_FALSE(unpaired->pose_mirror_exact());
+
+  std::vector<int> every(nf);
+  std::iota(every.begin(), every.end(), 0);
+  const auto same_bits = [](const FaceMatrices& a, const FaceMatrices& b) {
+    return a.rows() == b.rows() &&
+           std::memcmp(a.data(), b.data(), sizeof(double) * static_cast<size_t>(a.size())) == 0;
+  };
+  ShapeParams shape;
+  shape.coefficients = Eigen::Vector4d(1.0, -0.5, 0.25, 2.0);
+  shape.asym_coefficients = Eigen::Vector2d(0.5, -1.0);
+  for (const uint32_t seed : {3u, 4u, 5u}) {
+    const Pose pose = testutil::RandomPose(exact->num_parts(), 0.8, 0.05, seed);
+    FaceMatrices Q[3], R[3];
+    const BodyModel* models[3] = {exact.get(), broken.get(), unpaired.get()};
+    for (int k = 0; k < 3; ++k) {
+      models[k]->FacePoseDeformations(pose, &Q[k], &R[k]);
+      FaceMatrices Qf = FaceMatrices::Zero(nf, 9), Rf = FaceMatrices::Zero(nf, 9);
+      models[k]->FacePoseDeformations(pose, every, &Qf, &Rf);
+      EXPECT_TRUE(same_bits(Q[k], Qf)) << "model " << k << ", seed " << seed;
+      EXPECT_TRUE(same_bits(R[k], Rf)) << "model " << k << ", seed " << seed;
+    }
+    // The pose terms are in play, and the broken face follows its own coefficients.
+    EXPECT_GT((Q[0].rowwise() - Q[0].row(0)).rowwise().norm().maxCoeff(), 1e-3);
+    EXPECT_GT((Q[1].row(g) - Q[0].row(g)).norm(), 1e-4) << seed;
+    EXPECT_TRUE(same_bits(Q[0], Q[2])) << seed;
+    // Synthesis by pairs and face by face: the same vertices, bit for bit.
+    const absl::StatusOr<Vertices> paired = exact->Synthesize(shape, pose);
+    const absl::StatusOr<Vertices> by_face = unpaired->Synthesize(shape, pose);
+    ASSERT_TRUE(paired.ok() && by_face.ok());
+    EXPECT_EQ(std::memcmp(paired->data(), by_face->data(), sizeof(double) * paired->size()), 0);
+  }
 }
 
 // Deforming only the faces that depend on the turned parts gives what deforming every face gives,

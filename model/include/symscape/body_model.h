@@ -148,6 +148,8 @@ class BodyModel {
   absl::StatusOr<Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>> FaceShapes(
       const ShapeParams& shape) const;
   // Per-face pose-dependent matrices Q_f(θ) (|F| x 9) and blended rotations R_f(θ) (|F| x 9).
+  // When pose_mirror_exact(), every Q_f is computed a mirror pair at a time, from one face's
+  // coefficients (the same bits as face by face).
   void FacePoseDeformations(const Pose& pose,
                             Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>* Q,
                             Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>* R) const;
@@ -162,6 +164,9 @@ class BodyModel {
   // turns its descendants too: a caller that changes part b's rotation passes b's descendants as
   // well, unless their world rotations are set back (as a search that keeps a hand still does not).
   std::vector<int> FacesDependingOn(const std::vector<int>& parts) const;
+  // Whether every mirror face's pose coefficients are exactly (in float) its partner's with the
+  // signs of Eq. 3, as the trainers write them; checked when the model is created.
+  bool pose_mirror_exact() const;
   // Stitching (model.md): vertices minimising Σ_f Σ_k ‖(v_k − v_1) − e_{f,k}‖² given the target
   // edges of every face (|F| x 6: e_2 then e_3), then translated so that the root part's vertex
   // centroid is at `root_centroid`. Uses the factor computed in Create().
