@@ -22,7 +22,6 @@ constexpr int kBytesPerPoint = 3 * sizeof(float);
 constexpr int kMaxIterations = 1000;
 constexpr double kMaxTimeLimitS = 600.0;
 constexpr double kMaxRobustLossScaleM = 1.0;
-constexpr int kDefaultShapeComponents = 20;
 // For a 4-bit in-range mask: how many lanes are out of range (a table, as popcount is a library
 // call without -mpopcnt).
 constexpr uint8_t kOutOfRangeLanes[16] = {4, 3, 3, 2, 3, 2, 2, 1, 3, 2, 2, 1, 2, 1, 1, 0};

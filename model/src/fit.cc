@@ -107,7 +107,19 @@ constexpr int kStatsModelPoints = 20000;
 // that of a body within this turn of the current one (the steps' gradients and line searches are
 // exact either way).
 constexpr double kHeldBasisTurnRad = 3.0 * M_PI / 180;
-constexpr int kFewComponents = 5;          // coarse iterations before all components are used
+// Components of the coarse β steps: the first kFewComponents for kFewComponentIterations, then
+// kCoarseShapeComponents (fit.h); the fine stage's β steps fit all FitOptions::shape_components.
+// 30 in the fine stage against 20 everywhere (fit-bench, the nine sets of
+// deploy/bench/fit-accuracy.sh; the starts and the coarse stage are the same): median M_abs posed
+// 7.75 -> 7.66 mm, second posed set 7.31 -> 7.29, from the true pose 7.96 -> 7.92, wider posed
+// set 8.69 -> 8.43 (from the true pose 8.02 -> 7.74), shapes 4.35 -> 4.31 and 4.15 -> 4.10, single
+// views 5.63 -> 5.58 and 5.35 -> 5.25. 30 in the coarse stage too (the trials kept at 20) gained
+// more (7.25, 7.28, 7.66, 8.26 mm; shapes 4.16, single view 4.93), but the coarse stage took 75%
+// more time (more iterations before it converges, each dearer) and a posed fit 24% more CPU. The
+// fine stage's 30 cost a posed fit about 5% more CPU (Callgrind, posed #12 of the second set: 15.8
+// -> 16.6 G instructions, with one fine iteration more; fits of the 16 posed scans interleaved one
+// by one: geometric mean of the ratios 1.05, the fine stage about 50 ms more per fit).
+constexpr int kFewComponents = 5;
 constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
 constexpr double kInitialGateM = 0.5;
@@ -1581,8 +1593,8 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
   SYMSCAPE_RETURN_IF_ERROR(PoseStep(&matches, nullptr, rigid, &ceres_iterations));
   if (!rigid) Synthesize();  // a rigid step moved the synthesised body along
   if (!stopper_.stopped()) {
-    const int n = k < kFewComponentIterations ? std::min(options_.shape_components, kFewComponents)
-                                              : options_.shape_components;
+    const int n = std::min(options_.shape_components,
+                           k < kFewComponentIterations ? kFewComponents : kCoarseShapeComponents);
     SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(matches, Components(n, /*with_asym=*/false)));
   }
   *mean_distance_m = matches.mean_distance_m;

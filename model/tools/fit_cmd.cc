@@ -38,7 +38,7 @@ namespace {
 
 struct FitArgs {
   std::string model, scan, out, out_registration, out_neutral, report;
-  int components = -1;  // default: min(20, the model's count)
+  int components = -1;  // default: min(kDefaultShapeComponents, the model's count)
   std::string symmetry = "symmetric", units = "auto", up = "auto";
   bool partial = false;
   int max_iterations = FitOptions().max_iterations;
@@ -127,7 +127,9 @@ int RunFit(FitArgs args) {
   absl::StatusOr<PointCloud> scan = ReadPointCloud(args.scan);
   if (!scan.ok()) return fail("--scan", scan.status());
 
-  if (args.components < 0) args.components = std::min(20, (*model)->num_shape_components());
+  if (args.components < 0) {
+    args.components = std::min(kDefaultShapeComponents, (*model)->num_shape_components());
+  }
   options.shape_components = args.components;
   options.symmetry = *symmetry;
   options.units = *units;
@@ -415,7 +417,9 @@ int RunBench(BenchArgs args) {
   };
   if (args.set == "shapes" || args.set == "both") take(data->shapes.test_raw, "shape");
   if (args.set == "poses" || args.set == "both") take(data->poses.test, "pose");
-  if (args.components < 0) args.components = std::min(20, (*model)->num_shape_components());
+  if (args.components < 0) {
+    args.components = std::min(kDefaultShapeComponents, (*model)->num_shape_components());
+  }
   {
     // What the fit derives from the model alone is built once per model (a server does it when
     // it loads the model): build it here, so that the first scan's time is like the others'.
@@ -721,7 +725,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--out-neutral", args->out_neutral, "neutral body T(beta, 0), metres");
   cmd->add_option("--report", args->report, "JSON report");
   cmd->add_option("--components", args->components,
-                  "shape components (default: min(20, the model's count))");
+                  "shape components (default: min(30, the model's count); the coarse stage fits "
+                  "at most the first 20)");
   cmd->add_option("--symmetry", args->symmetry, "symmetric | learned | free")->capture_default_str();
   cmd->add_option("--units", args->units, "auto | m | mm | cm")->capture_default_str();
   cmd->add_option("--up", args->up, "auto | x | y | z | -x | -y | -z")->capture_default_str();
@@ -754,7 +759,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--noise-mm", b->noise_mm, "Gaussian noise sigma")->capture_default_str();
   bench->add_option("--outliers", b->outliers, "outlier fraction")->capture_default_str();
   bench->add_flag("--partial", b->partial, "single-view scans");
-  bench->add_option("--components", b->components, "shape components (default min(20, K))");
+  bench->add_option("--components", b->components,
+                    "shape components (default min(30, K); the coarse stage fits at most the "
+                    "first 20)");
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();

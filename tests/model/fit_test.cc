@@ -681,6 +681,67 @@ TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
                                               "fine", "final"}));
 }
 
+// Coarse to fine in the shape components: the coarse stage (and the start trials) fits at most the
+// first kCoarseShapeComponents, the fine stage all that are asked for. A toy with one component
+// more, made the toy's uniform scale (which every point observes; the first takes its random
+// field), and a body that has it: the body after the coarse stage is bit for bit the same whether
+// 20 or 21 components are asked for, and only the fine stage of the second finds the scale.
+TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsAndTheFineStageAll) {
+  constexpr int kComponents = kCoarseShapeComponents + 1;
+  constexpr int k = kCoarseShapeComponents;
+  testutil::ToyModelOptions t;
+  t.num_shape_components = kComponents;
+  t.num_asym_components = 0;
+  t.seed = 17;
+  ModelData data = testutil::MakeToyModelData(t);
+  const Eigen::RowVectorXf first = data.shape_basis.row(0);
+  data.shape_basis.row(0) = data.shape_basis.row(k);
+  data.shape_basis.row(k) = first;
+  std::swap(data.shape_variances[0], data.shape_variances[k]);
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
+  ASSERT_TRUE(m.ok()) << m.status();
+  const BodyModel& model = **m;
+  ShapeParams shape = testutil::RandomShape(data, kCoarseShapeComponents, 0, 5);
+  shape.coefficients.conservativeResize(kComponents);
+  shape.coefficients[k] = 2.0 * std::sqrt(data.shape_variances[k]);
+  const Pose pose = testutil::RandomPose(model.num_parts(), 0.3, 0.05, 5);
+  ScanSynthOptions synth;
+  synth.num_points = 4000;
+  synth.noise_sigma_m = 0.001;
+  synth.seed = 5;
+  absl::StatusOr<testutil::ScanFixture> scan = testutil::MakeScan(model, shape, pose, synth);
+  ASSERT_TRUE(scan.ok()) << scan.status();
+
+  struct Run {
+    Vertices coarse;
+    FitResult result;
+  };
+  const auto fit = [&](int components) {
+    Run run;
+    FitOptions o;
+    o.shape_components = components;
+    o.snapshot = [&run](const FitSnapshot& s) {
+      if (s.stage == "coarse") run.coarse = s.mesh;
+    };
+    absl::StatusOr<FitResult> r = Fit(model, scan->scan.cloud, o);
+    EXPECT_TRUE(r.ok()) << r.status();
+    if (r.ok()) run.result = *std::move(r);
+    return run;
+  };
+  const Run coarse_only = fit(kCoarseShapeComponents);
+  const Run all = fit(kComponents);
+  ASSERT_EQ(coarse_only.coarse.rows(), model.num_vertices());
+  EXPECT_TRUE(coarse_only.coarse == all.coarse);
+  ASSERT_EQ(coarse_only.result.shape.coefficients.size(), kCoarseShapeComponents);
+  ASSERT_EQ(all.result.shape.coefficients.size(), kComponents);
+  EXPECT_NEAR(all.result.shape.coefficients[k], shape.coefficients[k],
+              0.25 * shape.coefficients[k]);
+  const double d_all = MeanVertexDistance(all.result.mesh, scan->truth_scan);
+  const double d_coarse_only = MeanVertexDistance(coarse_only.result.mesh, scan->truth_scan);
+  // 3.2 against 12.5 mm.
+  EXPECT_LT(d_all, 0.6 * d_coarse_only) << d_all << " against " << d_coarse_only;
+}
+
 TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
   const PosedCase c = MakePosedCase(*data_, model());
   ASSERT_NE(c.model, nullptr);

@@ -68,7 +68,8 @@ TEST_F(ConversionsTest, DecodesAValidFitRequest) {
   EXPECT_EQ(job->options.max_iterations, 7);
   EXPECT_EQ(job->options.time_limit_s, 2.5);
   // Unset options keep the library defaults, capped to the model's components.
-  EXPECT_EQ(job->options.shape_components, std::min(20, model_->num_shape_components()));
+  EXPECT_EQ(job->options.shape_components,
+            std::min(kDefaultShapeComponents, model_->num_shape_components()));
   EXPECT_EQ(job->options.robust_loss_scale_m, FitOptions().robust_loss_scale_m);
 }
 

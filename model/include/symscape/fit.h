@@ -48,9 +48,17 @@ struct FitSnapshot {
   Vertices mesh;  // T(β, θ) in the scan's frame and units
 };
 
+// Symmetric shape components: FitOptions::shape_components' default (the tools and the server
+// take at most the model's count), and how many of them the coarse stage and the start trials fit
+// (coarse to fine: the fine stage fits all).
+inline constexpr int kDefaultShapeComponents = 30;
+inline constexpr int kCoarseShapeComponents = 20;
+
 // Controls Fit(). Defaults suit a full-body scan.
 struct FitOptions {
-  int shape_components = 20;        // symmetric shape components used, 0..model's count
+  // Symmetric shape components used, 0..model's count; the coarse stage uses at most
+  // kCoarseShapeComponents of them.
+  int shape_components = kDefaultShapeComponents;
   SymmetryMode symmetry = SymmetryMode::kSymmetric;
   Units units = Units::kAuto;
   UpAxis up_axis = UpAxis::kAuto;

@@ -17,15 +17,16 @@
 #include "internal/fit_align.h"
 #include "internal/fit_mesh.h"
 #include "symscape/body_model.h"
+#include "symscape/fit.h"
 #include "symscape/pose.h"
 #include "symscape/types.h"
 
 namespace symscape::internal {
 
 // The β step's components held entry-major (FitModelCache::shape_basis_entry_major): the fit's
-// default number of shape components (FitOptions::shape_components), 19 MB on the default model.
+// default number of shape components (kDefaultShapeComponents), 29 MB on the default model.
 // Components past it are read from the model's own rows.
-inline constexpr int kEntryMajorComponents = 20;
+inline constexpr int kEntryMajorComponents = kDefaultShapeComponents;
 
 struct FitModelCache {
   explicit FitModelCache(const BodyModel& model);  // topology and layout only
