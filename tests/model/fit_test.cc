@@ -234,6 +234,17 @@ TEST(FitComponentsTest, ForceDotsAreTheForcesOnEachComponentsDisplacements) {
   }
 }
 
+// A toy whose component k is the toy's first, its uniform scale (which every point observes); the
+// first takes k's random field.
+ModelData ToyWithScaleAt(const testutil::ToyModelOptions& o, int k) {
+  ModelData data = testutil::MakeToyModelData(o);
+  const Eigen::RowVectorXf first = data.shape_basis.row(0);
+  data.shape_basis.row(0) = data.shape_basis.row(k);
+  data.shape_basis.row(k) = first;
+  std::swap(data.shape_variances[0], data.shape_variances[k]);
+  return data;
+}
+
 TEST(FitComponentsTest, RecoversAComponentPastTheEntryMajorOnes) {
   // The β step takes components 0 .. kEntryMajorComponents − 1 from the cache's entry-major copy
   // and the rest (and, in learned mode, the antisymmetric ones) one by one from the model's rows.
@@ -242,14 +253,9 @@ TEST(FitComponentsTest, RecoversAComponentPastTheEntryMajorOnes) {
   o.num_shape_components = internal::kEntryMajorComponents + 4;
   o.num_asym_components = 2;
   o.seed = 5;
-  ModelData data = testutil::MakeToyModelData(o);
-  // Component k becomes the toy's first (its uniform scale, which every point observes) and the
-  // first takes k's random field: a scaled body must be explained by component k.
+  // A scaled body must be explained by component k.
   const int k = internal::kEntryMajorComponents + 2;
-  const Eigen::RowVectorXf first = data.shape_basis.row(0);
-  data.shape_basis.row(0) = data.shape_basis.row(k);
-  data.shape_basis.row(k) = first;
-  std::swap(data.shape_variances[0], data.shape_variances[k]);
+  const ModelData data = ToyWithScaleAt(o, k);
   absl::StatusOr<std::shared_ptr<const BodyModel>> model = BodyModel::Create(data);
   ASSERT_TRUE(model.ok()) << model.status();
   ShapeParams shape;
@@ -693,11 +699,7 @@ TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsAndTheFineStageAll) 
   t.num_shape_components = kComponents;
   t.num_asym_components = 0;
   t.seed = 17;
-  ModelData data = testutil::MakeToyModelData(t);
-  const Eigen::RowVectorXf first = data.shape_basis.row(0);
-  data.shape_basis.row(0) = data.shape_basis.row(k);
-  data.shape_basis.row(k) = first;
-  std::swap(data.shape_variances[0], data.shape_variances[k]);
+  const ModelData data = ToyWithScaleAt(t, k);
   absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(data);
   ASSERT_TRUE(m.ok()) << m.status();
   const BodyModel& model = **m;
