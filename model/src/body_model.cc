@@ -185,7 +185,9 @@ inline void FaceQ(const float* coeffs, const int* joints, const PoseContext& ctx
 // f's and its joint slots hold the mirrors of f's (`mirror_joints`). Each of g's terms is then f's
 // coefficient times a signed feature, times kMirrorSign[e]; summed in the same order, and rounding
 // being symmetric under negation, q_g is bit for bit what FaceQ gives from g's own coefficients.
-// Streams the coefficients once for both faces (FaceQ is bound by reading them).
+// Streams the coefficients once for both faces (FaceQ is bound by reading them). FaceQ's loop is
+// written out here, fused, rather than called twice over the same (cached) coefficients, which
+// measured slower in a whole-body microbenchmark (not kept).
 inline void FaceQPair(const float* coeffs, const int* joints, const int* mirror_joints,
                       const PoseContext& ctx, double* q_f, double* q_g) {
   using Vec9f = Eigen::Matrix<float, 9, 1>;
@@ -256,7 +258,6 @@ struct CompactShapeSpace {
   std::vector<float> mean;  // 9 per kept face
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> basis, asym;
 };
-
 
 // Copies the kept faces of each of the `rows` rows of 9|F| floats at `data` into `out` (rows of
 // 9 * faces.size()), checking on the way that row_{σf} = sign · A row_f A exactly. One pass over
