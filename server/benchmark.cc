@@ -122,7 +122,7 @@ absl::Status RunBenchmark(const BodyModel& model, const BenchmarkPlan& plan, con
     SYMSCAPE_ASSIGN_OR_RETURN(const SyntheticScan scan,
                               SynthesizeScan(body, model.body().faces, scan_options));
     FitOptions options;
-    options.shape_components = std::min(options.shape_components, model.num_shape_components());
+    options.shape_components = DefaultShapeComponents(model);
     options.units = Units::kMetres;
     options.up_axis = UpAxis::kY;
     options.time_limit_s = std::min(options.time_limit_s, std::max(1e-3, stop.RemainingS()));

@@ -222,7 +222,7 @@ absl::StatusOr<FitOptions> DecodeFitOptions(const v1::FitOptions& proto, const B
                                             absl::string_view field) {
   FitOptions options;
   const int model_components = model.num_shape_components();
-  options.shape_components = std::min(kDefaultShapeComponents, model_components);
+  options.shape_components = DefaultShapeComponents(model);
   if (proto.has_shape_components()) {
     const int k = proto.shape_components();
     if (k < 0 || k > model_components) {

@@ -37,8 +37,7 @@ absl::StatusOr<FitJob> DecodeFitRequest(const v1::FitRequest& request, const Bod
 // Scan: xyz (and normals) packed float32, 1 .. max_points points, finite; enums in range.
 absl::Status DecodePointCloud(const v1::PointCloud& proto, int max_points, absl::string_view field,
                               PointCloud* scan, Units* units, UpAxis* up_axis);
-// Options over the library defaults; shape_components defaults to min(kDefaultShapeComponents
-// (30), model's count).
+// Options over the library defaults; shape_components defaults to DefaultShapeComponents(model).
 absl::StatusOr<FitOptions> DecodeFitOptions(const v1::FitOptions& proto, const BodyModel& model,
                                             absl::string_view field);
 // Coefficient counts within the model's, finite values.

@@ -1,4 +1,5 @@
 // Names, parsers and validation of the fit options (fit.h).
+#include <algorithm>
 #include <cmath>
 #include <string>
 
@@ -76,6 +77,10 @@ const char* TerminationName(FitSummary::Termination t) {
     case FitSummary::Termination::kCancelled: return "cancelled";
   }
   return "unknown";
+}
+
+int DefaultShapeComponents(const BodyModel& model) {
+  return std::min(kDefaultShapeComponents, model.num_shape_components());
 }
 
 absl::Status FitOptions::Validate(const BodyModel& model) const {

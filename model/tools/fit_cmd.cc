@@ -38,7 +38,7 @@ namespace {
 
 struct FitArgs {
   std::string model, scan, out, out_registration, out_neutral, report;
-  int components = -1;  // default: min(kDefaultShapeComponents, the model's count)
+  int components = -1;  // default: DefaultShapeComponents(model)
   std::string symmetry = "symmetric", units = "auto", up = "auto";
   bool partial = false;
   int max_iterations = FitOptions().max_iterations;
@@ -127,9 +127,7 @@ int RunFit(FitArgs args) {
   absl::StatusOr<PointCloud> scan = ReadPointCloud(args.scan);
   if (!scan.ok()) return fail("--scan", scan.status());
 
-  if (args.components < 0) {
-    args.components = std::min(kDefaultShapeComponents, (*model)->num_shape_components());
-  }
+  if (args.components < 0) args.components = DefaultShapeComponents(**model);
   options.shape_components = args.components;
   options.symmetry = *symmetry;
   options.units = *units;
@@ -417,9 +415,7 @@ int RunBench(BenchArgs args) {
   };
   if (args.set == "shapes" || args.set == "both") take(data->shapes.test_raw, "shape");
   if (args.set == "poses" || args.set == "both") take(data->poses.test, "pose");
-  if (args.components < 0) {
-    args.components = std::min(kDefaultShapeComponents, (*model)->num_shape_components());
-  }
+  if (args.components < 0) args.components = DefaultShapeComponents(**model);
   {
     // What the fit derives from the model alone is built once per model (a server does it when
     // it loads the model): build it here, so that the first scan's time is like the others'.

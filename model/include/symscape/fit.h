@@ -53,6 +53,9 @@ struct FitSnapshot {
 // (coarse to fine: the fine stage fits all).
 inline constexpr int kDefaultShapeComponents = 30;
 inline constexpr int kCoarseShapeComponents = 20;
+// kDefaultShapeComponents, or the model's count when it has fewer: the shape components of a fit
+// that asks for none (the tools, the server).
+int DefaultShapeComponents(const BodyModel& model);
 
 // Controls Fit(). Defaults suit a full-body scan.
 struct FitOptions {
