@@ -5,7 +5,9 @@
 //   coarse        articulated ICP: correspondences on the model mesh T(β, θ), a Ceres pose solve
 //                 with robust point terms (every part moved rigidly, parts tied at their joints),
 //                 then a β step against the points (T is linear in β for fixed θ; see
-//                 HeldShapeStep); few components first, subsampled points
+//                 HeldShapeStep); few components first, subsampled points; once converged
+//                 with kCoarseShapeComponents, on with all the shape components until it
+//                 converges again
 //   fine          the paper's alternation with free vertices V: correspondences on V, V by the
 //                 sparse stitching solve with point terms, θ by a Ceres solve of the stitching
 //                 energy against V plus point terms on the model mesh, a β step against those
@@ -108,17 +110,22 @@ constexpr int kStatsModelPoints = 20000;
 // exact either way).
 constexpr double kHeldBasisTurnRad = 3.0 * M_PI / 180;
 // Components of the coarse β steps: the first kFewComponents for kFewComponentIterations, then
-// kCoarseShapeComponents (fit.h); the fine stage's β steps fit all FitOptions::shape_components.
-// 30 in the fine stage against 20 everywhere (fit-bench, the nine sets of
-// deploy/bench/fit-accuracy.sh; the starts and the coarse stage are the same): median M_abs posed
-// 7.75 -> 7.66 mm, second posed set 7.31 -> 7.29, from the true pose 7.96 -> 7.92, wider posed
-// set 8.69 -> 8.43 (from the true pose 8.02 -> 7.74), shapes 4.35 -> 4.31 and 4.15 -> 4.10, single
-// views 5.63 -> 5.58 and 5.35 -> 5.25. 30 in the coarse stage too (the trials kept at 20) gained
-// more (7.25, 7.28, 7.66, 8.26 mm; shapes 4.16, single view 4.93), but the coarse stage took 75%
-// more time (more iterations before it converges, each dearer) and a posed fit 24% more CPU. The
-// fine stage's 30 cost a posed fit about 5% more CPU (Callgrind, posed #12 of the second set: 15.8
-// -> 16.6 G instructions, with one fine iteration more; fits of the 16 posed scans interleaved one
-// by one: geometric mean of the ratios 1.05, the fine stage about 50 ms more per fit).
+// kCoarseShapeComponents (fit.h) until the coarse stage converges (the first phase), then all
+// FitOptions::shape_components until it converges again (the second phase, which the limb rescue
+// keeps); the fine stage's β steps fit all of them too. fit-bench, the nine sets of
+// deploy/bench/fit-accuracy.sh, against 30 in the fine stage alone: median M_abs posed 7.66 -> 7.13
+// mm, second posed set 7.29 -> 7.23, from the true pose 7.92 -> 7.94, wider posed set 8.43 -> 8.33
+// (from the true pose 7.74 -> 7.56), shapes 4.31 -> 4.00 and 4.10 -> 4.00, single views 5.58 ->
+// 4.95 and 5.25 -> 5.11, every scan still oriented; the second phase took 0-17 more coarse
+// iterations on the 16 posed scans (median 4; the fine stages 17 fewer in all) and a posed fit
+// about 7% more CPU (the 16 posed scans interleaved one by one: geometric mean of the ratios 1.08,
+// median ratio 1.07). A second phase held to 3 iterations, or stopped at the rest scans' 0.5 mm,
+// kept less of the gain (posed 7.51 mm, single view 5.34, wider set from the true pose 7.93 and
+// 7.99). 30 components from the coarse stage's first iteration on (the trials kept at 20) gave
+// about as much (posed 7.25, second set 7.28, wider set 8.26, from the true pose 7.50 mm; shapes
+// 4.16, single view 4.93) for 24% more CPU per posed fit: the stage converged later, each iteration
+// dearer. 30 in the fine stage alone against 20 everywhere had gained 7.75 -> 7.66 (posed), 8.69 ->
+// 8.43 (wider set) for about 5% more CPU.
 constexpr int kFewComponents = 5;
 constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
@@ -652,6 +659,10 @@ class Fitter {
   std::vector<Vertices> shape_displacements_;
   std::vector<Component> shape_displacement_comps_;
   int shape_displacements_age_ = 0;
+  // Shape components of the coarse β steps past the first few (see kFewComponents): the coarse
+  // stage's first phase, and the start trials and checks before it, fit kCoarseShapeComponents;
+  // its second phase and the limb rescue after it fit all FitOptions::shape_components.
+  int coarse_components_ = kCoarseShapeComponents;
   // The parts' world rotations the held displacements were computed at.
   std::vector<Eigen::Matrix3d> shape_displacement_world_;
   // Whether the held displacements are those of the current pose (computed at it, or turned with
@@ -1594,7 +1605,7 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
   if (!rigid) Synthesize();  // a rigid step moved the synthesised body along
   if (!stopper_.stopped()) {
     const int n = std::min(options_.shape_components,
-                           k < kFewComponentIterations ? kFewComponents : kCoarseShapeComponents);
+                           k < kFewComponentIterations ? kFewComponents : coarse_components_);
     SYMSCAPE_RETURN_IF_ERROR(HeldShapeStep(matches, Components(n, /*with_asym=*/false)));
   }
   *mean_distance_m = matches.mean_distance_m;
@@ -2123,6 +2134,12 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
         std::abs(last_mean - mean) < kCoarseConvergedRelative * last_mean &&
         moved < (rest_scan ? kRestScanConvergedMovedM : kCoarseConvergedMovedM)) {
       coarse_converged = true;
+      if (coarse_components_ < options_.shape_components) {
+        // The first phase converged: the second fits all the components from here.
+        Snapshot("coarse-first");
+        coarse_components_ = options_.shape_components;
+        coarse_converged = false;
+      }
     }
     last_mean = mean;
   }

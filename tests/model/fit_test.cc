@@ -687,12 +687,13 @@ TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
                                               "fine", "final"}));
 }
 
-// Coarse to fine in the shape components: the coarse stage (and the start trials) fits at most the
-// first kCoarseShapeComponents, the fine stage all that are asked for. A toy with one component
-// more, made the toy's uniform scale (which every point observes; the first takes its random
-// field), and a body that has it: the body after the coarse stage is bit for bit the same whether
-// 20 or 21 components are asked for, and only the fine stage of the second finds the scale.
-TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsAndTheFineStageAll) {
+// Coarse to fine in the shape components: the start trials and the coarse stage's first phase fit
+// at most the first kCoarseShapeComponents, its second phase and the fine stage all that are asked
+// for. A toy with one component more, made the toy's uniform scale (which every point observes; the
+// first takes its random field), and a body that has it: the body when the first phase converged
+// is bit for bit the same whether 20 or 21 components are asked for (and only a fit of 21 has a
+// second phase), and the second phase of the fit of 21 finds the scale.
+TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsThenAll) {
   constexpr int kComponents = kCoarseShapeComponents + 1;
   constexpr int k = kCoarseShapeComponents;
   testutil::ToyModelOptions t;
@@ -715,7 +716,7 @@ TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsAndTheFineStageAll) 
   ASSERT_TRUE(scan.ok()) << scan.status();
 
   struct Run {
-    Vertices coarse;
+    Vertices first_phase, coarse;
     FitResult result;
   };
   const auto fit = [&](int components) {
@@ -723,6 +724,7 @@ TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsAndTheFineStageAll) 
     FitOptions o;
     o.shape_components = components;
     o.snapshot = [&run](const FitSnapshot& s) {
+      if (s.stage == "coarse-first") run.first_phase = s.mesh;
       if (s.stage == "coarse") run.coarse = s.mesh;
     };
     absl::StatusOr<FitResult> r = Fit(model, scan->scan.cloud, o);
@@ -732,15 +734,22 @@ TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsAndTheFineStageAll) 
   };
   const Run coarse_only = fit(kCoarseShapeComponents);
   const Run all = fit(kComponents);
+  // Only the fit with more components than the first phase's has a second phase.
+  EXPECT_EQ(coarse_only.first_phase.rows(), 0);
   ASSERT_EQ(coarse_only.coarse.rows(), model.num_vertices());
-  EXPECT_TRUE(coarse_only.coarse == all.coarse);
+  ASSERT_EQ(all.first_phase.rows(), model.num_vertices());
+  EXPECT_TRUE(coarse_only.coarse == all.first_phase);
   ASSERT_EQ(coarse_only.result.shape.coefficients.size(), kCoarseShapeComponents);
   ASSERT_EQ(all.result.shape.coefficients.size(), kComponents);
   EXPECT_NEAR(all.result.shape.coefficients[k], shape.coefficients[k],
               0.25 * shape.coefficients[k]);
+  // The second phase finds it: 2.2 against 13.0 mm after the coarse stage, 2.1 against 12.5 at the
+  // end.
+  const double c_all = MeanVertexDistance(all.coarse, scan->truth_scan);
+  const double c_coarse_only = MeanVertexDistance(coarse_only.coarse, scan->truth_scan);
+  EXPECT_LT(c_all, 0.6 * c_coarse_only) << c_all << " against " << c_coarse_only;
   const double d_all = MeanVertexDistance(all.result.mesh, scan->truth_scan);
   const double d_coarse_only = MeanVertexDistance(coarse_only.result.mesh, scan->truth_scan);
-  // 3.2 against 12.5 mm.
   EXPECT_LT(d_all, 0.6 * d_coarse_only) << d_all << " against " << d_coarse_only;
 }
 

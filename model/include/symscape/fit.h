@@ -38,7 +38,9 @@ struct FitProgress {
 // The body as one stage of the fit left it (FitOptions::snapshot, diagnostics).
 struct FitSnapshot {
   // "align": the chosen start as placed, before any articulated iteration; "start": after the
-  // start trials and the front/back check; "coarse": after the coarse stage; "limb-search" and
+  // start trials and the front/back check; "coarse-first": when the coarse stage's first phase
+  // (kCoarseShapeComponents) converged, only when a second phase with all shape components
+  // follows; "coarse": after the coarse stage; "limb-search" and
   // "chain-search" and "transplant-search": right after each limb search of a rescue round (whole
   // parts, two-part chains, library limbs), "limb-refit", "chain-refit" and "transplant-refit":
   // after their refits; "rescue": after the limb rescue
@@ -49,8 +51,8 @@ struct FitSnapshot {
 };
 
 // Symmetric shape components: FitOptions::shape_components' default (the tools and the server
-// take at most the model's count), and how many of them the coarse stage and the start trials fit
-// (coarse to fine: the fine stage fits all).
+// take at most the model's count), and how many of them the start trials and the coarse stage's
+// first phase fit (coarse to fine: the coarse stage's second phase and the fine stage fit all).
 inline constexpr int kDefaultShapeComponents = 30;
 inline constexpr int kCoarseShapeComponents = 20;
 // kDefaultShapeComponents, or the model's count when it has fewer: the shape components of a fit
@@ -59,8 +61,8 @@ int DefaultShapeComponents(const BodyModel& model);
 
 // Controls Fit(). Defaults suit a full-body scan.
 struct FitOptions {
-  // Symmetric shape components used, 0..model's count; the coarse stage uses at most
-  // kCoarseShapeComponents of them.
+  // Symmetric shape components used, 0..model's count; the start trials and the coarse stage's
+  // first phase use at most kCoarseShapeComponents of them.
   int shape_components = kDefaultShapeComponents;
   SymmetryMode symmetry = SymmetryMode::kSymmetric;
   Units units = Units::kAuto;
