@@ -112,20 +112,21 @@ constexpr double kHeldBasisTurnRad = 3.0 * M_PI / 180;
 // Components of the coarse β steps: the first kFewComponents for kFewComponentIterations, then
 // kCoarseShapeComponents (fit.h) until the coarse stage converges (the first phase), then all
 // FitOptions::shape_components until it converges again (the second phase, which the limb rescue
-// keeps); the fine stage's β steps fit all of them too. fit-bench, the nine sets of
-// deploy/bench/fit-accuracy.sh, against 30 in the fine stage alone: median M_abs posed 7.66 -> 7.13
+// keeps); the fine stage's β steps fit all of them too. The second phase stopping at the first
+// phase's test (kSecondPhaseConvergedMovedM is the present one's) against 30 in the fine stage
+// alone (fit-bench, the nine sets of deploy/bench/fit-accuracy.sh): median M_abs posed 7.66 -> 7.13
 // mm, second posed set 7.29 -> 7.23, from the true pose 7.92 -> 7.94, wider posed set 8.43 -> 8.33
 // (from the true pose 7.74 -> 7.56), shapes 4.31 -> 4.00 and 4.10 -> 4.00, single views 5.58 ->
 // 4.95 and 5.25 -> 5.11, every scan still oriented; the second phase took 0-17 more coarse
-// iterations on the 16 posed scans (median 4; the fine stages 17 fewer in all) and a posed fit
-// about 7% more CPU (the 16 posed scans interleaved one by one: geometric mean of the ratios 1.08,
-// median ratio 1.07). A second phase held to 3 iterations, or stopped at the rest scans' 0.5 mm,
-// kept less of the gain (posed 7.51 mm, single view 5.34, wider set from the true pose 7.93 and
-// 7.99). 30 components from the coarse stage's first iteration on (the trials kept at 20) gave
-// about as much (posed 7.25, second set 7.28, wider set 8.26, from the true pose 7.50 mm; shapes
-// 4.16, single view 4.93) for 24% more CPU per posed fit: the stage converged later, each iteration
-// dearer. 30 in the fine stage alone against 20 everywhere had gained 7.75 -> 7.66 (posed), 8.69 ->
-// 8.43 (wider set) for about 5% more CPU.
+// iterations on the 16 posed scans (median 4; the fine stages 17 fewer in all) and a posed fit 2-8%
+// more CPU (the 16 posed scans interleaved one by one: geometric mean of the ratios 1.08 and 1.02
+// in two runs of two rounds each). A second phase held to 3 iterations, or stopped at the rest
+// scans' 0.5 mm, kept less of the gain (posed 7.51 mm, single view 5.34, wider set from the true
+// pose 7.93 and 7.99). 30 components from the coarse stage's first iteration on (the trials kept at
+// 20) gave about as much (posed 7.25, second set 7.28, wider set 8.26, from the true pose 7.50 mm;
+// shapes 4.16, single view 4.93) for 24% more CPU per posed fit: the stage converged later, each
+// iteration dearer. 30 in the fine stage alone against 20 everywhere had gained 7.75 -> 7.66
+// (posed), 8.69 -> 8.43 (wider set) for about 5% more CPU.
 constexpr int kFewComponents = 5;
 constexpr int kFewComponentIterations = 2;
 constexpr double kInitialLossScaleM = 0.1;
@@ -169,6 +170,20 @@ constexpr int kCeresIterations = 10;
 constexpr double kCoarseConvergedRelative = 0.02;
 constexpr double kCoarseConvergedMovedM = 0.0002;
 constexpr double kRestScanConvergedMovedM = 0.0005;
+// The coarse stage's second phase (all the shape components, see kFewComponents) has converged
+// when the mesh moved by less than this, on every scan, rest scans included. Against the first
+// phase's test (0.2 mm, rest scans 0.5; fit-bench, the nine sets of deploy/bench/fit-accuracy.sh):
+// median M_abs shapes 4.00 -> 3.51 mm and 4.00 -> 3.12 on the 40 wider shapes, single views 4.95
+// -> 4.80 and 5.11 -> 5.02, wider posed set 8.33 -> 8.07 (#151 26.6 -> 9.6, #136 20.1 -> 8.4; #66
+// 31.9 -> 101.2, its right arm and now its legs lost, still oriented), from the true pose 7.56 ->
+// 7.43; posed 7.13 -> 7.38 (#75 7.13 -> 7.38, the rest of the set within 0.25 mm and mostly
+// better), second posed set 7.23 -> 7.25. It costs rest scans 9-12 more coarse iterations (median)
+// and posed scans about 5: CPU per fit, interleaved one by one in the same two rounds, 1.08 times
+// fae958c's on the 16 posed scans (52b6411, the second phase at the first phase's test: 1.02) and
+// 1.18 on the 8 rest scans of the shapes set (52b6411: 1.00), median 0.91 s against 0.81. At 0.05 mm one wider posed scan ended facing the wrong way (38/39
+// oriented; median 8.24 mm); with the fine stage's cap at 20 and its test at 0.15 mm as well the
+// medians moved by at most 0.07 mm.
+constexpr double kSecondPhaseConvergedMovedM = 0.0001;
 constexpr int kMaxFineIterations = 12;
 // Levenberg-Marquardt iterations of the final pose refit to the registration V (each about 0.1 s:
 // 3 stitches per part for its Jacobian). From the true pose 2 iterations kept all but 0.01-0.04 mm
@@ -2130,9 +2145,13 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     // the stage's progress reports began.
     Progress("coarse", coarse_done - late_trial_iterations, mean);
     // Converged when the matches stopped improving and the mesh barely moved (RMS over vertices).
+    const bool second_phase = coarse_components_ > kCoarseShapeComponents;
+    const double converged_moved_m = second_phase ? kSecondPhaseConvergedMovedM
+                                     : rest_scan  ? kRestScanConvergedMovedM
+                                                  : kCoarseConvergedMovedM;
     if (coarse_iterations > kFewComponentIterations && loss_scale_m_ <= scale && last_mean > 0 &&
         std::abs(last_mean - mean) < kCoarseConvergedRelative * last_mean &&
-        moved < (rest_scan ? kRestScanConvergedMovedM : kCoarseConvergedMovedM)) {
+        moved < converged_moved_m) {
       coarse_converged = true;
       if (coarse_components_ < options_.shape_components) {
         // The first phase converged: the second fits all the components from here.

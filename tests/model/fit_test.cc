@@ -743,7 +743,7 @@ TEST(FitComponentsTest, TheCoarseStageFitsTheFirstComponentsThenAll) {
   ASSERT_EQ(all.result.shape.coefficients.size(), kComponents);
   EXPECT_NEAR(all.result.shape.coefficients[k], shape.coefficients[k],
               0.25 * shape.coefficients[k]);
-  // The second phase finds it: 2.2 against 13.0 mm after the coarse stage, 2.1 against 12.5 at the
+  // The second phase finds it: 2.1 against 13.0 mm after the coarse stage, 2.1 against 12.5 at the
   // end.
   const double c_all = MeanVertexDistance(all.coarse, scan->truth_scan);
   const double c_coarse_only = MeanVertexDistance(coarse_only.coarse, scan->truth_scan);
