@@ -11,7 +11,7 @@
 #   RPC:        `symscape-client fit FILE` against a symscape-server on loopback (--workers 1,
 #               --fit-threads T), which sends the scan as packed float32 and gets the fit back.
 # Both read the same float32 PLY, so the fitter sees the same numbers, and both use its defaults
-# with min(30, K) shape components and T solver threads: the iterations and residuals printed
+# with min(40, K) shape components and T solver threads: the iterations and residuals printed
 # for both must agree. Reported: the in-process fit time (the fitter's own clock), the RPC round
 # trip seen by the client, the server's own per-stage times (decode, queue, fit, encode), the
 # server's CPU time per call (all its threads) and the in-process tool's CPU time (which includes

@@ -721,7 +721,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--out-neutral", args->out_neutral, "neutral body T(beta, 0), metres");
   cmd->add_option("--report", args->report, "JSON report");
   cmd->add_option("--components", args->components,
-                  "shape components (default: min(30, the model's count); the coarse stage fits "
+                  "shape components (default: min(40, the model's count); the coarse stage fits "
                   "the first 20 until it converges, then all)");
   cmd->add_option("--symmetry", args->symmetry, "symmetric | learned | free")->capture_default_str();
   cmd->add_option("--units", args->units, "auto | m | mm | cm")->capture_default_str();
@@ -756,7 +756,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--outliers", b->outliers, "outlier fraction")->capture_default_str();
   bench->add_flag("--partial", b->partial, "single-view scans");
   bench->add_option("--components", b->components,
-                    "shape components (default min(30, K); the coarse stage fits the first 20 "
+                    "shape components (default min(40, K); the coarse stage fits the first 20 "
                     "until it converges, then all)");
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();

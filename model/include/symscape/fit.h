@@ -53,7 +53,12 @@ struct FitSnapshot {
 // Symmetric shape components: FitOptions::shape_components' default (the tools and the server
 // take at most the model's count), and how many of them the start trials and the coarse stage's
 // first phase fit (coarse to fine: the coarse stage's second phase and the fine stage fit all).
-inline constexpr int kDefaultShapeComponents = 30;
+// 40 against 30 (fit-bench, the nine sets of deploy/bench/fit-accuracy.sh): median M_abs wider
+// posed set 8.07 -> 8.02 mm, posed 7.38 -> 7.19 and 7.25 -> 7.18, from the true pose 7.96 -> 7.78
+// and 7.43 -> 7.20, shapes 3.51 -> 3.37, single views 4.80 -> 4.74 and 5.02 -> 4.86, every scan
+// still oriented; CPU per fit the same within noise (one interleaved round: 0.99 on posed scans
+// and on rest scans).
+inline constexpr int kDefaultShapeComponents = 40;
 inline constexpr int kCoarseShapeComponents = 20;
 // kDefaultShapeComponents, or the model's count when it has fewer: the shape components of a fit
 // that asks for none (the tools, the server).

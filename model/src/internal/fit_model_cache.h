@@ -24,7 +24,7 @@
 namespace symscape::internal {
 
 // The β step's components held entry-major (FitModelCache::shape_basis_entry_major): the fit's
-// default number of shape components (kDefaultShapeComponents), 29 MB on the default model.
+// default number of shape components (kDefaultShapeComponents), 38.5 MB on the default model.
 // Components past it are read from the model's own rows.
 inline constexpr int kEntryMajorComponents = kDefaultShapeComponents;
 
