@@ -708,6 +708,13 @@ int RunPoseLibrary(const LibraryArgs& args) {
   return 0;
 }
 
+// The --components help of fit and fit-bench, from the constants the fit uses.
+std::string ComponentsHelp() {
+  return absl::StrCat("shape components (default: min(", kDefaultShapeComponents,
+                      ", the model's count); the coarse stage fits the first ",
+                      kCoarseShapeComponents, " until it converges, then all)");
+}
+
 }  // namespace
 
 void AddFitCommand(CLI::App& app, int* exit_code) {
@@ -720,9 +727,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "free-form registration V, .ply or .obj, scan frame");
   cmd->add_option("--out-neutral", args->out_neutral, "neutral body T(beta, 0), metres");
   cmd->add_option("--report", args->report, "JSON report");
-  cmd->add_option("--components", args->components,
-                  "shape components (default: min(40, the model's count); the coarse stage fits "
-                  "the first 20 until it converges, then all)");
+  cmd->add_option("--components", args->components, ComponentsHelp());
   cmd->add_option("--symmetry", args->symmetry, "symmetric | learned | free")->capture_default_str();
   cmd->add_option("--units", args->units, "auto | m | mm | cm")->capture_default_str();
   cmd->add_option("--up", args->up, "auto | x | y | z | -x | -y | -z")->capture_default_str();
@@ -755,9 +760,7 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--noise-mm", b->noise_mm, "Gaussian noise sigma")->capture_default_str();
   bench->add_option("--outliers", b->outliers, "outlier fraction")->capture_default_str();
   bench->add_flag("--partial", b->partial, "single-view scans");
-  bench->add_option("--components", b->components,
-                    "shape components (default min(40, K); the coarse stage fits the first 20 "
-                    "until it converges, then all)");
+  bench->add_option("--components", b->components, ComponentsHelp());
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
