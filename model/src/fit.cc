@@ -180,11 +180,16 @@ constexpr double kRestScanConvergedMovedM = 0.0005;
 // better), second posed set 7.23 -> 7.25. It costs rest scans 9-12 more coarse iterations (median)
 // and posed scans about 5: CPU per fit, interleaved one by one in the same two rounds, 1.08 times
 // fae958c's on the 16 posed scans (52b6411, the second phase at the first phase's test: 1.02) and
-// 1.18 on the 8 rest scans of the shapes set (52b6411: 1.00), median 0.91 s against 0.81. At 0.05 mm one wider posed scan ended facing the wrong way (38/39
-// oriented; median 8.24 mm); with the fine stage's cap at 20 and its test at 0.15 mm as well the
-// medians moved by at most 0.07 mm.
+// 1.18 on the 8 rest scans of the shapes set (52b6411: 1.00), median 0.91 s against 0.81. At
+// 0.05 mm one wider posed scan ended facing the wrong way (38/39 oriented; median 8.24 mm); with
+// the fine stage's cap at 20 and its test at 0.15 mm as well the medians moved by at most 0.07 mm.
 constexpr double kSecondPhaseConvergedMovedM = 0.0001;
 constexpr int kMaxFineIterations = 12;
+// The fine stage is undone when it leaves the fit's score (Fitter::Score) more than this many times
+// what it was before the stage. On the wider posed set the stage changed the score by 0.97-1.15x,
+// but for #151 with 90 iterations, whose fine stage (12 iterations) took it from 9.7 to 23.9 mm
+// M_abs and its score 2.42x.
+constexpr double kFineUndoScoreRatio = 1.5;
 // Levenberg-Marquardt iterations of the final pose refit to the registration V (each about 0.1 s:
 // 3 stitches per part for its Jacobian). From the true pose 2 iterations kept all but 0.01-0.04 mm
 // of the gain of 15 (8.16 against 8.15 mm median) at 0.2-0.3 s instead of 0.4-0.8. Only the first
@@ -584,9 +589,11 @@ class Fitter {
   // When the coarse stage leaves scanned surface unexplained (a limb of the scan that no part of
   // the model covers), moves the limbs where library limbs, swings or bent chains fit the scan
   // best and refits; the result is kept only when it scores clearly better, or better and covers
-  // much of that surface.
-  // `iterations` counts the refit's iterations.
-  absl::Status RescueLimbs(double dead_zone_m, int* iterations);
+  // much of that surface. A second round runs after a first that was kept. Under the threshold
+  // (kRescueUnexplained) a round is the transplant search alone, and it runs on `posed_scan`s (full
+  // scans the rest-coverage test found posed) all the same. `iterations` counts the refits'
+  // iterations.
+  absl::Status RescueLimbs(double dead_zone_m, bool posed_scan, int* iterations);
   // Turns each arm's forearm about its axis and its hand (kWristStepDeg, kWristLevels) to where the
   // arm scores best; full scans only. Leaves the body as it was when neither arm moves. Counts the
   // candidate bodies synthesised in *candidates.
@@ -598,8 +605,8 @@ class Fitter {
   // must outlive the result).
   internal::LimbSearchInputs LimbInputs(const Vertices& pivots) const;
   // Gives every limb chain the library pose's (or the rest pose's) joint rotations that score best
-  // (internal::TransplantLimbs).
-  void TransplantLimbs();
+  // (internal::TransplantLimbs). Whether any limb moved.
+  bool TransplantLimbs();
   // Left-multiplies every part's world rotation by its delta; the root stays where it is.
   void ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta);
   // For the current start (`*coarse_iterations` iterations into the schedule): fits the start
@@ -1385,7 +1392,7 @@ void Fitter::SearchLimbs(bool chains) {
   ApplyWorldDeltas(found.world_delta);
 }
 
-void Fitter::TransplantLimbs() {
+bool Fitter::TransplantLimbs() {
   const PartTree& tree = body_.parts;
   const int nb = tree.size();
   const Vertices pivots = CurrentPivots();
@@ -1407,8 +1414,9 @@ void Fitter::TransplantLimbs() {
   t.locals = &locals;
   t.should_stop = [this] { return stopper_.Check(); };
   const internal::LimbSearchResult found = internal::TransplantLimbs(t);
-  if (found.parts_moved == 0) return;
+  if (found.parts_moved == 0) return false;
   ApplyWorldDeltas(found.world_delta);
+  return true;
 }
 
 void Fitter::ApplyWorldDeltas(const std::vector<Eigen::Matrix3d>& world_delta) {
@@ -1709,15 +1717,17 @@ absl::StatusOr<double> Fitter::UnexplainedSurface() {
   return static_cast<double>(surface) / std::max<size_t>(1, matches.scan_to_model.size());
 }
 
-absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
+absl::Status Fitter::RescueLimbs(double dead_zone_m, bool posed_scan, int* iterations) {
   const int rounds = options_.rescue_limbs ? kRescueRounds : 0;
   if (rounds == 0) return absl::OkStatus();
   const double loss_scale = loss_scale_m_;
   SYMSCAPE_ASSIGN_OR_RETURN(double unexplained, UnexplainedSurface());
-  if (unexplained < kRescueUnexplained) return absl::OkStatus();
+  if (unexplained < kRescueUnexplained && !posed_scan) return absl::OkStatus();
   SYMSCAPE_ASSIGN_OR_RETURN(double best_score, Score());
-  for (int round = 0; round < rounds && unexplained >= kRescueUnexplained; ++round) {
+  for (int round = 0; round < rounds; ++round) {
     if (stopper_.Check()) break;
+    // Under the threshold (a posed scan, or a round after a kept one) only the transplant runs.
+    const bool transplant_only = unexplained < kRescueUnexplained;
     // The body state to go back to (the scan and its index do not change here).
     BodyState saved;
     ForEachBodyMember(&saved, [](const auto& member, auto& slot) { slot = member; });
@@ -1741,7 +1751,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
              (s < best_score && l <= (1 - kRescueCoveredFraction) * unexplained);
     };
     for (const Search search : {Search::kTransplant, Search::kSwing, Search::kChains}) {
-      if (stopper_.Check()) break;
+      if (stopper_.Check() || (transplant_only && search != Search::kTransplant)) break;
       if (search != Search::kTransplant) {
         ForEachBodyMember(&saved, [](auto& member, const auto& slot) { member = slot; });
       }
@@ -1749,7 +1759,9 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, int* iterations) {
                          : search == Search::kChains ? "chain"
                                                      : "transplant";
       if (search == Search::kTransplant) {
-        TransplantLimbs();
+        // A transplant that moves no limb is not refitted: the refit would only go on with the
+        // coarse stage.
+        if (!TransplantLimbs()) continue;
       } else {
         SearchLimbs(search == Search::kChains);
       }
@@ -2169,7 +2181,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   t0 = Now();
   int rescue_iterations = 0;
   // Like the start trials, a restart: its iterations do not count against the stages' budget.
-  SYMSCAPE_RETURN_IF_ERROR(RescueLimbs(dead_zone_m, &rescue_iterations));
+  SYMSCAPE_RETURN_IF_ERROR(RescueLimbs(dead_zone_m, posed_scan, &rescue_iterations));
   summary.stages.push_back({"limbs", rescue_iterations, Now() - t0});
   Snapshot("rescue");
 
@@ -2189,6 +2201,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // left it, not at the start pose (a library pose is only near the scan's).
   prior_pose_ = pose_;
   Vertices V = mesh_;
+  BodyState before_fine;
+  ForEachBodyMember(&before_fine, [](const auto& member, auto& slot) { slot = member; });
+  SYMSCAPE_ASSIGN_OR_RETURN(const double score_before_fine, Score());
   bool fine_converged = false;
   int fine_iterations = 0;
   const int fine_cap = std::min(kMaxFineIterations, options_.max_iterations - used);
@@ -2226,6 +2241,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     Progress("fine", fine_iterations, matches.mean_distance_m);
     if (std::sqrt((mesh_ - before).rowwise().squaredNorm().mean()) < 0.0003) fine_converged = true;
   }
+  // A fine stage that made the fit clearly worse is undone (its iterations still count).
+  bool fine_kept = fine_iterations > 0;
+  if (fine_kept && !stopper_.stopped()) {
+    SYMSCAPE_ASSIGN_OR_RETURN(const double score_after_fine, Score());
+    if (score_after_fine > kFineUndoScoreRatio * score_before_fine) {
+      ForEachBodyMember(&before_fine, [](auto& member, auto& slot) { member = std::move(slot); });
+      V = mesh_;
+      fine_kept = false;
+    }
+  }
   summary.stages.push_back({"fine", fine_iterations, Now() - t0});
   Snapshot("fine");
 
@@ -2242,7 +2267,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // where the rest-coverage test runs: with pose hypotheses, no given start and a pose library;
   // otherwise every full scan with a fine stage gets the refit.) The time limit and cancellation
   // are checked before each of its two steps (the LM's 2 iterations take 0.2-0.4 s).
-  if (!options_.partial && !rest_scan && fine_iterations > 0) {
+  if (!options_.partial && !rest_scan && fine_kept) {
     t0 = Now();
     int refit_iterations = 0;
     if (!stopper_.Check()) {

@@ -679,12 +679,11 @@ TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
   ASSERT_TRUE(uncovered.ok()) << uncovered.status();
   EXPECT_GT(limbs(*uncovered), 0);
   EXPECT_LT(MeanVertexDistance(uncovered->mesh, s.truth_scan), 0.008);
-  // No limb covers the patch, so the round runs every search, the transplant first, and no refit
-  // is kept.
-  EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
-                                              "transplant-refit", "limb-search", "limb-refit",
-                                              "chain-search", "chain-refit", "rescue", "wrists",
-                                              "fine", "final"}));
+  // No library limb covers the patch: the transplant, first, moves no limb and has no refit (nor
+  // snapshots); the part and chain searches run and refit, and no refit is kept.
+  EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "limb-search",
+                                              "limb-refit", "chain-search", "chain-refit", "rescue",
+                                              "wrists", "fine", "final"}));
 }
 
 // Coarse to fine in the shape components: the start trials and the coarse stage's first phase fit

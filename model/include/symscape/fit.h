@@ -43,9 +43,10 @@ struct FitSnapshot {
   // follows; "coarse": after the coarse stage; "limb-search" and
   // "chain-search" and "transplant-search": right after each limb search of a rescue round (whole
   // parts, two-part chains, library limbs), "limb-refit", "chain-refit" and "transplant-refit":
-  // after their refits; "rescue": after the limb rescue
-  // (kept or not); "wrists": after the wrist search; "fine": after the fine stage; "final": the
-  // result (after the refit, when it runs).
+  // after their refits (a transplant that moves no limb has neither); "rescue": after the limb
+  // rescue (kept or not); "wrists": after the wrist search; "fine": after the fine stage (as it
+  // was before the stage when the stage is undone); "final": the result (after the refit, when it
+  // runs).
   std::string stage;
   Vertices mesh;  // T(β, θ) in the scan's frame and units
 };
@@ -78,9 +79,11 @@ struct FitOptions {
   // stage ran to the cap got no fine stage (fit-bench: posed #125 7.50 -> 6.35 mm, second posed
   // set #62 7.13 -> 5.91, single view #125 5.19 -> 4.33 with 45; fits that converge are unchanged).
   // 70: posed #75 (standing02) still ran its coarse stage to the cap of 45 (8.76 mm, no fine
-  // stage); it converges after 54 coarse iterations at 7.59 mm. Rest scans and single views
-  // converge well before either cap.
-  int max_iterations = 70;
+  // stage); it converges after 54 coarse iterations at 7.59 mm. 90: 11 of the wider posed set's 39
+  // scans and 4 of the 16 posed ones still ran to the cap of 70; with 90 the medians went 7.91 ->
+  // 7.52 mm (wider set), 7.19 -> 6.78 (posed; #75 7.19 -> 6.47). Rest scans and single views
+  // converge well before any of these caps.
+  int max_iterations = 90;
   double time_limit_s = 30.0;        // wall-clock budget, > 0
   double robust_loss_scale_m = 0.02; // Cauchy/Huber scale for point residuals, > 0
   bool return_registration = false;  // also compute the free-form registration V
