@@ -186,7 +186,7 @@ constexpr double kRestScanConvergedMovedM = 0.0005;
 constexpr double kSecondPhaseConvergedMovedM = 0.0001;
 constexpr int kMaxFineIterations = 12;
 // The fine stage is undone when it leaves the fit's score (Fitter::Score) more than this many times
-// what it was before the stage. On the wider posed set the stage changed the score by 0.97-1.15x,
+// what it was before the stage. On the wider posed set the stage changed the score by 0.91-1.15x,
 // but for #151 with 90 iterations, whose fine stage (12 iterations) took it from 9.7 to 23.9 mm
 // M_abs and its score 2.42x.
 constexpr double kFineUndoScoreRatio = 1.5;
