@@ -557,6 +557,13 @@ class Fitter {
     fn(shape_displacement_world_, s->shape_displacement_world);
     fn(shape_displacements_exact_, s->shape_displacements_exact);
   }
+  // Copies the body members into *s; moves them back from *s (which is left empty).
+  void SaveBody(BodyState* s) {
+    ForEachBodyMember(s, [](const auto& member, auto& slot) { slot = member; });
+  }
+  void RestoreBody(BodyState* s) {
+    ForEachBodyMember(s, [](auto& member, auto& slot) { member = std::move(slot); });
+  }
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
     std::swap(scan_index_, s->scan_index);
@@ -1730,7 +1737,7 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, bool posed_scan, int* itera
     const bool transplant_only = unexplained < kRescueUnexplained;
     // The body state to go back to (the scan and its index do not change here).
     BodyState saved;
-    ForEachBodyMember(&saved, [](const auto& member, auto& slot) { slot = member; });
+    SaveBody(&saved);
     // Three searches from the same body, each refitted: every arm and leg given the joint rotations
     // it has in a library pose (TransplantLimbs): bent as bodies bend, where the free searches bend
     // a limb towards the nearest points (with it the seated #25 of the posed bench went from 45.2
@@ -1780,24 +1787,24 @@ absl::Status Fitter::RescueLimbs(double dead_zone_m, bool posed_scan, int* itera
       if (search == Search::kTransplant || refit < score) {
         score = refit;
         SYMSCAPE_ASSIGN_OR_RETURN(left, UnexplainedSurface());
-        ForEachBodyMember(&first, [](const auto& member, auto& slot) { slot = member; });
+        SaveBody(&first);
       }
       if (search == Search::kTransplant && kept(score, left) && left < kRescueUnexplained) break;
     }
     // The best refit (none when the time ran out before the first) is kept when it scores clearly
     // better, or better and covers much of the unexplained surface.
     if (score == std::numeric_limits<double>::infinity()) {
-      ForEachBodyMember(&saved, [](auto& member, auto& slot) { member = std::move(slot); });
+      RestoreBody(&saved);
       break;
     }
-    ForEachBodyMember(&first, [](auto& member, auto& slot) { member = std::move(slot); });
+    RestoreBody(&first);
     if (kept(score, left)) {
       unexplained = left;
       best_score = score;
       prior_pose_ = pose_;
       continue;
     }
-    ForEachBodyMember(&saved, [](auto& member, auto& slot) { member = std::move(slot); });
+    RestoreBody(&saved);
     break;
   }
   loss_scale_m_ = loss_scale;
@@ -2201,12 +2208,16 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // left it, not at the start pose (a library pose is only near the scan's).
   prior_pose_ = pose_;
   Vertices V = mesh_;
-  BodyState before_fine;
-  ForEachBodyMember(&before_fine, [](const auto& member, auto& slot) { slot = member; });
-  SYMSCAPE_ASSIGN_OR_RETURN(const double score_before_fine, Score());
   bool fine_converged = false;
   int fine_iterations = 0;
   const int fine_cap = std::min(kMaxFineIterations, options_.max_iterations - used);
+  // The body to go back to when the stage is undone (below); not kept when the stage cannot run.
+  BodyState before_fine;
+  double score_before_fine = 0;
+  if (fine_cap > 0) {
+    SaveBody(&before_fine);
+    SYMSCAPE_ASSIGN_OR_RETURN(score_before_fine, Score());
+  }
   const std::vector<Component> all = Components(options_.shape_components, /*with_asym=*/true);
   while (!fine_converged && fine_iterations < fine_cap && !stopper_.Check()) {
     const Vertices before = mesh_;
@@ -2246,7 +2257,7 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   if (fine_kept && !stopper_.stopped()) {
     SYMSCAPE_ASSIGN_OR_RETURN(const double score_after_fine, Score());
     if (score_after_fine > kFineUndoScoreRatio * score_before_fine) {
-      ForEachBodyMember(&before_fine, [](auto& member, auto& slot) { member = std::move(slot); });
+      RestoreBody(&before_fine);
       V = mesh_;
       fine_kept = false;
     }
