@@ -1879,6 +1879,159 @@ TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
   EXPECT_EQ(StageIterations(*p, "refit"), -1);
 }
 
+// The mean distance of the vertices of parts `a` and `b` of `mesh` to those of `truth`.
+double PartsError(const Vertices& mesh, const Vertices& truth, const std::vector<int>& vertex_part,
+                  int a, int b) {
+  double sum = 0;
+  int n = 0;
+  for (int v = 0; v < mesh.rows(); ++v) {
+    if (vertex_part[v] != a && vertex_part[v] != b) continue;
+    sum += (mesh.row(v) - truth.row(v)).norm();
+    ++n;
+  }
+  return sum / std::max(1, n);
+}
+
+// A full scan that the rest-coverage test finds posed gets a rescue round even when the coarse
+// stage leaves none of its surface uncovered, and that round is the transplant search alone. The
+// posed case's scan with its left forearm folded back along the upper arm: the fold's points lie
+// along the upper arm, so the coarse stage, from library row 0 (whose forearm is straight), covers
+// every scan point while the fitted forearm and hand stick out where the scan has none. A library
+// row with the fold (the rest of its body at rest) gives the transplant that forearm, and its
+// refit is kept; without the rescue the forearm stays out, 170° off. A rest scan of the same
+// model, found to be one, gets no rescue round.
+TEST_F(FitTest, CoveredPosedScanGetsTheTransplantRoundAlone) {
+  const PartTree& tree = model().body().parts;
+  const int arm = tree.Find("upperarm.L"), forearm = tree.Find("forearm.L");
+  const int hand = tree.Find("hand.L");
+  ASSERT_GE(arm, 0);
+  ASSERT_GE(forearm, 0);
+  ASSERT_GE(hand, 0);
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  Pose truth = c.pose;
+  truth.rotations[forearm] = Eigen::Vector3d(0, 2.9, 0);  // 166° about the elbow
+  ScanSynthOptions synth = Synth(5000, 21);
+  synth.random_rotation = true;
+  absl::StatusOr<testutil::ScanFixture> s =
+      testutil::MakeScan(model(), testutil::RandomShape(*data_, 4, 0, 21), truth, synth);
+  ASSERT_TRUE(s.ok()) << s.status();
+  ModelData data = c.model->data();
+  Pose folded = Pose::Rest(parts());
+  folded.rotations[arm] = truth.rotations[arm];
+  folded.rotations[forearm] = truth.rotations[forearm];
+  const Eigen::Index rows = data.pose_library.rows();
+  data.pose_library.conservativeResize(rows + 1, Eigen::NoChange);
+  data.pose_library.row(rows) = folded.ToVector().head(3 * parts()).transpose();
+  absl::StatusOr<std::shared_ptr<const BodyModel>> m = BodyModel::Create(std::move(data));
+  ASSERT_TRUE(m.ok()) << m.status();
+  absl::StatusOr<std::shared_ptr<const internal::FitModelCache>> cache =
+      internal::GetFitModelCache(**m);
+  ASSERT_TRUE(cache.ok()) << cache.status();
+  const std::vector<int>& vertex_part = (*cache)->layout.vertex_part;
+
+  FitOptions o = Options();
+  std::vector<std::string> stages;
+  Vertices coarse;
+  o.snapshot = [&](const FitSnapshot& snap) {
+    stages.push_back(snap.stage);
+    if (snap.stage == "coarse") coarse = snap.mesh;
+  };
+  absl::StatusOr<FitResult> r = Fit(**m, s->scan.cloud, o);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(stages,
+            (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
+                                      "transplant-refit", "rescue", "wrists", "fine", "final"}));
+  EXPECT_EQ(r->summary.start_pose, 0);
+  EXPECT_EQ(StageIterations(*r, "limbs"), 6);  // one refit (kRescueIterations)
+  EXPECT_EQ(StageIterations(*r, "refit"), 1);  // rest scans have none: found posed
+  // Covered: fewer than 0.3% (kRescueUnexplained) of the scan points are farther than 5 cm from
+  // every vertex of the coarse stage's mesh, so fewer still from its surface.
+  ASSERT_EQ(coarse.rows(), model().num_vertices());
+  internal::PointIndex vertices;
+  ASSERT_TRUE(vertices.Build(coarse).ok());
+  std::vector<int> nearest;
+  std::vector<double> d2;
+  vertices.Nearest(s->scan.cloud.points, nullptr, 1, &nearest, &d2);
+  const auto far = std::count_if(d2.begin(), d2.end(), [](double d) { return d > 0.05 * 0.05; });
+  EXPECT_LT(static_cast<double>(far) / d2.size(), 0.003) << far << " of " << d2.size();
+  // Yet the forearm and hand were wrong after the coarse stage and end on the truth.
+  const double coarse_arm = PartsError(coarse, s->truth_scan, vertex_part, forearm, hand);
+  const double final_arm = PartsError(r->mesh, s->truth_scan, vertex_part, forearm, hand);
+  RecordProperty("coarse_forearm_hand_mm", std::to_string(1000 * coarse_arm));
+  RecordProperty("final_forearm_hand_mm", std::to_string(1000 * final_arm));
+  EXPECT_GT(coarse_arm, 0.1);
+  EXPECT_LT(final_arm, 0.01);
+  const std::vector<Eigen::Matrix3d> fit_world = WorldRotations(tree, r->pose);
+  const std::vector<Eigen::Matrix3d> true_world = WorldRotations(tree, truth);
+  const Eigen::Matrix3d scan_to_model = r->summary.rotation * s->scan.rotation;
+  EXPECT_LT(MatrixToAxisAngle(fit_world[forearm].transpose() * scan_to_model * true_world[forearm])
+                .norm(),
+            5 * M_PI / 180);
+  const double m_abs = MeanVertexDistance(r->mesh, s->truth_scan);
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
+  EXPECT_LT(m_abs, 0.004) << r->summary.message;  // 2.3 mm at the time of writing
+
+  FitOptions without = Options();
+  without.rescue_limbs = false;
+  absl::StatusOr<FitResult> plain = Fit(**m, s->scan.cloud, without);
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  EXPECT_GT(PartsError(plain->mesh, s->truth_scan, vertex_part, forearm, hand), 0.1);
+  EXPECT_GT(MeanVertexDistance(plain->mesh, s->truth_scan), 3 * m_abs);  // 22 mm
+
+  const testutil::ScanFixture near_rest = Scan(3, 0.3, Synth(4000, 3));
+  stages.clear();
+  absl::StatusOr<FitResult> rest = Fit(**m, near_rest.scan.cloud, o);
+  ASSERT_TRUE(rest.ok()) << rest.status();
+  EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "rescue", "wrists",
+                                              "fine", "final"}));
+  EXPECT_EQ(StageIterations(*rest, "limbs"), 0);
+  EXPECT_EQ(StageIterations(*rest, "refit"), -1);  // found to be a rest scan
+  EXPECT_LT(MeanVertexDistance(rest->mesh, near_rest.truth_scan), 0.006);
+}
+
+// A fine stage that leaves the fit's score more than kFineUndoScoreRatio times what it was is
+// undone: the body goes back to where the stage found it, V with it, and the refit does not run.
+// The posed case from its true pose with a robust loss scale of 0.4 mm, under the scan's 1 mm
+// noise: in its 12 iterations the fine stage walks the body off the scan (score 1.73x, M_abs 1.4
+// -> 14 mm; 7 mm at the end were the stage kept and the refit run). At the default scale the same
+// fit keeps the stage.
+TEST_F(FitTest, FineStageThatWorsensTheScoreIsUndone) {
+  const PosedCase c = MakePosedCase(*data_, model());
+  ASSERT_NE(c.model, nullptr);
+  FitOptions o = Options();
+  o.start = GivenStart(c, model(), c.pose);  // no rest-coverage test: the full scan counts as posed
+  o.return_registration = true;
+  Vertices wrists, fine;
+  o.snapshot = [&](const FitSnapshot& s) {
+    if (s.stage == "wrists") wrists = s.mesh;
+    if (s.stage == "fine") fine = s.mesh;
+  };
+  FitOptions tight = o;
+  tight.robust_loss_scale_m = 0.0004;
+  absl::StatusOr<FitResult> r = Fit(*c.model, c.scan.scan.cloud, tight);
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(StageIterations(*r, "fine"), 12);  // the iterations still count
+  EXPECT_EQ(StageIterations(*r, "refit"), -1);
+  EXPECT_EQ(StageIterations(*r, "registration"), 1);
+  ASSERT_EQ(wrists.rows(), model().num_vertices());
+  EXPECT_TRUE(fine == wrists);     // the body before the stage, to the bit
+  EXPECT_TRUE(r->mesh == wrists);  // and nothing moved it after
+  const double m_abs = MeanVertexDistance(r->mesh, c.scan.truth_scan);
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_abs));
+  EXPECT_LT(m_abs, 0.002);  // 1.4 mm
+  // The registration is V stepped once from the restored body, not from the stage's V (2.2 mm
+  // from the mesh that way).
+  ASSERT_EQ(r->registration.rows(), model().num_vertices());
+  EXPECT_LT(MeanVertexDistance(r->registration, r->mesh), 0.0005);  // 0.08 mm
+
+  absl::StatusOr<FitResult> kept = Fit(*c.model, c.scan.scan.cloud, o);
+  ASSERT_TRUE(kept.ok()) << kept.status();
+  EXPECT_GT(StageIterations(*kept, "fine"), 0);
+  EXPECT_EQ(StageIterations(*kept, "refit"), 1);
+  EXPECT_FALSE(fine == wrists);
+}
+
 // The k nearest points come nearest first and agree with a brute-force search; past the indexed
 // points' count the entries stay empty (index -1, infinite distance).
 TEST(CorrespondenceTest, KNearestMatchesBruteForce) {
