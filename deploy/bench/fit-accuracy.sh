@@ -3,7 +3,7 @@
 # of their median M_abs, median CPU time per fit and orientation count.
 #
 #   deploy/bench/fit-accuracy.sh --model FILE --dataset DIR [--out DIR] [--sets "NAME ..."]
-#                                [--time-limit S] [--threads T]
+#                                [--time-limit S] [--threads T] [--points N]
 #
 # Sets (default: all, in this order):
 #   shapes       8 held-out bodies near the rest pose, full scans     (--set shapes --count 8)
@@ -15,8 +15,8 @@
 #   wide-truth   the wide set started from the true pose
 #   wide-shapes  40 more bodies near the rest pose, test shapes 1, 6, ..., 196 (--count 40 --offset 1)
 #   wide-single-view  the same 40 seen from one side
-# Every scan is 30,000 surface points with 2 mm noise and 3% outliers, randomly rotated, some in
-# millimetres (fit-bench's defaults). Each set's full output goes to OUT/NAME.txt (written under
+# Every scan is 30,000 surface points (--points N for another size) with 2 mm noise and 3% outliers,
+# randomly rotated, some in millimetres (fit-bench's defaults). Each set's full output goes to OUT/NAME.txt (written under
 # another name and renamed when the run succeeded); OUT defaults to a new folder under /tmp.
 # Environment: SYMSCAPE_BIN_DIR (default $SYMSCAPE_BUILD_DIR/bin, build/bin).
 set -euo pipefail
@@ -26,7 +26,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 source "$ROOT/deploy/common.sh"
 BIN="${SYMSCAPE_BIN_DIR:-$SYMSCAPE_BIN}"
 ALL_SETS="shapes single-view posed posed2 truth wide wide-truth wide-shapes wide-single-view"
-MODEL="" DATASET="" OUT="" SETS="$ALL_SETS" TIME_LIMIT=300 THREADS=1
+MODEL="" DATASET="" OUT="" SETS="$ALL_SETS" TIME_LIMIT=300 THREADS=1 POINTS=30000
 while [ $# -gt 0 ]; do
   case "$1" in
     --model) MODEL="$2"; shift 2 ;;
@@ -35,6 +35,7 @@ while [ $# -gt 0 ]; do
     --sets) SETS="$2"; shift 2 ;;
     --time-limit) TIME_LIMIT="$2"; shift 2 ;;
     --threads) THREADS="$2"; shift 2 ;;
+    --points) POINTS="$2"; shift 2 ;;
     *) die "unknown argument '$1' (see the header of $0)" ;;
   esac
 done
@@ -42,6 +43,7 @@ done
 [ -d "$DATASET" ] || die "--dataset: no dataset folder at '$DATASET'"
 [[ "$TIME_LIMIT" =~ ^[1-9][0-9]*$ ]] || die "--time-limit: '$TIME_LIMIT' is not a positive number of seconds"
 [[ "$THREADS" =~ ^[1-9][0-9]*$ ]] || die "--threads: '$THREADS' is not a positive integer"
+[[ "$POINTS" =~ ^[1-9][0-9]*$ ]] || die "--points: '$POINTS' is not a positive integer"
 [ -x "$BIN/symscape-model" ] || die "$BIN/symscape-model is not built"
 read -r -a SET_LIST <<<"$SETS"
 [ "${#SET_LIST[@]}" -gt 0 ] || die "--sets: no set named"
@@ -68,13 +70,13 @@ set_flags() {
   esac
 }
 
-log "fit-accuracy: model $MODEL, dataset $DATASET, output in $OUT"
+log "fit-accuracy: model $MODEL, dataset $DATASET, $POINTS points per scan, output in $OUT"
 for s in "${SET_LIST[@]}"; do
   read -r -a flags <<<"$(set_flags "$s")"
   log "set $s: fit-bench ${flags[*]}"
   partial="$OUT/.$s.txt.partial"
   if ! "$BIN/symscape-model" fit-bench --model "$MODEL" --dataset "$DATASET" --threads "$THREADS" \
-      --time-limit "$TIME_LIMIT" "${flags[@]}" >"$partial" 2>&1; then
+      --time-limit "$TIME_LIMIT" --points "$POINTS" "${flags[@]}" >"$partial" 2>&1; then
     tail -n 5 "$partial" >&2 || true
     rm -f "$partial"
     die "set $s: fit-bench failed (see the lines above)"
