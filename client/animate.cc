@@ -1,9 +1,9 @@
 #include "client/animate.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <condition_variable>
-#include <algorithm>
 #include <fstream>
 #include <map>
 #include <memory>
@@ -152,8 +152,8 @@ bool Resumable(const grpc::Status& status) {
 // sink rejected, a malformed reply), which is never resumed.
 grpc::Status RunOneStream(BodyModelClient& client, const AnimateConfig& config,
                           const PoseSource& poses, const FrameSink& sink, Clock::time_point t0,
-                          std::chrono::system_clock::time_point deadline,
-                          AnimateProgress* progress, absl::Status* local) {
+                          std::chrono::system_clock::time_point deadline, AnimateProgress* progress,
+                          absl::Status* local) {
   grpc::ClientContext context;
   if (config.timeout_s > 0) context.set_deadline(deadline);
   auto stream = client.stub().Animate(&context);

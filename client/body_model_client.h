@@ -3,11 +3,11 @@
 #ifndef SYMSCAPE_CLIENT_BODY_MODEL_CLIENT_H_
 #define SYMSCAPE_CLIENT_BODY_MODEL_CLIENT_H_
 
-#include <grpcpp/grpcpp.h>
-
 #include <functional>
 #include <memory>
 #include <string>
+
+#include <grpcpp/grpcpp.h>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"

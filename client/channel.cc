@@ -4,13 +4,13 @@
 #include <netdb.h>
 #include <sys/socket.h>
 
-#include <grpcpp/support/client_interceptor.h>
-
 #include <cerrno>
 #include <cstdio>
 #include <cstring>
 #include <iterator>
 #include <set>
+
+#include <grpcpp/support/client_interceptor.h>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
@@ -82,7 +82,6 @@ absl::Status Resolve(const std::string& host, std::vector<std::string>* v4,
   freeaddrinfo(result);
   return absl::OkStatus();
 }
-
 
 // Adds the authorization header to every call made on the channel: unary, streaming, and the
 // calls of every command, without each of them having to remember it. The header travels in

@@ -2,11 +2,11 @@
 #ifndef SYMSCAPE_CLIENT_CHANNEL_H_
 #define SYMSCAPE_CLIENT_CHANNEL_H_
 
-#include <grpcpp/grpcpp.h>
-
 #include <memory>
 #include <string>
 #include <vector>
+
+#include <grpcpp/grpcpp.h>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"

@@ -2,6 +2,7 @@
 
 #include <chrono>
 #include <filesystem>
+
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"

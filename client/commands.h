@@ -3,9 +3,10 @@
 #ifndef SYMSCAPE_CLIENT_COMMANDS_H_
 #define SYMSCAPE_CLIENT_COMMANDS_H_
 
-#include <nlohmann/json.hpp>
 #include <ostream>
 #include <string>
+
+#include <nlohmann/json.hpp>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"

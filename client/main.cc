@@ -1,12 +1,13 @@
 // symscape-client: health | info | fit | animate | bench against one or several symscape servers.
 #include <unistd.h>
 
-#include <CLI/CLI.hpp>
 #include <cstdio>
 #include <iostream>
-#include <string>
 #include <optional>
+#include <string>
 #include <vector>
+
+#include <CLI/CLI.hpp>
 
 #include "client/batch_fit.h"
 #include "client/body_model_client.h"
@@ -129,7 +130,8 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   bench_cmd->add_option("--json", bench.json, "JSON report");
 
-  if (std::optional<int> code = symscape::ParseCommandLine("symscape-client", app, argc, argv)) return *code;
+  if (std::optional<int> code = symscape::ParseCommandLine("symscape-client", app, argc, argv))
+    return *code;
 
   // The health command must see NOT_SERVING, not have the balancer hide the backend.
   if (health->parsed()) channel_config.lb_health_check = false;

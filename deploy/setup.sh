@@ -17,6 +17,7 @@ SYMSCAPE_APT_PACKAGES=(
   libpcl-dev libspdlog-dev libgtest-dev libgmock-dev nlohmann-json3-dev libcli11-dev
   zlib1g-dev openssl ca-certificates
   python3-yaml  # deploy/check-deploy.sh parses the Kubernetes manifests with it
+  clang-format  # deploy/test.sh checks our sources' format with it
 )
 
 apt_installed() {

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sets the machine up, builds everything (Release, build/ or $SYMSCAPE_BUILD_DIR) and runs the
 # whole test suite.
-# Exit code: ctest's. A clang-format check over our sources reports but does not fail the run.
+# Exit code: ctest's, or 1 when the tests pass but a source file is not clang-formatted (the check
+# runs after the build, and the tests run either way).
 set -euo pipefail
 
 # shellcheck source=deploy/setup.sh
@@ -33,18 +34,23 @@ check_format() {
   done
   if [ "${#bad[@]}" -eq 0 ]; then
     log "clang-format: ${#files[@]} files clean"
-  else
-    log "clang-format: ${#bad[@]} of ${#files[@]} files need formatting (not fatal):"
-    printf '  %s\n' "${bad[@]}" >&2
+    return 0
   fi
+  log "clang-format: ${#bad[@]} of ${#files[@]} files need formatting (clang-format -i FILE):"
+  printf '  %s\n' "${bad[@]}" >&2
+  return 1
 }
 
 main() {
   symscape_setup
   configure_and_build
-  check_format
-  local rc=0
+  local format_rc=0 rc=0
+  check_format || format_rc=$?
   ctest --test-dir "$SYMSCAPE_BUILD_PATH" --output-on-failure -j2 || rc=$?
+  if [ "$rc" -eq 0 ] && [ "$format_rc" -ne 0 ]; then
+    log "the tests passed, but the format check failed (see above)"
+    rc=1
+  fi
   exit "$rc"
 }
 

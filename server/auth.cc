@@ -1,5 +1,11 @@
 #include "server/auth.h"
 
+#include <cerrno>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <memory>
+
 #include <openssl/bio.h>
 #include <openssl/crypto.h>
 #include <openssl/err.h>
@@ -7,12 +13,6 @@
 #include <openssl/pem.h>
 #include <openssl/x509.h>
 #include <spdlog/spdlog.h>
-
-#include <cerrno>
-#include <chrono>
-#include <cstdio>
-#include <cstring>
-#include <memory>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
@@ -24,7 +24,6 @@ namespace {
 
 // Certificates and keys are small; anything bigger is the wrong file.
 constexpr size_t kMaxPemBytes = 1 << 20;
-
 
 // OpenSSL's most recent error as text (and the queue cleared), for messages.
 std::string OpenSslError() {
@@ -92,8 +91,8 @@ absl::StatusOr<TlsKeyPair> LoadTlsKeyPair(const std::string& cert_file,
   std::unique_ptr<X509, X509Free> leaf(
       cert_bio ? PEM_read_bio_X509(cert_bio.get(), nullptr, nullptr, nullptr) : nullptr);
   if (leaf == nullptr) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "tls-cert '", cert_file, "': not a PEM certificate (", OpenSslError(), ")"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("tls-cert '", cert_file, "': not a PEM certificate (", OpenSslError(), ")"));
   }
   // An empty passphrase callback: an encrypted key fails here instead of prompting on a tty.
   std::unique_ptr<BIO, BioFree> key_bio = MemoryBio(*key);
@@ -101,9 +100,8 @@ absl::StatusOr<TlsKeyPair> LoadTlsKeyPair(const std::string& cert_file,
   std::unique_ptr<EVP_PKEY, PkeyFree> pkey(
       key_bio ? PEM_read_bio_PrivateKey(key_bio.get(), nullptr, no_passphrase, nullptr) : nullptr);
   if (pkey == nullptr) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("tls-key '", key_file,
-                     "': not an unencrypted PEM private key (", OpenSslError(), ")"));
+    return absl::InvalidArgumentError(absl::StrCat(
+        "tls-key '", key_file, "': not an unencrypted PEM private key (", OpenSslError(), ")"));
   }
   if (X509_check_private_key(leaf.get(), pkey.get()) != 1) {
     ERR_clear_error();
@@ -118,7 +116,6 @@ absl::StatusOr<TlsKeyPair> LoadTlsKeyPair(const std::string& cert_file,
   }
   return TlsKeyPair{*std::move(cert), *std::move(key)};
 }
-
 
 BearerTokenChecker::BearerTokenChecker(absl::string_view token) : digest_(Sha256(token)) {}
 

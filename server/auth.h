@@ -3,13 +3,13 @@
 #ifndef SYMSCAPE_SERVER_AUTH_H_
 #define SYMSCAPE_SERVER_AUTH_H_
 
-#include <grpcpp/grpcpp.h>
-
 #include <array>
 #include <atomic>
 #include <cstdint>
 #include <map>
 #include <string>
+
+#include <grpcpp/grpcpp.h>
 
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
@@ -29,7 +29,6 @@ struct TlsKeyPair {
 // does not parse or the key is not the certificate's; every message names the file.
 absl::StatusOr<TlsKeyPair> LoadTlsKeyPair(const std::string& cert_file,
                                           const std::string& key_file);
-
 
 // Checks "authorization: Bearer <token>" call metadata against one token. Only a SHA-256 digest
 // of the token is kept, and digests are compared in constant time, so neither the comparison's

@@ -1,12 +1,12 @@
 #include "server/body_model_service.h"
 
-#include <google/protobuf/arena.h>
-
 #include <algorithm>
 #include <limits>
 #include <mutex>
 #include <string>
 #include <utility>
+
+#include <google/protobuf/arena.h>
 
 #include "absl/strings/str_cat.h"
 #include "server/benchmark.h"

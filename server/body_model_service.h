@@ -4,14 +4,14 @@
 #ifndef SYMSCAPE_SERVER_BODY_MODEL_SERVICE_H_
 #define SYMSCAPE_SERVER_BODY_MODEL_SERVICE_H_
 
-#include <google/protobuf/message.h>
-#include <grpcpp/grpcpp.h>
-
 #include <atomic>
 #include <chrono>
 #include <cstdint>
 #include <functional>
 #include <memory>
+
+#include <google/protobuf/message.h>
+#include <grpcpp/grpcpp.h>
 
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"

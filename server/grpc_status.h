@@ -2,12 +2,12 @@
 #ifndef SYMSCAPE_SERVER_GRPC_STATUS_H_
 #define SYMSCAPE_SERVER_GRPC_STATUS_H_
 
-#include <grpcpp/support/status.h>
-
 #include <exception>
 #include <new>
 #include <string>
 #include <utility>
+
+#include <grpcpp/support/status.h>
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"

@@ -1,14 +1,15 @@
 // symscape-server: loads one trained model and serves symscape.v1.BodyModelService over gRPC.
 #include <pthread.h>
 #include <signal.h>
-#include <spdlog/spdlog.h>
 
-#include <CLI/CLI.hpp>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <string>
 #include <thread>
+
+#include <CLI/CLI.hpp>
+#include <spdlog/spdlog.h>
 
 #include "absl/strings/str_format.h"
 #include "server/auth.h"
@@ -81,8 +82,8 @@ int main(int argc, char** argv) {
   CLI::Option* tls_cert =
       app.add_option("--tls-cert", options.tls_cert_file,
                      "PEM certificate chain: serve TLS only (needs --tls-key; default plaintext)");
-  CLI::Option* tls_key =
-      app.add_option("--tls-key", options.tls_key_file, "Unencrypted PEM private key of --tls-cert");
+  CLI::Option* tls_key = app.add_option("--tls-key", options.tls_key_file,
+                                        "Unencrypted PEM private key of --tls-cert");
   tls_cert->needs(tls_key);
   tls_key->needs(tls_cert);
   app.add_option("--auth-token-file", options.auth_token_file,
@@ -164,8 +165,7 @@ int main(int argc, char** argv) {
     spdlog::info(
         "received {}: NOT_SERVING; serving new calls for {} s more, then refusing them and "
         "draining in-flight calls for up to {} s",
-        signal_number == SIGTERM ? "SIGTERM" : "SIGINT", options.drain_s,
-        options.shutdown_grace_s);
+        signal_number == SIGTERM ? "SIGTERM" : "SIGINT", options.drain_s, options.shutdown_grace_s);
     (*server)->Shutdown(std::chrono::duration<double>(options.shutdown_grace_s),
                         std::chrono::duration<double>(options.drain_s));
   });

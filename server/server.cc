@@ -1,10 +1,10 @@
 #include "server/server.h"
 
+#include <thread>
+
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <spdlog/spdlog.h>
-
-#include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "symscape/small_file.h"
@@ -24,7 +24,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(std::shared_ptr<const Body
     SYMSCAPE_ASSIGN_OR_RETURN(TlsKeyPair pair,
                               LoadTlsKeyPair(options.tls_cert_file, options.tls_key_file));
     grpc::SslServerCredentialsOptions ssl;
-    ssl.pem_key_cert_pairs.push_back({std::move(pair.private_key_pem), std::move(pair.cert_chain_pem)});
+    ssl.pem_key_cert_pairs.push_back(
+        {std::move(pair.private_key_pem), std::move(pair.cert_chain_pem)});
     credentials = grpc::SslServerCredentials(ssl);
   }
   std::string token;

@@ -2,13 +2,13 @@
 #ifndef SYMSCAPE_SERVER_SERVER_H_
 #define SYMSCAPE_SERVER_SERVER_H_
 
-#include <grpcpp/grpcpp.h>
-
 #include <chrono>
 #include <condition_variable>
 #include <memory>
 #include <mutex>
 #include <string>
+
+#include <grpcpp/grpcpp.h>
 
 #include "absl/status/statusor.h"
 #include "server/auth.h"

@@ -6,11 +6,11 @@
 // each length against the bytes that remain, and only then trusts the checksum.
 #include "symscape/array_file.h"
 
-#include <zlib.h>
-
 #include <cstring>
 #include <limits>
 #include <utility>
+
+#include <zlib.h>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"

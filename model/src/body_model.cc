@@ -319,10 +319,10 @@ CompactShapeSpace MakeCompactShapeSpace(const ModelData& d) {
   }
   Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor> mean;
   if (!CompactIfMirrorExact(d.shape_mean.data(), 1, c.faces, c.mirror, nf, 1.0f, &mean) ||
-      !CompactIfMirrorExact(d.shape_basis.data(), d.shape_basis.rows(), c.faces, c.mirror, nf,
-                            1.0f, &c.basis) ||
-      !CompactIfMirrorExact(d.asym_basis.data(), d.asym_basis.rows(), c.faces, c.mirror, nf,
-                            -1.0f, &c.asym)) {
+      !CompactIfMirrorExact(d.shape_basis.data(), d.shape_basis.rows(), c.faces, c.mirror, nf, 1.0f,
+                            &c.basis) ||
+      !CompactIfMirrorExact(d.asym_basis.data(), d.asym_basis.rows(), c.faces, c.mirror, nf, -1.0f,
+                            &c.asym)) {
     return CompactShapeSpace();
   }
   c.mean.assign(mean.data(), mean.data() + mean.size());
@@ -556,8 +556,8 @@ absl::StatusOr<std::shared_ptr<const BodyModel>> BodyModel::Create(ModelData dat
   return std::shared_ptr<const BodyModel>(std::move(model));
 }
 
-absl::StatusOr<ModelData> BodyModel::WithModel(
-    ModelData data, const std::function<void(const BodyModel&)>& use) {
+absl::StatusOr<ModelData> BodyModel::WithModel(ModelData data,
+                                               const std::function<void(const BodyModel&)>& use) {
   // Owned here alone: `use` sees a reference and the object is not const, so its data may be
   // moved out when `use` returns.
   std::unique_ptr<BodyModel> model(new BodyModel(std::move(data)));

@@ -26,8 +26,8 @@ absl::StatusOr<const NamedArray*> Get(const ArrayBundle& b, const std::string& f
   const NamedArray& a = it->second;
   if (a.dtype != dtype) return Bad(file, absl::StrCat("array \"", name, "\" has the wrong type"));
   if (a.dims.size() != dims.size())
-    return Bad(file, absl::StrCat("array \"", name, "\" has ", a.dims.size(), " dimensions, expected ",
-                                  dims.size()));
+    return Bad(file, absl::StrCat("array \"", name, "\" has ", a.dims.size(),
+                                  " dimensions, expected ", dims.size()));
   for (size_t i = 0; i < dims.size(); ++i)
     if (dims[i] >= 0 && a.dims[i] != static_cast<uint64_t>(dims[i]))
       return Bad(file, absl::StrCat("array \"", name, "\" dimension ", i, " is ", a.dims[i],
@@ -109,22 +109,25 @@ absl::Status SaveTemplate(const BodyTemplate& body, const std::string& path) {
 absl::StatusOr<BodyTemplate> LoadTemplate(const std::string& path) {
   SYMSCAPE_ASSIGN_OR_RETURN(ArrayBundle b, ReadArrayBundle(path));
   BodyTemplate body;
-  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* v, Get(b, path, "vertices", DType::kFloat32, {-1, 3}));
+  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* v,
+                            Get(b, path, "vertices", DType::kFloat32, {-1, 3}));
   const int nv = static_cast<int>(v->dims[0]);
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* f, Get(b, path, "faces", DType::kInt32, {-1, 3}));
   const int nf = static_cast<int>(f->dims[0]);
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* pp, Get(b, path, "part_parent", DType::kInt32, {-1}));
   const int np = static_cast<int>(pp->dims[0]);
-  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* vm, Get(b, path, "vertex_mirror", DType::kInt32, {nv}));
+  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* vm,
+                            Get(b, path, "vertex_mirror", DType::kInt32, {nv}));
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* fm, Get(b, path, "face_mirror", DType::kInt32, {nf}));
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* fp, Get(b, path, "face_part", DType::kInt32, {nf}));
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* pm, Get(b, path, "part_mirror", DType::kInt32, {np}));
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* pn, Get(b, path, "part_names", DType::kUInt8, {-1}));
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* j, Get(b, path, "joints", DType::kFloat32, {np, 3}));
-  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* so, Get(b, path, "skin_offsets", DType::kInt32, {nv + 1}));
+  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* so,
+                            Get(b, path, "skin_offsets", DType::kInt32, {nv + 1}));
   SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* sp, Get(b, path, "skin_parts", DType::kInt32, {-1}));
-  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* sw,
-                            Get(b, path, "skin_weights", DType::kFloat32, {static_cast<int64_t>(sp->dims[0])}));
+  SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* sw, Get(b, path, "skin_weights", DType::kFloat32,
+                                                      {static_cast<int64_t>(sp->dims[0])}));
   body.vertices.resize(nv, 3);
   for (int i = 0; i < nv; ++i)
     for (int c = 0; c < 3; ++c) body.vertices(i, c) = v->f32()[3 * i + c];
@@ -151,7 +154,8 @@ absl::StatusOr<BodyTemplate> LoadTemplate(const std::string& path) {
     return Bad(path, "skin_offsets do not cover skin_parts");
   for (int i = 0; i < nv; ++i) {
     if (off[i + 1] < off[i]) return Bad(path, "skin_offsets decrease");
-    for (int k = off[i]; k < off[i + 1]; ++k) body.skin_weights[i].push_back({sp->i32()[k], sw->f32()[k]});
+    for (int k = off[i]; k < off[i + 1]; ++k)
+      body.skin_weights[i].push_back({sp->i32()[k], sw->f32()[k]});
   }
   absl::Status s = body.Validate();
   if (!s.ok()) return Bad(path, absl::StrCat("invalid template: ", s.message()));
@@ -162,7 +166,8 @@ absl::StatusOr<Dataset> LoadDataset(const std::string& dir) {
   Dataset d;
   d.dir = dir;
   SYMSCAPE_ASSIGN_OR_RETURN(d.manifest_json, ReadText(dir + "/manifest.json"));
-  d.manifest_digest = absl::StrFormat("crc32:%08x", Crc32(d.manifest_json.data(), d.manifest_json.size()));
+  d.manifest_digest =
+      absl::StrFormat("crc32:%08x", Crc32(d.manifest_json.data(), d.manifest_json.size()));
   SYMSCAPE_ASSIGN_OR_RETURN(d.body, LoadTemplate(dir + "/template.ssa"));
   const int nv = d.body.num_vertices(), np = d.body.num_parts();
   {
@@ -190,9 +195,9 @@ absl::StatusOr<Dataset> LoadDataset(const std::string& dir) {
       const bool train = std::string(split) == "train";
       const MeshSet& meshes = train ? d.poses.train : d.poses.test;
       std::vector<PoseRecord>& recs = train ? d.poses.train_records : d.poses.test_records;
-      SYMSCAPE_ASSIGN_OR_RETURN(
-          const NamedArray* truth,
-          Get(b, file, absl::StrCat(split, "_truth"), DType::kFloat32, {meshes.num_meshes, 3 * np + 3}));
+      SYMSCAPE_ASSIGN_OR_RETURN(const NamedArray* truth,
+                                Get(b, file, absl::StrCat(split, "_truth"), DType::kFloat32,
+                                    {meshes.num_meshes, 3 * np + 3}));
       if (static_cast<int>(j[split].size()) != meshes.num_meshes)
         return Bad(jfile, absl::StrCat(split, ": ", j[split].size(), " records for ",
                                        meshes.num_meshes, " meshes"));
@@ -205,7 +210,8 @@ absl::StatusOr<Dataset> LoadDataset(const std::string& dir) {
         if (rec.subject < 0 || rec.subject >= d.poses.subject_rest.num_meshes)
           return Bad(jfile, absl::StrCat(split, " record ", i, " has an invalid subject"));
         Eigen::VectorXd x(3 * np + 3);
-        for (int k = 0; k < x.size(); ++k) x[k] = truth->f32()[static_cast<size_t>(i) * x.size() + k];
+        for (int k = 0; k < x.size(); ++k)
+          x[k] = truth->f32()[static_cast<size_t>(i) * x.size() + k];
         SYMSCAPE_ASSIGN_OR_RETURN(rec.truth, Pose::FromVector(x, np));
         recs.push_back(std::move(rec));
       }

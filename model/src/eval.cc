@@ -33,7 +33,9 @@ double Ms(Clock::time_point a, Clock::time_point b) {
 }
 
 // Column-major flattening of an |V| x 3 mesh (x block, then y, then z).
-Eigen::VectorXd Flat(const Vertices& v) { return Eigen::Map<const Eigen::VectorXd>(v.data(), v.size()); }
+Eigen::VectorXd Flat(const Vertices& v) {
+  return Eigen::Map<const Eigen::VectorXd>(v.data(), v.size());
+}
 Vertices Unflat(const Eigen::VectorXd& x) {
   return Eigen::Map<const Vertices>(x.data(), x.size() / 3, 3);
 }
@@ -41,7 +43,8 @@ Vertices Unflat(const Eigen::VectorXd& x) {
 struct ErrorStats {
   double mean_mm = 0, max_mm = 0, min_mm = 0;
 };
-ErrorStats VertexErrors(const Vertices& a, const Vertices& b, std::vector<double>* per_vertex = nullptr) {
+ErrorStats VertexErrors(const Vertices& a, const Vertices& b,
+                        std::vector<double>* per_vertex = nullptr) {
   const Eigen::VectorXd d = (a - b).rowwise().norm() * 1000.0;
   if (per_vertex) per_vertex->assign(d.data(), d.data() + d.size());
   return {d.mean(), d.maxCoeff(), d.minCoeff()};
@@ -92,9 +95,10 @@ class FieldFit {
 };
 
 // Displacement fields of the first k (symmetric or antisymmetric) components at `pose`.
-absl::StatusOr<Eigen::MatrixXd> ComponentFields(const BodyModel& model, const ShapeParams& base_shape,
-                                                const Pose& pose, int k, bool asym,
-                                                Eigen::VectorXd* base, int threads) {
+absl::StatusOr<Eigen::MatrixXd> ComponentFields(const BodyModel& model,
+                                                const ShapeParams& base_shape, const Pose& pose,
+                                                int k, bool asym, Eigen::VectorXd* base,
+                                                int threads) {
   SYMSCAPE_ASSIGN_OR_RETURN(Vertices v0, model.Synthesize(base_shape, pose));
   *base = Flat(v0);
   Eigen::MatrixXd F(base->size(), k);
@@ -132,7 +136,10 @@ class PoseFitter {
   using RowMat3 = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
 
   PoseFitter(const BodyModel& model, const ShapeParams& shape, const Vertices& target)
-      : model_(model), tree_(model.body().parts), target_(Flat(target)), np_(model.num_parts()),
+      : model_(model),
+        tree_(model.body().parts),
+        target_(Flat(target)),
+        np_(model.num_parts()),
         nf_(model.num_faces()) {
     if (model.variant() != Variant::kVertex) {
       auto S = model.FaceShapes(shape);
@@ -146,8 +153,12 @@ class PoseFitter {
   }
   // With the per-face shape matrices given directly (|F| x 9), e.g. a training subject's own.
   PoseFitter(const BodyModel& model, FaceMat face_shapes, const Vertices& target)
-      : model_(model), tree_(model.body().parts), target_(Flat(target)), np_(model.num_parts()),
-        nf_(model.num_faces()), S_(std::move(face_shapes)) {
+      : model_(model),
+        tree_(model.body().parts),
+        target_(Flat(target)),
+        np_(model.num_parts()),
+        nf_(model.num_faces()),
+        S_(std::move(face_shapes)) {
     Init();
   }
 
@@ -157,7 +168,8 @@ class PoseFitter {
     tmpl_.resize(nf_, 6);
     for (int f = 0; f < nf_; ++f)
       for (int e = 0; e < 2; ++e)
-        tmpl_.block<1, 3>(f, 3 * e) = body.vertices.row(body.faces(f, 1 + e)) - body.vertices.row(body.faces(f, 0));
+        tmpl_.block<1, 3>(f, 3 * e) =
+            body.vertices.row(body.faces(f, 1 + e)) - body.vertices.row(body.faces(f, 0));
     // below[k][b]: part b is k or one of its descendants.
     std::vector<std::vector<char>> below(np_, std::vector<char>(np_, 0));
     for (int b = 0; b < np_; ++b)
@@ -294,7 +306,8 @@ class PoseFitter {
         Pose q = pose;
         q.rotations[k / 3][k % 3] += h;
         State sq;
-        J->col(k) = Evaluate(q, &sq) ? Eigen::VectorXd((sq.r - st.r) / h) : Eigen::VectorXd::Zero(st.r.size());
+        J->col(k) = Evaluate(q, &sq) ? Eigen::VectorXd((sq.r - st.r) / h)
+                                     : Eigen::VectorXd::Zero(st.r.size());
       }
       return;
     }
@@ -325,12 +338,14 @@ class PoseFitter {
       }
       for (int f : rigid_[k])
         for (int e = 0; e < 2; ++e)
-          edges.block<1, 3>(f, 3 * e) = (delta * st.edges.block<1, 3>(f, 3 * e).transpose()).transpose();
+          edges.block<1, 3>(f, 3 * e) =
+              (delta * st.edges.block<1, 3>(f, 3 * e).transpose()).transpose();
       const Eigen::Matrix3d dfeat = rel_new - rel_old;  // change of the features (R_rel − I)
       for (int f : mixed_[k]) {
         Eigen::Matrix3d R = Eigen::Map<const RowMat3>(st.R.row(f).data());
         for (int slot = 0; slot < kMaxBlendParts; ++slot) {
-          const int p = has_blend_ ? d.blend_parts(f, slot) : (slot == 0 ? model_.body().face_part[f] : -1);
+          const int p =
+              has_blend_ ? d.blend_parts(f, slot) : (slot == 0 ? model_.body().face_part[f] : -1);
           if (p < 0 || !below_[k][p]) continue;
           const double w = has_blend_ ? static_cast<double>(d.blend_weights(f, slot)) : 1.0;
           R += w * (delta - Eigen::Matrix3d::Identity()) * st.world[p];
@@ -375,7 +390,8 @@ Pose FitPoseToRegistration(const BodyModel& model, const ShapeParams& shape, con
 
 // `pose` with the translation that minimises the vertex error against `target` (the stitched
 // mesh moves rigidly with the translation, so the best one is the mean residual).
-Pose BestTranslation(const BodyModel& model, const ShapeParams& shape, const Vertices& target, Pose pose) {
+Pose BestTranslation(const BodyModel& model, const ShapeParams& shape, const Vertices& target,
+                     Pose pose) {
   auto v = model.Synthesize(shape, pose);
   if (v.ok()) pose.translation -= (*v - target).colwise().mean().transpose();
   return pose;
@@ -466,10 +482,10 @@ double RigidlyAlignedError(const Vertices& a, const Vertices& b, const std::vect
 
 }  // namespace
 
-Pose FitPoseWithFaceShapes(const BodyModel& model,
-                           const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
-                           const Vertices& target, const Pose& start, int iterations,
-                           int differenced) {
+Pose FitPoseWithFaceShapes(
+    const BodyModel& model,
+    const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
+    const Vertices& target, const Pose& start, int iterations, int differenced) {
   if (model.variant() == Variant::kVertex || face_shapes.rows() != model.num_faces() ||
       target.rows() != model.num_vertices())
     return start;
@@ -492,8 +508,10 @@ absl::Status EvalOptions::Validate() const {
   for (int k : components)
     if (k < 0) return absl::InvalidArgumentError("components: must be >= 0");
   if (max_test_bodies < 0) return absl::InvalidArgumentError("max_test_bodies: must be >= 0");
-  if (pose_shape_components < 0) return absl::InvalidArgumentError("pose_shape_components: must be >= 0");
-  if (pose_asym_components < 0) return absl::InvalidArgumentError("pose_asym_components: must be >= 0");
+  if (pose_shape_components < 0)
+    return absl::InvalidArgumentError("pose_shape_components: must be >= 0");
+  if (pose_asym_components < 0)
+    return absl::InvalidArgumentError("pose_asym_components: must be >= 0");
   if (max_pose_meshes < 0) return absl::InvalidArgumentError("max_pose_meshes: must be >= 0");
   if (pose_iterations < 1) return absl::InvalidArgumentError("pose_iterations: must be >= 1");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
@@ -504,7 +522,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
                                      const EvalOptions& o, double load_ms,
                                      std::vector<double>* per_vertex_error_mm) {
   SYMSCAPE_RETURN_IF_ERROR(o.Validate());
-  if (data.body.num_vertices() != model.num_vertices() || data.body.num_faces() != model.num_faces())
+  if (data.body.num_vertices() != model.num_vertices() ||
+      data.body.num_faces() != model.num_faces())
     return absl::FailedPreconditionError("the dataset's template does not match the model's");
   const auto start = Clock::now();
   auto say = [&](const std::string& s) {
@@ -520,8 +539,9 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
 
   // --- Shape: best reconstruction of each held-out (symmetrised) body with K components.
   const int kmax = model.num_shape_components();
-  const int n_bodies = o.max_test_bodies > 0 ? std::min(o.max_test_bodies, data.shapes.test_sym.num_meshes)
-                                             : data.shapes.test_sym.num_meshes;
+  const int n_bodies = o.max_test_bodies > 0
+                           ? std::min(o.max_test_bodies, data.shapes.test_sym.num_meshes)
+                           : data.shapes.test_sym.num_meshes;
   Eigen::VectorXd base;
   ShapeParams zero;
   SYMSCAPE_ASSIGN_OR_RETURN(Eigen::MatrixXd fields,
@@ -537,7 +557,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     const Eigen::VectorXd t = Flat(x);
     for (size_t i = 0; i < ks.size(); ++i) {
       const Vertices rec = Unflat(fit.Fit(t, ks[i]));
-      stats[i][j] = VertexErrors(rec, x, (j == 0 && i + 1 == ks.size()) ? per_vertex_error_mm : nullptr);
+      stats[i][j] =
+          VertexErrors(rec, x, (j == 0 && i + 1 == ks.size()) ? per_vertex_error_mm : nullptr);
     }
     // Symmetry of the reconstructed neutral body (no translation, all components).
     const Vertices neutral = Unflat(fit.Fit(t, kmax, nullptr, /*with_translation=*/false));
@@ -584,7 +605,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       const Vertices rec = Unflat(fit_both.Fit(Flat(x), kmax + ka));
       const Vertices rec_sym = Unflat(fit.Fit(Flat(x), kmax));
       const Vertices a_rec = 0.5 * (rec - MirrorMesh(rec, model.body().vertex_mirror));
-      const double frac = 1.0 - (a_true - a_rec).squaredNorm() / std::max(1e-30, a_true.squaredNorm());
+      const double frac =
+          1.0 - (a_true - a_rec).squaredNorm() / std::max(1e-30, a_true.squaredNorm());
       // Random asymmetry: iid 1 mm noise, antisymmetrised, added to the symmetric body.
       std::mt19937 rng(1234 + j);
       std::normal_distribution<double> n01(0, 0.001);
@@ -593,7 +615,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       noise = 0.5 * (noise - MirrorMesh(noise, model.body().vertex_mirror));
       const Vertices recn = Unflat(fit_both.Fit(Flat(xs + noise), kmax + ka));
       const Vertices recs = Unflat(fit_both.Fit(Flat(xs), kmax + ka));
-      const Vertices an = 0.5 * ((recn - recs) - MirrorMesh(recn - recs, model.body().vertex_mirror));
+      const Vertices an =
+          0.5 * ((recn - recs) - MirrorMesh(recn - recs, model.body().vertex_mirror));
       const double rfrac = an.squaredNorm() / std::max(1e-30, noise.squaredNorm());
       std::lock_guard<std::mutex> l(mu);
       kept.push_back(frac);
@@ -635,7 +658,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
   // their rest registration in the training split.
   std::map<int, int> train_rest;
   for (int i = 0; i < data.poses.train.num_meshes; ++i)
-    if (data.poses.train_records[i].pose_name == "rest") train_rest[data.poses.train_records[i].subject] = i;
+    if (data.poses.train_records[i].pose_name == "rest")
+      train_rest[data.poses.train_records[i].subject] = i;
   std::map<int, ShapeParams> subject_shape;
   // Per subject, how well its shape was estimated and how far its body is from the template (the
   // pose error's dependence on the subject is read against these).
@@ -655,7 +679,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     const PoseRecord& r = data.poses.test_records[i];
     const std::string name = r.pose_name.substr(std::string("mirror:").size());
     for (int t = 0; t < data.poses.train.num_meshes; ++t)
-      if (data.poses.train_records[t].subject == r.subject && data.poses.train_records[t].pose_name == name) {
+      if (data.poses.train_records[t].subject == r.subject &&
+          data.poses.train_records[t].pose_name == name) {
         unmirrored.push_back(t);
         break;
       }
@@ -696,7 +721,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     for (const auto& job : shape_jobs) rests.push_back(job.second);
     auto solved = SolveRestFaceShapes(model.body(), rests, TrainOptions().lambda_smooth);
     if (!solved.ok()) return solved.status();
-    for (size_t i = 0; i < shape_jobs.size(); ++i) own_shape[shape_jobs[i].first] = std::move((*solved)[i]);
+    for (size_t i = 0; i < shape_jobs.size(); ++i)
+      own_shape[shape_jobs[i].first] = std::move((*solved)[i]);
   }
   // Each pose set is fitted from the Procrustes start (the reported numbers) and, to separate the
   // fitter's error from the model's, with the ground-truth part rotations the dataset stores:
@@ -740,28 +766,32 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
         auto v = model.Synthesize(s, p);
         return v.ok() ? VertexErrors(*v, x).mean_mm : -1.0;
       };
-      const Pose p = FitPoseToRegistration(model, sh, x, EstimatePose(model.body(), x), o.pose_iterations,
-                                           nullptr);
+      const Pose p = FitPoseToRegistration(model, sh, x, EstimatePose(model.body(), x),
+                                           o.pose_iterations, nullptr);
       if (auto v = model.Synthesize(sh, p); v.ok()) {
         errs[i][0] = VertexErrors(*v, x, &lm_vertex[i]).mean_mm;
-        for (int b = 0; b < np; ++b) lm_part_rigid[i].push_back(RigidlyAlignedError(*v, x, part_vertices[b]));
+        for (int b = 0; b < np; ++b)
+          lm_part_rigid[i].push_back(RigidlyAlignedError(*v, x, part_vertices[b]));
       }
       if (!o.pose_oracle) return;
       if (auto own = own_shape.find(recs[idx[i]].subject); own != own_shape.end()) {
         PoseFitter fitter(model, own->second, x);
-        const Vertices v = fitter.MeshAt(fitter.Fit(EstimatePose(model.body(), x), o.pose_iterations, nullptr));
+        const Vertices v =
+            fitter.MeshAt(fitter.Fit(EstimatePose(model.body(), x), o.pose_iterations, nullptr));
         if (v.rows() == x.rows()) errs[i][5] = VertexErrors(v, x).mean_mm;
       }
       auto refit_at = [&](const Pose& at) {
         Eigen::VectorXd fbase;
         ShapeParams zero_k{Eigen::VectorXd::Zero(kp), Eigen::VectorXd()};
         auto F = ComponentFields(model, zero_k, at, kp, false, &fbase, 1);
-        return F.ok() ? VertexErrors(Unflat(FieldFit(fbase, *F).Fit(Flat(x), kp)), x).mean_mm : -1.0;
+        return F.ok() ? VertexErrors(Unflat(FieldFit(fbase, *F).Fit(Flat(x), kp)), x).mean_mm
+                      : -1.0;
       };
       errs[i][4] = refit_at(p);
       const Pose truth = BestTranslation(model, sh, x, recs[idx[i]].truth);
       errs[i][1] = error_at(sh, truth);
-      errs[i][2] = error_at(sh, FitPoseToRegistration(model, sh, x, truth, o.pose_iterations, nullptr));
+      errs[i][2] =
+          error_at(sh, FitPoseToRegistration(model, sh, x, truth, o.pose_iterations, nullptr));
       errs[i][3] = refit_at(truth);
     });
     PoseErrors out;
@@ -780,7 +810,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
       nlohmann::json parts = nlohmann::json::object(), rigid = nlohmann::json::object();
       for (int b = 0; b < np && lm_part_rigid[i].size() == static_cast<size_t>(np); ++b) {
         if (part_vertices[b].empty()) continue;
-        parts[model.body().parts.names[b]] = mesh_part[b] / static_cast<double>(part_vertices[b].size());
+        parts[model.body().parts.names[b]] =
+            mesh_part[b] / static_cast<double>(part_vertices[b].size());
         rigid[model.body().parts.names[b]] = lm_part_rigid[i][b];
         out.part_rigid_sum[b] += lm_part_rigid[i][b];
         ++out.part_meshes[b];
@@ -810,7 +841,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
                    subjects = nlohmann::json::object();
     for (int b = 0; b < np; ++b) {
       if (e.part_count[b] > 0) parts[model.body().parts.names[b]] = e.part_sum[b] / e.part_count[b];
-      if (e.part_meshes[b] > 0) rigid[model.body().parts.names[b]] = e.part_rigid_sum[b] / e.part_meshes[b];
+      if (e.part_meshes[b] > 0)
+        rigid[model.body().parts.names[b]] = e.part_rigid_sum[b] / e.part_meshes[b];
     }
     for (const auto& [s, v] : e.by_subject) subjects[std::to_string(s)] = Mean(v);
     breakdown[name] = {{"by_part_mm", parts},
@@ -861,7 +893,8 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
     std::vector<double> t;
     for (int i = 0; i < 15; ++i) {
       ShapeParams sh{Eigen::VectorXd(k), Eigen::VectorXd()};
-      for (int c = 0; c < k; ++c) sh.coefficients[c] = n01(rng) * std::sqrt(model.data().shape_variances[c]);
+      for (int c = 0; c < k; ++c)
+        sh.coefficients[c] = n01(rng) * std::sqrt(model.data().shape_variances[c]);
       const Pose p = random_pose();
       const auto a = Clock::now();
       auto v = model.Synthesize(sh, p);
@@ -898,57 +931,75 @@ std::string ShapeCurveSvg(const std::vector<std::string>& reports_json) {
     reps.push_back(j);
   }
   ymax = std::ceil(ymax);
-  auto xpos = [&](double k) { return L + (W - L - R) * std::log(std::max(1.0, k)) / std::log(300.0); };
+  auto xpos = [&](double k) {
+    return L + (W - L - R) * std::log(std::max(1.0, k)) / std::log(300.0);
+  };
   auto ypos = [&](double v) { return T + (H - T - B) * (1 - v / ymax); };
   std::string s = absl::StrFormat(
       "<svg xmlns='http://www.w3.org/2000/svg' width='%.0f' height='%.0f' font-family='sans-serif' "
       "font-size='12'>\n<rect width='100%%' height='100%%' fill='white'/>\n",
       W, H);
-  s += absl::StrFormat("<text x='%.0f' y='18' font-size='14'>M_abs on held-out bodies vs shape components</text>\n", L);
-  s += absl::StrFormat("<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L, H - B, W - R, H - B);
-  s += absl::StrFormat("<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L, T, L, H - B);
+  s += absl::StrFormat(
+      "<text x='%.0f' y='18' font-size='14'>M_abs on held-out bodies vs shape components</text>\n",
+      L);
+  s += absl::StrFormat("<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L, H - B,
+                       W - R, H - B);
+  s += absl::StrFormat("<line x1='%.0f' y1='%.0f' x2='%.0f' y2='%.0f' stroke='black'/>\n", L, T, L,
+                       H - B);
   for (int k : {2, 5, 10, 20, 50, 100, 200, 300})
-    s += absl::StrFormat("<text x='%.1f' y='%.0f' text-anchor='middle'>%d</text>\n", xpos(k), H - B + 18, k);
+    s += absl::StrFormat("<text x='%.1f' y='%.0f' text-anchor='middle'>%d</text>\n", xpos(k),
+                         H - B + 18, k);
   for (int i = 0; i <= 5; ++i) {
     const double v = ymax * i / 5;
-    s += absl::StrFormat("<text x='%.0f' y='%.1f' text-anchor='end'>%.1f</text>\n", L - 6, ypos(v) + 4, v);
-    s += absl::StrFormat("<line x1='%.0f' y1='%.1f' x2='%.0f' y2='%.1f' stroke='#ddd'/>\n", L, ypos(v), W - R, ypos(v));
+    s += absl::StrFormat("<text x='%.0f' y='%.1f' text-anchor='end'>%.1f</text>\n", L - 6,
+                         ypos(v) + 4, v);
+    s += absl::StrFormat("<line x1='%.0f' y1='%.1f' x2='%.0f' y2='%.1f' stroke='#ddd'/>\n", L,
+                         ypos(v), W - R, ypos(v));
   }
-  s += absl::StrFormat("<text x='%.0f' y='%.0f' text-anchor='middle'>components</text>\n", (L + W - R) / 2, H - 20);
-  s += absl::StrFormat("<text x='16' y='%.0f' transform='rotate(-90 16 %.0f)' text-anchor='middle'>M_abs (mm)</text>\n",
-                       (T + H - B) / 2, (T + H - B) / 2);
+  s += absl::StrFormat("<text x='%.0f' y='%.0f' text-anchor='middle'>components</text>\n",
+                       (L + W - R) / 2, H - 20);
+  s += absl::StrFormat(
+      "<text x='16' y='%.0f' transform='rotate(-90 16 %.0f)' text-anchor='middle'>M_abs "
+      "(mm)</text>\n",
+      (T + H - B) / 2, (T + H - B) / 2);
   const char* colours[] = {"#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b"};
   for (size_t r = 0; r < reps.size(); ++r) {
     std::string pts;
     for (const auto& p : reps[r]["shape_curve"])
-      pts += absl::StrFormat("%.1f,%.1f ", xpos(p["components"].get<double>()), ypos(p["m_abs_mm"].get<double>()));
+      pts += absl::StrFormat("%.1f,%.1f ", xpos(p["components"].get<double>()),
+                             ypos(p["m_abs_mm"].get<double>()));
     const char* c = colours[r % 6];
-    s += absl::StrFormat("<polyline fill='none' stroke='%s' stroke-width='2' points='%s'/>\n", c, pts);
-    s += absl::StrFormat("<text x='%.0f' y='%.0f' fill='%s'>%s</text>\n", W - R + 10, T + 20 + 18.0 * r, c,
-                         reps[r].value("variant", "?"));
+    s += absl::StrFormat("<polyline fill='none' stroke='%s' stroke-width='2' points='%s'/>\n", c,
+                         pts);
+    s += absl::StrFormat("<text x='%.0f' y='%.0f' fill='%s'>%s</text>\n", W - R + 10,
+                         T + 20 + 18.0 * r, c, reps[r].value("variant", "?"));
   }
   s += "</svg>\n";
   return s;
 }
 
 std::string ErrorHeatMapSvg(const Vertices& mesh, const Faces& faces,
-                            const std::vector<double>& err, double max_mm, const std::string& title) {
+                            const std::vector<double>& err, double max_mm,
+                            const std::string& title) {
   const double W = 420, H = 720, margin = 30;
   const double xmin = mesh.col(0).minCoeff(), xmax = mesh.col(0).maxCoeff();
   const double ymin = mesh.col(1).minCoeff(), ymax = mesh.col(1).maxCoeff();
-  const double scale = std::min((W - 2 * margin) / (xmax - xmin), (H - 2 * margin - 40) / (ymax - ymin));
+  const double scale =
+      std::min((W - 2 * margin) / (xmax - xmin), (H - 2 * margin - 40) / (ymax - ymin));
   auto px = [&](int v) { return W / 2 + (mesh(v, 0) - 0.5 * (xmin + xmax)) * scale; };
   auto py = [&](int v) { return H - margin - 30 - (mesh(v, 1) - ymin) * scale; };
   std::vector<std::pair<double, int>> order;
   for (int f = 0; f < faces.rows(); ++f) {
-    const Eigen::Vector3d a = mesh.row(faces(f, 0)), b = mesh.row(faces(f, 1)), c = mesh.row(faces(f, 2));
+    const Eigen::Vector3d a = mesh.row(faces(f, 0)), b = mesh.row(faces(f, 1)),
+                          c = mesh.row(faces(f, 2));
     if ((b - a).cross(c - a).z() <= 0) continue;  // back-facing (viewer on +z)
     order.emplace_back((a.z() + b.z() + c.z()) / 3, f);
   }
   std::sort(order.begin(), order.end());
   std::string s = absl::StrFormat(
       "<svg xmlns='http://www.w3.org/2000/svg' width='%.0f' height='%.0f' font-family='sans-serif' "
-      "font-size='12'>\n<rect width='100%%' height='100%%' fill='white'/>\n<text x='10' y='18'>%s</text>\n",
+      "font-size='12'>\n<rect width='100%%' height='100%%' fill='white'/>\n<text x='10' "
+      "y='18'>%s</text>\n",
       W, H, title);
   for (const auto& [z, f] : order) {
     const double e = (err[faces(f, 0)] + err[faces(f, 1)] + err[faces(f, 2)]) / 3;
@@ -958,10 +1009,11 @@ std::string ErrorHeatMapSvg(const Vertices& mesh, const Faces& faces,
     const int g = static_cast<int>(255 * (1 - std::abs(2 * t - 1)));
     const int b = static_cast<int>(255 * std::max(0.0, 1 - 2 * t));
     s += absl::StrFormat("<polygon points='%.1f,%.1f %.1f,%.1f %.1f,%.1f' fill='rgb(%d,%d,%d)'/>\n",
-                         px(faces(f, 0)), py(faces(f, 0)), px(faces(f, 1)), py(faces(f, 1)), px(faces(f, 2)),
-                         py(faces(f, 2)), r, g, b);
+                         px(faces(f, 0)), py(faces(f, 0)), px(faces(f, 1)), py(faces(f, 1)),
+                         px(faces(f, 2)), py(faces(f, 2)), r, g, b);
   }
-  s += absl::StrFormat("<text x='10' y='%.0f'>0 mm (blue) to %.1f mm (red)</text>\n", H - 12, max_mm);
+  s += absl::StrFormat("<text x='10' y='%.0f'>0 mm (blue) to %.1f mm (red)</text>\n", H - 12,
+                       max_mm);
   s += "</svg>\n";
   return s;
 }

@@ -32,9 +32,8 @@
 #include <string>
 #include <vector>
 
-#include <ceres/ceres.h>
-
 #include <Eigen/Cholesky>
+#include <ceres/ceres.h>
 
 #include "absl/strings/str_cat.h"
 #include "internal/correspondence.h"
@@ -57,10 +56,10 @@ namespace symscape {
 namespace {
 
 using internal::EdgeMatrix;
+using internal::FaceMatrix;
 using internal::Normals;
 using internal::PointIndex;
 using internal::SurfacePoint;
-using internal::FaceMatrix;
 using RowMatrix3d = Eigen::Matrix<double, 3, 3, Eigen::RowMajor>;
 using Termination = FitSummary::Termination;
 
@@ -88,8 +87,8 @@ constexpr int kFineModelPoints = 6000;
 // Point terms of the fine stage's θ step (beside V's edges). 6000 were no better than 1500 from
 // the true pose (10.9 mm median either way, before the points-based β step) and cost more. 3000
 // against 1500 (fit-bench, with kCoarseConvergedMovedM and a budget of 45 iterations): from the
-// true pose mean 8.00 -> 7.93 mm, posed sets median 11.65 -> 11.52 and 8.40 -> 8.38, held-out shapes
-// 4.09 -> 4.02 (worst 4.65 -> 4.60), single view 5.75 -> 5.69 (worst 8.03 -> 7.94), within
+// true pose mean 8.00 -> 7.93 mm, posed sets median 11.65 -> 11.52 and 8.40 -> 8.38, held-out
+// shapes 4.09 -> 4.02 (worst 4.65 -> 4.60), single view 5.75 -> 5.69 (worst 8.03 -> 7.94), within
 // 0.15 mm of each other per scan, at about the same CPU time per rest scan.
 constexpr int kFinePoseScanPoints = 3000;
 constexpr int kFinePoseModelPoints = 3000;
@@ -137,8 +136,8 @@ constexpr size_t kMaxOrientationTrials = 4;
 // and ends at 13.2 mm (with the fitted library rows), with every other posed benchmark scan's start
 // unchanged, for 1.5-3 s more per posed fit. Only scans the rest-coverage test finds posed.
 constexpr size_t kMaxPosedOrientationTrials = 8;
-constexpr int kPosedReferences = 10;       // library poses given an orientation search
-constexpr int kPosedFinalists = 6;         // their best orientations given the longer ICP
+constexpr int kPosedReferences = 10;  // library poses given an orientation search
+constexpr int kPosedFinalists = 6;    // their best orientations given the longer ICP
 // A scan is clearly posed when the best library pose's rigid score is below this fraction of the
 // rest pose's; it then has this many more library poses searched (the next by the descriptor).
 constexpr double kPosedScanRatio = 0.8;
@@ -150,8 +149,8 @@ constexpr int kMorePosedReferences = 20;
 // starts from rest either way), then 0.18-1.16; of the 16 posed benchmark scans 0.177-0.94 but
 // for the near-rest #187 (0.029).
 constexpr double kRestScanUnexplained = 0.15;
-constexpr double kTrialScoreRatio = 1.5;    // orientations scoring within this factor are tried
-constexpr int kRigidIterations = 4;        // first coarse iterations move the body rigidly
+constexpr double kTrialScoreRatio = 1.5;  // orientations scoring within this factor are tried
+constexpr int kRigidIterations = 4;       // first coarse iterations move the body rigidly
 constexpr int kCeresIterations = 10;
 // The coarse stage has converged when its mean match distance changed by less than
 // kCoarseConvergedRelative and the mesh moved by less than kCoarseConvergedMovedM (RMS over the
@@ -263,7 +262,8 @@ Eigen::Matrix3d HalfTurnAboutUp() { return Eigen::Vector3d(-1, 1, -1).asDiagonal
 
 // The largest angle between two lists' rotations, index by index (infinite when their lengths
 // differ).
-double LargestTurnRad(const std::vector<Eigen::Matrix3d>& a, const std::vector<Eigen::Matrix3d>& b) {
+double LargestTurnRad(const std::vector<Eigen::Matrix3d>& a,
+                      const std::vector<Eigen::Matrix3d>& b) {
   if (a.size() != b.size()) return std::numeric_limits<double>::infinity();
   double largest = 0;
   for (size_t k = 0; k < a.size(); ++k) {
@@ -401,7 +401,7 @@ class Fitter {
 
  private:
   // --- Model evaluation for the current state.
-  void UpdatePose();   // Q, R, QE and edges from pose_
+  void UpdatePose();  // Q, R, QE and edges from pose_
   // The same for the rows `faces` only: for a pose_ that changed only in parts these faces alone
   // depend on (BodyModel::FacesDependingOn).
   void UpdatePoseFaces(const std::vector<int>& faces);
@@ -473,8 +473,7 @@ class Fitter {
   // The mesh is synthesised at `moved` (T is linear in β; the shape matrices are summed in
   // floats, as for the fit's own mesh) and compared with mesh_, which must be the current
   // synthesis.
-  absl::StatusOr<ShapeMove> PointShapeQuadratic(const Matches& matches,
-                                                const Normals& face_normals,
+  absl::StatusOr<ShapeMove> PointShapeQuadratic(const Matches& matches, const Normals& face_normals,
                                                 const Normals& vertex_normals,
                                                 const std::vector<Component>& comps,
                                                 const Eigen::VectorXd& moved) const;
@@ -831,17 +830,17 @@ void Fitter::ClassifyScanRows(std::vector<int> rows) {
   std::vector<double> d2;
   const int k = kIsolationNeighbours + 1;  // the query point itself comes first
   if (isolation_radius_m_ < 0) {
-    std::vector<int> sample(scan_order_.begin(),
-                            scan_order_.begin() + std::min<size_t>(kIsolationSample, scan_order_.size()));
+    std::vector<int> sample(
+        scan_order_.begin(),
+        scan_order_.begin() + std::min<size_t>(kIsolationSample, scan_order_.size()));
     scan_index_->KNearest(scan_, &sample, k, options_.num_threads, &nn, &d2);
     std::vector<double> far(sample.size());
     for (size_t i = 0; i < sample.size(); ++i) far[i] = d2[k * i + k - 1];
     std::nth_element(far.begin(), far.begin() + far.size() / 2, far.end());
     // A scan of fewer points than the neighbour count has no isolated points to find.
-    isolation_radius_m_ =
-        far.empty() || !std::isfinite(far[far.size() / 2])
-            ? std::numeric_limits<double>::infinity()
-            : kIsolationFactor * std::sqrt(far[far.size() / 2]);
+    isolation_radius_m_ = far.empty() || !std::isfinite(far[far.size() / 2])
+                              ? std::numeric_limits<double>::infinity()
+                              : kIsolationFactor * std::sqrt(far[far.size() / 2]);
   }
   rows.erase(std::remove_if(rows.begin(), rows.end(),
                             [this](int r) { return r < 0 || isolated_[r] >= 0; }),
@@ -957,10 +956,9 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
     const int a = tree.parent[b];
     // Towards the pose the fit started from (the rest pose, or the library pose it was started
     // in): a library start is the better guess for the parts the scan does not pin down.
-    problem.AddResidualBlock(
-        internal::JointRotationPriorCost::Create(AxisAngleToMatrix(prior_pose_.rotations[b]),
-                                                 kJointPriorWeight),
-        nullptr, omega[a].data(), omega[b].data());
+    problem.AddResidualBlock(internal::JointRotationPriorCost::Create(
+                                 AxisAngleToMatrix(prior_pose_.rotations[b]), kJointPriorWeight),
+                             nullptr, omega[a].data(), omega[b].data());
   }
   if (target != nullptr) {
     // Eq. (11) with β and V fixed: the stitching energy against V's edges.
@@ -1029,8 +1027,8 @@ absl::Status Fitter::PoseStep(const Matches* matches, const Vertices* target, bo
   // A rigid step turns the root alone: the joints keep their rotations.
   for (int b = 0; b < (rigid ? 1 : nb); ++b) {
     const int a = tree.parent[b];
-    next.rotations[b] =
-        MatrixToAxisAngle(a < 0 ? world_new[b] : Eigen::Matrix3d(world_new[a].transpose() * world_new[b]));
+    next.rotations[b] = MatrixToAxisAngle(
+        a < 0 ? world_new[b] : Eigen::Matrix3d(world_new[a].transpose() * world_new[b]));
   }
   if (!next.rotations[0].allFinite()) return absl::OkStatus();
   if (use_points) {
@@ -1095,9 +1093,9 @@ Fitter::ShapeNewton Fitter::NewtonShape(const std::vector<Component>& comps,
     const Component& c = comps[i];
     const Eigen::VectorXd& coeffs = c.asym ? shape_.asym_coefficients : shape_.coefficients;
     out.current[i] = c.index < coeffs.size() ? coeffs[c.index] : 0.0;
-    const double variance =
-        std::max(1e-20, static_cast<double>(c.asym ? d.asym_variances[c.index]
-                                                   : d.shape_variances[c.index]));
+    const double variance = std::max(
+        1e-20,
+        static_cast<double>(c.asym ? d.asym_variances[c.index] : d.shape_variances[c.index]));
     double precision = options_.shape_prior_weight / variance;
     if (c.asym) {
       precision *= options_.symmetry == SymmetryMode::kFree ? kFreeAsymPrior : kLearnedAsymPrior;
@@ -1174,7 +1172,8 @@ std::vector<Vertices> Fitter::ShapeDisplacements(const std::vector<Component>& c
 void Fitter::PointShapeSystemFrom(const Matches& matches, const Normals& face_normals,
                                   const Normals& vertex_normals, const std::vector<Vertices>& basis,
                                   int n, Eigen::MatrixXd* JtJ, Eigen::VectorXd* Jtr) const {
-  const int rows = 4 * static_cast<int>(matches.scan_to_model.size() + matches.model_to_scan.size());
+  const int rows =
+      4 * static_cast<int>(matches.scan_to_model.size() + matches.model_to_scan.size());
   Eigen::MatrixXd J(rows, n);
   Eigen::VectorXd r(rows);
   int row = 0;
@@ -1215,9 +1214,11 @@ void Fitter::PointShapeGradient(const Matches& matches, const Normals& face_norm
   *Jtr = internal::ComponentForceDots(model_, *cache_, R_, qe_, comps, forces);
 }
 
-absl::StatusOr<Fitter::ShapeMove> Fitter::PointShapeQuadratic(
-    const Matches& matches, const Normals& face_normals, const Normals& vertex_normals,
-    const std::vector<Component>& comps, const Eigen::VectorXd& moved) const {
+absl::StatusOr<Fitter::ShapeMove> Fitter::PointShapeQuadratic(const Matches& matches,
+                                                              const Normals& face_normals,
+                                                              const Normals& vertex_normals,
+                                                              const std::vector<Component>& comps,
+                                                              const Eigen::VectorXd& moved) const {
   ShapeMove out;
   SYMSCAPE_ASSIGN_OR_RETURN(out.S, model_.FaceShapes(WithCoefficients(comps, moved)));
   internal::ShapeAndRotateEdges(R_, out.S, qe_, &out.edges);
@@ -1370,7 +1371,8 @@ absl::Status Fitter::StepRegistration(double dead_zone_m, Vertices* V, Matches* 
 
 Vertices Fitter::CurrentPivots() const {
   const int nb = body_.parts.size();
-  const std::vector<Eigen::Isometry3d> part_motion = PartTransforms(body_.parts, body_.joints, pose_);
+  const std::vector<Eigen::Isometry3d> part_motion =
+      PartTransforms(body_.parts, body_.joints, pose_);
   Vertices fallback(nb, 3);
   for (int b = 0; b < nb; ++b) {
     fallback.row(b) = (part_motion[b] * body_.joints.row(b).transpose()).transpose();
@@ -1933,15 +1935,14 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     // descriptor only roughly ranks posed bodies (the library pose nearest a held-out pose's
     // joints ranked 3rd to 52nd of 75): the next references get the same orientation search.
     // (The posed references end with the rest pose, which does not count.)
-    const auto library_best = std::find_if(
-        posed.finalists.begin(), posed.finalists.end(),
-        [this](const internal::Alignment& a) { return IsLibraryStart(a.reference); });
+    const auto library_best =
+        std::find_if(posed.finalists.begin(), posed.finalists.end(),
+                     [this](const internal::Alignment& a) { return IsLibraryStart(a.reference); });
     if (library_best != posed.finalists.end() &&
         library_best->score_m < kPosedScanRatio * search.finalists.front().score_m) {
-      SYMSCAPE_ASSIGN_OR_RETURN(
-          const internal::AlignmentSearch wider,
-          internal::FindPosedAlignment(align_in, kMorePosedReferences, kPosedFinalists,
-                                       kPosedReferences));
+      SYMSCAPE_ASSIGN_OR_RETURN(const internal::AlignmentSearch wider,
+                                internal::FindPosedAlignment(align_in, kMorePosedReferences,
+                                                             kPosedFinalists, kPosedReferences));
       MergeSearch(wider, &search);
     }
     MergeSearch(posed, &search);
@@ -2009,9 +2010,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     std::vector<Trial> states(trials.size());
     for (size_t k = 0; k < trials.size(); ++k) states[k].alignment = trials[k];
     // Posed full scans: trials still settling after internal::kTrialIterations go on.
-    const int extra_iterations = posed_scan
-                                     ? internal::PosedTrialExtraIterations(options_.max_iterations)
-                                     : 0;
+    const int extra_iterations =
+        posed_scan ? internal::PosedTrialExtraIterations(options_.max_iterations) : 0;
     const auto progress = [&states] {
       std::vector<internal::TrialProgress> p;
       for (const Trial& t : states) p.push_back({t.score(), t.previous_score(), t.alive});
@@ -2075,8 +2075,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
     internal::Alignment turned = alignment;
     turned.rotation = HalfTurnAboutUp() * alignment.rotation;
     for (const Trial& t : states) {
-      flip_tried = flip_tried || (&t != winner && t.started && !t.outranked &&
-                                  SameStart(t.alignment, turned));
+      flip_tried = flip_tried ||
+                   (&t != winner && t.started && !t.outranked && SameStart(t.alignment, turned));
     }
     if (winner->started && done > 0) {
       SwapState(&winner->state);
@@ -2312,7 +2312,8 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // --- summary statistics on the final model mesh.
   {
     Matches matches;
-    SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kStatsScanPoints, options_.partial ? 0 : kStatsModelPoints,
+    SYMSCAPE_RETURN_IF_ERROR(Correspond(mesh_, kStatsScanPoints,
+                                        options_.partial ? 0 : kStatsModelPoints,
                                         std::numeric_limits<double>::infinity(), 0.0, &matches));
     std::vector<double> s2m, m2s;
     int outliers = 0;
@@ -2333,9 +2334,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   } else {
     summary.termination = Termination::kIterationLimit;
   }
-  summary.message = absl::StrCat(TerminationName(summary.termination), " after ", used,
-                                 " iterations (", coarse_done, " coarse, ", fine_iterations,
-                                 " fine)");
+  summary.message =
+      absl::StrCat(TerminationName(summary.termination), " after ", used, " iterations (",
+                   coarse_done, " coarse, ", fine_iterations, " fine)");
 
   // --- outputs: scan frame and units for the meshes; the neutral body in metres.
   result.shape = shape_;

@@ -10,9 +10,12 @@ namespace symscape {
 
 const char* SymmetryModeName(SymmetryMode m) {
   switch (m) {
-    case SymmetryMode::kSymmetric: return "symmetric";
-    case SymmetryMode::kLearned: return "learned";
-    case SymmetryMode::kFree: return "free";
+    case SymmetryMode::kSymmetric:
+      return "symmetric";
+    case SymmetryMode::kLearned:
+      return "learned";
+    case SymmetryMode::kFree:
+      return "free";
   }
   return "unknown";
 }
@@ -27,10 +30,14 @@ absl::StatusOr<SymmetryMode> ParseSymmetryMode(const std::string& s) {
 
 const char* UnitsName(Units u) {
   switch (u) {
-    case Units::kAuto: return "auto";
-    case Units::kMetres: return "m";
-    case Units::kMillimetres: return "mm";
-    case Units::kCentimetres: return "cm";
+    case Units::kAuto:
+      return "auto";
+    case Units::kMetres:
+      return "m";
+    case Units::kMillimetres:
+      return "mm";
+    case Units::kCentimetres:
+      return "cm";
   }
   return "unknown";
 }
@@ -45,13 +52,20 @@ absl::StatusOr<Units> ParseUnits(const std::string& s) {
 
 const char* UpAxisName(UpAxis a) {
   switch (a) {
-    case UpAxis::kAuto: return "auto";
-    case UpAxis::kX: return "x";
-    case UpAxis::kY: return "y";
-    case UpAxis::kZ: return "z";
-    case UpAxis::kMinusX: return "-x";
-    case UpAxis::kMinusY: return "-y";
-    case UpAxis::kMinusZ: return "-z";
+    case UpAxis::kAuto:
+      return "auto";
+    case UpAxis::kX:
+      return "x";
+    case UpAxis::kY:
+      return "y";
+    case UpAxis::kZ:
+      return "z";
+    case UpAxis::kMinusX:
+      return "-x";
+    case UpAxis::kMinusY:
+      return "-y";
+    case UpAxis::kMinusZ:
+      return "-z";
   }
   return "unknown";
 }
@@ -70,11 +84,16 @@ absl::StatusOr<UpAxis> ParseUpAxis(const std::string& s) {
 
 const char* TerminationName(FitSummary::Termination t) {
   switch (t) {
-    case FitSummary::Termination::kNotRun: return "not_run";
-    case FitSummary::Termination::kConverged: return "converged";
-    case FitSummary::Termination::kIterationLimit: return "iteration_limit";
-    case FitSummary::Termination::kTimeLimit: return "time_limit";
-    case FitSummary::Termination::kCancelled: return "cancelled";
+    case FitSummary::Termination::kNotRun:
+      return "not_run";
+    case FitSummary::Termination::kConverged:
+      return "converged";
+    case FitSummary::Termination::kIterationLimit:
+      return "iteration_limit";
+    case FitSummary::Termination::kTimeLimit:
+      return "time_limit";
+    case FitSummary::Termination::kCancelled:
+      return "cancelled";
   }
   return "unknown";
 }
@@ -92,15 +111,19 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
   switch (symmetry) {
     case SymmetryMode::kSymmetric:
     case SymmetryMode::kLearned:
-    case SymmetryMode::kFree: break;
-    default: return absl::InvalidArgumentError("symmetry is not a known mode");
+    case SymmetryMode::kFree:
+      break;
+    default:
+      return absl::InvalidArgumentError("symmetry is not a known mode");
   }
   switch (units) {
     case Units::kAuto:
     case Units::kMetres:
     case Units::kMillimetres:
-    case Units::kCentimetres: break;
-    default: return absl::InvalidArgumentError("units is not a known unit");
+    case Units::kCentimetres:
+      break;
+    default:
+      return absl::InvalidArgumentError("units is not a known unit");
   }
   switch (up_axis) {
     case UpAxis::kAuto:
@@ -109,8 +132,10 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
     case UpAxis::kZ:
     case UpAxis::kMinusX:
     case UpAxis::kMinusY:
-    case UpAxis::kMinusZ: break;
-    default: return absl::InvalidArgumentError("up_axis is not a known axis");
+    case UpAxis::kMinusZ:
+      break;
+    default:
+      return absl::InvalidArgumentError("up_axis is not a known axis");
   }
   if (max_iterations < 1 || max_iterations > 100000) {
     return absl::InvalidArgumentError(
@@ -122,8 +147,8 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
   }
   if (!std::isfinite(robust_loss_scale_m) || !(robust_loss_scale_m > 0) ||
       robust_loss_scale_m > 1.0) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "robust_loss_scale_m must be in (0, 1] metres, got ", robust_loss_scale_m));
+    return absl::InvalidArgumentError(
+        absl::StrCat("robust_loss_scale_m must be in (0, 1] metres, got ", robust_loss_scale_m));
   }
   if (!std::isfinite(shape_prior_weight) || shape_prior_weight < 0) {
     return absl::InvalidArgumentError(
@@ -142,9 +167,9 @@ absl::Status FitOptions::Validate(const BodyModel& model) const {
   }
   if (start.has_value()) {
     if (static_cast<int>(start->pose.rotations.size()) != model.num_parts()) {
-      return absl::InvalidArgumentError(absl::StrCat("start.pose has ", start->pose.rotations.size(),
-                                                     " part rotations, the model has ",
-                                                     model.num_parts(), " parts"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("start.pose has ", start->pose.rotations.size(),
+                       " part rotations, the model has ", model.num_parts(), " parts"));
     }
     bool finite = start->rotation.allFinite() && start->translation.allFinite() &&
                   start->pose.translation.allFinite();

@@ -11,8 +11,8 @@
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
-#include "absl/strings/str_split.h"
 #include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
 #include "symscape/array_file.h"
 
 namespace symscape::internal {
@@ -97,11 +97,10 @@ absl::Status LoadModelJson(const std::string& path, MakeHuman* mh) {
   // Faces: three.js JSON 3.x records, parsed by their type bits.
   const json& faces = m["faces"];
   if (!faces.is_array()) return Malformed(path, "\"faces\" is not an array");
-  const int num_uv_layers = m.contains("uvs") && m["uvs"].is_array()
-                                ? (m["uvs"].empty() || !m["uvs"][0].is_array()
-                                       ? 1
-                                       : static_cast<int>(m["uvs"].size()))
-                                : 0;
+  const int num_uv_layers =
+      m.contains("uvs") && m["uvs"].is_array()
+          ? (m["uvs"].empty() || !m["uvs"][0].is_array() ? 1 : static_cast<int>(m["uvs"].size()))
+          : 0;
   std::vector<int> f;
   f.reserve(faces.size());
   for (const json& x : faces) {
@@ -226,9 +225,10 @@ absl::Status LoadTargets(const std::string& list_path, const std::string& bin_pa
   mh->inputs.push_back(info);
   const uint64_t expected = 2ull * mh->target_names.size() * kTargetVertexCount * 3;
   if (bin->size() != expected)
-    return Malformed(bin_path, absl::StrCat("expected ", expected, " bytes (", mh->target_names.size(),
-                                            " int16 targets x ", kTargetVertexCount,
-                                            " vertices x 3), found ", bin->size()));
+    return Malformed(bin_path,
+                     absl::StrCat("expected ", expected, " bytes (", mh->target_names.size(),
+                                  " int16 targets x ", kTargetVertexCount, " vertices x 3), found ",
+                                  bin->size()));
   mh->target_data.resize(expected / 2);
   std::memcpy(mh->target_data.data(), bin->data(), expected);  // little-endian host
   return absl::OkStatus();
@@ -273,9 +273,11 @@ absl::Status LoadModifiers(const std::string& path, MakeHuman* mh) {
 absl::Status LoadPoses(const std::string& path, MakeHuman* mh) {
   auto parsed = ReadJsonInput(path, mh);
   if (!parsed.ok()) return parsed.status();
-  if (!parsed->is_object() || parsed->empty()) return Malformed(path, "expected an object of poses");
+  if (!parsed->is_object() || parsed->empty())
+    return Malformed(path, "expected an object of poses");
   std::map<std::string, int> bone_index;
-  for (size_t b = 0; b < mh->bone_names.size(); ++b) bone_index[mh->bone_names[b]] = static_cast<int>(b);
+  for (size_t b = 0; b < mh->bone_names.size(); ++b)
+    bone_index[mh->bone_names[b]] = static_cast<int>(b);
   for (auto it = parsed->begin(); it != parsed->end(); ++it) {
     std::vector<Eigen::Quaterniond> q(mh->bone_names.size(), Eigen::Quaterniond::Identity());
     if (!it.value().is_object()) return Malformed(path, absl::StrCat("pose ", it.key()));
@@ -284,12 +286,14 @@ absl::Status LoadPoses(const std::string& path, MakeHuman* mh) {
       if (bi == bone_index.end()) continue;  // e.g. tpose's metatarsal* names: not in the skeleton
       const json& v = b.value();
       if (!v.is_array() || v.size() != 4)
-        return Malformed(path, absl::StrCat("pose ", it.key(), " bone ", b.key(), " is not [x,y,z,w]"));
+        return Malformed(path,
+                         absl::StrCat("pose ", it.key(), " bone ", b.key(), " is not [x,y,z,w]"));
       Eigen::Quaterniond quat(v[3].get<double>(), v[0].get<double>(), v[1].get<double>(),
                               v[2].get<double>());
       const double n = quat.norm();
       if (!(std::abs(n - 1.0) < 1e-3))
-        return Malformed(path, absl::StrCat("pose ", it.key(), " bone ", b.key(), " is not a unit quaternion"));
+        return Malformed(
+            path, absl::StrCat("pose ", it.key(), " bone ", b.key(), " is not a unit quaternion"));
       q[bi->second] = quat.normalized();
     }
     mh->poses[it.key()] = std::move(q);
@@ -320,7 +324,8 @@ absl::StatusOr<MakeHuman> LoadMakeHuman(const std::string& dir) {
 
   absl::Status s = LoadModelJson(dir + "/public/data/models/human_full_size.json", &mh);
   if (!s.ok()) return s;
-  s = LoadTargets(dir + "/src/json/targets/target-list.json", dir + "/public/data/targets/targets.bin",
+  s = LoadTargets(dir + "/src/json/targets/target-list.json",
+                  dir + "/public/data/targets/targets.bin",
                   dir + "/src/json/targets/target-category-data.json", &mh);
   if (!s.ok()) return s;
   s = LoadModifiers(dir + "/src/json/modifiers/modeling_modifiers.json", &mh);

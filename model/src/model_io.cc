@@ -33,8 +33,6 @@
 // Arrays of 32 MiB and more (the shape bases) are read and hashed by two threads, one per half.
 #include "symscape/model_io.h"
 
-#include <zlib.h>
-
 #include <array>
 #include <cstdint>
 #include <cstring>
@@ -44,6 +42,8 @@
 #include <type_traits>
 #include <utility>
 #include <vector>
+
+#include <zlib.h>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -136,8 +136,9 @@ absl::StatusOr<Header> ReadHeader(internal::FileReader* file) {
   const uint8_t* p = bytes.data() + sizeof(kModelMagic);
   h.version = GetPod<uint32_t>(&p);
   if (h.version < kOldestModelFormatVersion || h.version > kModelFormatVersion) {
-    return DataLoss(path, absl::StrCat("unsupported format version ", h.version, " (this build reads ",
-                                       kOldestModelFormatVersion, " to ", kModelFormatVersion, ")"));
+    return DataLoss(path,
+                    absl::StrCat("unsupported format version ", h.version, " (this build reads ",
+                                 kOldestModelFormatVersion, " to ", kModelFormatVersion, ")"));
   }
   h.variant = GetPod<uint32_t>(&p);
   if (h.variant > static_cast<uint32_t>(Variant::kVertex)) {
@@ -559,9 +560,9 @@ void ReadStoredPoseModel(Io* io, ModelData* d) {
     return;
   }
   if (coeffs.rows() != joints.rows() || coeffs.cols() != 9 * (1 + slots * kFeaturesPerJoint)) {
-    io->Malformed(absl::StrCat("pose coefficients is ", coeffs.rows(), " x ", coeffs.cols(), ", expected ",
-                               joints.rows(), " x ", 9 * (1 + slots * kFeaturesPerJoint), " for ", slots,
-                               " joint slots"));
+    io->Malformed(absl::StrCat(
+        "pose coefficients is ", coeffs.rows(), " x ", coeffs.cols(), ", expected ", joints.rows(),
+        " x ", 9 * (1 + slots * kFeaturesPerJoint), " for ", slots, " joint slots"));
     return;
   }
   d->face_joints.setConstant(joints.rows(), kJointsPerFace, -1);

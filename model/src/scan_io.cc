@@ -60,15 +60,24 @@ bool ReadField(const pcl::PCLPointCloud2& c, const pcl::PCLPointField& f, size_t
     return true;
   };
   switch (f.datatype) {
-    case pcl::PCLPointField::FLOAT32: return get(float{});
-    case pcl::PCLPointField::FLOAT64: return get(double{});
-    case pcl::PCLPointField::INT8: return get(int8_t{});
-    case pcl::PCLPointField::UINT8: return get(uint8_t{});
-    case pcl::PCLPointField::INT16: return get(int16_t{});
-    case pcl::PCLPointField::UINT16: return get(uint16_t{});
-    case pcl::PCLPointField::INT32: return get(int32_t{});
-    case pcl::PCLPointField::UINT32: return get(uint32_t{});
-    default: return false;
+    case pcl::PCLPointField::FLOAT32:
+      return get(float{});
+    case pcl::PCLPointField::FLOAT64:
+      return get(double{});
+    case pcl::PCLPointField::INT8:
+      return get(int8_t{});
+    case pcl::PCLPointField::UINT8:
+      return get(uint8_t{});
+    case pcl::PCLPointField::INT16:
+      return get(int16_t{});
+    case pcl::PCLPointField::UINT16:
+      return get(uint16_t{});
+    case pcl::PCLPointField::INT32:
+      return get(int32_t{});
+    case pcl::PCLPointField::UINT32:
+      return get(uint32_t{});
+    default:
+      return false;
   }
 }
 
@@ -118,7 +127,8 @@ absl::StatusOr<PointCloud> FromCloud2(const pcl::PCLPointCloud2& c, const std::s
 
 absl::StatusOr<PointCloud> ReadXyz(const std::string& path) {
   std::ifstream in(path);
-  if (!in) return absl::InvalidArgumentError(absl::StrCat(path, ": cannot open: ", strerror(errno)));
+  if (!in)
+    return absl::InvalidArgumentError(absl::StrCat(path, ": cannot open: ", strerror(errno)));
   std::vector<std::array<double, 6>> rows;
   bool all_six = true;
   std::string line;
@@ -139,8 +149,8 @@ absl::StatusOr<PointCloud> ReadXyz(const std::string& path) {
       char* end = nullptr;
       const double x = std::strtod(p, &end);
       if (end == p) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(path, ":", line_no, ": not a number: '", std::string(p).substr(0, 20), "'"));
+        return absl::InvalidArgumentError(absl::StrCat(path, ":", line_no, ": not a number: '",
+                                                       std::string(p).substr(0, 20), "'"));
       }
       if (count < 6) v[count] = x;
       ++count;
@@ -154,12 +164,13 @@ absl::StatusOr<PointCloud> ReadXyz(const std::string& path) {
     if (count < 6) all_six = false;
     rows.push_back(v);
   }
-  if (rows.empty()) return absl::InvalidArgumentError(absl::StrCat(path, ": the file has no points"));
+  if (rows.empty())
+    return absl::InvalidArgumentError(absl::StrCat(path, ": the file has no points"));
   // Columns 4-6 are normals only when every row has unit-length ones (XYZRGB files exist too).
   bool normals = all_six;
   for (size_t i = 0; normals && i < rows.size(); ++i) {
-    const double len = std::sqrt(rows[i][3] * rows[i][3] + rows[i][4] * rows[i][4] +
-                                 rows[i][5] * rows[i][5]);
+    const double len =
+        std::sqrt(rows[i][3] * rows[i][3] + rows[i][4] * rows[i][4] + rows[i][5] * rows[i][5]);
     normals = std::abs(len - 1.0) < 0.05;
   }
   PointCloud cloud;
@@ -198,8 +209,8 @@ absl::StatusOr<ScanFormat> ScanFormatFromPath(const std::string& path) {
   if (ext == ".pcd") return ScanFormat::kPcd;
   if (ext == ".obj") return ScanFormat::kObj;
   if (ext == ".xyz" || ext == ".txt" || ext == ".pts") return ScanFormat::kXyz;
-  return absl::InvalidArgumentError(absl::StrCat(
-      path, ": unknown scan format '", ext, "' (expected .ply, .pcd, .obj or .xyz)"));
+  return absl::InvalidArgumentError(
+      absl::StrCat(path, ": unknown scan format '", ext, "' (expected .ply, .pcd, .obj or .xyz)"));
 }
 
 absl::StatusOr<PointCloud> ReadPointCloud(const std::string& path) {
@@ -212,10 +223,17 @@ absl::StatusOr<PointCloud> ReadPointCloud(const std::string& path) {
     pcl::PCLPointCloud2 cloud;
     int rc = -1;
     switch (*format) {
-      case ScanFormat::kPly: rc = pcl::io::loadPLYFile(path, cloud); break;
-      case ScanFormat::kPcd: rc = pcl::io::loadPCDFile(path, cloud); break;
-      case ScanFormat::kObj: rc = pcl::io::loadOBJFile(path, cloud); break;
-      case ScanFormat::kXyz: break;
+      case ScanFormat::kPly:
+        rc = pcl::io::loadPLYFile(path, cloud);
+        break;
+      case ScanFormat::kPcd:
+        rc = pcl::io::loadPCDFile(path, cloud);
+        break;
+      case ScanFormat::kObj:
+        rc = pcl::io::loadOBJFile(path, cloud);
+        break;
+      case ScanFormat::kXyz:
+        break;
     }
     if (rc < 0) {
       return absl::InvalidArgumentError(
@@ -249,7 +267,8 @@ absl::StatusOr<TriangleMesh> ReadMesh(const std::string& path) {
     std::vector<Eigen::Vector3i> tris;
     for (const auto& poly : mesh.polygons) {
       for (size_t k = 2; k < poly.vertices.size(); ++k) {
-        Eigen::Vector3i t(static_cast<int>(poly.vertices[0]), static_cast<int>(poly.vertices[k - 1]),
+        Eigen::Vector3i t(static_cast<int>(poly.vertices[0]),
+                          static_cast<int>(poly.vertices[k - 1]),
                           static_cast<int>(poly.vertices[k]));
         if (t.minCoeff() < 0 || t.maxCoeff() >= out.vertices.rows()) {
           return absl::InvalidArgumentError(absl::StrCat(path, ": face index out of range"));

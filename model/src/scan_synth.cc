@@ -68,7 +68,8 @@ class DepthBuffer {
     depth_.assign(static_cast<size_t>(nx_) * ny_, -std::numeric_limits<double>::infinity());
     for (int t = 0; t < f.rows(); ++t) {
       const Eigen::Vector3d p0 = p.row(f(t, 0)), p1 = p.row(f(t, 1)), p2 = p.row(f(t, 2));
-      const double area = (p1.x() - p0.x()) * (p2.y() - p0.y()) - (p2.x() - p0.x()) * (p1.y() - p0.y());
+      const double area =
+          (p1.x() - p0.x()) * (p2.y() - p0.y()) - (p2.x() - p0.x()) * (p1.y() - p0.y());
       if (std::abs(area) < 1e-18) continue;
       const int x0 = std::max(0, CellX(std::min({p0.x(), p1.x(), p2.x()})));
       const int x1 = std::min(nx_ - 1, CellX(std::max({p0.x(), p1.x(), p2.x()})) + 1);
@@ -77,10 +78,8 @@ class DepthBuffer {
       for (int iy = y0; iy <= y1; ++iy) {
         for (int ix = x0; ix <= x1; ++ix) {
           const double cx = min_.x() + (ix + 0.5) * cell_, cy = min_.y() + (iy + 0.5) * cell_;
-          const double w0 =
-              ((p1.x() - cx) * (p2.y() - cy) - (p2.x() - cx) * (p1.y() - cy)) / area;
-          const double w1 =
-              ((p2.x() - cx) * (p0.y() - cy) - (p0.x() - cx) * (p2.y() - cy)) / area;
+          const double w0 = ((p1.x() - cx) * (p2.y() - cy) - (p2.x() - cx) * (p1.y() - cy)) / area;
+          const double w1 = ((p2.x() - cx) * (p0.y() - cy) - (p0.x() - cx) * (p2.y() - cy)) / area;
           const double w2 = 1.0 - w0 - w1;
           if (w0 < 0 || w1 < 0 || w2 < 0) continue;
           double& cellv = depth_[static_cast<size_t>(iy) * nx_ + ix];
@@ -175,16 +174,17 @@ absl::StatusOr<SyntheticScan> SynthesizeScan(const Vertices& vertices, const Fac
   SyntheticScan scan;
   scan.num_surface_points = static_cast<int>(points.size());
   scan.num_outliers = static_cast<int>(std::lround(options.outlier_fraction * options.num_points));
-  const Eigen::Vector3d lo =
-      vertices.colwise().minCoeff().transpose() - Eigen::Vector3d::Constant(options.outlier_margin_m);
-  const Eigen::Vector3d hi =
-      vertices.colwise().maxCoeff().transpose() + Eigen::Vector3d::Constant(options.outlier_margin_m);
+  const Eigen::Vector3d lo = vertices.colwise().minCoeff().transpose() -
+                             Eigen::Vector3d::Constant(options.outlier_margin_m);
+  const Eigen::Vector3d hi = vertices.colwise().maxCoeff().transpose() +
+                             Eigen::Vector3d::Constant(options.outlier_margin_m);
   for (int i = 0; i < scan.num_outliers; ++i) {
     Eigen::Vector3d x;
     for (int k = 0; k < 3; ++k) x[k] = lo[k] + uniform(rng) * (hi[k] - lo[k]);
     Eigen::Vector3d n(gauss(rng), gauss(rng), gauss(rng));
     points.push_back(x);
-    point_normals.push_back(n.norm() > 0 ? Eigen::Vector3d(n.normalized()) : Eigen::Vector3d::UnitY());
+    point_normals.push_back(n.norm() > 0 ? Eigen::Vector3d(n.normalized())
+                                         : Eigen::Vector3d::UnitY());
   }
 
   Eigen::Matrix3d R = options.rotation;

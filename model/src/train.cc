@@ -106,7 +106,8 @@ std::vector<Eigen::Matrix3d> WorldRotationsByProcrustes(const BodyTemplate& body
                                                         const std::vector<std::vector<int>>& pv,
                                                         const Mesh& mesh) {
   std::vector<Eigen::Matrix3d> R(body.num_parts());
-  for (int p = 0; p < body.num_parts(); ++p) R[p] = internal::Kabsch(body.vertices, mesh, pv[p]).rotation;
+  for (int p = 0; p < body.num_parts(); ++p)
+    R[p] = internal::Kabsch(body.vertices, mesh, pv[p]).rotation;
   return R;
 }
 
@@ -133,7 +134,8 @@ std::vector<std::array<double, 9>> JointFeatures(const PartTree& tree,
 
 double MeanSquaredEdge(const BodyTemplate& body) {
   double s = 0;
-  for (int f = 0; f < body.num_faces(); ++f) s += FaceEdges(body.vertices, body.faces, f).squaredNorm();
+  for (int f = 0; f < body.num_faces(); ++f)
+    s += FaceEdges(body.vertices, body.faces, f).squaredNorm();
   return s / (2.0 * body.num_faces());
 }
 
@@ -174,7 +176,8 @@ class ShapeSolver {
       for (int f = 0; f < nf_; ++f) {
         const Eigen::Matrix3d E = et_[f] * et_[f].transpose();
         for (int i = 0; i < 3; ++i)
-          for (int j = 0; j < 3; ++j) t.emplace_back(3 * f + i, 3 * f + j, E(i, j) + (i == j ? l0 : 0));
+          for (int j = 0; j < 3; ++j)
+            t.emplace_back(3 * f + i, 3 * f + j, E(i, j) + (i == j ? l0 : 0));
       }
       for (auto [f, g] : adjacent)
         for (int i = 0; i < 3; ++i) {
@@ -353,8 +356,9 @@ Eigen::VectorXd SimplexQp(const Eigen::MatrixXd& H, const Eigen::VectorXd& c) {
 
 class PoseTrainer {
  public:
-  PoseTrainer(const BodyTemplate& body, const TrainOptions& o, const std::vector<PoseSample>& samples,
-              const std::vector<Mat9>& subject_shapes, ModelData* model)
+  PoseTrainer(const BodyTemplate& body, const TrainOptions& o,
+              const std::vector<PoseSample>& samples, const std::vector<Mat9>& subject_shapes,
+              ModelData* model)
       : body_(body), o_(o), samples_(samples), subject_(subject_shapes), m_(model) {}
 
   bool Symmetric() const { return o_.variant == Variant::kSymmetric; }
@@ -429,7 +433,8 @@ class PoseTrainer {
       const int m = static_cast<int>(lists[l].size());
       Eigen::MatrixXd phi(ns, 1 + kFeaturesPerJoint * m);
       phi.col(0).setOnes();
-      for (int a = 0; a < m; ++a) phi.middleCols(1 + kFeaturesPerJoint * a, kFeaturesPerJoint) = features[lists[l][a]];
+      for (int a = 0; a < m; ++a)
+        phi.middleCols(1 + kFeaturesPerJoint * a, kFeaturesPerJoint) = features[lists[l][a]];
       Eigen::MatrixXd lower = Eigen::MatrixXd::Zero(phi.cols(), phi.cols());
       lower.selfadjointView<Eigen::Lower>().rankUpdate(phi.transpose());
       gram[l] = lower.selfadjointView<Eigen::Lower>();
@@ -443,7 +448,8 @@ class PoseTrainer {
       const Eigen::Matrix3d E = eb * eb.transpose();
       Eigen::MatrixXd G = gram[list_index.at(joints)];
       // U_s = u ēᵀ per sample, row-major, one row per sample (zero for skipped samples).
-      Eigen::Matrix<double, Eigen::Dynamic, 9> U = Eigen::Matrix<double, Eigen::Dynamic, 9>::Zero(ns, 9);
+      Eigen::Matrix<double, Eigen::Dynamic, 9> U =
+          Eigen::Matrix<double, Eigen::Dynamic, 9>::Zero(ns, 9);
       int used = 0;
       for (int j = 0; j < ns; ++j) {
         const PoseSample& s = samples_[j];
@@ -452,7 +458,9 @@ class PoseTrainer {
         if (!(std::abs(det) > 1e-6)) {
           Eigen::VectorXd phi(nphi);
           phi[0] = 1;
-          for (int a = 0; a < m; ++a) phi.segment(1 + kFeaturesPerJoint * a, kFeaturesPerJoint) = features[joints[a]].row(j).transpose();
+          for (int a = 0; a < m; ++a)
+            phi.segment(1 + kFeaturesPerJoint * a, kFeaturesPerJoint) =
+                features[joints[a]].row(j).transpose();
           G.noalias() -= phi * phi.transpose();
           continue;
         }
@@ -466,7 +474,8 @@ class PoseTrainer {
       Eigen::MatrixXd Bt(nphi, 9);
       Bt.row(0) = U.colwise().sum();
       for (int a = 0; a < m; ++a)
-        Bt.middleRows(1 + kFeaturesPerJoint * a, kFeaturesPerJoint).noalias() = features[joints[a]].transpose() * U;
+        Bt.middleRows(1 + kFeaturesPerJoint * a, kFeaturesPerJoint).noalias() =
+            features[joints[a]].transpose() * U;
       // Unknowns y = (3q + b): column b of Q^q's row a, for the three rows a at once.
       Eigen::MatrixXd Nm(ny, ny), rhs(ny, 3);
       for (int a = 0; a < nphi; ++a) {
@@ -487,7 +496,9 @@ class PoseTrainer {
       Eigen::MatrixXd Yt = Eigen::MatrixXd::Zero(ny, 3);
       if (fixed_rest) {
         Yt.topRows(3).setIdentity();
-        if (ny > 3) Yt.bottomRows(ny - 3) = Nm.bottomRightCorner(ny - 3, ny - 3).ldlt().solve(rhs.bottomRows(ny - 3));
+        if (ny > 3)
+          Yt.bottomRows(ny - 3) =
+              Nm.bottomRightCorner(ny - 3, ny - 3).ldlt().solve(rhs.bottomRows(ny - 3));
       } else {
         Yt = Nm.ldlt().solve(rhs);
       }
@@ -500,7 +511,8 @@ class PoseTrainer {
         if (m_->face_joints(f, j) < 0) continue;
         for (int k = 0; k < kFeaturesPerJoint; ++k, ++a)
           for (int i = 0; i < 9; ++i)
-            out[9 * (1 + j * kFeaturesPerJoint + k) + i] = static_cast<float>(Yt(3 * (1 + a) + i % 3, i / 3));
+            out[9 * (1 + j * kFeaturesPerJoint + k) + i] =
+                static_cast<float>(Yt(3 * (1 + a) + i % 3, i / 3));
       }
     });
     if (Symmetric()) MirrorPoseCoeffs();
@@ -526,7 +538,8 @@ class PoseTrainer {
       Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(M);
       const Eigen::VectorXd l = es.eigenvalues().cwiseMax(1e-300);
       *root = es.eigenvectors() * l.cwiseSqrt().asDiagonal() * es.eigenvectors().transpose();
-      *inv_root = es.eigenvectors() * l.cwiseSqrt().cwiseInverse().asDiagonal() * es.eigenvectors().transpose();
+      *inv_root = es.eigenvectors() * l.cwiseSqrt().cwiseInverse().asDiagonal() *
+                  es.eigenvectors().transpose();
     };
     // The system's pose block is G ⊗ E + ridge·tr(E)·I = tr(E)·((G + ridge I) ⊗ E/tr(E)), up to
     // the ridge's cross term; the scalar tr(E) does not change the truncation.
@@ -542,9 +555,11 @@ class PoseTrainer {
       left.block(3 * a, 3 * a, 3, 3) = e_root;
       left_inv.block(3 * a, 3 * a, 3, 3) = e_inv;
     }
-    Eigen::JacobiSVD<Eigen::MatrixXd> svd(left * C * g_root, Eigen::ComputeThinU | Eigen::ComputeThinV);
+    Eigen::JacobiSVD<Eigen::MatrixXd> svd(left * C * g_root,
+                                          Eigen::ComputeThinU | Eigen::ComputeThinV);
     const int r = std::min<int>(o_.pose_rank, static_cast<int>(svd.singularValues().size()));
-    const Eigen::MatrixXd whitened = svd.matrixU().leftCols(r) * svd.singularValues().head(r).asDiagonal() *
+    const Eigen::MatrixXd whitened = svd.matrixU().leftCols(r) *
+                                     svd.singularValues().head(r).asDiagonal() *
                                      svd.matrixV().leftCols(r).transpose();
     C = left_inv * whitened * g_inv;
     for (int q = 0; q < nq; ++q)
@@ -589,9 +604,9 @@ class PoseTrainer {
   // `edge_error` (if given) receives per face ‖e_model − e‖² and ‖e‖² (summed over both edges):
   // the residual before stitching, which locates where the per-face model fails rather than where
   // the stitched mesh drifts to.
-  std::vector<double> VertexResidual(const internal::Stitcher& stitcher, const PoseSample& s,
-                                     bool with_q,
-                                     std::vector<std::pair<double, double>>* edge_error = nullptr) const {
+  std::vector<double> VertexResidual(
+      const internal::Stitcher& stitcher, const PoseSample& s, bool with_q,
+      std::vector<std::pair<double, double>>* edge_error = nullptr) const {
     const int nf = body_.num_faces(), nv = body_.num_vertices();
     std::vector<double> edges(6 * static_cast<size_t>(nf)), xyz(3 * static_cast<size_t>(nv)), rhs;
     if (edge_error) edge_error->resize(nf);
@@ -681,7 +696,8 @@ nlohmann::json PoseTrainingResidual(const BodyTemplate& body, const PoseTrainer&
                                     int threads) {
   const int n = std::min(n_candidates, max_samples);
   std::vector<int> pick(n);
-  for (int k = 0; k < n; ++k) pick[k] = static_cast<int>(static_cast<int64_t>(k) * n_candidates / n);
+  for (int k = 0; k < n; ++k)
+    pick[k] = static_cast<int>(static_cast<int64_t>(k) * n_candidates / n);
   std::vector<int> part_of(body.num_vertices(), 0);
   const auto pv = DominantPartVertices(body);
   for (int p = 0; p < body.num_parts(); ++p)
@@ -748,14 +764,16 @@ nlohmann::json PoseTrainingResidual(const BodyTemplate& body, const PoseTrainer&
       if (cnt[p] > 0) by_part[body.parts.names[p]] = sum[p] / cnt[p];
       angle[body.parts.names[p]] = pose.rotations[p].norm() * 180.0 / M_PI;
     }
-    meshes.push_back({{"subject", s.subject}, {"pose", s.pose_name},
+    meshes.push_back({{"subject", s.subject},
+                      {"pose", s.pose_name},
                       {"m_abs_mm", std::accumulate(with_q[k].begin(), with_q[k].end(), 0.0) /
                                        std::max<size_t>(1, with_q[k].size())},
                       {"by_part_mm", by_part},
                       {"rotation_deg", angle}});
   }
   nlohmann::json subjects = nlohmann::json::object();
-  for (const auto& [s, v] : by_subject) subjects[std::to_string(s)] = v.first / std::max<int64_t>(1, v.second);
+  for (const auto& [s, v] : by_subject)
+    subjects[std::to_string(s)] = v.first / std::max<int64_t>(1, v.second);
   return {{"meshes", n},
           {"m_abs_mm", count > 0 ? total / count : -1.0},
           {"m_abs_mm_without_q", count > 0 ? total_noq / count : -1.0},
@@ -801,7 +819,8 @@ std::vector<int> FaceJointCandidates(const BodyTemplate& body, int f, bool neigh
 // Initial W from the vertices' skin weights (top kMaxBlendParts parts, the face's own part always
 // included); face joints: the first `joints_per_face` of FaceJointCandidates.
 void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbour_support,
-                        int max_blend_parts, int joints_per_face, bool neighbour_joints, ModelData* m) {
+                        int max_blend_parts, int joints_per_face, bool neighbour_joints,
+                        ModelData* m) {
   const int nf = body.num_faces(), np = body.num_parts();
   m->blend_parts.setConstant(nf, kMaxBlendParts, -1);
   m->blend_weights.setZero(nf, kMaxBlendParts);
@@ -817,7 +836,8 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbou
     std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return w[a] > w[b]; });
     std::vector<int> chosen = {own};
     for (int p : order)
-      if (p != own && w[p] > 1e-6 && static_cast<int>(chosen.size()) < max_blend_parts) chosen.push_back(p);
+      if (p != own && w[p] > 1e-6 && static_cast<int>(chosen.size()) < max_blend_parts)
+        chosen.push_back(p);
     if (neighbour_support) {
       // Free slots go to the parts adjacent to the face's own (its parent and children), nearest
       // joint first, with the minimum weight below: the W step can then blend a face with the
@@ -827,7 +847,8 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbou
       Eigen::Vector3d centre = Eigen::Vector3d::Zero();
       for (int k = 0; k < 3; ++k) centre += body.vertices.row(body.faces(f, k)).transpose() / 3.0;
       if (body.parts.parent[own] >= 0)
-        adjacent.emplace_back((body.joints.row(own).transpose() - centre).squaredNorm(), body.parts.parent[own]);
+        adjacent.emplace_back((body.joints.row(own).transpose() - centre).squaredNorm(),
+                              body.parts.parent[own]);
       for (int c : body.parts.Children(own))
         adjacent.emplace_back((body.joints.row(c).transpose() - centre).squaredNorm(), c);
       std::stable_sort(adjacent.begin(), adjacent.end());
@@ -845,7 +866,8 @@ void InitBlendAndJoints(const BodyTemplate& body, Variant variant, bool neighbou
           (variant == Variant::kScape ? 1.0 : std::max(w[chosen[k]], 1e-3)) / total);
     }
     const std::vector<int> joints = FaceJointCandidates(body, f, neighbour_joints);
-    for (int j = 0; j < joints_per_face && j < static_cast<int>(joints.size()); ++j) m->face_joints(f, j) = joints[j];
+    for (int j = 0; j < joints_per_face && j < static_cast<int>(joints.size()); ++j)
+      m->face_joints(f, j) = joints[j];
   }
   // Mirror faces: parts and joints mirrored, weights equal.
   for (int f = 0; f < nf; ++f) {
@@ -943,7 +965,8 @@ absl::Status TrainVertexPoseCorrectives(const Dataset& data, const std::vector<P
   for (int j = 0; j < n; ++j) {
     const PoseSample& s = samples[j];
     const int src = rest_of_subject[s.subject];
-    if (src < 0) return absl::FailedPreconditionError("a training subject has no rest registration");
+    if (src < 0)
+      return absl::FailedPreconditionError("a training subject has no rest registration");
     const MeshView rest = View(data.poses.train, src);
     Vertices rest_v(nv, 3);
     for (int k = 0; k < nv; ++k)
@@ -975,7 +998,8 @@ absl::Status TrainVertexPoseCorrectives(const Dataset& data, const std::vector<P
       for (int c = 0; c < 3; ++c) Res(j, 3 * k + c) = static_cast<float>(x[c] - rest_v(k, c));
     }
     for (int c = 1; c < np; ++c)
-      for (int i = 0; i < kFeaturesPerJoint; ++i) Phi(j, (c - 1) * kFeaturesPerJoint + i) = s.features[c][i];
+      for (int i = 0; i < kFeaturesPerJoint; ++i)
+        Phi(j, (c - 1) * kFeaturesPerJoint + i) = s.features[c][i];
   }
   Eigen::MatrixXd H = Phi.transpose() * Phi;
   H.diagonal().array() += 1e-2 * std::max(1.0, H.trace() / nfeat);
@@ -995,7 +1019,8 @@ std::vector<std::string> BasePoseNames(const std::string& name) {
 // `n` of the training set's MakeHuman poses (never "rest", which the subject shapes are solved
 // from, nor an interpolation), evenly spread over their sorted names so that the choice is fixed
 // by the dataset and n alone.
-absl::StatusOr<std::vector<std::string>> PickValidationPoses(const std::vector<PoseRecord>& records, int n) {
+absl::StatusOr<std::vector<std::string>> PickValidationPoses(const std::vector<PoseRecord>& records,
+                                                             int n) {
   if (n == 0) return std::vector<std::string>();
   std::set<std::string> names;
   for (const PoseRecord& r : records)
@@ -1003,12 +1028,14 @@ absl::StatusOr<std::vector<std::string>> PickValidationPoses(const std::vector<P
   const std::vector<std::string> sorted(names.begin(), names.end());
   const int total = static_cast<int>(sorted.size());
   if (n >= total)
-    return absl::FailedPreconditionError(absl::StrFormat(
-        "validation_poses: %d requested but the training set has only %d poses besides rest (at least "
-        "one must stay for training)",
-        n, total));
+    return absl::FailedPreconditionError(
+        absl::StrFormat("validation_poses: %d requested but the training set has only %d poses "
+                        "besides rest (at least "
+                        "one must stay for training)",
+                        n, total));
   std::vector<std::string> out;
-  for (int k = 0; k < n; ++k) out.push_back(sorted[static_cast<size_t>((2 * k + 1) * total / (2 * n))]);
+  for (int k = 0; k < n; ++k)
+    out.push_back(sorted[static_cast<size_t>((2 * k + 1) * total / (2 * n))]);
   return out;
 }
 
@@ -1046,15 +1073,20 @@ absl::Status TrainOptions::Validate() const {
   if (!(lambda_smooth > 0)) return absl::InvalidArgumentError("lambda_smooth: must be > 0");
   if (!(lambda_sym >= 0)) return absl::InvalidArgumentError("lambda_sym: must be >= 0");
   if (!(pose_ridge > 0)) return absl::InvalidArgumentError("pose_ridge: must be > 0");
-  if (!(pose_ridge_per_joint >= 0)) return absl::InvalidArgumentError("pose_ridge_per_joint: must be >= 0");
-  if (pose_rank < 0 || pose_rank > 9) return absl::InvalidArgumentError("pose_rank: must be in [0, 9]");
+  if (!(pose_ridge_per_joint >= 0))
+    return absl::InvalidArgumentError("pose_ridge_per_joint: must be >= 0");
+  if (pose_rank < 0 || pose_rank > 9)
+    return absl::InvalidArgumentError("pose_rank: must be in [0, 9]");
   if (validation_poses < 0) return absl::InvalidArgumentError("validation_poses: must be >= 0");
   if (threads < 0) return absl::InvalidArgumentError("threads: must be >= 0");
   if (joints_per_face < 1 || joints_per_face > kJointsPerFace)
-    return absl::InvalidArgumentError(absl::StrCat("joints_per_face: must be in [1, ", kJointsPerFace, "]"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("joints_per_face: must be in [1, ", kJointsPerFace, "]"));
   if (blend_parts < 1 || blend_parts > kMaxBlendParts)
-    return absl::InvalidArgumentError(absl::StrCat("blend_parts: must be in [1, ", kMaxBlendParts, "]"));
-  if (pose_refits < 0 || pose_refits > 5) return absl::InvalidArgumentError("pose_refits: must be in [0, 5]");
+    return absl::InvalidArgumentError(
+        absl::StrCat("blend_parts: must be in [1, ", kMaxBlendParts, "]"));
+  if (pose_refits < 0 || pose_refits > 5)
+    return absl::InvalidArgumentError("pose_refits: must be in [0, 5]");
   if (pose_refit_iterations < 1 || pose_refit_iterations > 100)
     return absl::InvalidArgumentError("pose_refit_iterations: must be in [1, 100]");
   if (!(pose_core_weight >= 0 && pose_core_weight <= 1))
@@ -1068,8 +1100,9 @@ absl::StatusOr<std::vector<Mat9>> SolveRestFaceShapes(const BodyTemplate& body,
   if (!(lambda_smooth > 0)) return absl::InvalidArgumentError("lambda_smooth: must be > 0");
   for (size_t i = 0; i < rest_meshes.size(); ++i)
     if (rest_meshes[i].rows() != body.num_vertices())
-      return absl::InvalidArgumentError(absl::StrFormat("rest mesh %d has %d vertices, the template %d", i,
-                                                        rest_meshes[i].rows(), body.num_vertices()));
+      return absl::InvalidArgumentError(
+          absl::StrFormat("rest mesh %d has %d vertices, the template %d", i, rest_meshes[i].rows(),
+                          body.num_vertices()));
   if (rest_meshes.empty()) return std::vector<Mat9>();
   Mat9 identity_q(body.num_faces(), 9);
   for (int f = 0; f < body.num_faces(); ++f) SetRow9(&identity_q, f, Eigen::Matrix3d::Identity());
@@ -1079,7 +1112,8 @@ absl::StatusOr<std::vector<Mat9>> SolveRestFaceShapes(const BodyTemplate& body,
 }
 
 Pose EstimatePose(const BodyTemplate& body, const Vertices& mesh) {
-  return PoseFromWorld(body.parts, WorldRotationsByProcrustes(body, DominantPartVertices(body), mesh));
+  return PoseFromWorld(body.parts,
+                       WorldRotationsByProcrustes(body, DominantPartVertices(body), mesh));
 }
 
 absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
@@ -1117,10 +1151,12 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
                            {"pose_rank", o.pose_rank},
                            {"validation_poses", o.validation_poses}}}};
 
-  const int n_shape = o.max_shape_bodies > 0 ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)
-                                             : data.shapes.train_sym.num_meshes;
+  const int n_shape = o.max_shape_bodies > 0
+                          ? std::min(o.max_shape_bodies, data.shapes.train_sym.num_meshes)
+                          : data.shapes.train_sym.num_meshes;
   if (n_shape < 2) return absl::FailedPreconditionError("training needs at least 2 shape bodies");
-  if (data.poses.train.num_meshes < 1) return absl::FailedPreconditionError("training needs posed meshes");
+  if (data.poses.train.num_meshes < 1)
+    return absl::FailedPreconditionError("training needs posed meshes");
 
   ModelData m;
   m.variant = o.variant;
@@ -1129,7 +1165,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   InitBlendAndJoints(body, o.variant, o.blend_neighbour_parts, o.blend_parts, o.joints_per_face,
                      o.neighbour_joints, &m);
 
-  m.joint_regressor = TrainJointRegressor(body, data.shapes.train_sym, data.shapes.train_joints, 400);
+  m.joint_regressor =
+      TrainJointRegressor(body, data.shapes.train_sym, data.shapes.train_joints, 400);
   say(absl::StrFormat("joint regressor: %zu entries", m.joint_regressor.size()));
 
   // --- Pose samples: Procrustes per part on every training registration (and, for kSymmetric,
@@ -1140,7 +1177,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   const int n_subjects = data.poses.subject_rest.num_meshes;
   std::vector<int> rest_of_subject(2 * n_subjects, -1);
   for (int i = 0; i < pt.num_meshes; ++i)
-    if (data.poses.train_records[i].pose_name == "rest") rest_of_subject[data.poses.train_records[i].subject] = i;
+    if (data.poses.train_records[i].pose_name == "rest")
+      rest_of_subject[data.poses.train_records[i].subject] = i;
   if (symmetric) {
     mirrored.resize(pt.num_meshes);
     ParallelFor(pt.num_meshes, threads, [&](int i) {
@@ -1194,8 +1232,9 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   for (int i = 0; i < pt.num_meshes; ++i) {
     const std::string& name = data.poses.train_records[i].pose_name;
     const std::vector<std::string> bases = BasePoseNames(name);
-    const bool involved = std::any_of(bases.begin(), bases.end(),
-                                      [&](const std::string& b) { return validation_set.count(b) > 0; });
+    const bool involved = std::any_of(bases.begin(), bases.end(), [&](const std::string& b) {
+      return validation_set.count(b) > 0;
+    });
     if (!involved) {
       train_regs.push_back(i);
     } else if (validation_set.count(name) > 0) {
@@ -1217,10 +1256,11 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   say(absl::StrFormat("pose samples: %d (%d registrations%s)", n_samples, n_train,
                       symmetric ? " + mirror images" : ""));
   if (!validation_names.empty())
-    say(absl::StrFormat("validation poses: %s (%d registrations held out of the pose training, %d "
-                        "interpolations with them dropped)",
-                        absl::StrJoin(validation_names, ", "), static_cast<int>(validation_regs.size()),
-                        pt.num_meshes - n_train - static_cast<int>(validation_regs.size())));
+    say(absl::StrFormat(
+        "validation poses: %s (%d registrations held out of the pose training, %d "
+        "interpolations with them dropped)",
+        absl::StrJoin(validation_names, ", "), static_cast<int>(validation_regs.size()),
+        pt.num_meshes - n_train - static_cast<int>(validation_regs.size())));
 
   // Subject shapes from each subject's rest-pose registration (no symmetry term: real subjects are
   // asymmetric).
@@ -1246,7 +1286,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
 
   if (o.variant == Variant::kVertex) {
     SYMSCAPE_RETURN_IF_ERROR(TrainVertexPoseCorrectives(data, samples, rest_of_subject, &m));
-    say(absl::StrFormat("pose correctives: %d features", static_cast<int>(m.vertex_pose_basis.rows())));
+    say(absl::StrFormat("pose correctives: %d features",
+                        static_cast<int>(m.vertex_pose_basis.rows())));
   }
   PoseTrainer trainer(body, o, samples, subject_shapes, &m);
   for (int it = 0; it < o.alternations && o.variant != Variant::kVertex; ++it) {
@@ -1294,7 +1335,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
       if (o.variant != Variant::kScape) trainer.WStep(threads);
     }
     trainer.QStep(threads);
-    say(absl::StrFormat("pose refit %d/%d: %d poses refitted, W and Q retrained", refit + 1, o.pose_refits, n_fit));
+    say(absl::StrFormat("pose refit %d/%d: %d poses refitted, W and Q retrained", refit + 1,
+                        o.pose_refits, n_fit));
   }
   say("pose training done");
   if (o.variant != Variant::kVertex) {
@@ -1303,7 +1345,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     const nlohmann::json residual =
         PoseTrainingResidual(body, trainer, samples, n_train, 24, *stitcher, threads);
     say(absl::StrFormat("pose training residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
-                        residual["m_abs_mm"].get<double>(), residual["m_abs_mm_without_q"].get<double>(),
+                        residual["m_abs_mm"].get<double>(),
+                        residual["m_abs_mm_without_q"].get<double>(),
                         residual["meshes"].get<int>()));
     std::string line;
     for (const auto& [name, v] : residual["by_part_mm"].items())
@@ -1317,11 +1360,12 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     for (const auto& [name, v] : residual["relative_edge_residual_by_part"].items())
       line += absl::StrFormat(" %s %.3f", name, v.get<double>());
     say(absl::StrFormat("  relative edge residual %.3f, by part:",
-                        residual["relative_edge_residual"].get<double>()) + line);
+                        residual["relative_edge_residual"].get<double>()) +
+        line);
     line.clear();
     for (const auto& entry : residual["by_mesh"])
-      line += absl::StrFormat(" %s/%d %.1f", entry["pose"].get<std::string>(), entry["subject"].get<int>(),
-                              entry["m_abs_mm"].get<double>());
+      line += absl::StrFormat(" %s/%d %.1f", entry["pose"].get<std::string>(),
+                              entry["subject"].get<int>(), entry["m_abs_mm"].get<double>());
     say("  by mesh (mm):" + line);
     info["pose_training_residual"] = residual;
     if (!validation.empty()) {
@@ -1335,34 +1379,39 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
       auto fitted = [&](const std::vector<PoseSample>& from, int n, int count) {
         count = std::min(n, count);
         std::vector<PoseSample> picked(count);
-        for (int k = 0; k < count; ++k) picked[k] = from[static_cast<size_t>(static_cast<int64_t>(k) * n / count)];
+        for (int k = 0; k < count; ++k)
+          picked[k] = from[static_cast<size_t>(static_cast<int64_t>(k) * n / count)];
         ParallelFor(count, threads, [&](int k) { refit_sample(**current, picked[k], iterations); });
         return picked;
       };
       const std::vector<PoseSample> picked =
           fitted(validation, static_cast<int>(validation.size()), kMaxValidationMeshes);
       const int n_val = static_cast<int>(picked.size());
-      const nlohmann::json vres = PoseTrainingResidual(body, trainer, picked, n_val, n_val, *stitcher, threads);
+      const nlohmann::json vres =
+          PoseTrainingResidual(body, trainer, picked, n_val, n_val, *stitcher, threads);
       // The training residual above is measured at the poses the last refit found with the model
       // before its last W/Q step (or at the Procrustes poses); measured like the validation one
       // (poses fitted by the final model), the two differ only by the poses being seen or not.
       const std::vector<PoseSample> train_picked = fitted(samples, n_train, 24);
-      const nlohmann::json tres = PoseTrainingResidual(body, trainer, train_picked, static_cast<int>(train_picked.size()),
-                                                       static_cast<int>(train_picked.size()), *stitcher, threads);
-      say(absl::StrFormat("pose training residual, poses fitted by the final model: M_abs %.2f mm over %d meshes",
-                          tres["m_abs_mm"].get<double>(), tres["meshes"].get<int>()));
+      const nlohmann::json tres =
+          PoseTrainingResidual(body, trainer, train_picked, static_cast<int>(train_picked.size()),
+                               static_cast<int>(train_picked.size()), *stitcher, threads);
+      say(absl::StrFormat(
+          "pose training residual, poses fitted by the final model: M_abs %.2f mm over %d meshes",
+          tres["m_abs_mm"].get<double>(), tres["meshes"].get<int>()));
       info["pose_training_residual_fitted"] = tres;
-      say(absl::StrFormat("pose validation residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
-                          vres["m_abs_mm"].get<double>(), vres["m_abs_mm_without_q"].get<double>(),
-                          vres["meshes"].get<int>()));
+      say(absl::StrFormat(
+          "pose validation residual: M_abs %.2f mm (%.2f mm with Q = I) over %d meshes",
+          vres["m_abs_mm"].get<double>(), vres["m_abs_mm_without_q"].get<double>(),
+          vres["meshes"].get<int>()));
       line.clear();
       for (const auto& [name, v] : vres["by_part_mm"].items())
         line += absl::StrFormat(" %s %.1f", name, v.get<double>());
       say("  by part (mm):" + line);
       line.clear();
       for (const auto& entry : vres["by_mesh"])
-        line += absl::StrFormat(" %s/%d %.1f", entry["pose"].get<std::string>(), entry["subject"].get<int>(),
-                                entry["m_abs_mm"].get<double>());
+        line += absl::StrFormat(" %s/%d %.1f", entry["pose"].get<std::string>(),
+                                entry["subject"].get<int>(), entry["m_abs_mm"].get<double>());
       say("  by mesh (mm):" + line);
       info["pose_validation_residual"] = vres;
     }
@@ -1399,7 +1448,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     Pca pca = ComputePca(X, o.shape_components, /*centre=*/true, threads);
     if (symmetric) {
       SymmetriseFaceMatrices(body, 1.0, pca.mean.data());
-      for (int k = 0; k < pca.basis.rows(); ++k) SymmetriseFaceMatrices(body, 1.0, pca.basis.row(k).data());
+      for (int k = 0; k < pca.basis.rows(); ++k)
+        SymmetriseFaceMatrices(body, 1.0, pca.basis.row(k).data());
     }
     for (int f = 0; f < nf; ++f)
       for (int i = 0; i < 9; ++i) m.shape_mean(f, i) = pca.mean[9 * f + i];
@@ -1426,7 +1476,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
         }
       });
       Pca apca = ComputePca(Y, o.asym_components, /*centre=*/false, threads);
-      for (int k = 0; k < apca.basis.rows(); ++k) SymmetriseFaceMatrices(body, -1.0, apca.basis.row(k).data());
+      for (int k = 0; k < apca.basis.rows(); ++k)
+        SymmetriseFaceMatrices(body, -1.0, apca.basis.row(k).data());
       m.asym_basis = std::move(apca.basis);
       m.asym_variances = apca.variances;
       say(absl::StrFormat("antisymmetric PCA: %d components from %d raw bodies",
@@ -1439,7 +1490,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
     for (int j = 0; j < n_shape; ++j) {
       const MeshView v = View(data.shapes.train_sym, j);
       for (int k = 0; k < nv; ++k)
-        for (int c = 0; c < 3; ++c) X(j, 3 * k + c) = static_cast<float>(v(k, c) - body.vertices(k, c));
+        for (int c = 0; c < 3; ++c)
+          X(j, 3 * k + c) = static_cast<float>(v(k, c) - body.vertices(k, c));
     }
     Pca pca = ComputePca(X, o.shape_components, true, threads);
     m.vertex_mean_offset.resize(nv, 3);
@@ -1456,7 +1508,8 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& o) {
   info["pose_registrations"] = n_train;
   info["pose_validation_registrations"] = static_cast<int>(validation_regs.size());
   info["pose_samples"] = n_samples;
-  info["shape_components"] = o.variant == Variant::kVertex ? m.vertex_basis.rows() : m.shape_basis.rows();
+  info["shape_components"] =
+      o.variant == Variant::kVertex ? m.vertex_basis.rows() : m.shape_basis.rows();
   info["asym_components"] = m.asym_basis.rows();
   // Training poses the fit may start a posed scan from (internal/fit_pose_library.h), and the
   // same rows as the trained model fits them (the fit starts from those).

@@ -28,7 +28,8 @@ std::string FormatMm(const nlohmann::json& v) {
 absl::Status CheckOutputs(const std::string& json, const std::string& plots) {
   if (absl::Status out = CheckOutputFile("--json", json); !out.ok()) return out;
   std::error_code ec;
-  if (!plots.empty() && std::filesystem::exists(plots, ec) && !std::filesystem::is_directory(plots, ec)) {
+  if (!plots.empty() && std::filesystem::exists(plots, ec) &&
+      !std::filesystem::is_directory(plots, ec)) {
     return absl::InvalidArgumentError("--plots: '" + plots + "' exists and is not a folder");
   }
   return absl::OkStatus();
@@ -46,13 +47,16 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--model", a->model, "model file (.ssm)");
   cmd->add_option("--data", a->data, "dataset folder written by prepare");
   cmd->add_option("--json", a->json, "report to write");
-  cmd->add_option("--redraw", a->redraw,
-                  "no evaluation: read this saved report and draw --plots from it (with --compare)");
+  cmd->add_option(
+      "--redraw", a->redraw,
+      "no evaluation: read this saved report and draw --plots from it (with --compare)");
   cmd->add_option("--plots", a->plots, "folder for SVG plots (error curves, heat map)");
-  cmd->add_option("--compare", a->compare, "other variants' eval reports to draw on the same chart");
+  cmd->add_option("--compare", a->compare,
+                  "other variants' eval reports to draw on the same chart");
   cmd->add_option("--max-test-bodies", a->options.max_test_bodies, "held-out bodies used (0 = all)")
       ->capture_default_str();
-  cmd->add_option("--max-pose-meshes", a->options.max_pose_meshes, "meshes per pose experiment (0 = all)")
+  cmd->add_option("--max-pose-meshes", a->options.max_pose_meshes,
+                  "meshes per pose experiment (0 = all)")
       ->capture_default_str();
   cmd->add_option("--pose-shape-components", a->options.pose_shape_components,
                   "components used to estimate a subject's shape")
@@ -60,13 +64,15 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--pose-asym-components", a->options.pose_asym_components,
                   "antisymmetric components estimated with them (mirrored poses get them negated)")
       ->capture_default_str();
-  cmd->add_option("--pose-iterations", a->options.pose_iterations, "Levenberg-Marquardt iterations per pose fit")
+  cmd->add_option("--pose-iterations", a->options.pose_iterations,
+                  "Levenberg-Marquardt iterations per pose fit")
       ->capture_default_str();
   cmd->add_flag("--pose-oracle,!--no-pose-oracle", a->options.pose_oracle,
-               "also fit each pose mesh from its ground-truth rotations (pose_diagnostics; on by "
-               "default)")
+                "also fit each pose mesh from its ground-truth rotations (pose_diagnostics; on by "
+                "default)")
       ->capture_default_str();
-  cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
+  cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")
+      ->capture_default_str();
   cmd->callback([a, exit_code] {
     auto fail = [&](const absl::Status& s) {
       std::fprintf(stderr, "eval: error: %s\n", std::string(s.message()).c_str());
@@ -105,11 +111,14 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
       return;
     }
     if (a->model.empty() || a->data.empty() || a->json.empty())
-      return fail(absl::InvalidArgumentError("--model, --data and --json are required (or --redraw)"));
+      return fail(
+          absl::InvalidArgumentError("--model, --data and --json are required (or --redraw)"));
     // Option and output checks first: loading takes seconds and the evaluation minutes.
     if (absl::Status valid = a->options.Validate(); !valid.ok()) return fail(valid);
     if (absl::Status out = CheckOutputs(a->json, a->plots); !out.ok()) return fail(out);
-    a->options.progress = [](const std::string& line) { std::fprintf(stderr, "eval %s\n", line.c_str()); };
+    a->options.progress = [](const std::string& line) {
+      std::fprintf(stderr, "eval %s\n", line.c_str());
+    };
     const auto t0 = std::chrono::steady_clock::now();
     auto model = LoadModel(a->model);
     if (!model.ok()) return fail(model.status());
@@ -127,9 +136,10 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
       if (!s.ok()) return fail(s);
       if (!vertex_error.empty()) {
         const Vertices body = data->shapes.test_sym.Mesh(0);
-        s = WriteFileAtomically(a->plots + "/error_heatmap.svg",
-                                ErrorHeatMapSvg(body, (*model)->body().faces, vertex_error, 10.0,
-                                                "per-vertex error, held-out body 0, all components"));
+        s = WriteFileAtomically(
+            a->plots + "/error_heatmap.svg",
+            ErrorHeatMapSvg(body, (*model)->body().faces, vertex_error, 10.0,
+                            "per-vertex error, held-out body 0, all components"));
         if (!s.ok()) return fail(s);
       }
     }
@@ -139,28 +149,35 @@ void AddEvalCommand(CLI::App& app, int* exit_code) {
       std::printf("  %3d components     M_abs %.2f mm (max %.2f)\n", p["components"].get<int>(),
                   p["m_abs_mm"].get<double>(), p["max_mm"].get<double>());
     std::printf("symmetry error       %.4f mm\n", r["symmetry_error_mm"].get<double>());
-    std::printf("pose M_abs           %.2f mm (held-out subjects), %.2f mirrored, %.2f unmirrored, %.2f held-out poses\n",
-                r["pose_m_abs_mm"].get<double>(), r["pose_mirrored_m_abs_mm"].get<double>(),
-                r["pose_unmirrored_m_abs_mm"].get<double>(), r["pose_heldout_m_abs_mm"].get<double>());
+    std::printf(
+        "pose M_abs           %.2f mm (held-out subjects), %.2f mirrored, %.2f unmirrored, %.2f "
+        "held-out poses\n",
+        r["pose_m_abs_mm"].get<double>(), r["pose_mirrored_m_abs_mm"].get<double>(),
+        r["pose_unmirrored_m_abs_mm"].get<double>(), r["pose_heldout_m_abs_mm"].get<double>());
     if (r.contains("pose_diagnostics"))
       for (const auto& [name, d] : r["pose_diagnostics"].items())
-        std::printf("  %-16s   LM %.2f mm | truth pose %.2f | LM from truth %.2f | truth pose, shape refit %.2f | LM pose, shape refit %.2f (%d meshes)\n",
-                    name.c_str(), d["lm_from_procrustes_m_abs_mm"].get<double>(),
-                    d["truth_pose_m_abs_mm"].get<double>(), d["lm_from_truth_m_abs_mm"].get<double>(),
-                    d["truth_pose_refit_shape_m_abs_mm"].get<double>(),
-                    d["lm_pose_refit_shape_m_abs_mm"].get<double>(), d["meshes"].get<int>());
+        std::printf(
+            "  %-16s   LM %.2f mm | truth pose %.2f | LM from truth %.2f | truth pose, shape refit "
+            "%.2f | LM pose, shape refit %.2f (%d meshes)\n",
+            name.c_str(), d["lm_from_procrustes_m_abs_mm"].get<double>(),
+            d["truth_pose_m_abs_mm"].get<double>(), d["lm_from_truth_m_abs_mm"].get<double>(),
+            d["truth_pose_refit_shape_m_abs_mm"].get<double>(),
+            d["lm_pose_refit_shape_m_abs_mm"].get<double>(), d["meshes"].get<int>());
     if (r.contains("pose_error_breakdown"))
       for (const auto& [name, d] : r["pose_error_breakdown"].items()) {
         std::string parts, subjects;
-        for (const auto& [part, v] : d["by_part_mm"].items()) parts += " " + part + " " + FormatMm(v);
+        for (const auto& [part, v] : d["by_part_mm"].items())
+          parts += " " + part + " " + FormatMm(v);
         for (const auto& [subject, v] : d["by_subject_mm"].items())
           subjects += " " + subject + ": " + FormatMm(v);
-        std::printf("  %-16s   by part (mm):%s\n  %-16s   by subject (mm):%s\n", name.c_str(), parts.c_str(),
-                    "", subjects.c_str());
+        std::printf("  %-16s   by part (mm):%s\n  %-16s   by subject (mm):%s\n", name.c_str(),
+                    parts.c_str(), "", subjects.c_str());
       }
-    std::printf("timings              synthesis %.2f ms (10), %.2f ms (all), skinning %.4f ms, load %.0f ms\n",
-                r["synthesis_ms"].get<double>(), r["synthesis_all_ms"].get<double>(),
-                r["skinning_frame_ms"].get<double>(), r["load_ms"].get<double>());
+    std::printf(
+        "timings              synthesis %.2f ms (10), %.2f ms (all), skinning %.4f ms, load %.0f "
+        "ms\n",
+        r["synthesis_ms"].get<double>(), r["synthesis_all_ms"].get<double>(),
+        r["skinning_frame_ms"].get<double>(), r["load_ms"].get<double>());
   });
 }
 

@@ -30,9 +30,12 @@ void AddExportCommand(CLI::App& app, int* exit_code) {
     auto d = LoadDataset(a->data);
     if (!d.ok()) return fail(std::string(d.status().message()));
     const std::pair<const char*, const MeshSet*> sets[] = {
-        {"shapes.train_raw", &d->shapes.train_raw}, {"shapes.train_sym", &d->shapes.train_sym},
-        {"shapes.test_raw", &d->shapes.test_raw},   {"shapes.test_sym", &d->shapes.test_sym},
-        {"poses.train", &d->poses.train},           {"poses.test", &d->poses.test},
+        {"shapes.train_raw", &d->shapes.train_raw},
+        {"shapes.train_sym", &d->shapes.train_sym},
+        {"shapes.test_raw", &d->shapes.test_raw},
+        {"shapes.test_sym", &d->shapes.test_sym},
+        {"poses.train", &d->poses.train},
+        {"poses.test", &d->poses.test},
         {"poses.subject_rest", &d->poses.subject_rest}};
     Vertices v;
     if (a->set == "template") {

@@ -1,24 +1,27 @@
 // `symscape-model fit`: one scan file in, the fitted meshes and a JSON report out.
+#include <time.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <limits>
+#include <memory>
 #include <numeric>
 #include <random>
-#include <vector>
-#include <memory>
 #include <string>
-
-#include <time.h>
+#include <vector>
 
 #include <Eigen/Geometry>
 #include <Eigen/SVD>
-#include "absl/strings/str_cat.h"
-#include "absl/strings/str_format.h"
 #include <nlohmann/json.hpp>
 
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "commands.h"
+#include "internal/fit_model_cache.h"
+#include "internal/fit_pose_library.h"
+#include "internal/kabsch.h"
 #include "symscape/array_file.h"
 #include "symscape/body_template.h"
 #include "symscape/dataset.h"
@@ -29,9 +32,6 @@
 #include "symscape/scan_io.h"
 #include "symscape/scan_synth.h"
 #include "symscape/train.h"
-#include "internal/fit_model_cache.h"
-#include "internal/fit_pose_library.h"
-#include "internal/kabsch.h"
 
 namespace symscape::tools {
 namespace {
@@ -66,9 +66,10 @@ nlohmann::json Report(const FitArgs& args, const BodyModel& model, const PointCl
   }
   nlohmann::json rotations = nlohmann::json::array();
   for (int b = 0; b < static_cast<int>(r.pose.rotations.size()); ++b) {
-    rotations.push_back({{"part", model.body().parts.names[b]},
-                         {"axis_angle", {r.pose.rotations[b].x(), r.pose.rotations[b].y(),
-                                         r.pose.rotations[b].z()}}});
+    rotations.push_back(
+        {{"part", model.body().parts.names[b]},
+         {"axis_angle",
+          {r.pose.rotations[b].x(), r.pose.rotations[b].y(), r.pose.rotations[b].z()}}});
   }
   nlohmann::json rot = nlohmann::json::array();
   for (int i = 0; i < 3; ++i) rot.push_back({s.rotation(i, 0), s.rotation(i, 1), s.rotation(i, 2)});
@@ -112,7 +113,8 @@ nlohmann::json Report(const FitArgs& args, const BodyModel& model, const PointCl
 
 int RunFit(FitArgs args) {
   const auto fail = [](const std::string& what, const absl::Status& status) {
-    std::fprintf(stderr, "fit: error: %s: %s\n", what.c_str(), std::string(status.message()).c_str());
+    std::fprintf(stderr, "fit: error: %s: %s\n", what.c_str(),
+                 std::string(status.message()).c_str());
     return 1;
   };
   FitOptions options;
@@ -167,7 +169,8 @@ int RunFit(FitArgs args) {
   const FitSummary& s = result->summary;
   std::printf("points       %d\n", scan->size());
   std::printf("termination  %s (%s)\n", TerminationName(s.termination), s.message.c_str());
-  std::printf("alignment    units %s, up %s\n", UnitsName(s.units_used), UpAxisName(s.up_axis_used));
+  std::printf("alignment    units %s, up %s\n", UnitsName(s.units_used),
+              UpAxisName(s.up_axis_used));
   std::printf("scan->model  mean %.2f  median %.2f  p95 %.2f mm\n", s.scan_to_model.mean_mm,
               s.scan_to_model.median_mm, s.scan_to_model.p95_mm);
   if (s.model_to_scan.mean_mm >= 0) {
@@ -182,7 +185,6 @@ int RunFit(FitArgs args) {
   std::printf("time         %.3f s\n", s.seconds);
   return 0;
 }
-
 
 // A fit is oriented when its body's best rigid rotation onto the truth is below this.
 constexpr double kOrientedMaxDeg = 30;
@@ -221,7 +223,7 @@ struct BenchArgs {
   bool no_mirror_check = false;
   bool no_wrist_search = false;
   std::string write_scans;  // folder for the synthetic scans (PLY), if set
-  int offset = 0;            // first test mesh of each set (a disjoint set: offset < step)
+  int offset = 0;           // first test mesh of each set (a disjoint set: offset < step)
   // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
   // the articulated stages are measured apart from the search for their start.
   bool start_from_truth = false;
@@ -280,8 +282,7 @@ std::string StageLine(const BodyTemplate& body, const std::vector<int>& main_par
                       const FitSnapshot& snap, const Vertices& truth_scan, double units_per_metre) {
   const PartTree& tree = body.parts;
   const auto part = [&](const char* name) { return tree.Find(name); };
-  const Eigen::VectorXd d =
-      1000.0 * (snap.mesh - truth_scan).rowwise().norm() / units_per_metre;
+  const Eigen::VectorXd d = 1000.0 * (snap.mesh - truth_scan).rowwise().norm() / units_per_metre;
   const auto chain_error = [&](std::initializer_list<const char*> names) {
     std::vector<int> parts;
     for (const char* n : names) parts.push_back(part(n));
@@ -295,7 +296,8 @@ std::string StageLine(const BodyTemplate& body, const std::vector<int>& main_par
   std::vector<int> core;
   const int pelvis = part("pelvis"), abdomen = part("abdomen"), chest = part("chest");
   for (int v = 0; v < static_cast<int>(main_part.size()); ++v) {
-    if (main_part[v] == pelvis || main_part[v] == abdomen || main_part[v] == chest) core.push_back(v);
+    if (main_part[v] == pelvis || main_part[v] == abdomen || main_part[v] == chest)
+      core.push_back(v);
   }
   char line[512];
   std::snprintf(line, sizeof(line),
@@ -402,13 +404,16 @@ int RunBench(BenchArgs args) {
   std::vector<std::pair<std::string, Vertices>> truths;
   const auto take = [&](const MeshSet& set, const char* name) {
     if (args.only >= 0) {
-      if (args.only < set.num_meshes) truths.emplace_back(std::string(name) + "#" + std::to_string(args.only), set.Mesh(args.only));
+      if (args.only < set.num_meshes)
+        truths.emplace_back(std::string(name) + "#" + std::to_string(args.only),
+                            set.Mesh(args.only));
       return;
     }
     // The posed test records come in one block per subject, each in the same order of poses
     // (poses.json): a stride that is a multiple of the block would pick one pose every time, so
     // the posed set steps one record further each time.
-    const int step = std::max(1, set.num_meshes / std::max(1, args.count)) + (&set == &data->poses.test);
+    const int step =
+        std::max(1, set.num_meshes / std::max(1, args.count)) + (&set == &data->poses.test);
     for (int i = args.offset, n = 0; i < set.num_meshes && n < args.count; i += step, ++n) {
       truths.emplace_back(std::string(name) + "#" + std::to_string(i), set.Mesh(i));
     }
@@ -444,7 +449,8 @@ int RunBench(BenchArgs args) {
     const double yaw = uni(rng);
     if (args.pick >= 0 && static_cast<int>(i) != args.pick) continue;
     so.view_direction = Eigen::Vector3d(std::sin(yaw), 0.0, std::cos(yaw));
-    absl::StatusOr<SyntheticScan> scan = SynthesizeScan(truths[i].second, (*model)->body().faces, so);
+    absl::StatusOr<SyntheticScan> scan =
+        SynthesizeScan(truths[i].second, (*model)->body().faces, so);
     if (!scan.ok()) return fail(truths[i].first, scan.status());
     if (!args.write_scans.empty()) {
       std::string name = truths[i].first;
@@ -550,18 +556,18 @@ int RunBench(BenchArgs args) {
     seconds.push_back(r->summary.seconds);
     cpu.push_back(cpu_s);
     sym.push_back(sym_mm);
-    const std::string start =
-        r->summary.start_pose < 0
-            ? std::string("rest")
-            : absl::StrCat("library #", r->summary.start_pose,
-                           r->summary.start_mirrored ? " mirrored" : "");
-    std::printf("%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm, %4.1f%% > 5 cm  %s  %6.3f s (cpu %.3f s)  %s"
-                "  start %s (%d tried)  nearest library #%d (%.1f deg)\n",
-                truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used),
-                err_mm, r->summary.scan_to_model.median_mm, 100.0 * r->summary.outlier_fraction,
-                ok ? "oriented" : "MISORIENTED",
-                r->summary.seconds, cpu_s, r->summary.message.c_str(), start.c_str(),
-                r->summary.start_hypotheses, nearest, nearest_deg);
+    const std::string start = r->summary.start_pose < 0
+                                  ? std::string("rest")
+                                  : absl::StrCat("library #", r->summary.start_pose,
+                                                 r->summary.start_mirrored ? " mirrored" : "");
+    std::printf(
+        "%-12s %6d pts %s  M_abs %7.2f mm  s2m median %5.2f mm, %4.1f%% > 5 cm  %s  %6.3f s (cpu "
+        "%.3f s)  %s"
+        "  start %s (%d tried)  nearest library #%d (%.1f deg)\n",
+        truths[i].first.c_str(), scan->cloud.size(), UnitsName(r->summary.units_used), err_mm,
+        r->summary.scan_to_model.median_mm, 100.0 * r->summary.outlier_fraction,
+        ok ? "oriented" : "MISORIENTED", r->summary.seconds, cpu_s, r->summary.message.c_str(),
+        start.c_str(), r->summary.start_hypotheses, nearest, nearest_deg);
     for (const StageTiming& st : r->summary.stages) {
       std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
     }
@@ -638,10 +644,11 @@ int RunBench(BenchArgs args) {
                     {"termination", TerminationName(r->summary.termination)},
                     {"neutral_symmetry_mm", sym_mm}});
   }
-  std::printf("scans %zu  median M_abs %.2f mm  median time %.3f s (cpu %.3f s)  oriented %d/%zu  "
-              "median neutral symmetry error %.4f mm\n",
-              m_abs.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, m_abs.size(),
-              Median(sym));
+  std::printf(
+      "scans %zu  median M_abs %.2f mm  median time %.3f s (cpu %.3f s)  oriented %d/%zu  "
+      "median neutral symmetry error %.4f mm\n",
+      m_abs.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, m_abs.size(),
+      Median(sym));
   if (!reg_m_abs.empty()) {
     std::printf("registration V  median M_abs %.2f mm\n", Median(reg_m_abs));
     if (!refit_m_abs.empty()) {
@@ -689,8 +696,9 @@ int RunPoseLibrary(const LibraryArgs& args) {
                                  "dataset and model templates differ (vertices or parts)"));
   }
   if (!data->manifest_digest.empty() && data->manifest_digest != dataset->manifest_digest) {
-    return fail("--dataset", absl::InvalidArgumentError(
-                                 "the model was trained on another dataset (manifest digests differ)"));
+    return fail("--dataset",
+                absl::InvalidArgumentError(
+                    "the model was trained on another dataset (manifest digests differ)"));
   }
   // The rows as the model itself fits them too; the data is written below with both libraries.
   const auto start = std::chrono::steady_clock::now();
@@ -721,14 +729,16 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   auto* cmd = app.add_subcommand("fit", "Fit the model to a scan (PLY, PCD, OBJ or XYZ)");
   auto args = std::make_shared<FitArgs>();
   cmd->add_option("--model", args->model, "model file (.ssm)")->required();
-  cmd->add_option("--scan", args->scan, "scan: .ply (ascii/binary), .pcd, .obj or .xyz")->required();
+  cmd->add_option("--scan", args->scan, "scan: .ply (ascii/binary), .pcd, .obj or .xyz")
+      ->required();
   cmd->add_option("--out", args->out, "fitted model mesh T(beta, theta), .ply or .obj, scan frame");
   cmd->add_option("--out-registration", args->out_registration,
                   "free-form registration V, .ply or .obj, scan frame");
   cmd->add_option("--out-neutral", args->out_neutral, "neutral body T(beta, 0), metres");
   cmd->add_option("--report", args->report, "JSON report");
   cmd->add_option("--components", args->components, ComponentsHelp());
-  cmd->add_option("--symmetry", args->symmetry, "symmetric | learned | free")->capture_default_str();
+  cmd->add_option("--symmetry", args->symmetry, "symmetric | learned | free")
+      ->capture_default_str();
   cmd->add_option("--units", args->units, "auto | m | mm | cm")->capture_default_str();
   cmd->add_option("--up", args->up, "auto | x | y | z | -x | -y | -z")->capture_default_str();
   cmd->add_flag("--partial", args->partial, "single-view scan: scan-to-model terms only");
@@ -764,13 +774,15 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
   bench->add_option("--seed", b->seed, "random seed")->capture_default_str();
   bench->add_option("--shape-prior", b->shape_prior, "shape prior weight")->capture_default_str();
-  bench->add_option("--shape-displacement-steps", b->shape_displacement_steps,
-                    "β steps per stitch of the shape components' displacements, >= 1: at least "
-                    "this many, more while no part has turned 3° (1: every step exact; "
-                    "FitOptions::shape_displacement_steps)")
+  bench
+      ->add_option("--shape-displacement-steps", b->shape_displacement_steps,
+                   "β steps per stitch of the shape components' displacements, >= 1: at least "
+                   "this many, more while no part has turned 3° (1: every step exact; "
+                   "FitOptions::shape_displacement_steps)")
       ->capture_default_str();
-  bench->add_option("--loss-scale", b->loss_scale_m,
-                    "robust (Cauchy) loss scale of the point residuals in metres, in (0, 1]")
+  bench
+      ->add_option("--loss-scale", b->loss_scale_m,
+                   "robust (Cauchy) loss scale of the point residuals in metres, in (0, 1]")
       ->capture_default_str();
   bench->add_option("--max-iterations", b->max_iterations, "alternation iterations per fit, >= 1")
       ->capture_default_str();
@@ -793,13 +805,16 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_flag("--no-wrist-search", b->no_wrist_search,
                   "no search of the forearms' twist and the hands (FitOptions::search_wrists)");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
-  bench->add_option("--offset", b->offset,
-                    "first test mesh of each set; an offset below the set's step gives a disjoint set")
+  bench
+      ->add_option(
+          "--offset", b->offset,
+          "first test mesh of each set; an offset below the set's step gives a disjoint set")
       ->capture_default_str();
   bench->add_flag("--start-from-truth", b->start_from_truth,
                   "diagnostic: start from the true placement and Procrustes pose (no search)");
-  bench->add_flag("--stages", b->stages,
-                  "diagnostic: the error (core rotation, limb chains) after every stage of each fit");
+  bench->add_flag(
+      "--stages", b->stages,
+      "diagnostic: the error (core rotation, limb chains) after every stage of each fit");
   bench->add_flag("--start-from-known", b->start_from_known,
                   "diagnostic: start from the shape and pose fitted to the truth with known "
                   "correspondences (the eval's vertex-to-vertex fit; no search)");
@@ -809,8 +824,9 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   CLI::Option* registration =
       bench->add_flag("--registration", b->registration,
                       "diagnostic: also print the M_abs of the fit's free-form registration V");
-  bench->add_flag("--refit-registration", b->refit_registration,
-                  "diagnostic (with --registration): refit shape and pose to V vertex to vertex")
+  bench
+      ->add_flag("--refit-registration", b->refit_registration,
+                 "diagnostic (with --registration): refit shape and pose to V vertex to vertex")
       ->needs(registration);
   bench->add_option("--report", b->report, "JSON report");
   bench->callback([b, exit_code] { *exit_code = RunBench(*b); });

@@ -15,6 +15,7 @@ int main(int argc, char** argv) {
   symscape::tools::AddEvalCommand(app, &exit_code);
   symscape::tools::AddFitCommand(app, &exit_code);
   symscape::tools::AddExportCommand(app, &exit_code);
-  if (std::optional<int> code = symscape::ParseCommandLine("symscape-model", app, argc, argv)) return *code;
+  if (std::optional<int> code = symscape::ParseCommandLine("symscape-model", app, argc, argv))
+    return *code;
   return exit_code;
 }

@@ -18,7 +18,8 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
   auto a = std::make_shared<Args>();
   cmd->add_option("--data", a->data, "dataset folder written by prepare")->required();
   cmd->add_option("--out", a->out, "model file to write (.ssm)")->required();
-  cmd->add_option("--variant", a->variant, "symmetric | blend | scape | vertex")->capture_default_str();
+  cmd->add_option("--variant", a->variant, "symmetric | blend | scape | vertex")
+      ->capture_default_str();
   cmd->add_option("--shape-components", a->options.shape_components,
                   "shape components kept (at most the data supports)")
       ->capture_default_str();
@@ -28,13 +29,17 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--max-shape-bodies", a->options.max_shape_bodies,
                   "use at most this many training bodies (0 = all)")
       ->capture_default_str();
-  cmd->add_option("--alternations", a->options.alternations, "W/Q alternations")->capture_default_str();
+  cmd->add_option("--alternations", a->options.alternations, "W/Q alternations")
+      ->capture_default_str();
   cmd->add_option("--lambda-smooth", a->options.lambda_smooth,
-                  "smoothness between adjacent faces' shape matrices (λ1, relative to the mean squared edge)")
+                  "smoothness between adjacent faces' shape matrices (λ1, relative to the mean "
+                  "squared edge)")
       ->capture_default_str();
-  cmd->add_option("--lambda-sym", a->options.lambda_sym, "symmetry between mirror faces (λ2, same units)")
+  cmd->add_option("--lambda-sym", a->options.lambda_sym,
+                  "symmetry between mirror faces (λ2, same units)")
       ->capture_default_str();
-  cmd->add_option("--pose-ridge", a->options.pose_ridge, "ridge of the pose coefficients towards 0 (relative)")
+  cmd->add_option("--pose-ridge", a->options.pose_ridge,
+                  "ridge of the pose coefficients towards 0 (relative)")
       ->capture_default_str();
   cmd->add_option("--pose-ridge-per-joint", a->options.pose_ridge_per_joint,
                   "added to the pose ridge for every joint slot a face uses past the first")
@@ -42,41 +47,49 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
   cmd->add_option("--pose-rank", a->options.pose_rank,
                   "rank limit on each face's map from pose features to Q (1 to 8; 0 = none)")
       ->capture_default_str();
-  cmd->add_option("--validation-poses", a->options.validation_poses,
-                  "training poses left out of the pose training and reported as pose_validation_residual")
+  cmd->add_option(
+         "--validation-poses", a->options.validation_poses,
+         "training poses left out of the pose training and reported as pose_validation_residual")
       ->capture_default_str();
-  cmd->add_flag("--fix-rest-q,!--free-rest-q", a->options.fix_rest_q,
-               "Q at the rest pose fixed to I (the default; --free-rest-q regresses it with a ridge "
-               "towards I)")
+  cmd->add_flag(
+         "--fix-rest-q,!--free-rest-q", a->options.fix_rest_q,
+         "Q at the rest pose fixed to I (the default; --free-rest-q regresses it with a ridge "
+         "towards I)")
       ->capture_default_str();
-  cmd->add_flag("--subject-relative-poses,!--template-relative-poses", a->options.subject_relative_poses,
-               "training poses measured from each subject's rest registration (default: from the "
-               "template)")
+  cmd->add_flag("--subject-relative-poses,!--template-relative-poses",
+                a->options.subject_relative_poses,
+                "training poses measured from each subject's rest registration (default: from the "
+                "template)")
       ->capture_default_str();
-  cmd->add_option("--pose-core-weight", a->options.pose_core_weight,
-                  "Procrustes poses from vertices with at least this weight on the part (0 = dominant part)")
+  cmd->add_option(
+         "--pose-core-weight", a->options.pose_core_weight,
+         "Procrustes poses from vertices with at least this weight on the part (0 = dominant part)")
       ->capture_default_str();
   cmd->add_flag("--blend-neighbour-parts,!--blend-skin-parts", a->options.blend_neighbour_parts,
-               "blend weights may also use the parts adjacent to a face's own (default: only "
-               "skin-weight parts)")
+                "blend weights may also use the parts adjacent to a face's own (default: only "
+                "skin-weight parts)")
       ->capture_default_str();
-  cmd->add_option("--blend-parts", a->options.blend_parts,
-                  "at most this many parts in a face's blend weights (1 = the face's own part only)")
+  cmd->add_option(
+         "--blend-parts", a->options.blend_parts,
+         "at most this many parts in a face's blend weights (1 = the face's own part only)")
       ->capture_default_str();
   cmd->add_option("--joints-per-face", a->options.joints_per_face,
                   "joint slots of the pose-dependent deformation Q per face (1 to 4)")
       ->capture_default_str();
-  cmd->add_flag("--neighbour-joints,!--own-part-joints", a->options.neighbour_joints,
-               "free joint slots also take the adjacent parts' joints (default: only the face part's "
-               "own)")
+  cmd->add_flag(
+         "--neighbour-joints,!--own-part-joints", a->options.neighbour_joints,
+         "free joint slots also take the adjacent parts' joints (default: only the face part's "
+         "own)")
       ->capture_default_str();
-  cmd->add_option("--pose-refits", a->options.pose_refits,
-                  "rounds of refitting the training poses with the trained model, then W and Q again")
+  cmd->add_option(
+         "--pose-refits", a->options.pose_refits,
+         "rounds of refitting the training poses with the trained model, then W and Q again")
       ->capture_default_str();
   cmd->add_option("--pose-refit-iterations", a->options.pose_refit_iterations,
                   "Levenberg-Marquardt iterations per refitted training pose")
       ->capture_default_str();
-  cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")->capture_default_str();
+  cmd->add_option("--threads", a->options.threads, "worker threads (0 = all cores)")
+      ->capture_default_str();
   cmd->callback([a, exit_code] {
     auto fail = [&](const absl::Status& s) {
       std::fprintf(stderr, "train: error: %s\n", std::string(s.message()).c_str());
@@ -88,7 +101,9 @@ void AddTrainCommand(CLI::App& app, int* exit_code) {
     // Option and output checks first: loading the dataset takes seconds and training minutes.
     if (absl::Status valid = a->options.Validate(); !valid.ok()) return fail(valid);
     if (absl::Status out = CheckOutputFile("--out", a->out); !out.ok()) return fail(out);
-    a->options.progress = [](const std::string& line) { std::fprintf(stderr, "train %s\n", line.c_str()); };
+    a->options.progress = [](const std::string& line) {
+      std::fprintf(stderr, "train %s\n", line.c_str());
+    };
     std::fprintf(stderr, "train: loading %s\n", a->data.c_str());
     auto data = LoadDataset(a->data);
     if (!data.ok()) return fail(data.status());

@@ -5,9 +5,6 @@
 //
 //   symscape_request_fuzz_replay tests/fuzz/corpus        # exit 0: every input handled
 //   symscape_request_fuzz_replay --write-seeds /tmp/seeds
-#include <google/protobuf/io/coded_stream.h>
-#include <google/protobuf/io/zero_copy_stream_impl_lite.h>
-
 #include <chrono>
 #include <cstdio>
 #include <cstring>
@@ -17,6 +14,9 @@
 #include <limits>
 #include <string>
 #include <vector>
+
+#include <google/protobuf/io/coded_stream.h>
+#include <google/protobuf/io/zero_copy_stream_impl_lite.h>
 
 #include "request_fuzz.h"
 #include "symscape/body_model.h"
@@ -81,8 +81,8 @@ std::vector<std::pair<std::string, std::string>> Seeds() {
 
   add("model_info", kGetModelInfo, v1::GetModelInfoRequest().SerializeAsString());
 
-  const Vertices surface = testutil::SampleSurface(data.body.vertices, data.body.faces, 120,
-                                                   0.002, 3);
+  const Vertices surface =
+      testutil::SampleSurface(data.body.vertices, data.body.faces, 120, 0.002, 3);
   v1::FitRequest fit;
   fit.mutable_scan()->set_xyz(Packed(surface));
   add("fit_plain", kFit, fit.SerializeAsString());
@@ -149,21 +149,10 @@ std::vector<std::pair<std::string, std::string>> Seeds() {
   std::string quantize(sizeof(double), '\0');
   const double step = 5e-5;
   std::memcpy(quantize.data(), &step, sizeof(step));
-  const float special[] = {0.0f,
-                           1.0f,
-                           -1.0f,
-                           1.6f,
-                           -1.7f,
-                           std::numeric_limits<float>::quiet_NaN(),
-                           1e-8f,
-                           3.0f,
-                           0.25f,
-                           -0.5f,
-                           0.125f,
-                           2.0f,
-                           0.75f,
-                           -0.75f,
-                           0.3f};
+  const float special[] = {
+      0.0f,  1.0f,   -1.0f, 1.6f,  -1.7f,  std::numeric_limits<float>::quiet_NaN(),
+      1e-8f, 3.0f,   0.25f, -0.5f, 0.125f, 2.0f,
+      0.75f, -0.75f, 0.3f};
   quantize.append(reinterpret_cast<const char*>(special), sizeof(special));
   add("quantize", kQuantize, quantize);
   return seeds;

@@ -5,8 +5,6 @@
 // spaces, so shape, asym and pose paths all run.
 #include "request_fuzz.h"
 
-#include <google/protobuf/io/coded_stream.h>
-
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
@@ -15,6 +13,8 @@
 #include <memory>
 #include <string>
 #include <vector>
+
+#include <google/protobuf/io/coded_stream.h>
 
 #include "absl/status/status.h"
 #include "absl/strings/string_view.h"
@@ -52,8 +52,8 @@ void RequireFieldError(const absl::Status& status, absl::string_view rpc) {
   bool path = colon != absl::string_view::npos && colon > 0;
   for (size_t i = 0; path && i < colon; ++i) {
     const char c = message[i];
-    path = (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') ||
-           c == '_' || c == '.';
+    path = (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' ||
+           c == '.';
   }
   if (!path) Fail(std::string(rpc) + ": error message does not start with a field path", status);
 }
@@ -113,7 +113,8 @@ void CheckQuantize(const float* xyz, int n, double step_m) {
         lo = std::min(lo, xyz[3 * i + c]);
         hi = std::max(hi, xyz[3 * i + c]);
       }
-      Require(origin[c] == 0.5f * (lo + hi), "QuantizeInt16: origin is not the bounding-box centre");
+      Require(origin[c] == 0.5f * (lo + hi),
+              "QuantizeInt16: origin is not the bounding-box centre");
     }
   }
   const float inv_step = static_cast<float>(1.0 / step_m);
@@ -214,7 +215,8 @@ void FuzzAnimate(const uint8_t* data, size_t size) {
     if (!parsed) return;
     if (!started) {
       if (request.message_case() != v1::AnimateRequest::kStart) return;  // the reactor refuses
-      absl::StatusOr<server::AnimateSetup> s = server::DecodeAnimateStart(request.start(), *f.model);
+      absl::StatusOr<server::AnimateSetup> s =
+          server::DecodeAnimateStart(request.start(), *f.model);
       if (!s.ok()) return RequireFieldError(s.status(), "Animate start");
       setup = *std::move(s);
       Require(setup.encoding == v1::VERTEX_ENCODING_FLOAT32 ||

@@ -1,6 +1,5 @@
 #include "symscape/body_model.h"
 
-#include <Eigen/SparseCholesky>
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -15,6 +14,8 @@
 #include <string>
 #include <utility>
 #include <vector>
+
+#include <Eigen/SparseCholesky>
 
 #include "gmock/gmock.h"
 #include "gtest/gtest.h"
@@ -208,9 +209,11 @@ TEST_F(ToyModelTest, StitchingManySetsAtOnceMatchesOneAtATime) {
   for (FaceEdges& e : sets) {
     for (int64_t i = 0; i < e.size(); ++i) e.data()[i] = normal(rng);
   }
-  const std::vector<Vertices> together = symmetric().StitchDisplacements(kSets, [&](int f, double* e) {
-    for (int i = 0; i < kSets; ++i) std::copy(sets[i].row(f).data(), sets[i].row(f).data() + 6, e + 6 * i);
-  });
+  const std::vector<Vertices> together =
+      symmetric().StitchDisplacements(kSets, [&](int f, double* e) {
+        for (int i = 0; i < kSets; ++i)
+          std::copy(sets[i].row(f).data(), sets[i].row(f).data() + 6, e + 6 * i);
+      });
   ASSERT_EQ(together.size(), static_cast<size_t>(kSets));
   for (int i = 0; i < kSets; ++i) {
     const Vertices alone = symmetric().Stitch(sets[i], Eigen::Vector3d::Zero());

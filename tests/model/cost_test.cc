@@ -1,8 +1,4 @@
 // Every Ceres cost functor of the fit: a hand-computed residual and a gradient check.
-#include <ceres/ceres.h>
-#include <ceres/gradient_checker.h>
-#include <ceres/rotation.h>
-
 #include <algorithm>
 #include <cmath>
 #include <memory>
@@ -10,6 +6,9 @@
 #include <vector>
 
 #include <Eigen/Geometry>
+#include <ceres/ceres.h>
+#include <ceres/gradient_checker.h>
+#include <ceres/rotation.h>
 
 #include "gtest/gtest.h"
 #include "internal/edge_energy_cost.h"
@@ -121,8 +120,8 @@ TEST(PointToSurfaceCostTest, AnalyticJacobiansMatchAutomaticDifferentiation) {
     return Eigen::Vector3d(uni(rng), uni(rng), uni(rng)) * scale;
   };
   // Rotation angles from exactly zero through the series/closed-form switch at 0.01 to π.
-  const double kAngles[] = {0.0, 1e-12, 1e-9, 1e-7, 1e-5, 1e-3, 0.0099999, 0.0100001,
-                            0.3, 1.0, 2.5, M_PI - 1e-6, M_PI};
+  const double kAngles[] = {0.0,       1e-12, 1e-9, 1e-7, 1e-5,        1e-3, 0.0099999,
+                            0.0100001, 0.3,   1.0,  2.5,  M_PI - 1e-6, M_PI};
   constexpr double kTolerance = 1e-12;
   for (int trial = 0; trial < 20; ++trial) {
     const Eigen::Vector3d a = random_vector(0.3), na = random_vector(1).normalized();
@@ -412,9 +411,9 @@ TEST(JointConnectionCostTest, ZeroWhenPartsMoveTogether) {
 }
 
 TEST(JointConnectionCostTest, JacobiansMatchFiniteDifferences) {
-  std::unique_ptr<ceres::CostFunction> cost(JointConnectionCost::Create(
-      Eigen::Vector3d(0.1, 0.2, -0.1), Eigen::Vector3d(0, 1, 0), Eigen::Vector3d(0.1, 1.2, -0.1),
-      5.0));
+  std::unique_ptr<ceres::CostFunction> cost(
+      JointConnectionCost::Create(Eigen::Vector3d(0.1, 0.2, -0.1), Eigen::Vector3d(0, 1, 0),
+                                  Eigen::Vector3d(0.1, 1.2, -0.1), 5.0));
   const double omega[3] = {-0.4, 0.1, 0.25};
   const double ta[3] = {0.1, 0, 0};
   const double tb[3] = {0, 0.2, -0.1};
@@ -438,8 +437,8 @@ TEST(JointRotationPriorCostTest, ZeroAtTheReferenceAndKnownAwayFromIt) {
 }
 
 TEST(JointRotationPriorCostTest, JacobiansMatchFiniteDifferences) {
-  std::unique_ptr<ceres::CostFunction> cost(JointRotationPriorCost::Create(
-      AxisAngleToMatrix(Eigen::Vector3d(0.1, 0.2, 0.3)), 1.5));
+  std::unique_ptr<ceres::CostFunction> cost(
+      JointRotationPriorCost::Create(AxisAngleToMatrix(Eigen::Vector3d(0.1, 0.2, 0.3)), 1.5));
   const double wa[3] = {0.2, -0.5, 0.1};
   const double wb[3] = {-0.3, 0.2, 0.4};
   std::string log;

@@ -4,17 +4,17 @@
 // least-squares translation. A test body that is the mean body with one vertex moved by d then
 // has the residual d − d/n at that vertex and −d/n at the n − 1 others (n vertices): M_abs,
 // max, min and the symmetry error are short formulas of |d|, n and the translation.
+#include "symscape/eval.h"
+
 #include <cmath>
 #include <string>
 #include <vector>
 
 #include <gtest/gtest.h>
-
 #include <nlohmann/json.hpp>
 
 #include "symscape/body_model.h"
 #include "symscape/dataset.h"
-#include "symscape/eval.h"
 #include "symscape/train.h"
 #include "testutil/dataset.h"
 #include "testutil/toy_body.h"
@@ -200,7 +200,8 @@ TEST(EvalTest, PoseDiagnosticsWithTheTruePoseMatchHandComputedValues) {
   EXPECT_NEAR(h["truth_pose_refit_shape_m_abs_mm"].get<double>(), expected, kTolMm);
   // LM from the truth minimises the squared error, so its mean error stays within a hair of it.
   EXPECT_LT(h["lm_from_truth_m_abs_mm"].get<double>(), expected + 0.05);
-  EXPECT_NEAR(r["pose_m_abs_mm"].get<double>(), h["lm_from_procrustes_m_abs_mm"].get<double>(), 1e-12);
+  EXPECT_NEAR(r["pose_m_abs_mm"].get<double>(), h["lm_from_procrustes_m_abs_mm"].get<double>(),
+              1e-12);
   // The breakdown of the same fit: one mesh, one subject, and the part means weighted by each
   // part's vertex count (its dominant-weight vertices) give back the mesh's mean.
   const auto& b = r["pose_error_breakdown"]["heldout_subject"];
@@ -270,7 +271,8 @@ TEST(EvalTest, PoseExperimentEstimatesTheShapeWithEveryComponentByDefault) {
   ASSERT_LE(model.num_shape_components(), EvalOptions{}.pose_shape_components);
   Dataset d = testutil::EmptyDataset(model);
   const int np = model.num_parts();
-  const ShapeParams shape = testutil::RandomShape(model.data(), model.num_shape_components(), 0, 23);
+  const ShapeParams shape =
+      testutil::RandomShape(model.data(), model.num_shape_components(), 0, 23);
   const Pose p = testutil::RandomPose(np, 0.4, 0.0, 44);
   AddHeldOutSubject(*model.Synthesize(shape, Pose::Rest(np)),
                     {{"p0", p, *model.Synthesize(shape, p)}}, &d);
@@ -384,7 +386,8 @@ TEST(EvalTest, PoseAsymComponentsFitAsymmetricSubjectsAndTheirMirrorImages) {
   EXPECT_LT(with["pose_mirrored_m_abs_mm"].get<double>(), 0.2);
   EXPECT_LT(with["pose_unmirrored_m_abs_mm"].get<double>(), 0.2);
   // The mirror image is fitted as well as the original only with the coefficients negated.
-  EXPECT_NEAR(with["pose_mirrored_m_abs_mm"].get<double>(), with["pose_unmirrored_m_abs_mm"].get<double>(), 0.01);
+  EXPECT_NEAR(with["pose_mirrored_m_abs_mm"].get<double>(),
+              with["pose_unmirrored_m_abs_mm"].get<double>(), 0.01);
   EXPECT_GT(without["pose_subjects"]["0"]["source_m_abs_mm"].get<double>(), 1.0);
   EXPECT_GT(without["pose_mirrored_m_abs_mm"].get<double>(), 1.0);
 }

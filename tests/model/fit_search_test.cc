@@ -170,7 +170,8 @@ TEST(FitSearchTest, CacheAddsTheArmsOutPoseForABodyWithItsArmsDown) {
     body.vertices.row(v) = (y / w).transpose();
   }
   Vertices joints = body.joints;
-  for (int b = 0; b < nb; ++b) joints.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
+  for (int b = 0; b < nb; ++b)
+    joints.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
   body.joints = joints;
   Pose bent = Pose::Rest(nb);
   bent.rotations[Part(tree, "thigh.L")] = Eigen::Vector3d(1.0, 0, 0);
@@ -210,7 +211,8 @@ TEST(FitSearchTest, PosedAlignmentSkipsTheClosestReferences) {
   library[1].rotations[Part(data.body.parts, "upperarm.R")] = Eigen::Vector3d(0, 0, 1.2);
   library[2].rotations[Part(data.body.parts, "shin.R")] = Eigen::Vector3d(-1.4, 0, 0);
   data.pose_library.resize(3, 3 * nb);
-  for (int k = 0; k < 3; ++k) data.pose_library.row(k) = library[k].ToVector().head(3 * nb).transpose();
+  for (int k = 0; k < 3; ++k)
+    data.pose_library.row(k) = library[k].ToVector().head(3 * nb).transpose();
   std::shared_ptr<const internal::FitModelCache> c;
   ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
   const int num_refs = static_cast<int>(c->align.posed.size());
@@ -316,8 +318,9 @@ TEST(FitSearchTest, StartTrialsGoOnWhileAPosedScanIsStillSettling) {
 }
 
 // A round drops the trials too far behind the best alive one; from 10 iterations on, only the
-// internal::kLateTrials best go on, and those cut for the count alone are marked outranked. The scores are those of posed #112 of the second benchmark
-// set after 8 and 10 iterations (its winner, library pose #13, is the fourth trial).
+// internal::kLateTrials best go on, and those cut for the count alone are marked outranked. The
+// scores are those of posed #112 of the second benchmark set after 8 and 10 iterations (its winner,
+// library pose #13, is the fourth trial).
 TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
   using internal::TrialProgress;
   const auto alive = [](const std::vector<TrialProgress>& trials) {
@@ -362,8 +365,11 @@ TEST(FitSearchTest, RoundsDropTrialsFarBehindAndKeepTheBestFewAfterTen) {
   EXPECT_EQ(alive(two), (std::vector<int>{0, 1}));
   // After 10 iterations: one trial beyond the late ratio is beaten, one within it but fourth is
   // outranked.
-  std::vector<TrialProgress> late = {{0.0300, inf, true}, {0.0310, inf, true}, {0.0320, inf, true},
-                                     {0.0330, inf, true}, {0.0400, inf, true}};
+  std::vector<TrialProgress> late = {{0.0300, inf, true},
+                                     {0.0310, inf, true},
+                                     {0.0320, inf, true},
+                                     {0.0330, inf, true},
+                                     {0.0400, inf, true}};
   internal::PruneTrials(internal::kTrialIterations + 2, &late);
   EXPECT_EQ(alive(late), (std::vector<int>{0, 1, 2}));
   EXPECT_TRUE(late[3].outranked);

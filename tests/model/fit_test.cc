@@ -321,8 +321,9 @@ TEST_F(FitTest, RecoversShapeAndPoseFromACleanScan) {
   // degrees (the toy's box limbs make twists weakly observable: allow more there).
   const Eigen::Matrix3d root_scan =
       r->summary.rotation.transpose() * AxisAngleToMatrix(r->pose.rotations[0]);
-  EXPECT_LT(MatrixToAxisAngle(root_scan.transpose() * AxisAngleToMatrix(s.pose.rotations[0])).norm(),
-            0.1);
+  EXPECT_LT(
+      MatrixToAxisAngle(root_scan.transpose() * AxisAngleToMatrix(s.pose.rotations[0])).norm(),
+      0.1);
   int off = 0;
   for (int b = 1; b < parts(); ++b) {
     const Eigen::Matrix3d d = AxisAngleToMatrix(r->pose.rotations[b]).transpose() *
@@ -360,9 +361,9 @@ PosedCase MakePosedCase(const ModelData& data, const BodyModel& toy) {
     return b;
   };
   // Rest: T-pose, arms along ±x, legs along -y.
-  c.pose.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.3);   // +x swung 75° up
-  c.pose.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0.2, 1.4); // -x swung 80° down
-  c.pose.rotations[part("thigh.L")] = Eigen::Vector3d(-1.2, 0, 0);     // leg 70° forward
+  c.pose.rotations[part("upperarm.L")] = Eigen::Vector3d(0, 0, 1.3);    // +x swung 75° up
+  c.pose.rotations[part("upperarm.R")] = Eigen::Vector3d(0, 0.2, 1.4);  // -x swung 80° down
+  c.pose.rotations[part("thigh.L")] = Eigen::Vector3d(-1.2, 0, 0);      // leg 70° forward
   c.moved = {part("upperarm.L"), part("upperarm.R"), part("thigh.L")};
   ScanSynthOptions synth;
   synth.num_points = 5000;
@@ -383,10 +384,10 @@ PosedCase MakePosedCase(const ModelData& data, const BodyModel& toy) {
     return p;
   };
   const std::vector<Pose> library = {
-      library_pose(1.0, 1.1, -0.9, 0),     // near the scan's pose: each limb 15-20° off
-      library_pose(-1.0, -1.0, 0, 0),      // arms down
-      library_pose(0, 0, 0, -1.2),         // the other leg forward
-      library_pose(-1.2, 1.2, 0.8, -0.8)}; // arms and legs the other way
+      library_pose(1.0, 1.1, -0.9, 0),      // near the scan's pose: each limb 15-20° off
+      library_pose(-1.0, -1.0, 0, 0),       // arms down
+      library_pose(0, 0, 0, -1.2),          // the other leg forward
+      library_pose(-1.2, 1.2, 0.8, -0.8)};  // arms and legs the other way
   with_library.pose_library.resize(static_cast<Eigen::Index>(library.size()), 3 * toy.num_parts());
   for (size_t k = 0; k < library.size(); ++k) {
     with_library.pose_library.row(static_cast<Eigen::Index>(k)) =
@@ -668,9 +669,8 @@ TEST_F(FitTest, RescueRunsForUncoveredSurfaceNotForScatteredOutliers) {
   std::mt19937 rng(8);
   std::uniform_real_distribution<double> u(-0.03 * height, 0.03 * height);
   for (int i = 0; i < patch; ++i) {
-    with_patch.points.row(with_patch.points.rows() - patch + i) =
-        Eigen::RowVector3d(hi.x() + 0.15 * height, 0.5 * (lo.y() + hi.y()) + u(rng),
-                           0.5 * (lo.z() + hi.z()) + u(rng));
+    with_patch.points.row(with_patch.points.rows() - patch + i) = Eigen::RowVector3d(
+        hi.x() + 0.15 * height, 0.5 * (lo.y() + hi.y()) + u(rng), 0.5 * (lo.z() + hi.z()) + u(rng));
   }
   FitOptions watched = Options();
   std::vector<std::string> stages;
@@ -776,9 +776,9 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
   // The rescue runs on this scan (RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained), and its
   // first search, the transplant, is kept and leaves no surface uncovered: that ends the rescue
   // (RescueRunsForUncoveredSurfaceNotForScatteredOutliers has a round run all three searches).
-  EXPECT_EQ(stages, (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
-                                              "transplant-refit", "rescue", "wrists", "fine",
-                                              "final"}));
+  EXPECT_EQ(stages,
+            (std::vector<std::string>{"align", "start", "coarse", "transplant-search",
+                                      "transplant-refit", "rescue", "wrists", "fine", "final"}));
   // The final snapshot is the result, in the scan's frame.
   EXPECT_EQ(snaps.back().mesh, b->mesh);
 }
@@ -1018,11 +1018,14 @@ TEST_F(FitTest, PoseLibraryKeepsDistinctTrainingPosesAndTheirMirrors) {
   EXPECT_EQ(refitted, library.rows());
   const std::vector<Pose> fitted = internal::LibraryPoses(d, /*fitted=*/true);
   ASSERT_EQ(fitted.size(), kept.size());
-  const Pose truths[] = {arm_up, MirrorPose(tree, arm_up), leg_forward, MirrorPose(tree, leg_forward)};
+  const Pose truths[] = {arm_up, MirrorPose(tree, arm_up), leg_forward,
+                         MirrorPose(tree, leg_forward)};
   for (size_t k = 0; k < kept.size(); ++k) {
     const Pose* truth = &truths[0];
     for (const Pose& t : truths) {
-      if (internal::PoseDifference(tree, kept[k], t) < internal::PoseDifference(tree, kept[k], *truth)) truth = &t;
+      if (internal::PoseDifference(tree, kept[k], t) <
+          internal::PoseDifference(tree, kept[k], *truth))
+        truth = &t;
     }
     const double procrustes_rad = internal::PoseDifference(tree, kept[k], *truth);
     const double fitted_rad = internal::PoseDifference(tree, fitted[k], *truth);
@@ -1051,7 +1054,8 @@ TEST_F(FitTest, AlignsARotatedMillimetreScanAndReturnsTheMeshInItsFrame) {
 
 TEST_F(FitTest, FitsAScanInCentimetresWithAGivenUpAxis) {
   ScanSynthOptions synth = Synth(3000, 6);
-  synth.rotation = Eigen::AngleAxisd(M_PI / 2, Eigen::Vector3d::UnitX()).toRotationMatrix();  // y -> z
+  synth.rotation =
+      Eigen::AngleAxisd(M_PI / 2, Eigen::Vector3d::UnitX()).toRotationMatrix();  // y -> z
   synth.units_per_metre = 100;
   const testutil::ScanFixture s = Scan(6, 0.2, synth);
   FitOptions o = Options();
@@ -1116,8 +1120,9 @@ TEST_F(FitTest, SymmetricModeGivesASymmetricNeutralBodyAndFreeModeFollowsAsymmet
   absl::StatusOr<FitResult> free = Fit(model(), s.scan.cloud, o);
   ASSERT_TRUE(free.ok()) << free.status();
   ASSERT_EQ(free->shape.asym_coefficients.size(), 2);
-  EXPECT_NEAR(free->shape.asym_coefficients[0], s.shape.asym_coefficients[0],
-              0.5 * std::abs(s.shape.asym_coefficients[0]) + 0.2 * std::sqrt(data_->asym_variances[0]));
+  EXPECT_NEAR(
+      free->shape.asym_coefficients[0], s.shape.asym_coefficients[0],
+      0.5 * std::abs(s.shape.asym_coefficients[0]) + 0.2 * std::sqrt(data_->asym_variances[0]));
 }
 
 TEST_F(FitTest, CancellationStopsWithinOneIteration) {
@@ -1238,7 +1243,9 @@ TEST_F(FitTest, RejectsBadClouds) {
 
 TEST_F(FitTest, RejectsBadOptions) {
   const testutil::ScanFixture s = Scan(16, 0.1, Synth(1000, 16));
-  const auto code = [&](const FitOptions& o) { return Fit(model(), s.scan.cloud, o).status().code(); };
+  const auto code = [&](const FitOptions& o) {
+    return Fit(model(), s.scan.cloud, o).status().code();
+  };
   FitOptions o = Options();
   o.shape_components = 99;
   EXPECT_EQ(code(o), absl::StatusCode::kInvalidArgument);
@@ -1334,9 +1341,9 @@ TEST(LimbSearchTest, OrderFollowsEveryChainFromTheTorsoOutwards) {
   const PartTree tree = DefaultPartTree();
   std::vector<std::string> names;
   for (int b : internal::LimbSearchOrder(tree)) names.push_back(tree.names[b]);
-  EXPECT_EQ(names, (std::vector<std::string>{"neck", "upperarm.L", "forearm.L", "upperarm.R",
-                                             "forearm.R", "thigh.L", "shin.L", "thigh.R",
-                                             "shin.R"}));
+  EXPECT_EQ(names,
+            (std::vector<std::string>{"neck", "upperarm.L", "forearm.L", "upperarm.R", "forearm.R",
+                                      "thigh.L", "shin.L", "thigh.R", "shin.R"}));
 }
 
 TEST(LimbSearchTest, SphereDirectionsAreUnitAndSpread) {
@@ -1405,7 +1412,8 @@ TEST(LimbSearchTest, ChainSearchLaysAFoldedArmOntoAStraightOne) {
   // The pivots of parts without a pivot ring at the folded pose's joints, as the fit takes them.
   const std::vector<Eigen::Isometry3d> motion = PartTransforms(body.parts, body.joints, folded);
   Vertices fallback(nb, 3);
-  for (int b = 0; b < nb; ++b) fallback.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
+  for (int b = 0; b < nb; ++b)
+    fallback.row(b) = (motion[b] * body.joints.row(b).transpose()).transpose();
   scene.pivots = internal::PartPivots(scene.layout, scene.start, fallback);
   scene.in.chains = true;
   const internal::LimbSearchResult found = internal::SearchLimbs(scene.in);
@@ -1415,9 +1423,9 @@ TEST(LimbSearchTest, ChainSearchLaysAFoldedArmOntoAStraightOne) {
   const std::vector<Eigen::Matrix3d> start_world = WorldRotations(body.parts, folded);
   const std::vector<Eigen::Matrix3d> truth_world = WorldRotations(body.parts, straight);
   for (const auto& [b, child] : {std::pair{arm, forearm}, std::pair{forearm, hand}}) {
-    const Eigen::Vector3d u = (rest_pivots.row(child) - rest_pivots.row(b)).transpose().normalized();
-    const double cos_angle =
-        (found.world_delta[b] * start_world[b] * u).dot(truth_world[b] * u);
+    const Eigen::Vector3d u =
+        (rest_pivots.row(child) - rest_pivots.row(b)).transpose().normalized();
+    const double cos_angle = (found.world_delta[b] * start_world[b] * u).dot(truth_world[b] * u);
     EXPECT_GT(cos_angle, std::cos(20 * M_PI / 180)) << body.parts.names[b];
   }
 }
@@ -1474,7 +1482,7 @@ TEST(LimbSearchTest, TransplantGivesEachLimbTheCandidateThatFitsIt) {
   t.world = &world;
   t.locals = &locals;
   const internal::LimbSearchResult found = internal::TransplantLimbs(t);
-  EXPECT_EQ(found.parts_moved, 6);  // the left arm's and the left leg's three parts
+  EXPECT_EQ(found.parts_moved, 6);     // the left arm's and the left leg's three parts
   EXPECT_GT(found.candidates, 4 * 3);  // at least staying and the three candidates, per limb
   const std::vector<Eigen::Matrix3d> truth = WorldRotations(body.parts, posed);
   for (const int b : {arm, forearm, arm + 2, thigh, shin, thigh + 2}) {
@@ -1499,8 +1507,8 @@ TEST(FitMeshTest, ClosestPointOnTriangleRegions) {
   EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(0.2, 0.3, 0.5), a, b, c, &bary)
                   .isApprox(Eigen::Vector3d(0.2, 0.3, 0)));
   EXPECT_TRUE(bary.isApprox(Eigen::Vector3d(0.5, 0.2, 0.3)));
-  EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(-1, -1, 0), a, b, c, &bary)
-                  .isApprox(a));
+  EXPECT_TRUE(
+      internal::ClosestPointOnTriangle(Eigen::Vector3d(-1, -1, 0), a, b, c, &bary).isApprox(a));
   EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(1, 1, 0), a, b, c, &bary)
                   .isApprox(Eigen::Vector3d(0.5, 0.5, 0)));
   EXPECT_TRUE(internal::ClosestPointOnTriangle(Eigen::Vector3d(0.5, -2, 1), a, b, c, &bary)
@@ -1714,7 +1722,8 @@ TEST(ScanSynthTest, SamplesTheSurfaceWithNoiseOutliersAndPlacement) {
   std::vector<double> d2;
   index.Nearest(back, nullptr, 1, &idx, &d2);
   for (int i = 0; i < 2000; ++i) {
-    EXPECT_LT(topo.ClosestOnRing(body.vertices, fn, idx[i], back.row(i).transpose()).distance, 1e-6);
+    EXPECT_LT(topo.ClosestOnRing(body.vertices, fn, idx[i], back.row(i).transpose()).distance,
+              1e-6);
   }
   // Same seed, same scan.
   absl::StatusOr<SyntheticScan> again = SynthesizeScan(body.vertices, body.faces, o);
@@ -1805,8 +1814,8 @@ TEST_F(FitTest, FineStageKeepsAPoseStartedAtTheTruth) {
   RecordProperty("coarse_mm", std::to_string(1000 * coarse));
   RecordProperty("final_mm", std::to_string(1000 * final_error));
   EXPECT_LT(coarse, 0.003);
-  EXPECT_LT(final_error, 0.005) << "coarse " << 1000 * coarse << " mm, final "
-                                << 1000 * final_error << " mm";
+  EXPECT_LT(final_error, 0.005) << "coarse " << 1000 * coarse << " mm, final " << 1000 * final_error
+                                << " mm";
 }
 
 // Iterations of the summary's stage `name`; -1 when the fit has no such stage.
@@ -2105,8 +2114,8 @@ TEST_F(FitTest, OutliersBeyondTheScanDoNotHoldASmallBodysLimbs) {
   RecordProperty("outliers_mm", std::to_string(1000 * with_outliers));
   ASSERT_GT(clean, 0);
   EXPECT_LT(clean, 0.008);
-  EXPECT_LT(with_outliers, 1.5 * clean) << "clean " << 1000 * clean << " mm, with outliers "
-                                        << 1000 * with_outliers << " mm";
+  EXPECT_LT(with_outliers, 1.5 * clean)
+      << "clean " << 1000 * clean << " mm, with outliers " << 1000 * with_outliers << " mm";
 }
 
 }  // namespace

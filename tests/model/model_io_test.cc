@@ -297,7 +297,8 @@ using PoseCoeffs = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::R
 // The fitted pose library is the last field (version 5): a version 4 payload is the current one
 // without it. `current_bytes` is a current file of `d`; the result is not resealed.
 std::string WithoutFittedLibrary(const ModelData& d, const std::string& current_bytes) {
-  const size_t fitted_bytes = 16 + sizeof(double) * static_cast<size_t>(d.pose_library_fitted.size());
+  const size_t fitted_bytes =
+      16 + sizeof(double) * static_cast<size_t>(d.pose_library_fitted.size());
   return current_bytes.substr(0, current_bytes.size() - fitted_bytes);
 }
 
@@ -401,7 +402,8 @@ TEST_F(ModelIoTest, OnlyTheUsedJointSlotsAreStoredAndVersion3FilesStillLoad) {
   WriteFileBytes(Path("mismatched.ssm"), mismatched);
   s = ReadModelData(Path("mismatched.ssm")).status();
   EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-  EXPECT_THAT(Message(s), HasSubstr("pose coefficients is 4 x 171, expected 4 x 252 for 3 joint slots"));
+  EXPECT_THAT(Message(s),
+              HasSubstr("pose coefficients is 4 x 171, expected 4 x 252 for 3 joint slots"));
   // More slots than the runtime has.
   std::string too_many = current;
   const FaceJoints joints5 = FaceJoints::Constant(static_cast<Eigen::Index>(nf), 5, 1);
@@ -470,8 +472,8 @@ TEST_F(ModelIoTest, CorruptPoseLibraryIsDataLoss) {
     ResealPayload(&bytes);
     const absl::Status s = read(bytes);
     EXPECT_TRUE(absl::IsDataLoss(s)) << s;
-    EXPECT_THAT(Message(s), AllOf(HasSubstr("pose library has 3 columns, expected 9"),
-                                  HasSubstr("3 x parts")));
+    EXPECT_THAT(Message(s),
+                AllOf(HasSubstr("pose library has 3 columns, expected 9"), HasSubstr("3 x parts")));
   }
   {  // A non-finite rotation, with a valid checksum.
     std::string bytes = full;

@@ -1,6 +1,8 @@
 // The template and the data sets built from the real MakeHuman package (installed by
 // deploy/setup.sh; its folder comes from SYMSCAPE_MAKEHUMAN or the default cache location).
-#include <gtest/gtest.h>
+#include "symscape/prepare.h"
+
+#include <unistd.h>
 
 #include <cstdlib>
 #include <filesystem>
@@ -8,14 +10,12 @@
 #include <set>
 #include <sstream>
 
-#include <unistd.h>
-
+#include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
 #include "internal/makehuman.h"
 #include "symscape/dataset.h"
 #include "symscape/pose.h"
-#include "symscape/prepare.h"
 #include "testutil/files.h"
 
 namespace symscape {
@@ -50,8 +50,8 @@ TEST_F(MakeHumanTest, TemplateCountsAndFrame) {
   EXPECT_EQ(body_->num_vertices(), 13380);
   EXPECT_EQ(body_->num_faces(), 26756);
   EXPECT_EQ(body_->num_parts(), 17);
-  EXPECT_DOUBLE_EQ(body_->vertices.col(1).minCoeff(), 0.0);           // feet on y = 0
-  EXPECT_NEAR(body_->vertices.col(1).maxCoeff(), 1.6659, 1e-3);       // 1.666 m, metres
+  EXPECT_DOUBLE_EQ(body_->vertices.col(1).minCoeff(), 0.0);      // feet on y = 0
+  EXPECT_NEAR(body_->vertices.col(1).maxCoeff(), 1.6659, 1e-3);  // 1.666 m, metres
   EXPECT_TRUE(body_->Validate(0.0).ok()) << body_->Validate(0.0);
 }
 
@@ -111,8 +111,10 @@ TEST_F(MakeHumanTest, LeftTargetMovesTheLeftSide) {
   ASSERT_GE(row, 0);
   int moved = 0;
   for (int v = 0; v < mh->num_body_vertices; ++v) {
-    const int16_t* d = mh->target_data.data() + (static_cast<size_t>(row) * mh->base.rows() + v) * 3;
-    const double len = std::sqrt(double(d[0]) * d[0] + double(d[1]) * d[1] + double(d[2]) * d[2]) * 1e-4;
+    const int16_t* d =
+        mh->target_data.data() + (static_cast<size_t>(row) * mh->base.rows() + v) * 3;
+    const double len =
+        std::sqrt(double(d[0]) * d[0] + double(d[1]) * d[1] + double(d[2]) * d[2]) * 1e-4;
     if (len > 1e-3) {  // moved more than 1 mm
       ++moved;
       EXPECT_GT(mh->base(v, 0), 0.0) << "vertex " << v << " on the right moved";
@@ -127,7 +129,8 @@ TEST_F(MakeHumanTest, PoseForwardKinematicsPreservesBoneLengths) {
   ASSERT_TRUE(mh.ok());
   // A rotated pose of the 17-part tree keeps every joint-to-parent-joint distance.
   Pose pose = Pose::Rest(body_->num_parts());
-  for (int p = 0; p < body_->num_parts(); ++p) pose.rotations[p] = Eigen::Vector3d(0.3, -0.2 * p, 0.1);
+  for (int p = 0; p < body_->num_parts(); ++p)
+    pose.rotations[p] = Eigen::Vector3d(0.3, -0.2 * p, 0.1);
   const auto T = PartTransforms(body_->parts, body_->joints, pose);
   for (int p = 1; p < body_->num_parts(); ++p) {
     const int q = body_->parts.parent[p];
@@ -183,16 +186,18 @@ TEST_F(PrepareTest, DeterministicForASeedWithManifest) {
   std::set<std::string> kinds;
   for (const auto& r : d->poses.test_records) kinds.insert(r.kind);
   EXPECT_EQ(kinds, (std::set<std::string>{"heldout_subject", "heldout_pose", "mirrored"}));
-  for (const auto& r : d->poses.train_records) EXPECT_EQ(r.pose_name.rfind("mirror:", 0), std::string::npos);
+  for (const auto& r : d->poses.train_records)
+    EXPECT_EQ(r.pose_name.rfind("mirror:", 0), std::string::npos);
 }
 
 TEST_F(PrepareTest, RejectsACorruptPackageAndLeavesNothing) {
   // A copy of the package with a truncated targets.bin (other files linked).
   const fs::path pkg = dir() / "pkg";
   const fs::path src = MakeHumanPackageDir();
-  for (const char* rel : {"package.json", "public/data/models/human_full_size.json",
-                          "src/json/targets/target-list.json", "src/json/targets/target-category-data.json",
-                          "src/json/modifiers/modeling_modifiers.json", "src/json/poses/poses.json"}) {
+  for (const char* rel :
+       {"package.json", "public/data/models/human_full_size.json",
+        "src/json/targets/target-list.json", "src/json/targets/target-category-data.json",
+        "src/json/modifiers/modeling_modifiers.json", "src/json/poses/poses.json"}) {
     fs::create_directories((pkg / rel).parent_path());
     fs::create_symlink(src / rel, pkg / rel);
   }
@@ -210,9 +215,13 @@ TEST_F(PrepareTest, RejectsACorruptPackageAndLeavesNothing) {
 
   // Malformed JSON names its file too.
   fs::remove(pkg / "src/json/poses/poses.json");
-  { std::ofstream out(pkg / "src/json/poses/poses.json"); out << "{ not json"; }
+  {
+    std::ofstream out(pkg / "src/json/poses/poses.json");
+    out << "{ not json";
+  }
   fs::remove(pkg / "public/data/targets/targets.bin");
-  fs::create_symlink(src / "public/data/targets/targets.bin", pkg / "public/data/targets/targets.bin");
+  fs::create_symlink(src / "public/data/targets/targets.bin",
+                     pkg / "public/data/targets/targets.bin");
   r = Prepare(o);
   ASSERT_FALSE(r.ok());
   EXPECT_NE(std::string(r.status().message()).find("poses.json"), std::string::npos) << r.status();

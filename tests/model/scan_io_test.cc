@@ -91,7 +91,8 @@ TEST_F(ScanIoTest, XyzWithCommentsSeparatorsAndColours) {
   ASSERT_EQ(r->points.rows(), 3);
   EXPECT_EQ(r->points(2, 1), 8);
   // Six columns that are not unit vectors are colours, not normals.
-  absl::StatusOr<PointCloud> rgb = ReadPointCloud(Write("rgb.xyz", "1 2 3 255 0 0\n4 5 6 0 255 0\n"));
+  absl::StatusOr<PointCloud> rgb =
+      ReadPointCloud(Write("rgb.xyz", "1 2 3 255 0 0\n4 5 6 0 255 0\n"));
   ASSERT_TRUE(rgb.ok());
   EXPECT_FALSE(rgb->has_normals());
 }
@@ -146,13 +147,13 @@ TEST_F(ScanIoTest, ErrorsNameTheProblem) {
   EXPECT_NE(line.message().find(":2:"), std::string::npos) << line;
   EXPECT_EQ(ReadPointCloud(Write("short.xyz", "1 2\n")).status().code(),
             absl::StatusCode::kInvalidArgument);
-  const std::string truncated = Write(
-      "trunc.ply",
-      "ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n"
-      "property float y\nproperty float z\nend_header\n\x01\x02\x03");
+  const std::string truncated =
+      Write("trunc.ply",
+            "ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n"
+            "property float y\nproperty float z\nend_header\n\x01\x02\x03");
   EXPECT_FALSE(ReadPointCloud(truncated).ok());
-  const std::string no_xyz =
-      Write("noxyz.ply", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float a\nend_header\n1\n");
+  const std::string no_xyz = Write(
+      "noxyz.ply", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float a\nend_header\n1\n");
   EXPECT_EQ(ReadPointCloud(no_xyz).status().code(), absl::StatusCode::kInvalidArgument);
 
   Vertices v(3, 3);

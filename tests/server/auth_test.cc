@@ -1,22 +1,24 @@
 // TLS and bearer tokens: certificates made by the test with the openssl CLI in a temp dir, a
 // loopback server on the toy model, and the client library's channel.
-#include <gmock/gmock.h>
-#include <google/protobuf/descriptor.h>
-#include <gtest/gtest.h>
-#include <spdlog/sinks/ringbuffer_sink.h>
-#include <spdlog/spdlog.h>
+#include "server/auth.h"
+
 #include <unistd.h>
 
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
 
+#include <gmock/gmock.h>
+#include <google/protobuf/descriptor.h>
+#include <gtest/gtest.h>
+#include <spdlog/sinks/ringbuffer_sink.h>
+#include <spdlog/spdlog.h>
+
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "client/animate.h"
 #include "client/body_model_client.h"
 #include "client/channel.h"
-#include "server/auth.h"
 #include "server/server.h"
 #include "symscape/small_file.h"
 #include "test_server.h"
@@ -269,8 +271,7 @@ TEST_F(AuthTest, TokenRightIsOkWrongOrMissingIsUnauthenticatedHealthIsOpen) {
   EXPECT_EQ(missing.status().code(), absl::StatusCode::kUnauthenticated);
   EXPECT_THAT(std::string(missing.status().message()), HasSubstr("Bearer"));
   // Probes carry no token: health stays open.
-  absl::StatusOr<grpc::health::v1::HealthCheckResponse::ServingStatus> health =
-      none.Health("", 10);
+  absl::StatusOr<grpc::health::v1::HealthCheckResponse::ServingStatus> health = none.Health("", 10);
   ASSERT_TRUE(health.ok()) << health.status();
   EXPECT_EQ(*health, grpc::health::v1::HealthCheckResponse::SERVING);
   absl::StatusOr<client::AnimateReport> stream =

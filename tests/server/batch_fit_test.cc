@@ -4,8 +4,6 @@
 #include "client/batch_fit.h"
 
 #include <fcntl.h>
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
 #include <signal.h>
 #include <sys/resource.h>
 #include <sys/wait.h>
@@ -14,11 +12,14 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
-#include <nlohmann/json.hpp>
 #include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "absl/strings/str_split.h"
 #include "client/body_model_client.h"
@@ -43,7 +44,6 @@ using server::TestOptions;
 using server::ToyModel;
 using ::testing::HasSubstr;
 using ::testing::Not;
-
 
 std::string ReadText(const fs::path& path) {
   std::ifstream in(path, std::ios::binary);
@@ -131,7 +131,7 @@ TEST_F(BatchFitTest, CollectsScansFromDirectoriesListsAndFiles) {
   EXPECT_EQ(stems, (std::vector<std::string>{"a", "b", "c", "sub/d", "sub/deeper/e"}));
 
   WriteText(dir() / "list.txt", "# scans of day 1\n\n  " + scans + "/b.ply  \n" + scans +
-                                   "/notes.txt\n" + scans + "/sub/d.obj\n#" + scans + "/c.xyz\n");
+                                    "/notes.txt\n" + scans + "/sub/d.obj\n#" + scans + "/c.xyz\n");
   absl::StatusOr<std::vector<ScanInput>> listed =
       CollectScans({"@" + (dir() / "list.txt").string(), scans + "/b.ply"}, {}, false);
   ASSERT_TRUE(listed.ok()) << listed.status();

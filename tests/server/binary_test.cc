@@ -1,7 +1,5 @@
 // The real binaries: symscape-server start-up failures, SERVING time, a client session, and
 // SIGTERM draining to exit 0.
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -9,18 +7,20 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
-#include <nlohmann/json.hpp>
 #include <string>
 #include <thread>
 
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
 #include "client/body_model_client.h"
 #include "client/channel.h"
+#include "server_process.h"
 #include "symscape/body_model.h"
 #include "symscape/model_io.h"
-#include "server_process.h"
 #include "testutil/files.h"
 #include "testutil/toy_body.h"
-
 
 namespace symscape::server {
 namespace {
@@ -95,14 +95,14 @@ TEST_F(BinaryTest, ServesAClientThenDrainsOnSigtermAndExitsZero) {
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("pelvis"));
   const std::string json = (dir() / "animate.json").string();
-  r = RunShellCommand(client_ + " --server " + address + " animate --frames 300 --encoding i16 --json " +
-                 json);
+  r = RunShellCommand(client_ + " --server " + address +
+                      " animate --frames 300 --encoding i16 --json " + json);
   EXPECT_EQ(r.exit_code, 0) << r.output;
   std::ifstream json_file(json);
   ASSERT_TRUE(json_file.good());
   EXPECT_EQ(nlohmann::json::parse(json_file)["frames"], 300);
   r = RunShellCommand(client_ + " --server " + address +
-                 " bench --duration 0.5 --mix synth=1 --concurrency 2");
+                      " bench --duration 0.5 --mix synth=1 --concurrency 2");
   EXPECT_EQ(r.exit_code, 0) << r.output;
   EXPECT_THAT(r.output, HasSubstr("errors: none"));
 

@@ -1,12 +1,12 @@
 // The client library against real servers: address lists and round_robin, animate, bench and
 // the fit command with files.
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
-
 #include <filesystem>
 #include <fstream>
-#include <nlohmann/json.hpp>
 #include <sstream>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "client/animate.h"
 #include "client/bench.h"

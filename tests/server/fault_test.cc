@@ -1,8 +1,6 @@
 // Faults against the real binaries: damaged model files at start, client processes killed in the
 // middle of a stream or a fit, and SIGTERM while the server is under mixed load. (Cancellation and
 // dropped channels in-process are in service_test.cc; one fit across SIGTERM in binary_test.cc.)
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -19,6 +17,9 @@
 #include <string>
 #include <thread>
 #include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
 
 #include "server_process.h"
 #include "symscape/model_io.h"
@@ -180,9 +181,9 @@ pid_t StartClientHolding(const std::vector<std::string>& argv, const std::string
 
 TEST_F(FaultTest, ClientKilledMidAnimateStreamFreesItsStreamSlot) {
   std::string error;
-  auto server = ServerProcess::Start({"--model", model_path_, "--max-streams", "1", "--workers",
-                                      "1", "--log-level", "warn"},
-                                     Path("server.log"), &error);
+  auto server = ServerProcess::Start(
+      {"--model", model_path_, "--max-streams", "1", "--workers", "1", "--log-level", "warn"},
+      Path("server.log"), &error);
   ASSERT_NE(server, nullptr) << error;
   for (int round = 0; round < 2; ++round) {
     SCOPED_TRACE("round " + std::to_string(round));
@@ -194,16 +195,15 @@ TEST_F(FaultTest, ClientKilledMidAnimateStreamFreesItsStreamSlot) {
         Path("client.log"), [&] { return ProbeAnimate(server->channel()); },
         grpc::StatusCode::RESOURCE_EXHAUSTED, &last);
     ASSERT_GT(client, 0) << "the client's stream never took the slot; last probe: "
-                      << last.error_code() << " " << last.error_message() << "\n"
-                      << ReadAll(Path("client.log"));
+                         << last.error_code() << " " << last.error_message() << "\n"
+                         << ReadAll(Path("client.log"));
     EXPECT_THAT(last.error_message(), HasSubstr("too many open Animate streams"));
     KillAndReap(client);
     const auto t0 = Clock::now();
-    EXPECT_TRUE(
-        WaitForStatus([&] { return ProbeAnimate(server->channel()); }, grpc::StatusCode::OK,
-                      std::chrono::seconds(20), &last))
-        << "the killed client's stream slot was never released; last probe: "
-        << last.error_code() << " " << last.error_message();
+    EXPECT_TRUE(WaitForStatus([&] { return ProbeAnimate(server->channel()); }, grpc::StatusCode::OK,
+                              std::chrono::seconds(20), &last))
+        << "the killed client's stream slot was never released; last probe: " << last.error_code()
+        << " " << last.error_message();
     std::printf("[ measure  ] Animate slot free again %.0f ms after the client was killed\n",
                 std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
   }
@@ -250,12 +250,12 @@ TEST_F(FaultTest, ClientKilledMidFitFreesTheWorker) {
     if (streamed) argv.push_back("--progress");
     // The one worker is the client's fit once a synthesis is refused for want of it.
     grpc::Status last;
-    const pid_t client = StartClientHolding(argv, Path("client.log"),
-                                            [&] { return ProbeSynthesize(server->channel()); },
-                                            grpc::StatusCode::RESOURCE_EXHAUSTED, &last);
+    const pid_t client = StartClientHolding(
+        argv, Path("client.log"), [&] { return ProbeSynthesize(server->channel()); },
+        grpc::StatusCode::RESOURCE_EXHAUSTED, &last);
     ASSERT_GT(client, 0) << "the client's fit never occupied the worker; last probe: "
-                      << last.error_code() << " " << last.error_message() << "\n"
-                      << ReadAll(Path("client.log"));
+                         << last.error_code() << " " << last.error_message() << "\n"
+                         << ReadAll(Path("client.log"));
     KillAndReap(client);
     const auto t0 = Clock::now();
     EXPECT_TRUE(WaitForStatus([&] { return ProbeSynthesize(server->channel()); },
@@ -353,8 +353,8 @@ class LoadClient {
     if (!stream->Write(start) || !stream->Read(&response)) return stream->Finish();
     const int frames = 50 + static_cast<int>(rng() % 150);
     v1::AnimateRequest frame;
-    frame.mutable_frame()->mutable_pose()->mutable_rotations()->Resize(
-        3 * data_->body.num_parts(), 0.2);
+    frame.mutable_frame()->mutable_pose()->mutable_rotations()->Resize(3 * data_->body.num_parts(),
+                                                                       0.2);
     for (int i = 0; i < frames; ++i) {
       frame.mutable_frame()->set_frame_id(static_cast<uint64_t>(i));
       if (!stream->Write(frame) || !stream->Read(&response)) return stream->Finish();
@@ -391,8 +391,8 @@ TEST_F(FaultTest, SigtermUnderMixedLoadFinishesOrFailsEveryCallCleanly) {
   std::atomic<int> finished{0};
   for (int i = 0; i < kClients; ++i) {
     // A channel per client: each is its own connection, as separate processes would be.
-    clients.push_back(std::make_unique<LoadClient>(DirectChannel(server->address()), &data_,
-                                                   &scans, &sigterm_sent, &stop));
+    clients.push_back(std::make_unique<LoadClient>(DirectChannel(server->address()), &data_, &scans,
+                                                   &sigterm_sent, &stop));
     threads.emplace_back([&, i] {
       clients[static_cast<size_t>(i)]->Run(static_cast<uint32_t>(7 + i));
       finished.fetch_add(1);
@@ -405,8 +405,8 @@ TEST_F(FaultTest, SigtermUnderMixedLoadFinishesOrFailsEveryCallCleanly) {
   const ExitResult exit = server->WaitForExit(std::chrono::duration<double>(kGraceS + 20));
   stop.store(true);
   // Every client returns: each call either finished or failed by now (the server is gone).
-  const bool all_returned = WaitFor([&] { return finished.load() == kClients; },
-                                    std::chrono::milliseconds(30000));
+  const bool all_returned =
+      WaitFor([&] { return finished.load() == kClients; }, std::chrono::milliseconds(30000));
   if (!all_returned) {
     ADD_FAILURE() << "client calls still hanging 30 s after the server exited";
     std::_Exit(1);  // joining would hang the test binary itself
@@ -439,15 +439,15 @@ TEST_F(FaultTest, SigtermUnderMixedLoadFinishesOrFailsEveryCallCleanly) {
     }
   }
   EXPECT_GT(ok_before, 0);
-  std::printf("[ measure  ] SIGTERM under load: exit %d after %.2f s (grace %.0f s); calls OK "
-              "before the signal %d; in flight at it: %d completed OK, %d ended cleanly with an "
-              "error; started after it: %d\n",
-              exit.exit_code, exit.seconds, kGraceS, ok_before, in_flight_ok, in_flight_failed,
-              after);
+  std::printf(
+      "[ measure  ] SIGTERM under load: exit %d after %.2f s (grace %.0f s); calls OK "
+      "before the signal %d; in flight at it: %d completed OK, %d ended cleanly with an "
+      "error; started after it: %d\n",
+      exit.exit_code, exit.seconds, kGraceS, ok_before, in_flight_ok, in_flight_failed, after);
   for (const auto& [method, by_code] : counts) {
     std::string line;
-    for (const auto& [code, n] : by_code) line += " code " + std::to_string(code) + ": " +
-                                                  std::to_string(n);
+    for (const auto& [code, n] : by_code)
+      line += " code " + std::to_string(code) + ": " + std::to_string(n);
     std::printf("[ measure  ]   %s:%s\n", method.c_str(), line.c_str());
   }
   const std::string log = server->Log();

@@ -1,12 +1,12 @@
 // Measurements behind the README's serving numbers, on toy bodies: per-frame Animate cost at a
 // full body's vertex count, and the overhead of Fit over RPC against the same fit in-process.
 // Bounds are loose (CI machines are shared); the printed numbers are the point.
-#include <gtest/gtest.h>
-
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <vector>
+
+#include <gtest/gtest.h>
 
 #include "client/animate.h"
 #include "client/body_model_client.h"

@@ -1,12 +1,12 @@
 #include "server/proto_conversions.h"
 
-#include <gmock/gmock.h>
-#include <gtest/gtest.h>
-
 #include <cmath>
 #include <cstring>
 #include <limits>
 #include <random>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
 
 #include "client/body_model_client.h"
 #include "server/grpc_status.h"

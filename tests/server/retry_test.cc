@@ -1,13 +1,13 @@
 // Client retries on UNAVAILABLE and CANCELLED and the server's drain window, over real loopback
 // ports with two replicas of the toy model.
+#include <atomic>
+#include <thread>
+#include <vector>
+
 #include <gmock/gmock.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <gtest/gtest.h>
-
-#include <atomic>
-#include <thread>
-#include <vector>
 
 #include "absl/strings/str_cat.h"
 #include "client/animate.h"
@@ -229,8 +229,7 @@ TEST(AnimateResumeTest, AStreamBrokenByItsReplicaContinuesOnAnother) {
   std::thread stopper;
   int64_t expected_id = 0;
   Server* stopped = nullptr;
-  const client::FrameSink sink = [&](const v1::AnimateFrameResult& frame,
-                                     const v1::AnimateReady&) {
+  const client::FrameSink sink = [&](const v1::AnimateFrameResult& frame, const v1::AnimateReady&) {
     EXPECT_EQ(frame.frame_id(), static_cast<uint64_t>(expected_id));
     expected_id = static_cast<int64_t>(frame.frame_id()) + 1;
     if (frame.frame_id() == 10) {

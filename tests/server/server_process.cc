@@ -102,8 +102,7 @@ CommandResult RunShellCommand(const std::string& command) {
 }
 
 std::unique_ptr<ServerProcess> ServerProcess::Start(const std::vector<std::string>& args,
-                                                    const std::string& log_path,
-                                                    std::string* error,
+                                                    const std::string& log_path, std::string* error,
                                                     std::chrono::seconds timeout) {
   std::unique_ptr<ServerProcess> p(new ServerProcess);
   p->log_path_ = log_path;

@@ -35,10 +35,10 @@ double SanitizerSlowdown();
 std::shared_ptr<grpc::Channel> DirectChannel(const std::string& address);
 
 struct ExitResult {
-  bool exited = false;     // false: still running at the timeout (then killed)
-  int exit_code = -1;      // when exited normally
-  int signal = 0;          // when killed by a signal
-  double seconds = 0;      // from the wait's start to the exit
+  bool exited = false;  // false: still running at the timeout (then killed)
+  int exit_code = -1;   // when exited normally
+  int signal = 0;       // when killed by a signal
+  double seconds = 0;   // from the wait's start to the exit
 };
 
 class ServerProcess {
@@ -46,9 +46,9 @@ class ServerProcess {
   // Spawns `symscape-server --listen 127.0.0.1:<free port> <args...>` with stdout and stderr in
   // `log_path`, and waits up to `timeout` for health SERVING. nullptr (with a message in *error)
   // if it could not start or exited.
-  static std::unique_ptr<ServerProcess> Start(const std::vector<std::string>& args,
-                                              const std::string& log_path, std::string* error,
-                                              std::chrono::seconds timeout = std::chrono::seconds(60));
+  static std::unique_ptr<ServerProcess> Start(
+      const std::vector<std::string>& args, const std::string& log_path, std::string* error,
+      std::chrono::seconds timeout = std::chrono::seconds(60));
   ~ServerProcess();  // SIGKILL if still running
 
   pid_t pid() const { return pid_; }

@@ -1,15 +1,15 @@
 // BodyModelService over in-process channels and loopback ports: happy paths, bad input, queue,
 // cancellation, deadlines, streams, shutdown and health.
-#include <gmock/gmock.h>
-#include <grpcpp/generic/generic_stub.h>
-#include <gtest/gtest.h>
-
 #include <array>
 #include <chrono>
 #include <cstring>
 #include <functional>
 #include <future>
 #include <thread>
+
+#include <gmock/gmock.h>
+#include <grpcpp/generic/generic_stub.h>
+#include <gtest/gtest.h>
 
 #include "client/body_model_client.h"
 #include "client/channel.h"

@@ -8,7 +8,6 @@
 // up to 8x the time until every method has succeeded once). Longer runs:
 //   SYMSCAPE_SOAK_SECONDS=600 SYMSCAPE_SOAK_THREADS=8 SYMSCAPE_SOAK_MAX_OPS=1000000
 //     build/bin/symscape_server_test --gtest_filter='SoakTest.*'
-#include <gtest/gtest.h>
 #include <signal.h>
 #include <unistd.h>
 
@@ -25,6 +24,8 @@
 #include <string>
 #include <thread>
 #include <vector>
+
+#include <gtest/gtest.h>
 
 #include "client/body_model_client.h"
 #include "client/stats.h"
@@ -177,8 +178,7 @@ void RunAnimate(Traffic* t, std::mt19937* rng, Tally* tally) {
   stream->WritesDone();
   const grpc::Status status = stream->Finish();
   if (!status.ok()) return tally->Failed(Op::kAnimate, status);
-  tally->Ok(Op::kAnimate,
-            std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+  tally->Ok(Op::kAnimate, std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
 }
 
 void RunOne(Op op, Traffic* t, std::mt19937* rng, Tally* tally) {
@@ -280,18 +280,18 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
   constexpr int kWorkers = 2;
   constexpr int kQueue = 2;
 
-  const std::filesystem::path dir = std::filesystem::temp_directory_path() /
-                                    ("symscape_soak_test_" + std::to_string(::getpid()));
+  const std::filesystem::path dir =
+      std::filesystem::temp_directory_path() / ("symscape_soak_test_" + std::to_string(::getpid()));
   std::filesystem::create_directories(dir);
   const ModelData data = testutil::MakeToyModelData(4, 3);
   const std::string model_path = (dir / "toy.ssm").string();
   ASSERT_TRUE(SaveModel(data, model_path).ok());
   std::string error;
-  auto server = ServerProcess::Start(
-      {"--model", model_path, "--workers", std::to_string(kWorkers), "--queue",
-       std::to_string(kQueue), "--max-streams", std::to_string(8 * threads), "--grace-s", "10",
-       "--log-level", "warn"},
-      (dir / "server.log").string(), &error);
+  auto server =
+      ServerProcess::Start({"--model", model_path, "--workers", std::to_string(kWorkers), "--queue",
+                            std::to_string(kQueue), "--max-streams", std::to_string(8 * threads),
+                            "--grace-s", "10", "--log-level", "warn"},
+                           (dir / "server.log").string(), &error);
   ASSERT_NE(server, nullptr) << error;
 
   Traffic traffic;
@@ -321,7 +321,8 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
   traffic.extend_to = traffic.stop_at;
   {
     std::vector<std::thread> pool;
-    for (int i = 0; i < threads; ++i) pool.emplace_back(ClientLoop, &traffic, 1000 + i, &warmup_tally);
+    for (int i = 0; i < threads; ++i)
+      pool.emplace_back(ClientLoop, &traffic, 1000 + i, &warmup_tally);
     for (std::thread& th : pool) th.join();
   }
   EXPECT_EQ(warmup_tally.unexpected_count, 0)
@@ -340,9 +341,8 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
     buf[n] = '\0';
     const char* p = std::strrchr(buf, ')');
     unsigned long utime = 0, stime = 0;
-    if (p == nullptr ||
-        std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu", &utime,
-                    &stime) != 2) {
+    if (p == nullptr || std::sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %lu %lu",
+                                    &utime, &stime) != 2) {
       return -1.0;
     }
     return static_cast<double>(utime + stime) / static_cast<double>(sysconf(_SC_CLK_TCK));
@@ -380,10 +380,11 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
 
   double load[3] = {0, 0, 0};
   getloadavg(load, 3);
-  std::printf("[ measure  ] soak: %d client threads, %d workers, queue %d, %.1f s (after %.1f s "
-              "warm-up), server CPU %.1f s, load average %.2f %.2f %.2f%s\n",
-              threads, kWorkers, kQueue, wall_s, warmup_s, cpu_s, load[0], load[1], load[2],
-              UnderSanitizer() ? " (sanitizer build)" : "");
+  std::printf(
+      "[ measure  ] soak: %d client threads, %d workers, queue %d, %.1f s (after %.1f s "
+      "warm-up), server CPU %.1f s, load average %.2f %.2f %.2f%s\n",
+      threads, kWorkers, kQueue, wall_s, warmup_s, cpu_s, load[0], load[1], load[2],
+      UnderSanitizer() ? " (sanitizer build)" : "");
   int total_ok = 0;
   for (const Op op : {Op::kFit, Op::kFitStream, Op::kSynthesize, Op::kAnimate, Op::kModelInfo}) {
     std::vector<double> ms = tally.ok_ms[op];
@@ -395,10 +396,10 @@ TEST(SoakTest, MixedTrafficAboveCapacityHasNoUnexpectedErrorsAndFlatMemory) {
         OpName(op), ms.size(), tally.queue_full[op], latency.p50, latency.p90, latency.p99,
         latency.max);
   }
-  std::printf("[ measure  ] soak server RSS: start %.1f MiB (after warm-up), end %.1f MiB, "
-              "max %.1f MiB over %zu samples\n",
-              rss_start / 1048576.0, rss_end / 1048576.0, rss_max / 1048576.0,
-              rss_samples.size());
+  std::printf(
+      "[ measure  ] soak server RSS: start %.1f MiB (after warm-up), end %.1f MiB, "
+      "max %.1f MiB over %zu samples\n",
+      rss_start / 1048576.0, rss_end / 1048576.0, rss_max / 1048576.0, rss_samples.size());
 
   EXPECT_EQ(tally.unexpected_count, 0) << [&] {
     std::string all;

@@ -1,10 +1,10 @@
 #include "test_server.h"
 
-#include <gtest/gtest.h>
-#include <spdlog/spdlog.h>
-
 #include <cstdlib>
 #include <thread>
+
+#include <gtest/gtest.h>
+#include <spdlog/spdlog.h>
 
 #include "client/body_model_client.h"
 #include "client/channel.h"

@@ -1,10 +1,10 @@
 #include "server/worker_pool.h"
 
-#include <gtest/gtest.h>
-
 #include <atomic>
 #include <chrono>
 #include <thread>
+
+#include <gtest/gtest.h>
 
 #include "test_server.h"
 

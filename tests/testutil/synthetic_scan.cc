@@ -11,9 +11,9 @@ absl::StatusOr<ScanFixture> MakeScan(const BodyModel& model, const ShapeParams& 
   out.pose = pose;
   SYMSCAPE_ASSIGN_OR_RETURN(out.truth, model.Synthesize(shape, pose));
   SYMSCAPE_ASSIGN_OR_RETURN(out.scan, SynthesizeScan(out.truth, model.body().faces, options));
-  out.truth_scan = ((out.truth * out.scan.rotation.transpose()) * out.scan.units_per_metre)
-                       .rowwise() +
-                   out.scan.translation.transpose();
+  out.truth_scan =
+      ((out.truth * out.scan.rotation.transpose()) * out.scan.units_per_metre).rowwise() +
+      out.scan.translation.transpose();
   return out;
 }
 

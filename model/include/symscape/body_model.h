@@ -108,11 +108,11 @@ struct ShapeParams {
 // A shaped body ready for real-time posing (paper Section 6.1): T(β, 0), the joints regressed from
 // it, and sparse per-vertex weights.
 struct SkinningRig {
-  VerticesF rest;          // |V| x 3 shaped rest mesh, metres
-  Vertices joints;         // |B| x 3
-  std::vector<int> offsets;        // CSR offsets into parts/weights, |V| + 1
-  std::vector<int> parts;          // influence parts
-  std::vector<float> weights;      // influence weights
+  VerticesF rest;              // |V| x 3 shaped rest mesh, metres
+  Vertices joints;             // |B| x 3
+  std::vector<int> offsets;    // CSR offsets into parts/weights, |V| + 1
+  std::vector<int> parts;      // influence parts
+  std::vector<float> weights;  // influence weights
 };
 
 class BodyModel {

@@ -38,16 +38,16 @@ struct SkinInfluence {
 // The template T̄ in metres, y up, facing +z, the body's left at +x, feet on y = 0.
 // Exactly mirror-symmetric about x = 0.
 struct BodyTemplate {
-  Vertices vertices;                // |V| x 3
-  Faces faces;                      // |F| x 3
-  std::vector<int> vertex_mirror;   // σv, an involution
-  // σf: face_mirror[f] = g where faces.row(g) == (σv(a), σv(c), σv(b)) for faces.row(f) == (a, b, c)
-  // (same first vertex, winding flipped), so edge k of g mirrors edge 5-k of f.
+  Vertices vertices;               // |V| x 3
+  Faces faces;                     // |F| x 3
+  std::vector<int> vertex_mirror;  // σv, an involution
+  // σf: face_mirror[f] = g where faces.row(g) == (σv(a), σv(c), σv(b)) for faces.row(f) == (a, b,
+  // c) (same first vertex, winding flipped), so edge k of g mirrors edge 5-k of f.
   std::vector<int> face_mirror;
   PartTree parts;
-  std::vector<int> face_part;       // |F|, the one part each triangle belongs to
-  Vertices joints;                  // |B| x 3: rest position of the joint between part b and its
-                                    // parent (the root's pivot for b = 0)
+  std::vector<int> face_part;  // |F|, the one part each triangle belongs to
+  Vertices joints;             // |B| x 3: rest position of the joint between part b and its
+                               // parent (the root's pivot for b = 0)
   // Per-vertex skinning weights over the parts (non-negative, sum 1, mirror-symmetric).
   std::vector<std::vector<SkinInfluence>> skin_weights;  // |V| lists
 

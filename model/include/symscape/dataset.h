@@ -30,11 +30,11 @@ struct MeshSet {
 };
 
 struct PoseRecord {
-  int subject = 0;         // index into DatasetPoses::subject_rest
-  std::string pose_name;   // MakeHuman pose, or "a+b@t" for an interpolation
+  int subject = 0;        // index into DatasetPoses::subject_rest
+  std::string pose_name;  // MakeHuman pose, or "a+b@t" for an interpolation
   // "train"; or for the test split "heldout_subject", "heldout_pose", "mirrored"
   std::string kind;
-  Pose truth;              // ground-truth part rotations (root rotation included), translation 0
+  Pose truth;  // ground-truth part rotations (root rotation included), translation 0
 };
 
 struct DatasetShapes {
@@ -50,8 +50,8 @@ struct DatasetPoses {
 
 struct Dataset {
   std::string dir;
-  std::string manifest_json;   // the manifest as written
-  std::string manifest_digest; // hex digest of manifest.json's bytes
+  std::string manifest_json;    // the manifest as written
+  std::string manifest_digest;  // hex digest of manifest.json's bytes
   BodyTemplate body;
   DatasetShapes shapes;
   DatasetPoses poses;

@@ -15,7 +15,7 @@ namespace symscape {
 
 struct EvalOptions {
   std::vector<int> components = {2, 5, 10, 20, 50, 100, 200, 300};  // shape curve points, >= 0
-  int max_test_bodies = 0;        // shape experiments on at most this many test bodies (0 = all)
+  int max_test_bodies = 0;  // shape experiments on at most this many test bodies (0 = all)
   // Components used to estimate a subject's shape from one pose (at most the model's): by default
   // the whole shape space, as the paper fits the model to the subject's first pose. Chosen on the
   // training split's subjects (the unmirrored set: training poses of training subjects): on the
@@ -26,12 +26,12 @@ struct EvalOptions {
   // a mirrored registration gets the subject's antisymmetric coefficients negated). 0 keeps the
   // shape symmetric, as for the variants without an antisymmetric space.
   int pose_asym_components = 0;
-  int max_pose_meshes = 40;       // per pose experiment (0 = all)
-  int pose_iterations = 15;       // Levenberg-Marquardt iterations per pose fit, >= 1
+  int max_pose_meshes = 40;  // per pose experiment (0 = all)
+  int pose_iterations = 15;  // Levenberg-Marquardt iterations per pose fit, >= 1
   // Also fit every pose mesh with its ground-truth part rotations (fixed, as the LM start, and
   // with the shape refitted), reported as pose_diagnostics: separates fitter from model error.
   bool pose_oracle = true;
-  int threads = 0;                // 0 = all cores
+  int threads = 0;  // 0 = all cores
   std::function<void(const std::string&)> progress;
 
   absl::Status Validate() const;
@@ -59,10 +59,10 @@ absl::StatusOr<std::string> Evaluate(const BodyModel& model, const Dataset& data
 // started from `start`. Returns `start` unchanged for a kVertex model or mismatched sizes. The
 // first `differenced` iterations (every one when negative) take finite-difference Jacobians (3
 // stitches per part); the later ones update the last one along the accepted step (Broyden).
-Pose FitPoseWithFaceShapes(const BodyModel& model,
-                           const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
-                           const Vertices& target, const Pose& start, int iterations,
-                           int differenced = -1);
+Pose FitPoseWithFaceShapes(
+    const BodyModel& model,
+    const Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>& face_shapes,
+    const Vertices& target, const Pose& start, int iterations, int differenced = -1);
 
 // Shape (k symmetric and ka antisymmetric components, linear least squares) and pose (the
 // Levenberg-Marquardt fit above, `iterations` per round) of `target`, a mesh of the model's

@@ -16,7 +16,6 @@
 
 namespace symscape {
 
-
 enum class SymmetryMode { kSymmetric, kLearned, kFree };
 enum class Units { kAuto, kMetres, kMillimetres, kCentimetres };
 enum class UpAxis { kAuto, kX, kY, kZ, kMinusX, kMinusY, kMinusZ };
@@ -30,8 +29,8 @@ absl::StatusOr<UpAxis> ParseUpAxis(const std::string& s);
 
 // Progress report passed to FitOptions::progress between iterations.
 struct FitProgress {
-  std::string stage;       // "coarse", "fine", "refit", "registration"
-  int iteration = 0;       // within the stage
+  std::string stage;             // "coarse", "fine", "refit", "registration"
+  int iteration = 0;             // within the stage
   double scan_to_model_mm = -1;  // current mean distance
 };
 
@@ -73,7 +72,7 @@ struct FitOptions {
   SymmetryMode symmetry = SymmetryMode::kSymmetric;
   Units units = Units::kAuto;
   UpAxis up_axis = UpAxis::kAuto;
-  bool partial = false;              // single-view scan: scan->model terms only
+  bool partial = false;  // single-view scan: scan->model terms only
   // Alternation iterations over all stages, >= 1. 45: the coarse stage may take the whole budget
   // (posed scans) and the fine stage gets what is left; with 30 the posed scans whose coarse
   // stage ran to the cap got no fine stage (fit-bench: posed #125 7.50 -> 6.35 mm, second posed
@@ -84,9 +83,9 @@ struct FitOptions {
   // 7.52 mm (wider set), 7.19 -> 6.78 (posed; #75 7.19 -> 6.47). Rest scans and single views
   // converge well before any of these caps.
   int max_iterations = 90;
-  double time_limit_s = 30.0;        // wall-clock budget, > 0
-  double robust_loss_scale_m = 0.02; // Cauchy/Huber scale for point residuals, > 0
-  bool return_registration = false;  // also compute the free-form registration V
+  double time_limit_s = 30.0;         // wall-clock budget, > 0
+  double robust_loss_scale_m = 0.02;  // Cauchy/Huber scale for point residuals, > 0
+  bool return_registration = false;   // also compute the free-form registration V
   // Multiplies the Gaussian shape prior (from the model's variances), >= 0; 0 = no prior.
   double shape_prior_weight = 1.0;
   // β steps against the points per stitch of the shape components' displacements, >= 1. The steps
@@ -96,8 +95,8 @@ struct FitOptions {
   // 2-9 mm. After this many steps (above 1) they are stitched again only once some part has
   // turned by more than 3° since they were.
   int shape_displacement_steps = 4;
-  int max_points = 200000;           // larger clouds are rejected (ResourceExhausted)
-  int num_threads = 1;               // >= 1
+  int max_points = 200000;  // larger clouds are rejected (ResourceExhausted)
+  int num_threads = 1;      // >= 1
   // Before the articulated iterations, swing every limb to its best-scoring direction about its
   // joint (internal/fit_limb_search.h), for scans far from the rest pose. Off by default: on the
   // default model it does not yet improve the held-out posed scans and it disturbs near-rest fits.
@@ -182,7 +181,7 @@ struct FitSummary {
   // n and above are the fit's own starts appended after the model's rows (the arms-out pose).
   int start_pose = -1;
   bool start_mirrored = false;  // the fit started from the mirror image of that library pose
-  int start_hypotheses = 0;  // starts (orientation and pose) given a short articulated fit
+  int start_hypotheses = 0;     // starts (orientation and pose) given a short articulated fit
 };
 const char* TerminationName(FitSummary::Termination t);
 

@@ -17,7 +17,8 @@ inline constexpr char kModelMagic[8] = {'S', 'Y', 'M', 'S', 'C', 'A', 'P', 'E'};
 // an empty library. Version 3 has kJointsPerFace (4) face-joint slots; version 1 and 2 files
 // (2 slots) load with the extra slots empty. Version 4 stores only the slots the model uses
 // (version 3 always stored all four). Version 5 appends the fitted pose library
-// (ModelData::pose_library_fitted); older files load with it empty. Every older version still loads.
+// (ModelData::pose_library_fitted); older files load with it empty. Every older version still
+// loads.
 inline constexpr uint32_t kModelFormatVersion = 5;
 inline constexpr uint32_t kOldestModelFormatVersion = 1;
 

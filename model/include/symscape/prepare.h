@@ -20,7 +20,7 @@ struct PrepareOptions {
   int subjects = 24;          // multi-pose subjects, >= 2; one in six (at least 1) is held out
   int poses = 8;              // random interpolated poses per training subject, >= 0
   uint64_t seed = 1;
-  int threads = 0;            // 0 = all cores
+  int threads = 0;                                   // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
 
   absl::Status Validate() const;  // InvalidArgument naming the field

@@ -15,9 +15,9 @@ namespace symscape {
 
 // How to turn a mesh (metres, model frame: y up, facing +z) into a scan.
 struct ScanSynthOptions {
-  int num_points = 30000;          // surface samples before outliers are added, >= 1
-  double noise_sigma_m = 0.002;    // isotropic Gaussian noise on each sample, metres, >= 0
-  double outlier_fraction = 0.0;   // extra points, as a fraction of num_points, in [0, 1]
+  int num_points = 30000;         // surface samples before outliers are added, >= 1
+  double noise_sigma_m = 0.002;   // isotropic Gaussian noise on each sample, metres, >= 0
+  double outlier_fraction = 0.0;  // extra points, as a fraction of num_points, in [0, 1]
   // Outliers are uniform in the mesh's bounding box grown by this margin on every side, metres.
   double outlier_margin_m = 0.3;
 
@@ -25,22 +25,22 @@ struct ScanSynthOptions {
   // direction from the body towards the sensor, model frame), resolved on a depth grid.
   bool partial = false;
   Eigen::Vector3d view_direction = Eigen::Vector3d(0, 0, 1);
-  double depth_grid_m = 0.004;     // depth-buffer cell size, > 0
+  double depth_grid_m = 0.004;  // depth-buffer cell size, > 0
 
   // Placement of the scan: x_scan = units_per_metre * (R * x_model) + translation. With
   // random_rotation the rotation is drawn uniformly from SO(3) (otherwise `rotation` is used).
   bool random_rotation = false;
   Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();  // in output units
-  double units_per_metre = 1.0;    // 1000 for a scan in millimetres, > 0
+  double units_per_metre = 1.0;                           // 1000 for a scan in millimetres, > 0
 
-  bool with_normals = false;       // per-point normals of the sampled triangle (rotated)
+  bool with_normals = false;  // per-point normals of the sampled triangle (rotated)
   uint32_t seed = 1;
 };
 
 struct SyntheticScan {
-  PointCloud cloud;                // in output units and frame
-  int num_surface_points = 0;      // the first points are surface samples, then the outliers
+  PointCloud cloud;            // in output units and frame
+  int num_surface_points = 0;  // the first points are surface samples, then the outliers
   int num_outliers = 0;
   Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();  // the rotation actually applied
   double units_per_metre = 1.0;

@@ -7,10 +7,9 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 
-#define SYMSCAPE_RETURN_IF_ERROR(expr)                                     \
-  do {                                                                     \
-    if (::absl::Status symscape_status_ = (expr); !symscape_status_.ok()) \
-      return symscape_status_;                                             \
+#define SYMSCAPE_RETURN_IF_ERROR(expr)                                                             \
+  do {                                                                                             \
+    if (::absl::Status symscape_status_ = (expr); !symscape_status_.ok()) return symscape_status_; \
   } while (false)
 
 #define SYMSCAPE_INTERNAL_CONCAT_(a, b) a##b

@@ -14,13 +14,13 @@ namespace symscape {
 
 struct TrainOptions {
   Variant variant = Variant::kSymmetric;
-  int shape_components = 300;     // kept at most (bounded by the data: bodies - 1), >= 0
-  int asym_components = 50;       // antisymmetric space (kSymmetric only), >= 0
-  int max_shape_bodies = 0;       // use at most this many training bodies (0 = all)
-  int alternations = 2;           // W/Q alternations (Eq. 4-6), >= 1
-  double lambda_smooth = 0.1;     // λ1 of Eq. 9, scaled by the mean squared edge length
-  double lambda_sym = 1000.0;     // λ2 of Eq. 10 (kSymmetric only), same scaling
-  double pose_ridge = 0.01;       // ridge of the pose coefficients Q^q towards 0 (relative)
+  int shape_components = 300;  // kept at most (bounded by the data: bodies - 1), >= 0
+  int asym_components = 50;    // antisymmetric space (kSymmetric only), >= 0
+  int max_shape_bodies = 0;    // use at most this many training bodies (0 = all)
+  int alternations = 2;        // W/Q alternations (Eq. 4-6), >= 1
+  double lambda_smooth = 0.1;  // λ1 of Eq. 9, scaled by the mean squared edge length
+  double lambda_sym = 1000.0;  // λ2 of Eq. 10 (kSymmetric only), same scaling
+  double pose_ridge = 0.01;    // ridge of the pose coefficients Q^q towards 0 (relative)
   // Added to pose_ridge for every joint slot a face uses past the first: the ridge grows with the
   // number of pose coefficients a face has to fit the training poses with. >= 0.
   double pose_ridge_per_joint = 0.0;
@@ -78,8 +78,8 @@ struct TrainOptions {
   // joint slots) leaves validation at 5.58 mm (training poses 4.47 against 4.52 mm) for 47% more
   // CPU: the remaining error is not the poses' convergence.
   int pose_refits = 2;
-  int pose_refit_iterations = 8;  // LM iterations per refitted pose, in [1, 100]
-  int threads = 0;                // 0 = all cores
+  int pose_refit_iterations = 8;                     // LM iterations per refitted pose, in [1, 100]
+  int threads = 0;                                   // 0 = all cores
   std::function<void(const std::string&)> progress;  // one line per step (may be empty)
 
   absl::Status Validate() const;  // InvalidArgument naming the field
@@ -95,8 +95,9 @@ absl::StatusOr<ModelData> Train(const Dataset& data, const TrainOptions& options
 // solves the pose subjects' shapes: Eq. 7-9 with Q = I and no symmetry term (real subjects are
 // asymmetric), λ1 = `lambda_smooth` scaled by the mean squared edge length. One factorisation
 // for all meshes. InvalidArgument for a mesh that does not have the template's vertex count.
-absl::StatusOr<std::vector<Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>>> SolveRestFaceShapes(
-    const BodyTemplate& body, const std::vector<Vertices>& rest_meshes, double lambda_smooth);
+absl::StatusOr<std::vector<Eigen::Matrix<double, Eigen::Dynamic, 9, Eigen::RowMajor>>>
+SolveRestFaceShapes(const BodyTemplate& body, const std::vector<Vertices>& rest_meshes,
+                    double lambda_smooth);
 
 // Per-part rigid rotations (world, Procrustes/Kabsch) aligning the template's part vertices with
 // `mesh`, converted to a Pose (relative rotations; translation 0).

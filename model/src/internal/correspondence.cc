@@ -18,7 +18,7 @@ namespace symscape::internal {
 struct PointIndex::Impl {
   std::vector<float> data;  // row-major xyz, owned: FLANN keeps a pointer into it
   std::unique_ptr<flann::KDTreeSingleIndex<flann::L2_Simple<float>>> tree;
-  Vertices points;          // double copy, for exact distances
+  Vertices points;  // double copy, for exact distances
   int size = 0;
 };
 
@@ -71,7 +71,8 @@ Eigen::Vector3d PointIndex::ToIndexFrame(const Vertices& queries, int row) const
 
 void PointIndex::Nearest(const Vertices& queries, const std::vector<int>* which, int num_threads,
                          std::vector<int>* index, std::vector<double>* squared_distance) const {
-  const int n = which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
+  const int n =
+      which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
   index->assign(n, -1);
   squared_distance->assign(n, 0.0);
   if (impl_->size == 0 || impl_->tree == nullptr || n == 0) return;
@@ -188,7 +189,8 @@ void PointIndex::NearestFrom(const Vertices& queries, const std::vector<int>* wh
 void PointIndex::KNearest(const Vertices& queries, const std::vector<int>* which, int k,
                           int num_threads, std::vector<int>* index,
                           std::vector<double>* squared_distance) const {
-  const int n = which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
+  const int n =
+      which != nullptr ? static_cast<int>(which->size()) : static_cast<int>(queries.rows());
   k = std::max(1, k);
   index->assign(static_cast<size_t>(n) * k, -1);
   squared_distance->assign(static_cast<size_t>(n) * k, std::numeric_limits<double>::infinity());

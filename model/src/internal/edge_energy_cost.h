@@ -9,9 +9,6 @@
 #ifndef SYMSCAPE_INTERNAL_EDGE_ENERGY_COST_H_
 #define SYMSCAPE_INTERNAL_EDGE_ENERGY_COST_H_
 
-#include <ceres/dynamic_autodiff_cost_function.h>
-#include <ceres/rotation.h>
-
 #include <algorithm>
 #include <cmath>
 #include <utility>
@@ -19,6 +16,8 @@
 
 #include <Eigen/Core>
 #include <Eigen/Eigenvalues>
+#include <ceres/dynamic_autodiff_cost_function.h>
+#include <ceres/rotation.h>
 
 namespace symscape::internal {
 

@@ -77,7 +77,8 @@ double RobustExtent(const Vertices& p) {
   double extent = 0;
   for (int k = 0; k < 3; ++k) {
     std::vector<double> proj(p.rows());
-    for (int i = 0; i < p.rows(); ++i) proj[i] = (p.row(i).transpose() - pa.centre).dot(pa.axes.col(k));
+    for (int i = 0; i < p.rows(); ++i)
+      proj[i] = (p.row(i).transpose() - pa.centre).dot(pa.axes.col(k));
     extent = std::max(extent, Percentile(proj, 0.99) - Percentile(proj, 0.01));
   }
   return extent;
@@ -126,10 +127,10 @@ void FitSimilarity(const std::vector<Eigen::Vector3d>& xs, const std::vector<Eig
 
 struct IcpSetup {
   const AlignInputs* in;
-  const Vertices* ref_sub;        // reference vertices used
-  const PointIndex* ref_index;    // over *ref_sub
-  std::vector<int> scan_sample;   // scan rows
-  std::vector<int> ref_sample;    // rows of *ref_sub
+  const Vertices* ref_sub;       // reference vertices used
+  const PointIndex* ref_index;   // over *ref_sub
+  std::vector<int> scan_sample;  // scan rows
+  std::vector<int> ref_sample;   // rows of *ref_sub
 };
 
 // How RunIcp matches: the scan points the reference's points are matched to, and their index (the
@@ -196,7 +197,8 @@ double RunIcp(const IcpSetup& setup, int iterations, int sample_size, bool with_
     }
     double sum_m = 0;
     if (nm > 0) {
-      for (int j = 0; j < nm; ++j) ref_in_scan.row(j) = sim->Inverse(setup.ref_sub->row(ref_rows[j]).transpose());
+      for (int j = 0; j < nm; ++j)
+        ref_in_scan.row(j) = sim->Inverse(setup.ref_sub->row(ref_rows[j]).transpose());
       hints.swap(idx_back);
       const Vertices& back = matching.back_points != nullptr ? *matching.back_points : *in.scan;
       (matching.back_index != nullptr ? matching.back_index : in.scan_index)
@@ -233,17 +235,23 @@ Alignment RigidFinalist(const IcpSetup& setup, const Eigen::Vector3d& centre, Si
 
 Eigen::Vector3d AxisVector(UpAxis a) {
   switch (a) {
-    case UpAxis::kX: return Eigen::Vector3d::UnitX();
-    case UpAxis::kY: return Eigen::Vector3d::UnitY();
-    case UpAxis::kZ: return Eigen::Vector3d::UnitZ();
-    case UpAxis::kMinusX: return -Eigen::Vector3d::UnitX();
-    case UpAxis::kMinusY: return -Eigen::Vector3d::UnitY();
-    case UpAxis::kMinusZ: return -Eigen::Vector3d::UnitZ();
-    case UpAxis::kAuto: break;
+    case UpAxis::kX:
+      return Eigen::Vector3d::UnitX();
+    case UpAxis::kY:
+      return Eigen::Vector3d::UnitY();
+    case UpAxis::kZ:
+      return Eigen::Vector3d::UnitZ();
+    case UpAxis::kMinusX:
+      return -Eigen::Vector3d::UnitX();
+    case UpAxis::kMinusY:
+      return -Eigen::Vector3d::UnitY();
+    case UpAxis::kMinusZ:
+      return -Eigen::Vector3d::UnitZ();
+    case UpAxis::kAuto:
+      break;
   }
   return Eigen::Vector3d::UnitY();
 }
-
 
 // Candidate up directions (scan frame): the hint, or ± every principal axis that is long enough
 // to be a body's height (a T-pose's arm span rivals its height; its depth never does).
@@ -269,8 +277,9 @@ struct Candidate {
 
 // For every up direction, 8 facings about it. `frame` takes the model axes onto the reference's:
 // the scan's up goes to frame's y, its main horizontal direction (and its 8 turns) to frame's x.
-void AddCandidates(const Vertices& scan, const Principal& pa, const std::vector<Eigen::Vector3d>& ups,
-                   const Eigen::Matrix3d& frame, const Eigen::Vector3d& ref_centre, int reference,
+void AddCandidates(const Vertices& scan, const Principal& pa,
+                   const std::vector<Eigen::Vector3d>& ups, const Eigen::Matrix3d& frame,
+                   const Eigen::Vector3d& ref_centre, int reference,
                    std::vector<Candidate>* candidates) {
   constexpr int kYaws = 8;
   for (const Eigen::Vector3d& up : ups) {
@@ -318,8 +327,8 @@ void DropDuplicateCandidates(size_t first, std::vector<Candidate>* candidates) {
   for (size_t i = first; i < c.size(); ++i) {
     bool duplicate = false;
     for (size_t j = first; j < kept && !duplicate; ++j) {
-      duplicate = Eigen::AngleAxisd(c[j].sim.R.transpose() * c[i].sim.R).angle() <
-                  kDuplicateCandidateRad;
+      duplicate =
+          Eigen::AngleAxisd(c[j].sim.R.transpose() * c[i].sim.R).angle() < kDuplicateCandidateRad;
     }
     if (!duplicate) c[kept++] = c[i];
   }
@@ -366,7 +375,8 @@ std::vector<double> RadialHistogram(const Vertices& p, int max_points) {
   for (const int i : rows) r.push_back((p.row(i).transpose() - c).norm());
   const double median = std::max(1e-9, Percentile(r, 0.5));
   for (const double d : r) {
-    const int bin = std::min(kRadialBins - 1, static_cast<int>(d / median / kRadialMax * kRadialBins));
+    const int bin =
+        std::min(kRadialBins - 1, static_cast<int>(d / median / kRadialMax * kRadialBins));
     h[bin] += 1.0 / r.size();
   }
   return h;
@@ -381,8 +391,8 @@ absl::Status ValidateScan(const PointCloud& scan, int max_points) {
         absl::StrCat("scan has ", n, " points, more than max_points = ", max_points));
   }
   if (n < kMinScanPoints) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "scan has ", n, " points; at least ", kMinScanPoints, " are needed to fit a body"));
+    return absl::InvalidArgumentError(absl::StrCat("scan has ", n, " points; at least ",
+                                                   kMinScanPoints, " are needed to fit a body"));
   }
   for (Eigen::Index i = 0; i < n; ++i) {
     if (!scan.points.row(i).allFinite()) {
@@ -392,9 +402,9 @@ absl::Status ValidateScan(const PointCloud& scan, int max_points) {
   }
   if (scan.normals.rows() != 0) {
     if (scan.normals.rows() != n) {
-      return absl::InvalidArgumentError(absl::StrCat("scan has ", n, " points but ",
-                                                     scan.normals.rows(),
-                                                     " normals; give one normal per point or none"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("scan has ", n, " points but ", scan.normals.rows(),
+                       " normals; give one normal per point or none"));
     }
     for (Eigen::Index i = 0; i < n; ++i) {
       if (!scan.normals.row(i).allFinite()) {
@@ -403,15 +413,15 @@ absl::Status ValidateScan(const PointCloud& scan, int max_points) {
       }
     }
   }
-  const Eigen::Vector3d lo = scan.points.colwise().minCoeff(), hi = scan.points.colwise().maxCoeff();
+  const Eigen::Vector3d lo = scan.points.colwise().minCoeff(),
+                        hi = scan.points.colwise().maxCoeff();
   const double magnitude = std::max(lo.cwiseAbs().maxCoeff(), hi.cwiseAbs().maxCoeff());
   if ((hi - lo).maxCoeff() <= 1e-12 * std::max(1.0, magnitude)) {
     return absl::InvalidArgumentError("all scan points are identical");
   }
   const Eigen::RowVector3d mean = scan.points.colwise().mean();
-  const Eigen::Matrix3d cov =
-      (scan.points.rowwise() - mean).transpose() * (scan.points.rowwise() - mean) /
-      static_cast<double>(n);
+  const Eigen::Matrix3d cov = (scan.points.rowwise() - mean).transpose() *
+                              (scan.points.rowwise() - mean) / static_cast<double>(n);
   Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
   const Eigen::Vector3d ev = eig.eigenvalues().cwiseMax(0.0);  // ascending
   if (ev[1] <= 1e-10 * ev[2]) return absl::InvalidArgumentError("scan points are collinear");
@@ -439,9 +449,11 @@ absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Uni
         return c.metres;
       }
     }
-    return absl::InvalidArgumentError(absl::StrCat(
-        "scan spans ", extent, " units, which is no human body in metres, centimetres or "
-        "millimetres (a body spans ", kMinBodySizeM, " to ", kMaxBodySizeM, " m)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("scan spans ", extent,
+                     " units, which is no human body in metres, centimetres or "
+                     "millimetres (a body spans ",
+                     kMinBodySizeM, " to ", kMaxBodySizeM, " m)"));
   }
   for (const Candidate& c : candidates) {
     if (c.units != requested) continue;
@@ -462,20 +474,25 @@ UpAxis NearestAxis(const Eigen::Vector3d& d) {
   d.cwiseAbs().maxCoeff(&k);
   const bool negative = d[k] < 0;
   switch (k) {
-    case 0: return negative ? UpAxis::kMinusX : UpAxis::kX;
-    case 1: return negative ? UpAxis::kMinusY : UpAxis::kY;
-    default: return negative ? UpAxis::kMinusZ : UpAxis::kZ;
+    case 0:
+      return negative ? UpAxis::kMinusX : UpAxis::kX;
+    case 1:
+      return negative ? UpAxis::kMinusY : UpAxis::kY;
+    default:
+      return negative ? UpAxis::kMinusZ : UpAxis::kZ;
   }
 }
 
 absl::Status PrepareAlignReferences(const Vertices& rest_mesh, std::vector<Vertices> posed,
                                     AlignReferences* out) {
-  if (rest_mesh.rows() == 0) return absl::InvalidArgumentError("the reference body has no vertices");
+  if (rest_mesh.rows() == 0)
+    return absl::InvalidArgumentError("the reference body has no vertices");
   // A rest subsample of at most ~2000 vertices keeps every ICP query cheap.
   const int stride = std::max<int>(1, static_cast<int>(rest_mesh.rows() / 2000));
   AlignReference& rest = out->rest;
   rest.points.resize((rest_mesh.rows() + stride - 1) / stride, 3);
-  for (int i = 0, r = 0; i < rest_mesh.rows(); i += stride, ++r) rest.points.row(r) = rest_mesh.row(i);
+  for (int i = 0, r = 0; i < rest_mesh.rows(); i += stride, ++r)
+    rest.points.row(r) = rest_mesh.row(i);
   if (absl::Status s = rest.index.Build(rest.points); !s.ok()) return s;
   rest.centre = rest_mesh.colwise().mean().transpose();
 
@@ -567,12 +584,14 @@ absl::StatusOr<RestCoverage> MeasureRestCoverage(const AlignInputs& in,
     sim.t = a.translation;
     RunIcp(setup, 8, 600, /*with_scale=*/true, &sim);
     out.iterations += 8;
-    for (int i = 0; i < ns; ++i) moved.row(i) = sim.Apply(scan.row(setup.scan_sample[i]).transpose());
+    for (int i = 0; i < ns; ++i)
+      moved.row(i) = sim.Apply(scan.row(setup.scan_sample[i]).transpose());
     ref.index.Nearest(moved, nullptr, in.num_threads, &idx, &d2);
     const double scan_far =
         std::count_if(d2.begin(), d2.end(), [](double d) { return d > kFarM * kFarM; }) /
         static_cast<double>(std::max(ns, 1));
-    for (int j = 0; j < ref.points.rows(); ++j) back.row(j) = sim.Inverse(ref.points.row(j).transpose());
+    for (int j = 0; j < ref.points.rows(); ++j)
+      back.row(j) = sim.Inverse(ref.points.row(j).transpose());
     in.scan_index->Nearest(back, nullptr, in.num_threads, &idx, &d2);
     const double far_scan = kFarM / sim.s;  // the scan's metres are the model's over s
     const double body_far =
@@ -611,8 +630,8 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
   std::sort(ranked.begin(), ranked.end());
   if (only_reference >= 0) {
     if (only_reference >= static_cast<int>(references.size())) {
-      return absl::InvalidArgumentError(absl::StrCat("FindPosedAlignment: no posed reference ",
-                                                     only_reference));
+      return absl::InvalidArgumentError(
+          absl::StrCat("FindPosedAlignment: no posed reference ", only_reference));
     }
     ranked.assign(1, {0.0, only_reference});
     skip_references = 0;
@@ -622,8 +641,8 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
   ranked.erase(ranked.begin(),
                ranked.begin() + std::clamp<int>(skip, 0, static_cast<int>(ranked.size())));
   if (ranked.empty()) return out;
-  const int keep = std::min<int>(ranked.size(), std::max(1, in.partial ? 2 * keep_references
-                                                                        : keep_references));
+  const int keep =
+      std::min<int>(ranked.size(), std::max(1, in.partial ? 2 * keep_references : keep_references));
 
   std::mt19937 rng(12345);
   std::vector<int> scan_sample(scan.rows());
@@ -666,7 +685,8 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     // facings about it are all tried, so which perpendicular plays x does not matter.
     const size_t first = candidates.size();
     for (int axis = 0; axis < 3; ++axis) {
-      if (axis > 0 && std::sqrt(ref.variances[axis] / std::max(ref.variances[0], 1e-30)) < 0.45) continue;
+      if (axis > 0 && std::sqrt(ref.variances[axis] / std::max(ref.variances[0], 1e-30)) < 0.45)
+        continue;
       Eigen::Matrix3d frame;
       frame.col(0) = ref.axes.col((axis + 1) % 3);
       frame.col(1) = ref.axes.col(axis);
@@ -684,9 +704,10 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
   out.candidates = static_cast<int>(candidates.size());
   // Two short ICP iterations rank a reference's own orientations well enough, but not one
   // reference's against another's: every searched reference has its best two refined.
-  std::stable_sort(candidates.begin(), candidates.end(), [](const Candidate& a, const Candidate& b) {
-    return a.reference != b.reference ? a.reference < b.reference : a.score < b.score;
-  });
+  std::stable_sort(
+      candidates.begin(), candidates.end(), [](const Candidate& a, const Candidate& b) {
+        return a.reference != b.reference ? a.reference < b.reference : a.score < b.score;
+      });
   std::vector<Candidate> refined;
   for (size_t c = 0; c < candidates.size(); ++c) {
     if (c >= 2 && candidates[c - 2].reference == candidates[c].reference) continue;
@@ -710,8 +731,9 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
     a.reference = ranked[c.reference].second;
     bool distinct = true;
     for (const Alignment& f : out.finalists) {
-      distinct = distinct && (f.reference != a.reference ||
-                              Eigen::AngleAxisd(f.rotation.transpose() * a.rotation).angle() > M_PI / 6);
+      distinct =
+          distinct && (f.reference != a.reference ||
+                       Eigen::AngleAxisd(f.rotation.transpose() * a.rotation).angle() > M_PI / 6);
     }
     if (distinct) out.finalists.push_back(a);
   }

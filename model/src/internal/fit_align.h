@@ -35,16 +35,16 @@ absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Uni
 struct Alignment {
   Eigen::Matrix3d rotation = Eigen::Matrix3d::Identity();
   Eigen::Vector3d translation = Eigen::Vector3d::Zero();
-  double score_m = 0;       // truncated mean distance after the rigid ICP
-  int reference = -1;       // FindPosedAlignment: index of the posed reference; -1 the rest pose
+  double score_m = 0;  // truncated mean distance after the rigid ICP
+  int reference = -1;  // FindPosedAlignment: index of the posed reference; -1 the rest pose
   // The fit starts from the mirror image of the reference's library pose (its mirror check).
   bool mirrored = false;
 };
 struct AlignmentSearch {
   // Distinct orientations (more than 30° apart), best score first; never empty.
   std::vector<Alignment> finalists;
-  int candidates = 0;       // orientations tried
-  int iterations = 0;       // ICP iterations over all candidates
+  int candidates = 0;  // orientations tried
+  int iterations = 0;  // ICP iterations over all candidates
 };
 
 // A reference body of the orientation search, prepared once per model (fit_model_cache.h): its
@@ -71,13 +71,13 @@ absl::Status PrepareAlignReferences(const Vertices& rest_mesh, std::vector<Verti
                                     AlignReferences* out);
 
 struct AlignInputs {
-  const Vertices* scan = nullptr;         // metres, scan axes
-  const PointIndex* scan_index = nullptr; // over *scan
+  const Vertices* scan = nullptr;          // metres, scan axes
+  const PointIndex* scan_index = nullptr;  // over *scan
   const AlignReferences* references = nullptr;
   UpAxis up_hint = UpAxis::kAuto;
   bool partial = false;
   int num_threads = 1;
-  std::function<bool()> should_stop;      // may be empty
+  std::function<bool()> should_stop;  // may be empty
 };
 // The search against the rest-pose reference.
 absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in);

@@ -1,8 +1,8 @@
 #include "internal/fit_limb_search.h"
 
 #include <algorithm>
-#include <iterator>
 #include <cmath>
+#include <iterator>
 #include <limits>
 #include <memory>
 #include <numeric>
@@ -13,12 +13,12 @@
 namespace symscape::internal {
 namespace {
 
-constexpr int kSphereCandidates = 48;     // ~30° apart
+constexpr int kSphereCandidates = 48;  // ~30° apart
 constexpr double kRefineAnglesRad[] = {14 * M_PI / 180, 7 * M_PI / 180};
-constexpr int kRefineDirections = 8;      // around the best direction, per refinement angle
-constexpr double kTruncationM = 0.08;     // a point this far off counts as unexplained
-constexpr int kScoreScanPoints = 4000;    // prefix of the scan order scored
-constexpr int kMaxLocalScanPoints = 1200; // of those, within reach of the joint
+constexpr int kRefineDirections = 8;       // around the best direction, per refinement angle
+constexpr double kTruncationM = 0.08;      // a point this far off counts as unexplained
+constexpr int kScoreScanPoints = 4000;     // prefix of the scan order scored
+constexpr int kMaxLocalScanPoints = 1200;  // of those, within reach of the joint
 constexpr int kMaxMovingVertices = 250;
 constexpr int kMaxFixedVertices = 4000;
 constexpr double kReachMarginM = 0.05;
@@ -221,7 +221,7 @@ struct LimbSearchState {
     result.world_delta.assign(nb, Eigen::Matrix3d::Identity());
   }
 
-  LimbSearchResult Search();                                  // SearchLimbs
+  LimbSearchResult Search();                                   // SearchLimbs
   LimbSearchResult Transplant(const LimbTransplantInputs& t);  // TransplantLimbs
 
   const LimbSearchInputs& in;
@@ -280,7 +280,8 @@ LimbSearchResult LimbSearchState::Search() {
     // The part and everything below it move together.
     std::vector<char> in_subtree(nb, 0);
     in_subtree[b] = 1;
-    for (int c = b + 1; c < nb; ++c) in_subtree[c] = tree.parent[c] >= 0 && in_subtree[tree.parent[c]];
+    for (int c = b + 1; c < nb; ++c)
+      in_subtree[c] = tree.parent[c] >= 0 && in_subtree[tree.parent[c]];
     std::vector<int> moving, fixed;
     for (int i = 0; i < nv; ++i) {
       const int part = vertex_part[i];
@@ -298,7 +299,8 @@ LimbSearchResult LimbSearchState::Search() {
     std::vector<char> in_lower(nb, 0);
     if (chain) {
       in_lower[child] = 1;
-      for (int c = child + 1; c < nb; ++c) in_lower[c] = tree.parent[c] >= 0 && in_lower[tree.parent[c]];
+      for (int c = child + 1; c < nb; ++c)
+        in_lower[c] = tree.parent[c] >= 0 && in_lower[tree.parent[c]];
     }
     const auto lower_vertex = [&](int i) {
       const int part = vertex_part[i];
@@ -333,18 +335,16 @@ LimbSearchResult LimbSearchState::Search() {
       std::stable_partition(moving_rows.begin(), moving_rows.end(),
                             [&](int i) { return !lower_vertex(i); });
     }
-    const Eigen::Index num_upper =
-        bends ? std::count_if(moving_rows.begin(), moving_rows.end(),
-                              [&](int i) { return !lower_vertex(i); })
-              : static_cast<Eigen::Index>(moving_rows.size());
+    const Eigen::Index num_upper = bends ? std::count_if(moving_rows.begin(), moving_rows.end(),
+                                                         [&](int i) { return !lower_vertex(i); })
+                                         : static_cast<Eigen::Index>(moving_rows.size());
     Eigen::MatrixXd moving_rel(moving_rows.size(), 3);
     for (size_t k = 0; k < moving_rows.size(); ++k) {
       moving_rel.row(k) = work.row(moving_rows[k]) - p.transpose();
     }
     const Eigen::Index num_lower = static_cast<Eigen::Index>(moving_rows.size()) - num_upper;
     // The lower group relative to the bend joint.
-    const Eigen::MatrixXd lower_rel =
-        moving_rel.bottomRows(num_lower).rowwise() - e.transpose();
+    const Eigen::MatrixXd lower_rel = moving_rel.bottomRows(num_lower).rowwise() - e.transpose();
     const Eigen::MatrixXd upper_rel = moving_rel.topRows(num_upper);
     // A chain's first pass over the sphere's directions, each with every bend, scores a thinner set
     // of the moving rows against a thinner set of the scan points, as TransplantLimbs does; the
@@ -355,8 +355,8 @@ LimbSearchResult LimbSearchState::Search() {
     if (bends) {
       FirstPass thin = ThinForFirstPass(moving_rel.rows(), local, fixed_distance);
       // Thin keeps the rows in order, so the top part's rows still come first.
-      const Eigen::Index coarse_upper = std::count_if(
-          thin.moving.begin(), thin.moving.end(), [&](int r) { return r < num_upper; });
+      const Eigen::Index coarse_upper = std::count_if(thin.moving.begin(), thin.moving.end(),
+                                                      [&](int r) { return r < num_upper; });
       Eigen::MatrixXd coarse_rel(thin.moving.size(), 3);
       for (size_t k = 0; k < thin.moving.size(); ++k) {
         coarse_rel.row(k) = moving_rel.row(thin.moving[k]);
@@ -364,10 +364,9 @@ LimbSearchResult LimbSearchState::Search() {
       coarse_upper_rel = coarse_rel.topRows(coarse_upper);
       coarse_lower_rel =
           coarse_rel.bottomRows(coarse_rel.rows() - coarse_upper).rowwise() - e.transpose();
-      coarse_scorer =
-          std::make_unique<PlacementScorer>(std::move(thin.local), std::move(thin.fixed),
-                                            std::move(coarse_rel), p, m2s_weight,
-                                            /*free_only=*/in.chains);
+      coarse_scorer = std::make_unique<PlacementScorer>(
+          std::move(thin.local), std::move(thin.fixed), std::move(coarse_rel), p, m2s_weight,
+          /*free_only=*/in.chains);
     }
     PlacementScorer scorer(std::move(local), std::move(fixed_distance), std::move(moving_rel), p,
                            m2s_weight, /*free_only=*/in.chains);
@@ -377,7 +376,8 @@ LimbSearchResult LimbSearchState::Search() {
     double best = stay;
     Eigen::Vector3d best_dir = u;
     Eigen::Matrix3d best_R = Eigen::Matrix3d::Identity();
-    Eigen::Matrix3d best_lower_R = Eigen::Matrix3d::Identity();  // world rotation of the lower group
+    Eigen::Matrix3d best_lower_R =
+        Eigen::Matrix3d::Identity();  // world rotation of the lower group
     const std::vector<Eigen::Vector3d> bend_dirs =
         bends ? SphereDirections(kBendDirections) : std::vector<Eigen::Vector3d>();
     Eigen::MatrixXd moved(upper_rel.rows() + lower_rel.rows(), 3);
@@ -578,10 +578,12 @@ LimbSearchResult LimbSearchState::Transplant(const LimbTransplantInputs& t) {
       for (size_t k = 0; k < chain.size(); ++k) {
         const Eigen::Matrix3d w = above * candidate[chain[k]];
         delta[k] = w * world[chain[k]].transpose();
-        joint[k] = k == 0 ? p
-                          : Eigen::Vector3d(joint[k - 1] +
-                                            delta[k - 1] * (pivots.row(chain[k]) -
-                                                            pivots.row(chain[k - 1])).transpose());
+        joint[k] =
+            k == 0
+                ? p
+                : Eigen::Vector3d(
+                      joint[k - 1] +
+                      delta[k - 1] * (pivots.row(chain[k]) - pivots.row(chain[k - 1])).transpose());
         above = w;
       }
     };
@@ -649,8 +651,9 @@ LimbSearchResult LimbSearchState::Transplant(const LimbTransplantInputs& t) {
       for (const int d : distinct) {
         bool close = true;
         for (const int part : chain) {
-          close = close && Eigen::AngleAxisd(locals[c][part].transpose() * locals[d][part]).angle() <
-                               kSameLimbRad;
+          close =
+              close && Eigen::AngleAxisd(locals[c][part].transpose() * locals[d][part]).angle() <
+                           kSameLimbRad;
         }
         same = same || close;
       }
@@ -700,7 +703,8 @@ LimbSearchResult LimbSearchState::Transplant(const LimbTransplantInputs& t) {
     result.parts_moved += static_cast<int>(chain.size());
     for (int i : moving) {
       const int s = slot[vertex_part[i]];
-      work.row(i) = (joint[s] + delta[s] * (work.row(i) - pivots.row(chain[s])).transpose()).transpose();
+      work.row(i) =
+          (joint[s] + delta[s] * (work.row(i) - pivots.row(chain[s])).transpose()).transpose();
     }
     for (size_t k = 0; k < chain.size(); ++k) {
       const int c = chain[k];

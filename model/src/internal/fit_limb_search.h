@@ -54,11 +54,11 @@ LimbSearchResult SearchLimbs(const LimbSearchInputs& in);
 // upper arm, forearm, hand; leg: thigh, shin, foot) is given, in turn, the joint rotations it has
 // in each of a set of whole-body poses (the pose library), relative to where its parent part is
 // now, also swung whole about its top joint to rings of directions around the one it then
-// points in, and is placed at the best-scoring of these. A free swing of each part finds directions, but a
-// bent limb placed part by part ends with its parts pointing at the nearest points (a seated
-// scan's shin laid along its thigh); the library's limbs are bent as bodies bend. Scored like
-// the chain search: a moved limb's mesh-to-scan term counts only the scan points the rest of the
-// body leaves unexplained.
+// points in, and is placed at the best-scoring of these. A free swing of each part finds
+// directions, but a bent limb placed part by part ends with its parts pointing at the nearest
+// points (a seated scan's shin laid along its thigh); the library's limbs are bent as bodies bend.
+// Scored like the chain search: a moved limb's mesh-to-scan term counts only the scan points the
+// rest of the body leaves unexplained.
 struct LimbTransplantInputs {
   // tree, vertex_part, mesh, pivots, scan, scan_order, partial (chains is not read).
   const LimbSearchInputs* search = nullptr;

@@ -80,7 +80,8 @@ void MeshTopology::Normals(const Vertices& v, internal::Normals* face_normals,
     const Eigen::Vector3d a = v.row(faces_(f, 0)), b = v.row(faces_(f, 1)), c = v.row(faces_(f, 2));
     const Eigen::Vector3d n = (b - a).cross(c - a);  // length = 2 area
     const double len = n.norm();
-    face_normals->row(f) = len > 0 ? Eigen::RowVector3d(n.transpose() / len) : Eigen::RowVector3d(0, 0, 0);
+    face_normals->row(f) =
+        len > 0 ? Eigen::RowVector3d(n.transpose() / len) : Eigen::RowVector3d(0, 0, 0);
     for (int k = 0; k < 3; ++k) acc.row(faces_(f, k)) += n.transpose();
   }
   if (vertex_normals != nullptr) {
@@ -150,7 +151,8 @@ PartLayout MakePartLayout(const BodyTemplate& body) {
   for (int b = 0; b < nb; ++b) {
     const int parent = body.parts.parent[b];
     for (int i = 0; i < nv; ++i) {
-      if (touches[b][i] && (parent < 0 || touches[parent][i])) layout.pivot_vertices[b].push_back(i);
+      if (touches[b][i] && (parent < 0 || touches[parent][i]))
+        layout.pivot_vertices[b].push_back(i);
     }
   }
   return layout;

@@ -95,7 +95,8 @@ absl::Status Fill(const BodyModel& model, FitModelCache* c) {
     // pose steps. Linear blend skinning is a centimetre or two off the model's own posing but
     // far cheaper.
     const Pose rest = Pose::Rest(model.num_parts());
-    const std::vector<Eigen::Isometry3d> rest_motion = PartTransforms(body.parts, body.joints, rest);
+    const std::vector<Eigen::Isometry3d> rest_motion =
+        PartTransforms(body.parts, body.joints, rest);
     Vertices fallback(model.num_parts(), 3);
     for (int b = 0; b < model.num_parts(); ++b) {
       fallback.row(b) = (rest_motion[b] * body.joints.row(b).transpose()).transpose();

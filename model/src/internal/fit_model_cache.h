@@ -1,9 +1,9 @@
 // What the fit needs that depends on the model alone (issue 4): the template's mesh topology and
 // part layout, the template edges, the first shape components entry-major, the mean body at rest,
 // the pose library skinned onto the mean body at fixed surface samples, and the orientation
-// search's prepared references (points, KD-trees, principal axes, descriptors). Built once per model, on the first fit or by
-// WarmFitCache(), and kept with the model (BodyModel::DerivedData): every fit against the model
-// shares it read-only, from any number of threads.
+// search's prepared references (points, KD-trees, principal axes, descriptors). Built once per
+// model, on the first fit or by WarmFitCache(), and kept with the model (BodyModel::DerivedData):
+// every fit against the model shares it read-only, from any number of threads.
 #ifndef SYMSCAPE_INTERNAL_FIT_MODEL_CACHE_H_
 #define SYMSCAPE_INTERNAL_FIT_MODEL_CACHE_H_
 
@@ -40,15 +40,17 @@ struct FitModelCache {
   // of a face from one place (and its loops over c vectorise).
   std::vector<float> shape_basis_entry_major;
   int shape_basis_entry_major_components = 0;
-  Vertices mean_rest;         // T(0, rest): the mean body in the rest pose
-  double mean_area_m2 = 0;    // its surface area
+  Vertices mean_rest;       // T(0, rest): the mean body in the rest pose
+  double mean_area_m2 = 0;  // its surface area
 
   // The pose library (ModelData::pose_library) as poses, then (when the model has a library) the
   // arms-out pose (ArmsOutPose) unless a row is near it; empty without a library. A fit's
-  // FitSummary::start_pose indexes these rows, so a start past the model's rows is the arms-out pose.
+  // FitSummary::start_pose indexes these rows, so a start past the model's rows is the arms-out
+  // pose.
   std::vector<Pose> library;
   // The same rows as the articulated fit starts from them: ModelData::pose_library_fitted where
-  // the model has it (the library's own rows otherwise), then the arms-out pose if `library` has it.
+  // the model has it (the library's own rows otherwise), then the arms-out pose if `library` has
+  // it.
   std::vector<Pose> start_library;
   // Per row of `library`: its mirror image (MirrorPose) is not a row (none within 10°) but lies
   // within kLibraryMinDifferenceRad of one. The library keeps a training pose's mirror only when

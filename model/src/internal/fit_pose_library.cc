@@ -147,7 +147,8 @@ std::optional<Pose> ArmsOutPose(const PartTree& tree, const Vertices& joints) {
     const Eigen::Vector3d upper_dir = (joints.row(fore) - joints.row(upper)).transpose();
     const Eigen::Vector3d fore_dir = (joints.row(hand) - joints.row(fore)).transpose();
     if (upper_dir.norm() < 1e-9 || fore_dir.norm() < 1e-9) return std::nullopt;
-    const Eigen::Matrix3d ru = Eigen::Quaterniond::FromTwoVectors(upper_dir, out).toRotationMatrix();
+    const Eigen::Matrix3d ru =
+        Eigen::Quaterniond::FromTwoVectors(upper_dir, out).toRotationMatrix();
     const Eigen::Matrix3d rf = Eigen::Quaterniond::FromTwoVectors(fore_dir, out).toRotationMatrix();
     p.rotations[upper] = MatrixToAxisAngle(ru);
     p.rotations[fore] = MatrixToAxisAngle(ru.transpose() * rf);

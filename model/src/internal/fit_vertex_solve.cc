@@ -73,7 +73,8 @@ absl::Status VertexSolver::Solve(const EdgeMatrix& edges,
     }
     for (int a = 0; a < 3; ++a) {
       rhs.row(faces_(f, a)) += pc.weight * pc.bary[a] * pc.target.transpose();
-      for (int b = 0; b < 3; ++b) values[face_entries_[f][3 * a + b]] += pc.weight * pc.bary[a] * pc.bary[b];
+      for (int b = 0; b < 3; ++b)
+        values[face_entries_[f][3 * a + b]] += pc.weight * pc.bary[a] * pc.bary[b];
     }
   }
   for (int i = 0; i < num_vertices_; ++i) {

@@ -43,8 +43,8 @@ class VertexSolver {
 
   Faces faces_;
   int num_vertices_;
-  Eigen::SparseMatrix<double> A_;         // full symmetric pattern
-  Eigen::VectorXd base_values_;           // LᵀL in A_'s value layout
+  Eigen::SparseMatrix<double> A_;  // full symmetric pattern
+  Eigen::VectorXd base_values_;    // LᵀL in A_'s value layout
   std::vector<std::array<int, 9>> face_entries_;
   std::vector<int> diagonal_entries_;
   Eigen::SimplicialLLT<Eigen::SparseMatrix<double>, Eigen::Lower> llt_;

@@ -3,16 +3,16 @@
 #ifndef SYMSCAPE_INTERNAL_JOINT_CONNECTION_COST_H_
 #define SYMSCAPE_INTERNAL_JOINT_CONNECTION_COST_H_
 
+#include <Eigen/Core>
 #include <ceres/autodiff_cost_function.h>
 #include <ceres/rotation.h>
-
-#include <Eigen/Core>
 
 namespace symscape::internal {
 
 // The joint j between parent part a and child part b, at the current position p_j. Carried by the
 // parent it moves to R(ω_a) a_j + c_a + t_a (a_j its offset from the parent's pivot c_a in the
-// parent's rest-aligned frame); carried by the child, whose pivot is the joint itself, to p_j + t_b.
+// parent's rest-aligned frame); carried by the child, whose pivot is the joint itself, to p_j +
+// t_b.
 //   r = w ((R(ω_a) a_j + c_a + t_a) − (p_j + t_b))
 class JointConnectionCost {
  public:
@@ -20,7 +20,10 @@ class JointConnectionCost {
 
   JointConnectionCost(const Eigen::Vector3d& parent_offset, const Eigen::Vector3d& parent_pivot,
                       const Eigen::Vector3d& joint, double weight)
-      : parent_offset_(parent_offset), parent_pivot_(parent_pivot), joint_(joint), weight_(weight) {}
+      : parent_offset_(parent_offset),
+        parent_pivot_(parent_pivot),
+        joint_(joint),
+        weight_(weight) {}
 
   template <typename T>
   bool operator()(const T* const parent_rotation,     // 3, world axis-angle of part a

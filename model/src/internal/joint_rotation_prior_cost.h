@@ -3,10 +3,9 @@
 #ifndef SYMSCAPE_INTERNAL_JOINT_ROTATION_PRIOR_COST_H_
 #define SYMSCAPE_INTERNAL_JOINT_ROTATION_PRIOR_COST_H_
 
+#include <Eigen/Core>
 #include <ceres/autodiff_cost_function.h>
 #include <ceres/rotation.h>
-
-#include <Eigen/Core>
 
 namespace symscape::internal {
 

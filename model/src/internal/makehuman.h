@@ -20,22 +20,22 @@ namespace symscape::internal {
 // unipolar (max only, value in [0, 1]). Target rows are indices into MakeHuman::target_names.
 struct MhModifier {
   std::string group;
-  std::string name;   // e.g. "armslegs/r-upperarm-scale-horiz"
+  std::string name;  // e.g. "armslegs/r-upperarm-scale-horiz"
   int min_target = -1;
   int max_target = -1;
 };
 
 struct MakeHuman {
   std::string root;
-  std::string version;                           // package.json "version"
-  Eigen::Matrix<double, Eigen::Dynamic, 3> base; // all mesh vertices (incl. helpers), decimetres
-  int num_body_vertices = 0;                     // body = vertices [0, num_body_vertices)
-  std::vector<std::array<int, 4>> body_quads;    // material 0 ("body") quads
+  std::string version;                            // package.json "version"
+  Eigen::Matrix<double, Eigen::Dynamic, 3> base;  // all mesh vertices (incl. helpers), decimetres
+  int num_body_vertices = 0;                      // body = vertices [0, num_body_vertices)
+  std::vector<std::array<int, 4>> body_quads;     // material 0 ("body") quads
 
   // Skeleton: bones in breadth-first order (parents first), from the model JSON.
   std::vector<std::string> bone_names;
-  std::vector<int> bone_parent;                  // -1 for the root
-  std::vector<std::vector<int>> bone_head_group; // joint vertex groups ("<bone>____head")
+  std::vector<int> bone_parent;                   // -1 for the root
+  std::vector<std::vector<int>> bone_head_group;  // joint vertex groups ("<bone>____head")
   // Skin weights: 4 (bone, weight) per vertex, for every mesh vertex.
   std::vector<std::array<int, 4>> skin_bones;
   std::vector<std::array<float, 4>> skin_weights;
@@ -46,7 +46,7 @@ struct MakeHuman {
   std::vector<int16_t> target_data;
   int TargetRow(const std::string& name) const;  // -1 if absent
 
-  std::vector<MhModifier> modifiers;              // regular (non-macro) modifiers
+  std::vector<MhModifier> modifiers;                        // regular (non-macro) modifiers
   std::map<std::string, std::string> macro_token_category;  // target-category-data.json
 
   // Poses: name -> per-bone quaternion (x, y, z, w), world-aligned, relative to the parent.

@@ -3,17 +3,16 @@
 #ifndef SYMSCAPE_INTERNAL_POINT_TO_SURFACE_COST_H_
 #define SYMSCAPE_INTERNAL_POINT_TO_SURFACE_COST_H_
 
-#include <ceres/autodiff_cost_function.h>
-#include <ceres/cost_function.h>
-#include <ceres/rotation.h>
-#include <ceres/sized_cost_function.h>
-
 #include <cmath>
 #include <utility>
 #include <vector>
 
 #include <Eigen/Core>
 #include <Eigen/Geometry>  // cross
+#include <ceres/autodiff_cost_function.h>
+#include <ceres/cost_function.h>
+#include <ceres/rotation.h>
+#include <ceres/sized_cost_function.h>
 
 namespace symscape::internal {
 
@@ -125,8 +124,8 @@ class PointToSurfaceCost
 
   // One point's residual (4) and, where not null, its row-major 4 × 3 Jacobians in ω (which
   // needs rot.Jl) and t.
-  static void Evaluate(const Rotation& rot, const Term& term, const double* t_in,
-                       double* residuals, double* jacobian_omega, double* jacobian_t) {
+  static void Evaluate(const Rotation& rot, const Term& term, const double* t_in, double* residuals,
+                       double* jacobian_omega, double* jacobian_t) {
     const double plane_weight = term.plane_weight, point_weight = term.point_weight;
     const Eigen::Map<const Eigen::Vector3d> t(t_in);
     const Eigen::Vector3d xr = rot.R * term.offset;

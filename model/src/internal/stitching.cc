@@ -1,11 +1,12 @@
 #include "internal/stitching.h"
 
-#include <Eigen/SparseCholesky>
-#include <Eigen/SparseCore>
 #include <algorithm>
 #include <numeric>
 #include <utility>
 #include <vector>
+
+#include <Eigen/SparseCholesky>
+#include <Eigen/SparseCore>
 
 #include "absl/strings/str_cat.h"
 
