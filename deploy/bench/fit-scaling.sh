@@ -2,26 +2,24 @@
 # How fitting time grows with the scan's size: deploy/bench/fit-accuracy.sh's sets at several point
 # counts, then one table of median M_abs and median CPU time per fit for every set and size.
 #
-#   deploy/bench/fit-scaling.sh --model FILE --dataset DIR [--out DIR] [--sets "NAME ..."]
-#                               [--points "N ..."] [--time-limit S]
+#   deploy/bench/fit-scaling.sh --model FILE --dataset DIR [--points "N ..."] [--out DIR]
+#                               [any other option of fit-accuracy.sh, e.g. --sets "NAME ..."]
 #
-# Defaults: --sets "shapes posed" (8 rest-pose and 8 posed full scans), --points "5000 30000 100000
-# 200000", one thread per fit. The sizes run in the order given, each into OUT/pN/ (fit-accuracy.sh's
-# files); OUT defaults to a new folder under /tmp. Every other setting is fit-accuracy.sh's.
+# Defaults: --points "5000 30000 100000 200000" and --sets "shapes posed" (8 rest-pose and 8 posed
+# full scans); every other option goes to fit-accuracy.sh as it is. The sizes run in the order
+# given, each into OUT/pN/ (fit-accuracy.sh's files); OUT defaults to a new folder under /tmp.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 # shellcheck source=deploy/common.sh
 source "$ROOT/deploy/common.sh"
-MODEL="" DATASET="" OUT="" SETS="shapes posed" SIZES="5000 30000 100000 200000" TIME_LIMIT=300
+OUT="" SETS="shapes posed" SIZES="5000 30000 100000 200000" PASS=()
 while [ $# -gt 0 ]; do
   case "$1" in
-    --model) MODEL="$2"; shift 2 ;;
-    --dataset) DATASET="$2"; shift 2 ;;
-    --out) OUT="$2"; shift 2 ;;
-    --sets) SETS="$2"; shift 2 ;;
-    --points) SIZES="$2"; shift 2 ;;
-    --time-limit) TIME_LIMIT="$2"; shift 2 ;;
+    --points) SIZES="${2:-}"; shift 2 || die "--points needs a value" ;;
+    --out) OUT="${2:-}"; shift 2 || die "--out needs a value" ;;
+    --sets) SETS="${2:-}"; shift 2 || die "--sets needs a value" ;;
+    --*) [ $# -ge 2 ] || die "$1 needs a value"; PASS+=("$1" "$2"); shift 2 ;;
     *) die "unknown argument '$1' (see the header of $0)" ;;
   esac
 done
@@ -38,11 +36,11 @@ else
   mkdir -p "$OUT" || die "--out: cannot create '$OUT'"
 fi
 
-# fit-accuracy.sh checks the model, the dataset, the sets and the time limit on its first run.
+# fit-accuracy.sh checks the model, the dataset, the sets and its other options on its first run.
 for n in "${SIZE_LIST[@]}"; do
   log "fit-scaling: $n points"
-  "$ROOT/deploy/bench/fit-accuracy.sh" --model "$MODEL" --dataset "$DATASET" --out "$OUT/p$n" \
-    --sets "$SETS" --time-limit "$TIME_LIMIT" --points "$n" >"$OUT/p$n.summary"
+  "$ROOT/deploy/bench/fit-accuracy.sh" "${PASS[@]}" --sets "$SETS" --out "$OUT/p$n" \
+    --points "$n" >"$OUT/p$n.summary"
 done
 
 # fit-bench's last line per set: "scans N  median M_abs X mm  median time W s (cpu C s) ..."
