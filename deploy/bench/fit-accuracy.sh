@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The fitting benchmark sets, one `symscape-model fit-bench` run each, one at a time, and a summary
-# of their median M_abs, median CPU time per fit and orientation count.
+# of their median M_abs, median and slowest CPU time per fit and orientation count.
 #
 #   deploy/bench/fit-accuracy.sh --model FILE --dataset DIR [--out DIR] [--sets "NAME ..."]
 #                                [--time-limit S] [--threads T] [--points N]
@@ -84,14 +84,17 @@ for s in "${SET_LIST[@]}"; do
   mv -f "$partial" "$OUT/$s.txt"
 done
 
-# fit-bench's last line per set: "scans N  median M_abs X mm  median time W s (cpu C s)  oriented A/B ..."
-printf '%-17s %6s %14s %16s %9s\n' set scans "median M_abs" "median CPU/fit" oriented
+# fit-bench's last line per set: "scans N  median M_abs X mm  median time W s (cpu C s)  slowest cpu
+# S s  oriented A/B ..."
+printf '%-17s %6s %14s %16s %13s %9s\n' set scans "median M_abs" "median CPU/fit" "slowest CPU" \
+  oriented
 for s in "${SET_LIST[@]}"; do
   line="$(grep '^scans ' "$OUT/$s.txt" | tail -n 1 || true)"
   [ -n "$line" ] || die "set $s: no summary line in $OUT/$s.txt"
   scans="$(sed -E 's/^scans ([0-9]+).*/\1/' <<<"$line")"
   mabs="$(sed -E 's/.*median M_abs +([0-9.]+) mm.*/\1/' <<<"$line")"
   cpu="$(sed -E 's/.*\(cpu ([0-9.]+) s\).*/\1/' <<<"$line")"
+  slowest="$(sed -E 's/.*slowest cpu ([0-9.]+) s.*/\1/' <<<"$line")"
   oriented="$(sed -E 's/.*oriented ([0-9]+\/[0-9]+).*/\1/' <<<"$line")"
-  printf '%-17s %6s %11s mm %14s s %9s\n' "$s" "$scans" "$mabs" "$cpu" "$oriented"
+  printf '%-17s %6s %11s mm %14s s %11s s %9s\n' "$s" "$scans" "$mabs" "$cpu" "$slowest" "$oriented"
 done

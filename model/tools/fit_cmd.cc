@@ -644,11 +644,13 @@ int RunBench(BenchArgs args) {
                     {"termination", TerminationName(r->summary.termination)},
                     {"neutral_symmetry_mm", sym_mm}});
   }
+  // The slowest fit's CPU time: what a time limit has to leave room for.
+  const double slowest_cpu = cpu.empty() ? 0.0 : *std::max_element(cpu.begin(), cpu.end());
   std::printf(
-      "scans %zu  median M_abs %.2f mm  median time %.3f s (cpu %.3f s)  oriented %d/%zu  "
-      "median neutral symmetry error %.4f mm\n",
-      m_abs.size(), Median(m_abs), Median(seconds), Median(cpu), oriented, m_abs.size(),
-      Median(sym));
+      "scans %zu  median M_abs %.2f mm  median time %.3f s (cpu %.3f s)  slowest cpu %.3f s  "
+      "oriented %d/%zu  median neutral symmetry error %.4f mm\n",
+      m_abs.size(), Median(m_abs), Median(seconds), Median(cpu), slowest_cpu, oriented,
+      m_abs.size(), Median(sym));
   if (!reg_m_abs.empty()) {
     std::printf("registration V  median M_abs %.2f mm\n", Median(reg_m_abs));
     if (!refit_m_abs.empty()) {
@@ -660,6 +662,7 @@ int RunBench(BenchArgs args) {
                                    {"median_m_abs_mm", Median(m_abs)},
                                    {"median_seconds", Median(seconds)},
                                    {"median_cpu_seconds", Median(cpu)},
+                                   {"slowest_cpu_seconds", slowest_cpu},
                                    {"oriented", oriented},
                                    {"partial", args.partial},
                                    {"points", args.points},
