@@ -79,6 +79,12 @@ SCAN="$WORK/scans/shape_0.ply"
 [ -f "$SCAN" ] || fail "fit-bench wrote no scan at $SCAN"
 inproc_s2m="$(sed -n 's/.*s2m median *\([0-9.]*\) mm.*/\1/p' "$WORK/fit-bench.txt" | head -n 1)"
 [ -n "$inproc_s2m" ] || fail "no scan-to-model median in the fit-bench output"
+# One scan: its CPU time is both the median and the slowest, on the summary line and in the report.
+[ "$(json "$WORK/inproc.json" 'r.slowest_cpu_seconds === r.scans[0].cpu_seconds &&
+    r.median_cpu_seconds === r.scans[0].cpu_seconds && r.scans[0].cpu_seconds > 0')" = true ] ||
+  fail "fit-bench's report: slowest_cpu_seconds is not the one scan's cpu_seconds"
+grep -Eq '^scans 1 .*\(cpu [0-9.]+ s\)  slowest cpu [0-9.]+ s  oriented' "$WORK/fit-bench.txt" ||
+  fail "fit-bench's summary line has no slowest cpu field"
 say "in-process fit of $SCAN: $(json "$WORK/inproc.json" 'r.scans[0].termination'), s2m median $inproc_s2m mm"
 
 # ---- 3. the server --------------------------------------------------------------------------
