@@ -86,8 +86,12 @@ done
 
 # fit-bench's last line per set: "scans N  median M_abs X mm  median time W s (cpu C s)  slowest cpu
 # S s  oriented A/B ..."
+# The same figures go to OUT/summary.tsv, a line per set (set, scans, median M_abs in mm, median
+# and slowest CPU per fit in s, oriented), for scripts (fit-scaling.sh).
 printf '%-17s %6s %14s %16s %13s %9s\n' set scans "median M_abs" "median CPU/fit" "slowest CPU" \
   oriented
+tsv="$OUT/.summary.tsv.partial"
+: >"$tsv"
 for s in "${SET_LIST[@]}"; do
   line="$(grep '^scans ' "$OUT/$s.txt" | tail -n 1 || true)"
   [ -n "$line" ] || die "set $s: no summary line in $OUT/$s.txt"
@@ -97,4 +101,6 @@ for s in "${SET_LIST[@]}"; do
   slowest="$(sed -E 's/.*slowest cpu ([0-9.]+) s.*/\1/' <<<"$line")"
   oriented="$(sed -E 's/.*oriented ([0-9]+\/[0-9]+).*/\1/' <<<"$line")"
   printf '%-17s %6s %11s mm %14s s %11s s %9s\n' "$s" "$scans" "$mabs" "$cpu" "$slowest" "$oriented"
+  printf '%s\t%s\t%s\t%s\t%s\t%s\n' "$s" "$scans" "$mabs" "$cpu" "$slowest" "$oriented" >>"$tsv"
 done
+mv -f "$tsv" "$OUT/summary.tsv"

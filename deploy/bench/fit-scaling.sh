@@ -43,14 +43,12 @@ for n in "${SIZE_LIST[@]}"; do
     --points "$n" >"$OUT/p$n.summary"
 done
 
-# fit-bench's last line per set: "scans N  median M_abs X mm  median time W s (cpu C s) ..."
+# fit-accuracy.sh's OUT/summary.tsv: set, scans, median M_abs, median CPU, slowest CPU, oriented.
 printf '%-12s %9s %14s %16s\n' set points "median M_abs" "median CPU/fit"
 for s in "${SET_LIST[@]}"; do
   for n in "${SIZE_LIST[@]}"; do
-    line="$(grep '^scans ' "$OUT/p$n/$s.txt" | tail -n 1 || true)"
-    [ -n "$line" ] || die "set $s, $n points: no summary line in $OUT/p$n/$s.txt"
-    mabs="$(sed -E 's/.*median M_abs +([0-9.]+) mm.*/\1/' <<<"$line")"
-    cpu="$(sed -E 's/.*\(cpu ([0-9.]+) s\).*/\1/' <<<"$line")"
+    IFS=$'\t' read -r _ _ mabs cpu _ _ < <(awk -F'\t' -v s="$s" '$1 == s' "$OUT/p$n/summary.tsv") ||
+      die "set $s, $n points: not in $OUT/p$n/summary.tsv"
     printf '%-12s %9s %11s mm %14s s\n' "$s" "$n" "$mabs" "$cpu"
   done
 done
