@@ -783,6 +783,19 @@ TEST_F(FitTest, SnapshotsFollowTheStagesAndLeaveTheResultUnchanged) {
   EXPECT_EQ(snaps.back().mesh, b->mesh);
 }
 
+// The mean distance of the vertices of parts `a` and `b` of `mesh` to those of `truth`.
+double PartsError(const Vertices& mesh, const Vertices& truth, const std::vector<int>& vertex_part,
+                  int a, int b) {
+  double sum = 0;
+  int n = 0;
+  for (int v = 0; v < mesh.rows(); ++v) {
+    if (vertex_part[v] != a && vertex_part[v] != b) continue;
+    sum += (mesh.row(v) - truth.row(v)).norm();
+    ++n;
+  }
+  return sum / std::max(1, n);
+}
+
 // The wrist search turns a forearm twisted about its own axis and a hand turned across it back onto
 // the scan, which the articulated stages alone do not: a scan with the left forearm twisted 60° and
 // the left hand bent 40°, fitted from its own pose with both at rest, ends with that arm's forearm
@@ -829,14 +842,7 @@ TEST_F(FitTest, WristSearchTurnsTheForearmAndHandOntoTheScan) {
   ASSERT_TRUE(cache.ok()) << cache.status();
   const std::vector<int>& vertex_part = (*cache)->layout.vertex_part;
   const auto arm_error = [&](const FitResult& f, int f_part, int h_part) {
-    double sum = 0;
-    int n = 0;
-    for (int v = 0; v < f.mesh.rows(); ++v) {
-      if (vertex_part[v] != f_part && vertex_part[v] != h_part) continue;
-      sum += (f.mesh.row(v) - s->truth_scan.row(v)).norm();
-      ++n;
-    }
-    return sum / std::max(1, n);
+    return PartsError(f.mesh, s->truth_scan, vertex_part, f_part, h_part);
   };
   const double with_mm = 1000 * arm_error(*a, forearm, hand);
   const double without_mm = 1000 * arm_error(*b, forearm, hand);
@@ -1886,19 +1892,6 @@ TEST_F(FitTest, RefitsThePoseToTheRegistrationOnPosedFullScansOnly) {
   absl::StatusOr<FitResult> p = Fit(*c.model, c.scan.scan.cloud, single);
   ASSERT_TRUE(p.ok()) << p.status();
   EXPECT_EQ(StageIterations(*p, "refit"), -1);
-}
-
-// The mean distance of the vertices of parts `a` and `b` of `mesh` to those of `truth`.
-double PartsError(const Vertices& mesh, const Vertices& truth, const std::vector<int>& vertex_part,
-                  int a, int b) {
-  double sum = 0;
-  int n = 0;
-  for (int v = 0; v < mesh.rows(); ++v) {
-    if (vertex_part[v] != a && vertex_part[v] != b) continue;
-    sum += (mesh.row(v) - truth.row(v)).norm();
-    ++n;
-  }
-  return sum / std::max(1, n);
 }
 
 // A full scan that the rest-coverage test finds posed gets a rescue round even when the coarse
