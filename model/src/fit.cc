@@ -42,6 +42,7 @@
 #include "internal/fit_limb_search.h"
 #include "internal/fit_mesh.h"
 #include "internal/fit_model_cache.h"
+#include "internal/fit_planes.h"
 #include "internal/fit_pose_library.h"
 #include "internal/fit_trials.h"
 #include "internal/fit_vertex_solve.h"
@@ -78,6 +79,8 @@ constexpr double kVertexDataWeight = 2.0;  // V step: total point weight per ver
 constexpr double kLearnedAsymPrior = 10;   // learned mode: prior on antisymmetric coefficients
 constexpr double kFreeAsymPrior = 0.01;    // free mode: weak prior
 constexpr double kDeadZoneSpacings = 0.7;  // model-to-scan dead zone, in sample spacings
+// Model vertices within this of a removed plane's band (or beyond it) get no model-to-scan term.
+constexpr double kHiddenByPlaneM = 0.01;
 
 // --- Schedule.
 constexpr int kCoarseScanPoints = 1500;
@@ -524,6 +527,7 @@ class Fitter {
   struct BodyState {
     Vertices scan;
     std::unique_ptr<PointIndex> scan_index;
+    std::vector<internal::ScanPlane> scan_planes;
     uint64_t placement = 0;
     RawMatches raw_matches;
     ShapeParams shape;
@@ -566,6 +570,7 @@ class Fitter {
   void SwapState(BodyState* s) {
     std::swap(scan_, s->scan);
     std::swap(scan_index_, s->scan_index);
+    std::swap(scan_planes_, s->scan_planes);
     std::swap(placement_, s->placement);
     std::swap(raw_matches_, s->raw_matches);
     ForEachBodyMember(s, [](auto& member, auto& saved) { std::swap(member, saved); });
@@ -659,6 +664,9 @@ class Fitter {
   // Scan in the model frame (metres), its index and fixed random sample orders.
   Vertices scan_;
   std::unique_ptr<PointIndex> scan_index_;
+  // The floors and walls removed from the scan (FitOptions::remove_planes), in metres and the
+  // scan's axes, and placed like scan_ (model frame).
+  std::vector<internal::ScanPlane> metric_planes_, scan_planes_;
   // Which placement scan_ is (numbered by StartFrom from 1; swapped with the scan) and the last
   // correspondences found against it.
   uint64_t placement_ = 0;
@@ -790,6 +798,14 @@ absl::Status Fitter::Correspond(const Vertices& surface, int num_scan, int num_m
       // body's height, uniform outliers in its bounding box) kept its feet 10-16 cm below the
       // scan's: 31.7 mm M_abs, 6.5 mm without the outliers, 6.0 mm with them and this.
       AvoidIsolatedTargets(surface, raw.verts, &raw.nearest, &raw.d2);
+      // A removed floor or wall hides the body where it meets it (the soles on a floor): the
+      // scan has no points there, and the nearest ones (the feet's sides) are not its surface.
+      for (size_t q = 0; q < raw.verts.size(); ++q) {
+        const Eigen::Vector3d v = surface.row(raw.verts[q]).transpose();
+        for (const internal::ScanPlane& plane : scan_planes_) {
+          if (plane.Distance(v) < plane.band + kHiddenByPlaneM) raw.nearest[q] = -1;
+        }
+      }
     }
     raw.surface = surface;
     raw.num_scan = num_scan;
@@ -1648,6 +1664,11 @@ absl::Status Fitter::CoarseIteration(int k, double dead_zone_m, double* mean_dis
 absl::Status Fitter::StartFrom(const Vertices& scan_metric, const internal::Alignment& a) {
   scan_ = (scan_metric * a.rotation.transpose()).rowwise() + a.translation.transpose();
   placement_ = ++placements_;
+  scan_planes_ = metric_planes_;
+  for (internal::ScanPlane& plane : scan_planes_) {
+    plane.normal = a.rotation * plane.normal;
+    plane.offset += plane.normal.dot(a.translation);
+  }
   if (metric_index_.size() == scan_metric.rows()) {
     // The scan's tree in metres serves every placement: queries go back by the placement's
     // inverse, x_metric = Rᵀ (x_model − t).
@@ -1867,10 +1888,41 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
 
   // --- align
   double t0 = Now();
+  // Floors and walls first: the units, the orientation search and every stage see the body alone.
+  Vertices body_points;
+  const Vertices* points = &input.points;
+  if (options_.remove_planes) {
+    const internal::ClutterPlanes clutter = internal::FindClutterPlanes(input.points);
+    if (!clutter.planes.empty()) {
+      const int kept = static_cast<int>(clutter.kept.size());
+      summary.planes_removed = static_cast<int>(clutter.planes.size());
+      summary.plane_points_removed = static_cast<int>(input.points.rows()) - kept;
+      const std::string what = absl::StrCat(
+          summary.plane_points_removed, " of the scan's ", input.points.rows(), " points lie on ",
+          summary.planes_removed, " large plane(s) beside the body (a floor or a wall), ");
+      if (kept < internal::kMinScanPoints) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(what, "and only ", kept, " are left; a body needs at least ",
+                         internal::kMinScanPoints, " (turn plane removal off to fit them all)"));
+      }
+      PointCloud body;
+      body.points = input.points(clutter.kept, Eigen::all);
+      if (absl::Status s = internal::ValidateScan(body, options_.max_points); !s.ok()) {
+        return absl::InvalidArgumentError(absl::StrCat(what, "and the rest: ", s.message()));
+      }
+      body_points = std::move(body.points);
+      points = &body_points;
+      metric_planes_ = clutter.planes;  // in metres below
+    }
+  }
   Units units_used = Units::kMetres;
   SYMSCAPE_ASSIGN_OR_RETURN(const double metres,
-                            internal::ResolveUnits(input.points, options_.units, &units_used));
-  const Vertices scan_metric = input.points * metres;
+                            internal::ResolveUnits(*points, options_.units, &units_used));
+  const Vertices scan_metric = *points * metres;
+  for (internal::ScanPlane& plane : metric_planes_) {
+    plane.offset *= metres;
+    plane.band *= metres;
+  }
   SYMSCAPE_RETURN_IF_ERROR(metric_index_.Build(scan_metric));
   const int nb = model_.num_parts();
   pose_ = Pose::Rest(nb);

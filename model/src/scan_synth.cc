@@ -1,5 +1,6 @@
 // Synthetic scans: area-weighted surface samples, Gaussian noise, single-view visibility through
-// an orthographic depth buffer, uniform outliers, then a rigid placement and a unit change.
+// an orthographic depth buffer, uniform outliers, a floor and a wall, then a rigid placement and a
+// unit change.
 #include "symscape/scan_synth.h"
 
 #include <algorithm>
@@ -28,6 +29,21 @@ absl::Status ValidateOptions(const ScanSynthOptions& o) {
   }
   if (!std::isfinite(o.outlier_margin_m) || o.outlier_margin_m < 0) {
     return absl::InvalidArgumentError("outlier_margin_m must be finite and >= 0");
+  }
+  if (!(o.floor_fraction >= 0 && o.floor_fraction <= 1)) {
+    return absl::InvalidArgumentError("floor_fraction must be in [0, 1]");
+  }
+  if (!(o.wall_fraction >= 0 && o.wall_fraction <= 1)) {
+    return absl::InvalidArgumentError("wall_fraction must be in [0, 1]");
+  }
+  if (!(o.floor_radius_m > 0) || !std::isfinite(o.floor_radius_m)) {
+    return absl::InvalidArgumentError("floor_radius_m must be finite and > 0");
+  }
+  if (!(o.wall_width_m > 0) || !std::isfinite(o.wall_width_m)) {
+    return absl::InvalidArgumentError("wall_width_m must be finite and > 0");
+  }
+  if (!std::isfinite(o.wall_margin_m) || o.wall_margin_m < 0) {
+    return absl::InvalidArgumentError("wall_margin_m must be finite and >= 0");
   }
   if (o.partial) {
     if (!o.view_direction.allFinite() || o.view_direction.norm() < 1e-12) {
@@ -185,6 +201,32 @@ absl::StatusOr<SyntheticScan> SynthesizeScan(const Vertices& vertices, const Fac
     points.push_back(x);
     point_normals.push_back(n.norm() > 0 ? Eigen::Vector3d(n.normalized())
                                          : Eigen::Vector3d::UnitY());
+  }
+
+  // Floor and wall (model frame, y up, the body facing +z).
+  const Eigen::Vector3d mesh_lo = vertices.colwise().minCoeff().transpose();
+  const Eigen::Vector3d mesh_hi = vertices.colwise().maxCoeff().transpose();
+  const Eigen::Vector3d mid = 0.5 * (mesh_lo + mesh_hi);
+  scan.num_floor_points =
+      static_cast<int>(std::lround(options.floor_fraction * options.num_points));
+  for (int i = 0; i < scan.num_floor_points; ++i) {
+    const double r = options.floor_radius_m * std::sqrt(uniform(rng));
+    const double phi = 2 * M_PI * uniform(rng);
+    const Eigen::Vector3d noise(gauss(rng), gauss(rng), gauss(rng));
+    points.push_back(
+        Eigen::Vector3d(mid.x() + r * std::cos(phi), mesh_lo.y(), mid.z() + r * std::sin(phi)) +
+        options.noise_sigma_m * noise);
+    point_normals.push_back(Eigen::Vector3d::UnitY());
+  }
+  scan.num_wall_points = static_cast<int>(std::lround(options.wall_fraction * options.num_points));
+  const double wall_height = mesh_hi.y() + options.wall_margin_m - mesh_lo.y();
+  for (int i = 0; i < scan.num_wall_points; ++i) {
+    const double x = mid.x() + (uniform(rng) - 0.5) * options.wall_width_m;
+    const double y = mesh_lo.y() + uniform(rng) * wall_height;
+    const Eigen::Vector3d noise(gauss(rng), gauss(rng), gauss(rng));
+    points.push_back(Eigen::Vector3d(x, y, mesh_lo.z() - options.wall_margin_m) +
+                     options.noise_sigma_m * noise);
+    point_normals.push_back(Eigen::Vector3d::UnitZ());
   }
 
   Eigen::Matrix3d R = options.rotation;

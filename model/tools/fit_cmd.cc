@@ -200,6 +200,8 @@ struct BenchArgs {
   int points = 30000;
   double noise_mm = 2.0;
   double outliers = 0.03;
+  double floor = 0;  // ScanSynthOptions::floor_fraction
+  double wall = 0;   // ScanSynthOptions::wall_fraction
   bool partial = false;
   int components = -1;
   int threads = 1;
@@ -222,8 +224,9 @@ struct BenchArgs {
   bool no_front_back = false;
   bool no_mirror_check = false;
   bool no_wrist_search = false;
-  std::string write_scans;  // folder for the synthetic scans (PLY), if set
-  int offset = 0;           // first test mesh of each set (a disjoint set: offset < step)
+  bool keep_planes = false;  // FitOptions::remove_planes off
+  std::string write_scans;   // folder for the synthetic scans (PLY), if set
+  int offset = 0;            // first test mesh of each set (a disjoint set: offset < step)
   // Diagnostic: start every fit from the true placement and the truth's Procrustes pose, so that
   // the articulated stages are measured apart from the search for their start.
   bool start_from_truth = false;
@@ -442,6 +445,8 @@ int RunBench(BenchArgs args) {
     so.num_points = args.points;
     so.noise_sigma_m = args.noise_mm / 1000.0;
     so.outlier_fraction = args.outliers;
+    so.floor_fraction = args.floor;
+    so.wall_fraction = args.wall;
     so.random_rotation = true;
     so.units_per_metre = i % 2 == 1 ? 1000.0 : 1.0;
     so.seed = args.seed + static_cast<uint32_t>(i);
@@ -473,6 +478,7 @@ int RunBench(BenchArgs args) {
     o.front_back_check = !args.no_front_back;
     o.mirror_check = !args.no_mirror_check;
     o.search_wrists = !args.no_wrist_search;
+    o.remove_planes = !args.keep_planes;
     o.max_points = std::max(o.max_points, scan->cloud.size());
     o.return_registration = args.registration;
     // The fit's own starts: the model's library and what the fit adds to it.
@@ -568,6 +574,10 @@ int RunBench(BenchArgs args) {
         r->summary.scan_to_model.median_mm, 100.0 * r->summary.outlier_fraction,
         ok ? "oriented" : "MISORIENTED", r->summary.seconds, cpu_s, r->summary.message.c_str(),
         start.c_str(), r->summary.start_hypotheses, nearest, nearest_deg);
+    if (r->summary.planes_removed > 0) {
+      std::printf("    planes       %d removed, %d points\n", r->summary.planes_removed,
+                  r->summary.plane_points_removed);
+    }
     for (const StageTiming& st : r->summary.stages) {
       std::printf("    %-12s %3d it %6.3f s\n", st.stage.c_str(), st.iterations, st.seconds);
     }
@@ -642,6 +652,8 @@ int RunBench(BenchArgs args) {
                     {"nearest_library_pose", nearest},
                     {"nearest_library_deg", nearest_deg},
                     {"termination", TerminationName(r->summary.termination)},
+                    {"planes_removed", r->summary.planes_removed},
+                    {"plane_points_removed", r->summary.plane_points_removed},
                     {"neutral_symmetry_mm", sym_mm}});
   }
   // The slowest fit's CPU time: what a time limit has to leave room for.
@@ -772,6 +784,17 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
   bench->add_option("--points", b->points, "surface points per scan")->capture_default_str();
   bench->add_option("--noise-mm", b->noise_mm, "Gaussian noise sigma")->capture_default_str();
   bench->add_option("--outliers", b->outliers, "outlier fraction")->capture_default_str();
+  bench
+      ->add_option("--floor", b->floor,
+                   "points on a floor disk (0.8 m radius) under the feet, as a fraction of "
+                   "--points")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
+  bench
+      ->add_option("--wall", b->wall,
+                   "points on a wall 0.3 m behind the body (2 m wide), as a fraction of --points")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
   bench->add_flag("--partial", b->partial, "single-view scans");
   bench->add_option("--components", b->components, ComponentsHelp());
   bench->add_option("--threads", b->threads, "threads per fit")->capture_default_str();
@@ -807,6 +830,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
                   "no check of a library start's missing mirror image (FitOptions::mirror_check)");
   bench->add_flag("--no-wrist-search", b->no_wrist_search,
                   "no search of the forearms' twist and the hands (FitOptions::search_wrists)");
+  bench->add_flag("--keep-planes", b->keep_planes,
+                  "fit floors and walls as body surface (FitOptions::remove_planes off)");
   bench->add_option("--write-scans", b->write_scans, "also write each synthetic scan (PLY) here");
   bench
       ->add_option(

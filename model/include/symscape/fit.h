@@ -122,6 +122,10 @@ struct FitOptions {
   // symmetric pose: the library drops mirrors that close), also fit the mirror image for a few
   // iterations and keep the better-scoring one.
   bool mirror_check = true;
+  // Before anything else, find large planes beside the body (a floor or platform under the feet,
+  // a wall behind) and leave their points out of the fit (internal/fit_planes.h); the summary
+  // counts them. Off: every point is fitted as body surface.
+  bool remove_planes = true;
 
   // Diagnostics (fit-bench --start-from-truth, tests): a known placement and pose to start from.
   // The orientation search and the start trials are skipped, so that the articulated stages can
@@ -168,8 +172,11 @@ struct FitSummary {
   Termination termination = Termination::kNotRun;
   std::string message;
   std::vector<StageTiming> stages;
+  // Of the points fitted (the scan without the planes removed, see FitOptions::remove_planes).
   DistanceStats scan_to_model, model_to_scan;  // model_to_scan stays -1 for partial scans
   double outlier_fraction = 0;
+  int planes_removed = 0;        // floors and walls found and left out
+  int plane_points_removed = 0;  // scan points on them
   double seconds = 0;
   // Alignment found: scan frame -> model frame is x_model = scale * R_align * x_scan + t_align.
   double scale = 1;

@@ -72,17 +72,6 @@ Principal PrincipalAxes(const Vertices& p) {
 }
 
 // Largest extent along the principal axes between the 1st and 99th percentiles.
-double RobustExtent(const Vertices& p) {
-  const Principal pa = PrincipalAxes(p);
-  double extent = 0;
-  for (int k = 0; k < 3; ++k) {
-    std::vector<double> proj(p.rows());
-    for (int i = 0; i < p.rows(); ++i)
-      proj[i] = (p.row(i).transpose() - pa.centre).dot(pa.axes.col(k));
-    extent = std::max(extent, Percentile(proj, 0.99) - Percentile(proj, 0.01));
-  }
-  return extent;
-}
 
 struct Similarity {
   double s = 1;
@@ -429,6 +418,18 @@ absl::Status ValidateScan(const PointCloud& scan, int max_points) {
     return absl::InvalidArgumentError("scan points are coplanar: a body scan needs depth");
   }
   return absl::OkStatus();
+}
+
+double RobustExtent(const Vertices& p) {
+  const Principal pa = PrincipalAxes(p);
+  double extent = 0;
+  for (int k = 0; k < 3; ++k) {
+    std::vector<double> proj(p.rows());
+    for (int i = 0; i < p.rows(); ++i)
+      proj[i] = (p.row(i).transpose() - pa.centre).dot(pa.axes.col(k));
+    extent = std::max(extent, Percentile(proj, 0.99) - Percentile(proj, 0.01));
+  }
+  return extent;
 }
 
 absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Units* used) {

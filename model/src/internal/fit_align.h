@@ -26,6 +26,10 @@ inline constexpr double kMaxBodySizeM = 3.0;
 // max_points.
 absl::Status ValidateScan(const PointCloud& scan, int max_points);
 
+// The largest spread of the points along their principal axes (1st to 99th percentile), in their
+// own units: a standing body's height.
+double RobustExtent(const Vertices& points);
+
 // Metres per scan unit. For Units::kAuto the unit (m, cm, mm) that makes the scan's robust
 // extent a body of kMinBodySizeM..kMaxBodySizeM; for a given unit, InvalidArgument when the
 // body would be absurdly small or large. `used` receives the unit.

@@ -1,0 +1,48 @@
+// Floors and walls in a scan: large planes beside the body, found before the fit and left out of
+// it. A body scanner's cloud often holds the platform or floor the subject stands on and a wall
+// behind them; fitted as body surface, they pull the up axis, the placement and the limbs (the
+// benchmark's posed scans with a floor of 20% of their points: median M_abs 22.9 mm against 6.8).
+#ifndef SYMSCAPE_INTERNAL_FIT_PLANES_H_
+#define SYMSCAPE_INTERNAL_FIT_PLANES_H_
+
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "symscape/types.h"
+
+namespace symscape::internal {
+
+// A plane n·x = offset (n of unit length, towards the side the rest of the scan is on), in the
+// scan's units, and the distance from it within which a point is on it.
+struct ScanPlane {
+  Eigen::Vector3d normal = Eigen::Vector3d::UnitY();
+  double offset = 0;
+  double band = 0;
+  double Distance(const Eigen::Vector3d& x) const { return normal.dot(x) - offset; }
+};
+
+// What FindClutterPlanes decided: the planes it found, and every point that is not on one.
+struct ClutterPlanes {
+  std::vector<ScanPlane> planes;
+  std::vector<int> kept;  // rows of the scan off every plane, ascending
+};
+
+// Finds planes that are clutter, not body. Thresholds are fractions of the cloud's robust extent
+// E (RobustExtent; a standing body's height), so that any unit works: a plane is searched by
+// RANSAC over a fixed sample (each hypothesis from a sample point and two of its nearest
+// neighbours, then refined by least squares on its inliers, points within E / 200), and is
+// clutter when all of these hold: at least 3% of the sample on it; its points spread across it
+// (their smaller principal spread within the plane at least E / 12: a floor around the feet or a
+// wall, not a body's back or chest, whose flattest stretches are narrower); and the points off it
+// almost all on one side (at most 10% of them on the other). Up to 4 planes, largest first; a
+// candidate that is not clutter is set aside and the search goes on without its points (6
+// candidates at most). Every point within a plane's band is dropped: three times its thickness
+// (the scanner's noise; 1.4826 times the median distance of its inliers), between E / 2000 and
+// the inlier distance. Deterministic. `points` must be finite and
+// have at least 3 rows (ValidateScan).
+ClutterPlanes FindClutterPlanes(const Vertices& points);
+
+}  // namespace symscape::internal
+
+#endif  // SYMSCAPE_INTERNAL_FIT_PLANES_H_
