@@ -640,6 +640,69 @@ TEST_F(FitTest, RescuesLimbsOnlyWhenScanPointsAreLeftUnexplained) {
   EXPECT_EQ(stage(*rest, "limbs"), 0);
 }
 
+// A scanner's floor and wall (20% and 15% of the points, in millimetres, turned at random) are
+// found and left out: the fit ends about where the same scan without them does. Fitted as body
+// surface (remove_planes off) they pull the body off.
+TEST_F(FitTest, FloorsAndWallsAreLeftOutOfTheFit) {
+  ScanSynthOptions synth = Synth(4000, 2);
+  synth.random_rotation = true;
+  synth.units_per_metre = 1000;
+  const testutil::ScanFixture clean = Scan(2, 0.2, synth);
+  synth.floor_fraction = 0.2;
+  synth.wall_fraction = 0.15;
+  const testutil::ScanFixture s = Scan(2, 0.2, synth);
+  const int clutter = s.scan.num_floor_points + s.scan.num_wall_points;
+  ASSERT_EQ(clutter, 1400);
+
+  absl::StatusOr<FitResult> without = Fit(model(), clean.scan.cloud, Options());
+  ASSERT_TRUE(without.ok()) << without.status();
+  EXPECT_EQ(without->summary.planes_removed, 0);
+  EXPECT_EQ(without->summary.plane_points_removed, 0);
+  absl::StatusOr<FitResult> with = Fit(model(), s.scan.cloud, Options());
+  ASSERT_TRUE(with.ok()) << with.status();
+  EXPECT_EQ(with->summary.planes_removed, 2);
+  // The clutter and the soles (the floor lies at the feet's lowest point), no more.
+  EXPECT_GE(with->summary.plane_points_removed, clutter - 10);
+  EXPECT_LE(with->summary.plane_points_removed, clutter + 200);
+  const double m_without = MeanVertexDistance(without->mesh, clean.truth_scan) / 1000;
+  const double m_with = MeanVertexDistance(with->mesh, s.truth_scan) / 1000;
+  EXPECT_LT(m_with, 0.004);
+  EXPECT_LT(m_with, m_without + 0.001);
+
+  FitOptions keep = Options();
+  keep.remove_planes = false;
+  absl::StatusOr<FitResult> kept = Fit(model(), s.scan.cloud, keep);
+  ASSERT_TRUE(kept.ok()) << kept.status();
+  EXPECT_EQ(kept->summary.planes_removed, 0);
+  const double m_kept = MeanVertexDistance(kept->mesh, s.truth_scan) / 1000;
+  RecordProperty("m_abs_mm", std::to_string(1000 * m_with));
+  RecordProperty("m_abs_clean_mm", std::to_string(1000 * m_without));
+  RecordProperty("m_abs_planes_kept_mm", std::to_string(1000 * m_kept));
+}
+
+// A scan that is almost all floor: once the floor is left out, too few points are left, and the
+// error says so (naming the planes), rather than fitting a body to 30 points.
+TEST_F(FitTest, AScanThatIsAllFloorIsAnError) {
+  ScanSynthOptions synth = Synth(4000, 10);
+  synth.floor_fraction = 1.0;  // 4,000 floor points after the 4,000 on the body
+  const testutil::ScanFixture s = Scan(10, 0.1, synth);
+  ASSERT_EQ(s.scan.num_floor_points, 4000);
+  // 30 of the body's points (the surface samples come in random order) and the floor.
+  PointCloud cloud;
+  cloud.points.resize(30 + s.scan.num_floor_points, 3);
+  cloud.points.topRows(30) = s.scan.cloud.points.topRows(30);
+  cloud.points.bottomRows(s.scan.num_floor_points) =
+      s.scan.cloud.points.bottomRows(s.scan.num_floor_points);
+  absl::StatusOr<FitResult> r = Fit(model(), cloud, Options());
+  ASSERT_FALSE(r.ok()) << r->summary.planes_removed << " " << r->summary.plane_points_removed;
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(r.status().message().find("plane"), std::string::npos) << r.status();
+  EXPECT_NE(r.status().message().find("only"), std::string::npos) << r.status();
+  FitOptions keep = Options();
+  keep.remove_planes = false;
+  EXPECT_TRUE(Fit(model(), cloud, keep).ok());
+}
+
 // What the rescue counts as unexplained is scanned surface, not outliers: a near-rest scan with 5%
 // uniform outliers (4.4% of its points farther than 5 cm from the body, which the rule before
 // counted against 4%, running the rescue) does not have it run (0.14% of the scan unexplained

@@ -21,7 +21,7 @@ constexpr int kNeighbours = 12;                // a hypothesis's other two point
 constexpr double kInlierExtent = 1.0 / 100;    // inlier distance, as a fraction of the extent
 constexpr double kMinShare = 0.03;             // of the sample on the plane
 constexpr double kMinSpreadExtent = 1.0 / 10;  // smaller in-plane spread, fraction of the extent
-constexpr double kMaxOtherSide = 0.10;         // of the points off the plane
+constexpr double kMaxOtherSide = 0.10;         // of the points off the plane (+1% of all)
 constexpr int kMaxPlanes = 4;
 // A candidate is a plane when its points' noise sigma (1.4826 times their median distance, over
 // the points within the inlier distance) is at most this fraction of that distance: points spread
@@ -169,7 +169,7 @@ ClutterPlanes FindClutterPlanes(const Vertices& points) {
     // The largest candidate left is too small: so are the others.
     if (!refined || static_cast<double>(on.size()) < kMinShare * m) break;
     // A plane's points lie within the scanner's noise of it; a slab through a curved or slanted
-    // surface fills the band evenly (sigma near tol / sqrt(3)).
+    // surface fills the band evenly (sigma near 0.74 tol).
     bool clutter = sigma <= kMaxThickness * tol;
     if (clutter) {
       // Its band: kNoiseBands sigmas (at least kMinBandExtent of the extent, at most the
@@ -180,11 +180,12 @@ ClutterPlanes FindClutterPlanes(const Vertices& points) {
       best.band = std::clamp(kNoiseBands * sigma, kMinBandExtent * extent, tol);
     }
     if (clutter) {
+      // The sides are counted beyond two bands, clear of the plane's own noise.
       int above = 0, below = 0;
       for (int i = 0; i < m; ++i) {
         const double d = best.Distance(pts[i]);
-        if (d >= best.band) ++above;
-        if (d <= -best.band) ++below;
+        if (d >= 2 * best.band) ++above;
+        if (d <= -2 * best.band) ++below;
       }
       if (below > above) {
         best.normal = -best.normal;
@@ -193,7 +194,7 @@ ClutterPlanes FindClutterPlanes(const Vertices& points) {
       }
       clutter = static_cast<double>(on.size()) >= kMinShare * m &&
                 std::sqrt(variances[1]) >= kMinSpreadExtent * extent &&
-                below <= kMaxOtherSide * (above + below);
+                below <= kMaxOtherSide * (above + below) + 0.01 * m;
     }
     if (clutter) out.planes.push_back(best);
     for (int i : live) {

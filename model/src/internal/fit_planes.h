@@ -29,18 +29,23 @@ struct ClutterPlanes {
 };
 
 // Finds planes that are clutter, not body. Thresholds are fractions of the cloud's robust extent
-// E (RobustExtent; a standing body's height), so that any unit works: a plane is searched by
-// RANSAC over a fixed sample (each hypothesis from a sample point and two of its nearest
-// neighbours, then refined by least squares on its inliers, points within E / 200), and is
-// clutter when all of these hold: at least 3% of the sample on it; its points spread across it
-// (their smaller principal spread within the plane at least E / 12: a floor around the feet or a
-// wall, not a body's back or chest, whose flattest stretches are narrower); and the points off it
-// almost all on one side (at most 10% of them on the other). Up to 4 planes, largest first; a
-// candidate that is not clutter is set aside and the search goes on without its points (6
-// candidates at most). Every point within a plane's band is dropped: three times its thickness
-// (the scanner's noise; 1.4826 times the median distance of its inliers), between E / 2000 and
-// the inlier distance. Deterministic. `points` must be finite and
-// have at least 3 rows (ValidateScan).
+// E (RobustExtent; a standing body's height), so that any unit works. Candidates come from RANSAC
+// over a fixed sample: each hypothesis is the plane through a sample point and two of its nearest
+// neighbours, scored by the points within E / 400 of it less a third of those from there to the
+// inlier distance E / 100 (an even spread scores nothing), and the best is refined by least
+// squares. A candidate is clutter when all of these hold:
+// - it is thin: its points' noise sigma (1.4826 times their median distance, within E / 100) is
+//   at most a fifth of the inlier distance;
+// - at least 3% of the sample lies on it;
+// - its points spread across it: their smaller principal spread within the plane is at least
+//   E / 10 (a floor around the feet or a wall; not a body's back or chest, whose flattest
+//   stretches are narrower);
+// - the points off it are almost all on one side (at most 10% of them, plus 1% of the sample, on
+//   the other, counted beyond two bands).
+// Up to 4 planes, best-scoring first; a candidate that is not clutter is set aside and the search
+// goes on without its points (10 candidates at most). A plane's band is three of its noise sigmas,
+// between E / 2000 and the inlier distance; every point within the band of a plane found is
+// dropped. Deterministic. `points` must be finite and have at least 3 rows (ValidateScan).
 ClutterPlanes FindClutterPlanes(const Vertices& points);
 
 }  // namespace symscape::internal
