@@ -3,7 +3,7 @@
 # of their median M_abs, median and slowest CPU time per fit and orientation count.
 #
 #   deploy/bench/fit-accuracy.sh --model FILE --dataset DIR [--out DIR] [--sets "NAME ..."]
-#                                [--time-limit S] [--threads T] [--points N]
+#                                [--time-limit S] [--threads T] [--points N] [--floor F] [--wall F]
 #
 # Sets (default: all, in this order):
 #   shapes       8 held-out bodies near the rest pose, full scans     (--set shapes --count 8)
@@ -16,7 +16,9 @@
 #   wide-shapes  40 more bodies near the rest pose, test shapes 1, 6, ..., 196 (--count 40 --offset 1)
 #   wide-single-view  the same 40 seen from one side
 # Every scan is 30,000 surface points (--points N for another size) with 2 mm noise and 3% outliers,
-# randomly rotated, some in millimetres (fit-bench's defaults). Each set's full output goes to OUT/NAME.txt (written under
+# randomly rotated, some in millimetres (fit-bench's defaults); --floor F and --wall F add a floor
+# under the feet and a wall behind the body, each F times the surface points (fit-bench --floor,
+# --wall; default 0). Each set's full output goes to OUT/NAME.txt (written under
 # another name and renamed when the run succeeded); OUT defaults to a new folder under /tmp.
 # Environment: SYMSCAPE_BIN_DIR (default $SYMSCAPE_BUILD_DIR/bin, build/bin).
 set -euo pipefail
@@ -26,7 +28,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 source "$ROOT/deploy/common.sh"
 BIN="${SYMSCAPE_BIN_DIR:-$SYMSCAPE_BIN}"
 ALL_SETS="shapes single-view posed posed2 truth wide wide-truth wide-shapes wide-single-view"
-MODEL="" DATASET="" OUT="" SETS="$ALL_SETS" TIME_LIMIT=300 THREADS=1 POINTS=30000
+MODEL="" DATASET="" OUT="" SETS="$ALL_SETS" TIME_LIMIT=300 THREADS=1 POINTS=30000 FLOOR=0 WALL=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --model) MODEL="$2"; shift 2 ;;
@@ -36,6 +38,8 @@ while [ $# -gt 0 ]; do
     --time-limit) TIME_LIMIT="$2"; shift 2 ;;
     --threads) THREADS="$2"; shift 2 ;;
     --points) POINTS="$2"; shift 2 ;;
+    --floor) FLOOR="$2"; shift 2 ;;
+    --wall) WALL="$2"; shift 2 ;;
     *) die "unknown argument '$1' (see the header of $0)" ;;
   esac
 done
@@ -44,6 +48,10 @@ done
 [[ "$TIME_LIMIT" =~ ^[1-9][0-9]*$ ]] || die "--time-limit: '$TIME_LIMIT' is not a positive number of seconds"
 [[ "$THREADS" =~ ^[1-9][0-9]*$ ]] || die "--threads: '$THREADS' is not a positive integer"
 [[ "$POINTS" =~ ^[1-9][0-9]*$ ]] || die "--points: '$POINTS' is not a positive integer"
+for f in "--floor:$FLOOR" "--wall:$WALL"; do
+  [[ "${f#*:}" =~ ^(0(\.[0-9]+)?|1(\.0+)?|\.[0-9]+)$ ]] ||
+    die "${f%%:*}: '${f#*:}' is not a fraction of the points in [0, 1]"
+done
 [ -x "$BIN/symscape-model" ] || die "$BIN/symscape-model is not built"
 read -r -a SET_LIST <<<"$SETS"
 [ "${#SET_LIST[@]}" -gt 0 ] || die "--sets: no set named"
@@ -70,13 +78,15 @@ set_flags() {
   esac
 }
 
-log "fit-accuracy: model $MODEL, dataset $DATASET, $POINTS points per scan, output in $OUT"
+log "fit-accuracy: model $MODEL, dataset $DATASET, $POINTS points per scan" \
+  "(floor $FLOOR, wall $WALL), output in $OUT"
 for s in "${SET_LIST[@]}"; do
   read -r -a flags <<<"$(set_flags "$s")"
   log "set $s: fit-bench ${flags[*]}"
   partial="$OUT/.$s.txt.partial"
   if ! "$BIN/symscape-model" fit-bench --model "$MODEL" --dataset "$DATASET" --threads "$THREADS" \
-      --time-limit "$TIME_LIMIT" --points "$POINTS" "${flags[@]}" >"$partial" 2>&1; then
+      --time-limit "$TIME_LIMIT" --points "$POINTS" --floor "$FLOOR" --wall "$WALL" "${flags[@]}" \
+      >"$partial" 2>&1; then
     tail -n 5 "$partial" >&2 || true
     rm -f "$partial"
     die "set $s: fit-bench failed (see the lines above)"
