@@ -196,7 +196,8 @@ nlohmann::json RequestFingerprint(const FitCommand& fit) {
           {"max_iterations", fit.max_iterations},
           {"time_limit_s", fit.time_limit_s},
           {"partial", fit.partial},
-          {"registration", fit.registration}};
+          {"registration", fit.registration},
+          {"keep_planes", fit.keep_planes}};
 }
 
 struct Context {
@@ -227,6 +228,8 @@ void MetricsFromReport(const nlohmann::json& j, ScanResult* r) {
   r->scan_to_model_p95_mm = s.at("scan_to_model").at("p95_mm").get<double>();
   r->model_to_scan_mean_mm = s.at("model_to_scan").at("mean_mm").get<double>();
   r->outlier_fraction = s.at("outlier_fraction").get<double>();
+  r->planes_removed = s.at("planes_removed").get<int>();
+  r->plane_points_removed = s.at("plane_points_removed").get<int>();
   r->solver_s = s.at("seconds").get<double>();
   r->round_trip_ms = j.at("round_trip_ms").get<double>();
   r->has_metrics = true;
@@ -404,6 +407,8 @@ std::string SummaryTable(const BatchFitReport& report, char separator) {
                                            "scan_to_model_p95_mm",
                                            "model_to_scan_mean_mm",
                                            "outlier_fraction",
+                                           "planes_removed",
+                                           "plane_points_removed",
                                            "solver_s",
                                            "round_trip_ms",
                                            "mesh",
@@ -430,6 +435,8 @@ std::string SummaryTable(const BatchFitReport& report, char separator) {
         Number(r.scan_to_model_p95_mm, m),
         Number(r.model_to_scan_mean_mm, m),
         Number(r.outlier_fraction, m),
+        m ? absl::StrCat(r.planes_removed) : "",
+        m ? absl::StrCat(r.plane_points_removed) : "",
         Number(r.solver_s, m),
         Number(r.round_trip_ms, m),
         has_outputs ? r.mesh : "",

@@ -46,8 +46,9 @@ absl::StatusOr<std::vector<ScanInput>> CollectScans(const std::vector<std::strin
 int CountServers(const std::string& server);
 
 struct BatchFitCommand {
-  // Per-scan options (units, up axis, components, iterations, time limit, partial, registration,
-  // call timeout). Its scan, out_mesh, report_json and progress are for a single scan only.
+  // Per-scan options (units, up axis, components, iterations, time limit, partial,
+  // registration, keep planes, call timeout). Its scan, out_mesh, report_json and progress are
+  // for a single scan only.
   FitCommand fit;
   std::vector<std::string> inputs;      // scan files, directories, @list files
   std::vector<std::string> list_files;  // --list
@@ -88,6 +89,7 @@ struct ScanResult {
   std::string termination;
   double scan_to_model_mean_mm = 0, scan_to_model_median_mm = 0, scan_to_model_p95_mm = 0;
   double model_to_scan_mean_mm = 0, outlier_fraction = 0;
+  int planes_removed = 0, plane_points_removed = 0;  // floors and walls left out, their points
   double solver_s = 0, round_trip_ms = 0;
   bool has_metrics = false;
   std::string mesh, report;  // output paths (written or found)

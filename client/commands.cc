@@ -62,6 +62,8 @@ nlohmann::json FitReportJson(const std::string& scan, int num_points, const v1::
   js["scan_to_model"] = DistancesJson(s.scan_to_model());
   js["model_to_scan"] = DistancesJson(s.model_to_scan());
   js["outlier_fraction"] = s.outlier_fraction();
+  js["planes_removed"] = s.planes_removed();
+  js["plane_points_removed"] = s.plane_points_removed();
   js["seconds"] = s.seconds();
   js["scale"] = s.scale();
   js["rotation"] = std::vector<double>(s.rotation().begin(), s.rotation().end());
@@ -96,6 +98,7 @@ absl::StatusOr<v1::FitRequest> MakeFitRequest(const FitCommand& command, const P
   if (command.time_limit_s >= 0) options->set_time_limit_s(command.time_limit_s);
   if (command.partial) options->set_partial(true);
   if (command.registration) options->set_return_registration(true);
+  if (command.keep_planes) options->set_remove_planes(false);
   return request;
 }
 
@@ -184,14 +187,16 @@ absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ost
       "fit %s: %d points, %s (%s)\n"
       "  scan-to-model mean %.2f mm, median %.2f mm, p95 %.2f mm; model-to-scan mean %.2f mm\n"
       "  units %s, up %s, scale %.4g, outliers %.1f%%\n"
+      "  planes %d removed (%d points)\n"
       "  solver %.3f s; server queue %.1f ms, decode %.1f ms, compute %.1f ms, encode %.1f ms; "
       "round trip %.1f ms\n",
       command.scan, cloud->size(), v1::Termination_Name(s.termination()), s.message(),
       s.scan_to_model().mean_mm(), s.scan_to_model().median_mm(), s.scan_to_model().p95_mm(),
       s.model_to_scan().mean_mm(), v1::Units_Name(s.units_used()),
-      v1::UpAxis_Name(s.up_axis_used()), s.scale(), 100 * s.outlier_fraction(), s.seconds(),
-      result->timing().queue_ms(), result->timing().decode_ms(), result->timing().compute_ms(),
-      result->timing().encode_ms(), round_trip_ms);
+      v1::UpAxis_Name(s.up_axis_used()), s.scale(), 100 * s.outlier_fraction(), s.planes_removed(),
+      s.plane_points_removed(), s.seconds(), result->timing().queue_ms(),
+      result->timing().decode_ms(), result->timing().compute_ms(), result->timing().encode_ms(),
+      round_trip_ms);
 
   if (!command.out_mesh.empty()) {
     absl::StatusOr<Vertices> mesh = UnpackMesh(result->mesh());

@@ -36,6 +36,7 @@ struct FitCommand {
   double time_limit_s = -1;
   bool partial = false;
   bool registration = false;
+  bool keep_planes = false;  // sends remove_planes = false: floors and walls fitted as body
   double timeout_s = 300;
 };
 absl::Status RunFit(BodyModelClient& client, const FitCommand& command, std::ostream& out,

@@ -88,6 +88,8 @@ int main(int argc, char** argv) {
   fit_cmd->add_option("--time-limit", fit.time_limit_s, "Solver budget, seconds");
   fit_cmd->add_flag("--partial", fit.partial, "Single-view scan");
   fit_cmd->add_flag("--registration", fit.registration, "Also compute the free-form registration");
+  fit_cmd->add_flag("--keep-planes", fit.keep_planes,
+                    "Fit floors and walls as body surface: no plane removal");
   fit_cmd->add_option("--timeout", fit.timeout_s, "Call deadline, seconds")->capture_default_str();
 
   AnimateCommand animate;

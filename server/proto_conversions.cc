@@ -274,6 +274,7 @@ absl::StatusOr<FitOptions> DecodeFitOptions(const v1::FitOptions& proto, const B
     options.robust_loss_scale_m = s;
   }
   if (proto.has_return_registration()) options.return_registration = proto.return_registration();
+  if (proto.has_remove_planes()) options.remove_planes = proto.remove_planes();
   return options;
 }
 
@@ -461,6 +462,8 @@ void EncodeFitSummary(const FitSummary& summary, v1::FitSummary* proto) {
   EncodeDistances(summary.scan_to_model, proto->mutable_scan_to_model());
   EncodeDistances(summary.model_to_scan, proto->mutable_model_to_scan());
   proto->set_outlier_fraction(summary.outlier_fraction);
+  proto->set_planes_removed(summary.planes_removed);
+  proto->set_plane_points_removed(summary.plane_points_removed);
   proto->set_seconds(summary.seconds);
   proto->set_scale(summary.scale);
   for (int r = 0; r < 3; ++r) {

@@ -47,6 +47,7 @@ struct FitArgs {
   double shape_prior = FitOptions().shape_prior_weight;
   double loss_scale_m = FitOptions().robust_loss_scale_m;
   bool search_limbs = false;
+  bool keep_planes = false;  // FitOptions::remove_planes off
 };
 
 nlohmann::json StatsJson(const DistanceStats& s) {
@@ -83,6 +84,8 @@ nlohmann::json Report(const FitArgs& args, const BodyModel& model, const PointCl
       {"scan_to_model_mm", StatsJson(s.scan_to_model)},
       {"model_to_scan_mm", StatsJson(s.model_to_scan)},
       {"outlier_fraction", s.outlier_fraction},
+      {"planes_removed", s.planes_removed},
+      {"plane_points_removed", s.plane_points_removed},
       {"stages", stages},
       {"alignment",
        {{"scale", s.scale},
@@ -107,7 +110,8 @@ nlohmann::json Report(const FitArgs& args, const BodyModel& model, const PointCl
         {"max_iterations", args.max_iterations},
         {"time_limit_s", args.time_limit_s},
         {"threads", args.threads},
-        {"loss_scale_m", args.loss_scale_m}}},
+        {"loss_scale_m", args.loss_scale_m},
+        {"keep_planes", args.keep_planes}}},
   };
 }
 
@@ -141,6 +145,7 @@ int RunFit(FitArgs args) {
   options.shape_prior_weight = args.shape_prior;
   options.robust_loss_scale_m = args.loss_scale_m;
   options.search_limbs = args.search_limbs;
+  options.remove_planes = !args.keep_planes;
   options.return_registration = !args.out_registration.empty();
   options.max_points = std::max(options.max_points, scan->size());
 
@@ -178,6 +183,7 @@ int RunFit(FitArgs args) {
                 s.model_to_scan.median_mm, s.model_to_scan.p95_mm);
   }
   std::printf("outliers     %.1f %%\n", 100.0 * s.outlier_fraction);
+  std::printf("planes       %d removed (%d points)\n", s.planes_removed, s.plane_points_removed);
   for (const StageTiming& st : s.stages) {
     std::printf("stage        %-12s %3d iterations %8.3f s\n", st.stage.c_str(), st.iterations,
                 st.seconds);
@@ -770,6 +776,8 @@ void AddFitCommand(CLI::App& app, int* exit_code) {
       ->capture_default_str();
   cmd->add_flag("--search-limbs", args->search_limbs,
                 "search every limb's direction before the articulated fit");
+  cmd->add_flag("--keep-planes", args->keep_planes,
+                "fit floors and walls as body surface: no plane removal");
   cmd->callback([args, exit_code] { *exit_code = RunFit(*args); });
 
   auto* bench = app.add_subcommand(

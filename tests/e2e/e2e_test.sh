@@ -9,6 +9,9 @@
 #   4. `symscape-client fit` the scan over RPC: the fit must terminate normally, its residuals
 #      must be within bounds and match the in-process fit of the same scan, and the fitted mesh
 #      written by the client must have the model's vertex count;
+#   4b. a scan of the same body on a floor (fit-bench --floor), fitted by `symscape-model fit`
+#      and `symscape-client fit` for one iteration: both leave the same plane and points out and
+#      print and report them; with --keep-planes neither removes any;
 #   5. `symscape-client animate --frames N --json`: N frames back, a positive frame rate;
 #   6. SIGTERM: the server drains, logs its stop and exits 0.
 # Exit 77 (ctest: skipped) without the MakeHuman package. SYMSCAPE_KEEP_TEST_DIR=1 keeps the
@@ -135,6 +138,47 @@ ply_vertices="$(grep -a -m1 '^element vertex ' "$WORK/fitted.ply" | cut -d' ' -f
 [ "$ply_vertices" = "$num_vertices" ] ||
   fail "the fitted mesh has ${ply_vertices:-no} vertices, the model $num_vertices"
 grep -q 'method=Fit .*status=OK' "$WORK/server.log" || fail "the server logged no successful Fit"
+
+# ---- 4b. a floor under the feet: left out in-process and over RPC, unless --keep-planes -----
+mkdir -p "$WORK/floor"
+"$BIN/symscape-model" fit-bench --model "$WORK/model.ssm" --dataset "$WORK/data" --set shapes \
+  --only 0 --points "$POINTS" --floor 0.2 --max-iterations 1 --write-scans "$WORK/floor" \
+  >"$WORK/fit-bench-floor.txt" 2>&1 || fail "fit-bench --floor failed"
+FLOOR_SCAN="$WORK/floor/shape_0.ply"
+[ -f "$FLOOR_SCAN" ] || fail "fit-bench --floor wrote no scan at $FLOOR_SCAN"
+"$BIN/symscape-model" fit --model "$WORK/model.ssm" --scan "$FLOOR_SCAN" --max-iterations 1 \
+  --report "$WORK/floor-inproc.json" >"$WORK/fit-floor.txt" 2>&1 || fail "symscape-model fit failed"
+planes="$(json "$WORK/floor-inproc.json" 'r.planes_removed')"
+plane_points="$(json "$WORK/floor-inproc.json" 'r.plane_points_removed')"
+# The floor: 20% of POINTS, and at most a few of the body's points on it (the soles).
+[ "$planes" = 1 ] || fail "symscape-model fit removed ${planes} planes from the floor scan, expected 1"
+awk -v n="$plane_points" -v p="$POINTS" 'BEGIN { exit !(n >= 0.19 * p && n <= 0.25 * p) }' ||
+  fail "symscape-model fit removed $plane_points points as the floor, expected about $((POINTS / 5))"
+grep -qx "planes       1 removed ($plane_points points)" "$WORK/fit-floor.txt" ||
+  fail "symscape-model fit printed no planes line for the floor it removed"
+"$BIN/symscape-model" fit --model "$WORK/model.ssm" --scan "$FLOOR_SCAN" --max-iterations 1 \
+  --keep-planes --report "$WORK/floor-inproc-kept.json" >"$WORK/fit-floor-kept.txt" 2>&1 ||
+  fail "symscape-model fit --keep-planes failed"
+[ "$(json "$WORK/floor-inproc-kept.json" 'r.planes_removed + r.plane_points_removed')" = 0 ] ||
+  fail "symscape-model fit --keep-planes removed a plane"
+[ "$(json "$WORK/floor-inproc-kept.json" 'r.options.keep_planes')" = true ] ||
+  fail "symscape-model fit's report does not record --keep-planes"
+grep -qx 'planes       0 removed (0 points)' "$WORK/fit-floor-kept.txt" ||
+  fail "symscape-model fit --keep-planes printed no planes line"
+"$CLIENT" --server "$ADDR" fit "$FLOOR_SCAN" --max-iterations 1 --timeout $((FIT_TIME_LIMIT_S + 60)) \
+  --report "$WORK/floor-rpc.json" >"$WORK/fit-floor-rpc.txt" 2>&1 || fail "symscape-client fit of the floor scan failed"
+rpc_planes="$(json "$WORK/floor-rpc.json" 'r.summary.planes_removed')"
+rpc_plane_points="$(json "$WORK/floor-rpc.json" 'r.summary.plane_points_removed')"
+[ "$rpc_planes $rpc_plane_points" = "$planes $plane_points" ] ||
+  fail "over RPC the fit removed $rpc_planes planes ($rpc_plane_points points), in-process $planes ($plane_points)"
+grep -q "planes 1 removed ($plane_points points)" "$WORK/fit-floor-rpc.txt" ||
+  fail "symscape-client fit printed no planes line for the floor it removed"
+"$CLIENT" --server "$ADDR" fit "$FLOOR_SCAN" --max-iterations 1 --keep-planes \
+  --timeout $((FIT_TIME_LIMIT_S + 60)) --report "$WORK/floor-rpc-kept.json" >"$WORK/fit-floor-rpc-kept.txt" 2>&1 ||
+  fail "symscape-client fit --keep-planes failed"
+[ "$(json "$WORK/floor-rpc-kept.json" 'r.summary.planes_removed + r.summary.plane_points_removed')" = 0 ] ||
+  fail "symscape-client fit --keep-planes removed a plane"
+say "floor scan: $planes plane, $plane_points points left out in-process and over RPC; none with --keep-planes"
 
 # ---- 5. animate -----------------------------------------------------------------------------
 "$CLIENT" --server "$ADDR" animate --frames "$FRAMES" --json "$WORK/animate.json" --timeout $((60 * SLOW)) \

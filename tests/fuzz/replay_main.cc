@@ -99,6 +99,7 @@ std::vector<std::pair<std::string, std::string>> Seeds() {
   o->set_time_limit_s(2.0);
   o->set_robust_loss_scale_m(0.01);
   o->set_return_registration(true);
+  o->set_remove_planes(false);
   add("fit_all_options", kFit, fit_all.SerializeAsString());
   v1::FitRequest fit_bad = fit;
   fit_bad.mutable_scan()->mutable_xyz()->resize(fit.scan().xyz().size() - 5);

@@ -12,6 +12,7 @@
 #include <chrono>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <sstream>
 #include <string>
 #include <thread>
@@ -28,6 +29,7 @@
 #include "server/server.h"
 #include "server_process.h"
 #include "symscape/scan_io.h"
+#include "symscape/scan_synth.h"
 #include "test_server.h"
 #include "testutil/files.h"
 #include "testutil/toy_body.h"
@@ -252,6 +254,8 @@ TEST_F(BatchFitTest, FitsWithCallsInFlightOverTwoReplicasThenResumes) {
       absl::StrSplit(ReadText(out_dir / "summary.csv"), '\n', absl::SkipEmpty());
   ASSERT_EQ(lines.size(), 6u);
   EXPECT_THAT(lines[0], HasSubstr("scan,stem,status,code,message,points"));
+  EXPECT_THAT(lines[0],
+              HasSubstr(",outlier_fraction,planes_removed,plane_points_removed,solver_s,"));
   EXPECT_THAT(lines[1], HasSubstr(",scan_0,ok,,,600,1,"));
   EXPECT_THAT(out.str(), HasSubstr("5 ok, 0 skipped (already done), 0 failed, 0 not run"));
   EXPECT_THAT(progress.str(), HasSubstr("progress: 5/5  ok 5  failed 0  skipped 0"));
@@ -327,6 +331,92 @@ TEST_F(BatchFitTest, ACorruptScanIsRecordedAsFailedAndTheOthersAreFitted) {
   ASSERT_TRUE(report.ok());
   EXPECT_EQ(report->skipped, 2);
   EXPECT_EQ(report->failed, 1);
+}
+
+// The cells of a summary.csv without quoted fields, by column name: one map per row.
+std::vector<std::map<std::string, std::string>> SummaryRows(const std::string& csv) {
+  const std::vector<std::string> lines = absl::StrSplit(csv, '\n', absl::SkipEmpty());
+  std::vector<std::map<std::string, std::string>> rows;
+  if (lines.empty()) return rows;
+  const std::vector<std::string> header = absl::StrSplit(lines[0], ',');
+  for (size_t i = 1; i < lines.size(); ++i) {
+    const std::vector<std::string> cells = absl::StrSplit(lines[i], ',');
+    std::map<std::string, std::string>& row = rows.emplace_back();
+    for (size_t c = 0; c < header.size() && c < cells.size(); ++c) row[header[c]] = cells[c];
+  }
+  return rows;
+}
+
+// A scan standing on a floor and one without: the floor's plane and points are in the first's
+// report and summary row, also when a rerun skips it; --keep-planes makes both stale, and the
+// refit removes nothing.
+TEST_F(BatchFitTest, PlanesRemovedAreInTheReportsAndTheSummary) {
+  std::unique_ptr<Server> s = StartLoopbackServer();
+  ASSERT_TRUE(s);
+  const std::string address = "127.0.0.1:" + std::to_string(s->port());
+  BodyModelClient client = ConnectClient(address);
+  WriteScan(0, "body.ply");
+  const std::shared_ptr<const BodyModel> model = ToyModel();
+  ScanSynthOptions synth;
+  synth.num_points = 600;
+  synth.noise_sigma_m = 0.001;
+  synth.floor_fraction = 0.25;
+  synth.units_per_metre = 1000;
+  synth.seed = 3;
+  absl::StatusOr<SyntheticScan> floor =
+      SynthesizeScan(model->body().vertices, model->body().faces, synth);
+  ASSERT_TRUE(floor.ok()) << floor.status();
+  ASSERT_EQ(floor->num_floor_points, 150);
+  ASSERT_TRUE(WritePointCloud((dir() / "scans" / "floor.ply").string(), floor->cloud).ok());
+  BatchFitCommand command = Command();
+  command.server = address;
+  std::ostringstream out, progress;
+  absl::StatusOr<BatchFitReport> report = RunBatchFit(client, command, out, progress);
+  ASSERT_TRUE(report.ok()) << report.status();
+  ASSERT_EQ(report->ok, 2) << out.str();
+  const fs::path out_dir = dir() / "out";
+  const nlohmann::json j = nlohmann::json::parse(ReadText(out_dir / "floor.json"));
+  EXPECT_EQ(j["summary"]["planes_removed"], 1);
+  const int removed = j["summary"]["plane_points_removed"].get<int>();
+  EXPECT_GE(removed, 0.9 * floor->num_floor_points);
+  EXPECT_LE(removed, floor->num_floor_points + 0.1 * floor->num_surface_points);
+  EXPECT_EQ(j["batch"]["request"]["keep_planes"], false);
+  EXPECT_EQ(nlohmann::json::parse(ReadText(out_dir / "body.json"))["summary"]["planes_removed"], 0);
+  // Rows in input order: body, floor.
+  std::vector<std::map<std::string, std::string>> rows =
+      SummaryRows(ReadText(out_dir / "summary.csv"));
+  ASSERT_EQ(rows.size(), 2u);
+  EXPECT_EQ(rows[0]["stem"], "body");
+  EXPECT_EQ(rows[0]["planes_removed"], "0");
+  EXPECT_EQ(rows[0]["plane_points_removed"], "0");
+  EXPECT_EQ(rows[1]["stem"], "floor");
+  EXPECT_EQ(rows[1]["planes_removed"], "1");
+  EXPECT_EQ(rows[1]["plane_points_removed"], std::to_string(removed));
+
+  // Skipped, the scans keep their counts (read back from their reports).
+  report = RunBatchFit(client, command, out, progress);
+  ASSERT_TRUE(report.ok()) << report.status();
+  EXPECT_EQ(report->skipped, 2);
+  EXPECT_EQ(report->scans[1].planes_removed, 1);
+  EXPECT_EQ(report->scans[1].plane_points_removed, removed);
+  rows = SummaryRows(ReadText(out_dir / "summary.csv"));
+  ASSERT_EQ(rows.size(), 2u);
+  EXPECT_EQ(rows[1]["status"], "skipped");
+  EXPECT_EQ(rows[1]["planes_removed"], "1");
+  EXPECT_EQ(rows[1]["plane_points_removed"], std::to_string(removed));
+
+  command.fit.keep_planes = true;
+  report = RunBatchFit(client, command, out, progress);
+  ASSERT_TRUE(report.ok()) << report.status();
+  EXPECT_EQ(report->ok, 2);
+  EXPECT_EQ(report->scans[1].planes_removed, 0);
+  EXPECT_EQ(report->scans[1].plane_points_removed, 0);
+  const nlohmann::json kept = nlohmann::json::parse(ReadText(out_dir / "floor.json"));
+  EXPECT_EQ(kept["summary"]["planes_removed"], 0);
+  EXPECT_EQ(kept["batch"]["request"]["keep_planes"], true);
+  rows = SummaryRows(ReadText(out_dir / "summary.csv"));
+  ASSERT_EQ(rows.size(), 2u);
+  EXPECT_EQ(rows[1]["planes_removed"], "0");
 }
 
 TEST_F(BatchFitTest, RefusesOutputsOverInputsAndBadFlags) {

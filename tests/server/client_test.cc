@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include "absl/strings/str_cat.h"
 #include "client/animate.h"
 #include "client/bench.h"
 #include "client/body_model_client.h"
@@ -15,6 +16,7 @@
 #include "client/commands.h"
 #include "server/server.h"
 #include "symscape/scan_io.h"
+#include "symscape/scan_synth.h"
 #include "test_server.h"
 #include "testutil/files.h"
 #include "testutil/toy_body.h"
@@ -263,9 +265,84 @@ TEST_F(FitCommandTest, FitsAScanFileAndWritesMeshAndReport) {
   EXPECT_EQ(j["points"], 3000);
   EXPECT_EQ(j["summary"]["units_used"], "UNITS_MILLIMETRES");
   EXPECT_TRUE(j["shape"]["coefficients"].is_array());
+  // A body alone: no plane removed, and the summary says so.
+  EXPECT_THAT(out.str(), HasSubstr("planes 0 removed (0 points)"));
+  EXPECT_EQ(j["summary"]["planes_removed"], 0);
+  EXPECT_EQ(j["summary"]["plane_points_removed"], 0);
 
   command.scan = (dir() / "missing.ply").string();
   EXPECT_EQ(RunFit(client, command, out, progress).code(), absl::StatusCode::kNotFound);
+}
+
+TEST(FitRequestTest, KeepPlanesTurnsPlaneRemovalOff) {
+  FitCommand command;
+  absl::StatusOr<v1::FitRequest> request = MakeFitRequest(command, PointCloud());
+  ASSERT_TRUE(request.ok()) << request.status();
+  EXPECT_FALSE(request->options().has_remove_planes());  // the server's default: removal on
+  command.keep_planes = true;
+  request = MakeFitRequest(command, PointCloud());
+  ASSERT_TRUE(request.ok()) << request.status();
+  ASSERT_TRUE(request->options().has_remove_planes());
+  EXPECT_FALSE(request->options().remove_planes());
+}
+
+TEST(FitReportTest, SummaryHasThePlanesRemoved) {
+  v1::FitResponse response;
+  response.mutable_summary()->set_outlier_fraction(0.02);
+  response.mutable_summary()->set_planes_removed(2);
+  response.mutable_summary()->set_plane_points_removed(10500);
+  const nlohmann::json j = FitReportJson("scan.ply", 40000, response, 12.5);
+  EXPECT_EQ(j["summary"]["outlier_fraction"], 0.02);
+  EXPECT_EQ(j["summary"]["planes_removed"], 2);
+  EXPECT_EQ(j["summary"]["plane_points_removed"], 10500);
+}
+
+// A scan of the toy body standing on a floor (20% of its points): the server leaves the floor
+// out and the summary, printed and in the report, counts it; with keep_planes it stays in.
+TEST_F(FitCommandTest, AFloorIsRemovedUnlessKeepPlanes) {
+  std::unique_ptr<Server> s = StartLoopbackServer();
+  ASSERT_TRUE(s);
+  BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
+  const std::shared_ptr<const BodyModel> model = ToyModel();
+  ScanSynthOptions synth;
+  synth.num_points = 3000;
+  synth.noise_sigma_m = 0.001;
+  synth.floor_fraction = 0.2;
+  synth.units_per_metre = 1000;
+  synth.seed = 7;
+  absl::StatusOr<SyntheticScan> scan =
+      SynthesizeScan(model->body().vertices, model->body().faces, synth);
+  ASSERT_TRUE(scan.ok()) << scan.status();
+  ASSERT_EQ(scan->num_floor_points, 600);
+  ASSERT_TRUE(WritePointCloud((dir() / "floor.ply").string(), scan->cloud).ok());
+  FitCommand command;
+  command.scan = (dir() / "floor.ply").string();
+  command.report_json = (dir() / "report.json").string();
+  command.units = "mm";
+  command.up_axis = "y";
+  command.max_iterations = 1;
+  std::ostringstream out, progress;
+  absl::Status status = RunFit(client, command, out, progress);
+  ASSERT_TRUE(status.ok()) << status;
+  std::ifstream report(command.report_json);
+  nlohmann::json j = nlohmann::json::parse(report);
+  EXPECT_EQ(j["points"], 3600);
+  EXPECT_EQ(j["summary"]["planes_removed"], 1);
+  // The floor's points, and at most the few body points on it (the soles).
+  const int removed = j["summary"]["plane_points_removed"].get<int>();
+  EXPECT_GE(removed, 0.95 * scan->num_floor_points);
+  EXPECT_LE(removed, scan->num_floor_points + 0.05 * scan->num_surface_points);
+  EXPECT_THAT(out.str(), HasSubstr(absl::StrCat("planes 1 removed (", removed, " points)")));
+
+  command.keep_planes = true;
+  out.str("");
+  status = RunFit(client, command, out, progress);
+  ASSERT_TRUE(status.ok()) << status;
+  std::ifstream report_kept(command.report_json);
+  j = nlohmann::json::parse(report_kept);
+  EXPECT_EQ(j["summary"]["planes_removed"], 0);
+  EXPECT_EQ(j["summary"]["plane_points_removed"], 0);
+  EXPECT_THAT(out.str(), HasSubstr("planes 0 removed (0 points)"));
 }
 
 TEST(BenchTest, MixedLoadReportsThroughputAndErrorsByCode) {

@@ -71,6 +71,46 @@ TEST_F(ConversionsTest, DecodesAValidFitRequest) {
   EXPECT_EQ(job->options.shape_components,
             std::min(kDefaultShapeComponents, model_->num_shape_components()));
   EXPECT_EQ(job->options.robust_loss_scale_m, FitOptions().robust_loss_scale_m);
+  EXPECT_TRUE(job->options.remove_planes);
+}
+
+// remove_planes unset keeps plane removal on; set, it is taken as given.
+TEST_F(ConversionsTest, RemovePlanesOptionReachesTheFitOptions) {
+  v1::FitRequest request = ThreePointRequest();
+  request.mutable_options()->set_remove_planes(false);
+  absl::StatusOr<FitJob> job = DecodeFitRequest(request, *model_, RequestLimits());
+  ASSERT_TRUE(job.ok()) << job.status();
+  EXPECT_FALSE(job->options.remove_planes);
+  request.mutable_options()->set_remove_planes(true);
+  job = DecodeFitRequest(request, *model_, RequestLimits());
+  ASSERT_TRUE(job.ok()) << job.status();
+  EXPECT_TRUE(job->options.remove_planes);
+}
+
+TEST_F(ConversionsTest, FitSummaryCarriesTheStatisticsAndThePlanesRemoved) {
+  FitSummary summary;
+  summary.termination = FitSummary::Termination::kConverged;
+  summary.message = "converged";
+  summary.scan_to_model = {3.5, 2.5, 9.0};
+  summary.outlier_fraction = 0.031;
+  summary.planes_removed = 2;
+  summary.plane_points_removed = 10500;
+  summary.seconds = 4.25;
+  summary.units_used = Units::kMillimetres;
+  v1::FitSummary proto;
+  EncodeFitSummary(summary, &proto);
+  EXPECT_EQ(proto.termination(), v1::TERMINATION_CONVERGED);
+  EXPECT_EQ(proto.scan_to_model().median_mm(), 2.5);
+  EXPECT_EQ(proto.outlier_fraction(), 0.031);
+  EXPECT_EQ(proto.planes_removed(), 2);
+  EXPECT_EQ(proto.plane_points_removed(), 10500);
+  EXPECT_EQ(proto.seconds(), 4.25);
+  EXPECT_EQ(proto.units_used(), v1::UNITS_MILLIMETRES);
+  // Through the wire format as well.
+  v1::FitSummary parsed;
+  ASSERT_TRUE(parsed.ParseFromString(proto.SerializeAsString()));
+  EXPECT_EQ(parsed.planes_removed(), 2);
+  EXPECT_EQ(parsed.plane_points_removed(), 10500);
 }
 
 TEST_F(ConversionsTest, RejectsEveryMalformedScan) {
