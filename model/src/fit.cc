@@ -81,9 +81,6 @@ constexpr double kFreeAsymPrior = 0.01;    // free mode: weak prior
 constexpr double kDeadZoneSpacings = 0.7;  // model-to-scan dead zone, in sample spacings
 // Model vertices within this of a removed plane's band (or beyond it) get no model-to-scan term.
 constexpr double kHiddenByPlaneM = 0.01;
-// A removed plane is a floor under a standing body when its normal is within this of the body's
-// long axis; its normal is then the body's up (Fitter::FloorUp).
-constexpr double kFloorMaxTiltDeg = 30;
 
 // --- Schedule.
 constexpr int kCoarseScanPoints = 1500;
@@ -636,24 +633,6 @@ class Fitter {
                           std::vector<double>* scores);
   // Joint pivots of the current mesh (the kinematic joints where a part has no pivot ring).
   Vertices CurrentPivots() const;
-  // The up of a standing body from a floor removed under it: the normal (towards the body) of
-  // the removed plane within kFloorMaxTiltDeg of the body's long axis (the points' main principal
-  // axis), or zero when there is none. A wall, or the floor under a body lying on it, is
-  // parallel to that axis.
-  Eigen::Vector3d FloorUp(const Vertices& scan_metric) const {
-    if (metric_planes_.empty() || scan_metric.rows() < 3) return Eigen::Vector3d::Zero();
-    const Eigen::RowVector3d mean = scan_metric.colwise().mean();
-    const Eigen::Matrix3d cov =
-        (scan_metric.rowwise() - mean).transpose() * (scan_metric.rowwise() - mean);
-    const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> eig(cov);
-    const Eigen::Vector3d axis = eig.eigenvectors().col(2);
-    for (const internal::ScanPlane& plane : metric_planes_) {
-      if (std::abs(plane.normal.dot(axis)) >= std::cos(kFloorMaxTiltDeg * M_PI / 180)) {
-        return plane.normal;
-      }
-    }
-    return Eigen::Vector3d::Zero();
-  }
   // Model frame (metres) to the scan's frame and units, by the alignment the fit settled on.
   Vertices ToScan(const Vertices& v) const {
     return Vertices(((v.rowwise() - alignment_.translation.transpose()) * alignment_.rotation) /
@@ -1958,7 +1937,6 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   align_in.scan_index = &metric_index_;
   align_in.references = &cache_->align;
   align_in.up_hint = options_.up_axis;
-  if (options_.up_axis == UpAxis::kAuto) align_in.up_direction = FloorUp(scan_metric);
   align_in.partial = options_.partial;
   align_in.num_threads = options_.num_threads;
   align_in.should_stop = [this] { return stopper_.Check(); };

@@ -274,43 +274,6 @@ TEST(FitSearchTest, RestCoverageTellsARestScanFromAPosedOne) {
   EXPECT_GT(sums[0], 0.2);
 }
 
-// A known up (a floor's normal, AlignInputs::up_direction) keeps the searches to orientations that
-// turn it within 45° of the model's up: told the truth, every finalist of the rest and the posed
-// search stands upright; told the opposite, every one stands on its head (the searches would
-// rather have it upright).
-TEST(FitSearchTest, AKnownUpKeepsTheSearchesToOrientationsThatStandOnIt) {
-  ModelData data = testutil::MakeToyModelData(4, 3);
-  const int nb = data.body.num_parts();
-  Pose bent = Pose::Rest(nb);
-  bent.rotations[Part(data.body.parts, "thigh.L")] = Eigen::Vector3d(1.2, 0, 0);
-  data.pose_library = bent.ToVector().head(3 * nb).transpose();
-  std::shared_ptr<const internal::FitModelCache> c;
-  ASSERT_NO_FATAL_FAILURE(BuildCache(data, &c));
-  TurnedScan scan;
-  ASSERT_NO_FATAL_FAILURE(MakeTurnedScan(*c, 1, &scan));  // the rest reference; its up is +y
-  const double cos45 = std::cos(M_PI / 4);
-  const auto up_of = [](const internal::Alignment& a) { return a.rotation.row(1).transpose(); };
-  for (const double sign : {1.0, -1.0}) {
-    internal::AlignInputs in = scan.in;
-    in.up_direction = sign * Eigen::Vector3d::UnitY();
-    absl::StatusOr<internal::AlignmentSearch> rest = internal::FindAlignment(in);
-    ASSERT_TRUE(rest.ok()) << rest.status();
-    absl::StatusOr<internal::AlignmentSearch> posed = internal::FindPosedAlignment(in, 2, 4);
-    ASSERT_TRUE(posed.ok()) << posed.status();
-    for (const internal::AlignmentSearch* search : {&*rest, &*posed}) {
-      ASSERT_FALSE(search->finalists.empty());
-      for (const internal::Alignment& a : search->finalists) {
-        // x_model = R x_scan + t: the model's up in the scan's axes is R's second row.
-        EXPECT_GE(sign * up_of(a).y(), cos45) << "sign " << sign;
-      }
-    }
-  }
-  // Unknown: the search finds the upright body by itself.
-  absl::StatusOr<internal::AlignmentSearch> free = internal::FindAlignment(scan.in);
-  ASSERT_TRUE(free.ok()) << free.status();
-  EXPECT_GE(up_of(free->finalists.front()).y(), cos45);
-}
-
 // Start trials stop after 10 iterations unless the fit allows them more (posed full scans) and a
 // trial is still settling; then they go on for at most that many more, never more than the
 // stages' budget. The scores are those of the rest pose (right orientation, catching up) and a

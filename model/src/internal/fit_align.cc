@@ -244,10 +244,6 @@ Eigen::Vector3d AxisVector(UpAxis a) {
 
 // Candidate up directions (scan frame): the hint, or ± every principal axis that is long enough
 // to be a body's height (a T-pose's arm span rivals its height; its depth never does).
-// AlignInputs::up_direction: candidates that turn it further than this from the model's up are
-// not tried.
-constexpr double kKnownUpMaxDeg = 45;
-
 std::vector<Eigen::Vector3d> UpCandidates(const Principal& pa, UpAxis hint) {
   std::vector<Eigen::Vector3d> ups;
   if (hint != UpAxis::kAuto) {
@@ -270,12 +266,10 @@ struct Candidate {
 
 // For every up direction, 8 facings about it. `frame` takes the model axes onto the reference's:
 // the scan's up goes to frame's y, its main horizontal direction (and its 8 turns) to frame's x.
-// With a known up (AlignInputs::up_direction, non-zero) only candidates that turn it within
-// kKnownUpMaxDeg of the model's up are kept.
 void AddCandidates(const Vertices& scan, const Principal& pa,
                    const std::vector<Eigen::Vector3d>& ups, const Eigen::Matrix3d& frame,
                    const Eigen::Vector3d& ref_centre, int reference,
-                   const Eigen::Vector3d& known_up, std::vector<Candidate>* candidates) {
+                   std::vector<Candidate>* candidates) {
   constexpr int kYaws = 8;
   for (const Eigen::Vector3d& up : ups) {
     // Main horizontal direction: principal axis of the points projected onto the plane ⟂ up.
@@ -298,10 +292,6 @@ void AddCandidates(const Vertices& scan, const Principal& pa,
       R.row(2) = hk.cross(up).transpose();  // -> model z (forward)
       Candidate c;
       c.sim.R = frame * R;
-      if (known_up.squaredNorm() > 0 &&
-          (c.sim.R * known_up).y() < std::cos(kKnownUpMaxDeg * M_PI / 180)) {
-        continue;
-      }
       c.sim.t = ref_centre - c.sim.R * pa.centre;
       c.reference = reference;
       candidates->push_back(c);
@@ -536,8 +526,7 @@ absl::StatusOr<AlignmentSearch> FindAlignment(const AlignInputs& in) {
 
   const std::vector<Eigen::Vector3d> ups = UpCandidates(pa, in.up_hint);
   std::vector<Candidate> candidates;
-  AddCandidates(scan, pa, ups, Eigen::Matrix3d::Identity(), ref_centre, -1, in.up_direction,
-                &candidates);
+  AddCandidates(scan, pa, ups, Eigen::Matrix3d::Identity(), ref_centre, -1, &candidates);
 
   AlignmentSearch out;
   out.candidates = static_cast<int>(candidates.size());
@@ -703,7 +692,7 @@ absl::StatusOr<AlignmentSearch> FindPosedAlignment(const AlignInputs& in, int ke
       frame.col(0) = ref.axes.col((axis + 1) % 3);
       frame.col(1) = ref.axes.col(axis);
       frame.col(2) = frame.col(0).cross(frame.col(1));
-      AddCandidates(scan, pa, ups, frame, ref.centre, k, in.up_direction, &candidates);
+      AddCandidates(scan, pa, ups, frame, ref.centre, k, &candidates);
     }
     DropDuplicateCandidates(first, &candidates);
     for (size_t c = first; c < candidates.size(); ++c) {

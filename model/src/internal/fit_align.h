@@ -79,10 +79,6 @@ struct AlignInputs {
   const PointIndex* scan_index = nullptr;  // over *scan
   const AlignReferences* references = nullptr;
   UpAxis up_hint = UpAxis::kAuto;
-  // When non-zero, the body's up in the scan's axes (unit; the normal of a floor found under a
-  // standing body, fit_planes.h): orientations that turn it more than 45° from the model's up
-  // are not tried, in the rest search and the posed one.
-  Eigen::Vector3d up_direction = Eigen::Vector3d::Zero();
   bool partial = false;
   int num_threads = 1;
   std::function<bool()> should_stop;  // may be empty
