@@ -32,6 +32,7 @@
 #include "symscape/scan_synth.h"
 #include "test_server.h"
 #include "testutil/files.h"
+#include "testutil/synthetic_scan.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::client {
@@ -357,14 +358,7 @@ TEST_F(BatchFitTest, PlanesRemovedAreInTheReportsAndTheSummary) {
   BodyModelClient client = ConnectClient(address);
   WriteScan(0, "body.ply");
   const std::shared_ptr<const BodyModel> model = ToyModel();
-  ScanSynthOptions synth;
-  synth.num_points = 600;
-  synth.noise_sigma_m = 0.001;
-  synth.floor_fraction = 0.25;
-  synth.units_per_metre = 1000;
-  synth.seed = 3;
-  absl::StatusOr<SyntheticScan> floor =
-      SynthesizeScan(model->body().vertices, model->body().faces, synth);
+  absl::StatusOr<SyntheticScan> floor = testutil::ScanOnAFloor(*model, 600, 0.25, 3);
   ASSERT_TRUE(floor.ok()) << floor.status();
   ASSERT_EQ(floor->num_floor_points, 150);
   ASSERT_TRUE(WritePointCloud((dir() / "scans" / "floor.ply").string(), floor->cloud).ok());

@@ -19,6 +19,7 @@
 #include "symscape/scan_synth.h"
 #include "test_server.h"
 #include "testutil/files.h"
+#include "testutil/synthetic_scan.h"
 #include "testutil/toy_body.h"
 
 namespace symscape::client {
@@ -304,14 +305,7 @@ TEST_F(FitCommandTest, AFloorIsRemovedUnlessKeepPlanes) {
   ASSERT_TRUE(s);
   BodyModelClient client = ConnectClient("127.0.0.1:" + std::to_string(s->port()));
   const std::shared_ptr<const BodyModel> model = ToyModel();
-  ScanSynthOptions synth;
-  synth.num_points = 3000;
-  synth.noise_sigma_m = 0.001;
-  synth.floor_fraction = 0.2;
-  synth.units_per_metre = 1000;
-  synth.seed = 7;
-  absl::StatusOr<SyntheticScan> scan =
-      SynthesizeScan(model->body().vertices, model->body().faces, synth);
+  absl::StatusOr<SyntheticScan> scan = testutil::ScanOnAFloor(*model, 3000, 0.2, 7);
   ASSERT_TRUE(scan.ok()) << scan.status();
   ASSERT_EQ(scan->num_floor_points, 600);
   ASSERT_TRUE(WritePointCloud((dir() / "floor.ply").string(), scan->cloud).ok());

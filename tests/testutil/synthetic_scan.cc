@@ -17,6 +17,17 @@ absl::StatusOr<ScanFixture> MakeScan(const BodyModel& model, const ShapeParams& 
   return out;
 }
 
+absl::StatusOr<SyntheticScan> ScanOnAFloor(const BodyModel& model, int points,
+                                           double floor_fraction, uint32_t seed) {
+  ScanSynthOptions synth;
+  synth.num_points = points;
+  synth.noise_sigma_m = 0.001;
+  synth.floor_fraction = floor_fraction;
+  synth.units_per_metre = 1000;
+  synth.seed = seed;
+  return SynthesizeScan(model.body().vertices, model.body().faces, synth);
+}
+
 double MeanVertexDistance(const Vertices& a, const Vertices& b) {
   if (a.rows() != b.rows() || a.rows() == 0) return -1;
   return (a - b).rowwise().norm().mean();

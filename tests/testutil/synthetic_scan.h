@@ -22,6 +22,12 @@ struct ScanFixture {
 absl::StatusOr<ScanFixture> MakeScan(const BodyModel& model, const ShapeParams& shape,
                                      const Pose& pose, const ScanSynthOptions& options);
 
+// The model's template body standing on a floor: `points` surface points (1 mm noise) and
+// `floor_fraction` times as many on a floor disk (ScanSynthOptions::floor_fraction), in
+// millimetres, unrotated, seeded.
+absl::StatusOr<SyntheticScan> ScanOnAFloor(const BodyModel& model, int points,
+                                           double floor_fraction, uint32_t seed);
+
 // Mean vertex-to-vertex distance (M_abs) between two meshes of one topology, in their units.
 double MeanVertexDistance(const Vertices& a, const Vertices& b);
 
