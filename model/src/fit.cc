@@ -1891,9 +1891,12 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   // Floors and walls first: the units, the orientation search and every stage see the body alone.
   Vertices body_points;
   const Vertices* points = &input.points;
+  double extent = -1;  // of *points, when the plane search measured it
   if (options_.remove_planes) {
     const internal::ClutterPlanes clutter = internal::FindClutterPlanes(input.points);
-    if (!clutter.planes.empty()) {
+    if (clutter.planes.empty()) {
+      extent = clutter.extent;
+    } else {
       const int kept = static_cast<int>(clutter.kept.size());
       summary.planes_removed = static_cast<int>(clutter.planes.size());
       summary.plane_points_removed = static_cast<int>(input.points.rows()) - kept;
@@ -1917,7 +1920,9 @@ absl::StatusOr<FitResult> Fitter::Run(const PointCloud& input) {
   }
   Units units_used = Units::kMetres;
   SYMSCAPE_ASSIGN_OR_RETURN(const double metres,
-                            internal::ResolveUnits(*points, options_.units, &units_used));
+                            extent >= 0
+                                ? internal::ResolveUnits(extent, options_.units, &units_used)
+                                : internal::ResolveUnits(*points, options_.units, &units_used));
   const Vertices scan_metric = *points * metres;
   for (internal::ScanPlane& plane : metric_planes_) {
     plane.offset *= metres;

@@ -433,7 +433,10 @@ double RobustExtent(const Vertices& p) {
 }
 
 absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Units* used) {
-  const double extent = RobustExtent(points);
+  return ResolveUnits(RobustExtent(points), requested, used);
+}
+
+absl::StatusOr<double> ResolveUnits(double extent, Units requested, Units* used) {
   struct Candidate {
     Units units;
     double metres;

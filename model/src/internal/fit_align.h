@@ -34,6 +34,8 @@ double RobustExtent(const Vertices& points);
 // extent a body of kMinBodySizeM..kMaxBodySizeM; for a given unit, InvalidArgument when the
 // body would be absurdly small or large. `used` receives the unit.
 absl::StatusOr<double> ResolveUnits(const Vertices& points, Units requested, Units* used);
+// The same from the points' RobustExtent, when it is known.
+absl::StatusOr<double> ResolveUnits(double extent, Units requested, Units* used);
 
 // x_model = R x_metric + t (x_metric: scan points converted to metres, scan axes).
 struct Alignment {

@@ -78,7 +78,8 @@ ClutterPlanes FindClutterPlanes(const Vertices& points) {
     return out;
   };
   if (n < 3) return keep_all();
-  const double extent = RobustExtent(points);
+  out.extent = RobustExtent(points);
+  const double extent = out.extent;
   if (!(extent > 0) || !std::isfinite(extent)) return keep_all();
   const double tol = kInlierExtent * extent;
 

@@ -26,6 +26,7 @@ struct ScanPlane {
 struct ClutterPlanes {
   std::vector<ScanPlane> planes;
   std::vector<int> kept;  // rows of the scan off every plane, ascending
+  double extent = 0;      // RobustExtent of all the points (0 for fewer than 3)
 };
 
 // Finds planes that are clutter, not body. Thresholds are fractions of the cloud's robust extent
